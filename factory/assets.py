@@ -1,0 +1,242 @@
+"""Object meshes: load with trimesh, validate, bake colours into a texture, compute mass
+properties, and write a normalised OBJ (+ MTL + PNG) that pybullet renders.
+
+Everything here is pure trimesh/numpy: the coordinator validates meshes with it before it
+publishes a job, and the workers build pybullet bodies from its output.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from factory.config import ObjectSpec
+from factory.errors import AssetError
+
+MIN_EXTENT_M = 0.002
+MAX_EXTENT_M = 3.0
+DEFAULT_RGBA = (0.7, 0.7, 0.7, 1.0)
+MAX_HULL_POINTS = 96
+
+
+def cache_dir() -> Path:
+    root = Path(os.environ.get("PHYSIM_CACHE", Path.home() / ".cache" / "physim-factory"))
+    root.mkdir(parents=True, exist_ok=True)
+    return root
+
+
+@dataclass(frozen=True)
+class MassProperties:
+    mass_kg: float
+    com: tuple[float, float, float]  # model frame
+    inertia_diag: tuple[float, float, float]  # principal moments, kg m^2
+    principal_quat: tuple[float, float, float, float]  # model -> principal axes (xyzw)
+
+
+@dataclass(frozen=True)
+class PreparedAsset:
+    spec: ObjectSpec
+    vertices: np.ndarray  # model frame, metres
+    faces: np.ndarray
+    visual_obj: str  # OBJ for pybullet, model frame, metres, textured
+    mass: MassProperties
+    convex: bool  # whether the convex hull is a faithful collision shape
+    digest: str
+    hull_vertices: np.ndarray  # at most MAX_HULL_POINTS points of the convex hull
+
+    @property
+    def radius_m(self) -> float:
+        return float(np.linalg.norm(self.vertices, axis=1).max())
+
+
+def _digest(spec: ObjectSpec) -> str:
+    h = hashlib.sha256()
+    p = Path(spec.path)
+    h.update(p.read_bytes())
+    for sib in sorted(p.parent.glob(p.stem.split(".")[0] + "*")):  # materials and textures
+        if sib != p and sib.suffix.lower() in (".mtl", ".png", ".jpg"):
+            h.update(sib.name.encode())
+            h.update(str(sib.stat().st_size).encode())
+    h.update(repr((spec.scale, spec.color, "v5")).encode())
+    return h.hexdigest()[:16]
+
+
+def load_mesh(spec: ObjectSpec, field: str = "objects") -> trimesh.Trimesh:
+    """Load and scale a mesh; raise AssetError naming file and field when it is unusable."""
+    path = Path(spec.path)
+    where = f"{path} ({field})"
+    if not path.is_file():
+        raise AssetError(f"{where}: mesh file not found")
+    try:
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many kinds on broken files
+        raise AssetError(f"{where}: cannot be read as a mesh: {exc}") from exc
+    if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) == 0:
+        try:  # a point cloud (scanned model) comes back faceless when forced into a mesh
+            loaded = trimesh.load(str(path), process=False)
+        except Exception as exc:
+            raise AssetError(f"{where}: cannot be read as a mesh: {exc}") from exc
+    if isinstance(loaded, trimesh.PointCloud) or (isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) == 0):
+        points = np.asarray(loaded.vertices)
+        if len(points) >= 4 and np.all(np.isfinite(points)):
+            colors = getattr(loaded, "colors", None)
+            if colors is None or len(colors) != len(points):
+                colors = getattr(getattr(loaded, "visual", None), "vertex_colors", None)
+            loaded = _hull_from_points(points, colors)
+        else:
+            raise AssetError(f"{where}: mesh is empty (no faces)")
+    mesh: trimesh.Trimesh = loaded
+    if len(mesh.vertices) == 0 or len(mesh.faces) == 0:
+        raise AssetError(f"{where}: mesh is empty (no faces)")
+    if not np.all(np.isfinite(mesh.vertices)):
+        bad = int((~np.isfinite(mesh.vertices)).any(axis=1).sum())
+        raise AssetError(f"{where}: {bad} vertices are NaN or infinite")
+    mesh.apply_scale(np.asarray(spec.scale, float)) if len(set(spec.scale)) > 1 else mesh.apply_scale(spec.scale[0])
+    ext = mesh.extents
+    if ext.max() > MAX_EXTENT_M or ext.max() < MIN_EXTENT_M:
+        hint = " (millimetre model? set scale = 0.001)" if ext.max() > MAX_EXTENT_M else ""
+        raise AssetError(
+            f"{where}: absurd size {np.round(ext, 4).tolist()} m after scale {list(spec.scale)}; "
+            f"objects must be {MIN_EXTENT_M}..{MAX_EXTENT_M} m{hint}"
+        )
+    return mesh
+
+
+def _hull_from_points(points: np.ndarray, colors: np.ndarray | None) -> trimesh.Trimesh:
+    """A point-cloud-only model (scanned object): its convex hull, coloured by the mean colour."""
+    hull = trimesh.PointCloud(points).convex_hull
+    if colors is not None and len(colors) == len(points):
+        mean = np.asarray(colors, float)[:, :4].mean(axis=0)
+        hull.visual = trimesh.visual.ColorVisuals(hull, vertex_colors=np.tile(mean.astype(np.uint8), (len(hull.vertices), 1)))
+    return hull
+
+
+def mass_properties(mesh: trimesh.Trimesh, spec: ObjectSpec) -> tuple[MassProperties, bool]:
+    """Mass, centre of mass and principal inertia from the mesh (hull if not watertight)."""
+    hull = mesh.convex_hull
+    solid = mesh if mesh.is_watertight and mesh.volume > 0 else hull
+    convex = not (mesh.is_watertight and mesh.volume > 0) or mesh.volume / max(hull.volume, 1e-12) > 0.8
+    solid = solid.copy()
+    solid.density = spec.density_kg_m3
+    mass = solid.mass if spec.mass_kg is None else spec.mass_kg
+    factor = mass / max(solid.mass, 1e-12)
+    moments = solid.principal_inertia_components * factor
+    vectors = solid.principal_inertia_vectors  # rows
+    R = vectors.T.copy()
+    if np.linalg.det(R) < 0:
+        R[:, 2] *= -1
+    from scipy.spatial.transform import Rotation
+
+    q = Rotation.from_matrix(R).as_quat()
+    moments = np.maximum(moments, 1e-9)
+    props = MassProperties(float(mass), tuple(map(float, solid.center_mass)), tuple(map(float, moments)), tuple(map(float, q)))
+    return props, bool(convex)
+
+
+def _face_texture(mesh: trimesh.Trimesh, rgba: np.ndarray, block: int = 4, levels: int = 16) -> trimesh.Trimesh:
+    """Per-face colours as a texture. Colours are quantised to `levels` per channel and each
+    colour owns a block x block patch; every corner of a face samples the centre of its
+    colour's patch, so neither neighbouring faces nor mipmapping (EGL) mixes colours."""
+    step = 255.0 / (levels - 1)
+    q = np.round(rgba[:, :3].astype(float) / step).astype(np.int64)
+    palette, index = np.unique(q, axis=0, return_inverse=True)
+    index = index.reshape(-1)
+    per_row = int(np.ceil(np.sqrt(len(palette))))
+    side = per_row * block
+    image = np.zeros((side, side, 3), np.uint8)
+    k = np.arange(len(palette))
+    rows, cols = k // per_row, k % per_row
+    for i, (r, c) in enumerate(zip(rows, cols)):
+        image[r * block:(r + 1) * block, c * block:(c + 1) * block] = np.clip(np.round(palette[i] * step), 0, 255)
+    uv_color = np.stack([(cols + 0.5) * block / side, 1.0 - (rows + 0.5) * block / side], axis=1)
+    n = len(mesh.faces)
+    verts = mesh.vertices[mesh.faces].reshape(-1, 3)
+    faces = np.arange(3 * n).reshape(n, 3)
+    uv = np.repeat(uv_color[index], 3, axis=0)
+    from PIL import Image
+
+    material = trimesh.visual.material.SimpleMaterial(image=Image.fromarray(image))
+    out = trimesh.Trimesh(verts, faces, process=False)
+    out.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
+    return out
+
+
+def _visual_mesh(mesh: trimesh.Trimesh, spec: ObjectSpec) -> trimesh.Trimesh:
+    visual = mesh.visual
+    if spec.color is None and isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and getattr(visual.material, "image", None) is not None:
+        return mesh
+    if spec.color is None and isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "vertex":
+        face_rgba = visual.vertex_colors[mesh.faces].astype(float).mean(axis=1).round().astype(np.uint8)
+    elif spec.color is None and isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "face":
+        face_rgba = visual.face_colors.astype(np.uint8)
+    else:
+        rgba = np.asarray(spec.color or _material_color(visual) or DEFAULT_RGBA, float)
+        face_rgba = np.tile((rgba * 255).round().astype(np.uint8), (len(mesh.faces), 1))
+    return _face_texture(mesh, face_rgba)
+
+
+def _material_color(visual: object) -> tuple[float, float, float, float] | None:
+    mat = getattr(visual, "material", None)
+    diffuse = getattr(mat, "diffuse", None)
+    if diffuse is None:
+        return None
+    d = np.asarray(diffuse, float).reshape(-1)[:4] / 255.0
+    return tuple(map(float, d)) if len(d) == 4 else None
+
+
+def _write_obj(mesh: trimesh.Trimesh, folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    obj_path = folder / "visual.obj"
+    if obj_path.is_file():
+        return obj_path
+    material = getattr(mesh.visual, "material", None)
+    if material is not None:  # pybullet caches textures by file name: make it unique
+        mesh = mesh.copy()
+        mesh.visual.material.name = folder.name.replace("-", "_")
+    tmp = folder / f".tmp-{os.getpid()}"
+    tmp.mkdir(exist_ok=True)
+    text, files = trimesh.exchange.obj.export_obj(
+        mesh, include_normals=True, include_texture=True, return_texture=True, mtl_name="visual.mtl"
+    )
+    for name, data in files.items():
+        (tmp / name).write_bytes(data)
+    (tmp / "visual.obj").write_text(text)
+    for f in tmp.iterdir():  # atomic per file; visual.obj last so its presence means complete
+        if f.name != "visual.obj":
+            os.replace(f, folder / f.name)
+    os.replace(tmp / "visual.obj", obj_path)
+    tmp.rmdir()
+    return obj_path
+
+
+@lru_cache(maxsize=256)
+def prepare_asset(spec: ObjectSpec) -> PreparedAsset:
+    """Everything a pybullet body needs, cached on disk by content hash."""
+    mesh = load_mesh(spec)
+    digest = _digest(spec)
+    props, convex = mass_properties(mesh, spec)
+    obj = _write_obj(_visual_mesh(mesh, spec), cache_dir() / "assets" / f"{spec.name}-{digest}")
+    return PreparedAsset(
+        spec=spec, vertices=np.asarray(mesh.vertices, float), faces=np.asarray(mesh.faces, np.int64),
+        visual_obj=str(obj), mass=props, convex=convex, digest=digest, hull_vertices=hull_points(mesh),
+    )
+
+
+def hull_points(mesh: trimesh.Trimesh, limit: int = MAX_HULL_POINTS) -> np.ndarray:
+    """Hull vertices, thinned by farthest-point sampling: collision cost grows with points."""
+    pts = np.asarray(mesh.convex_hull.vertices, float)
+    if len(pts) <= limit:
+        return pts
+    chosen = [int(np.argmax(np.linalg.norm(pts - pts.mean(0), axis=1)))]
+    dist = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    for _ in range(limit - 1):
+        k = int(np.argmax(dist))
+        chosen.append(k)
+        dist = np.minimum(dist, np.linalg.norm(pts - pts[k], axis=1))
+    return pts[chosen]

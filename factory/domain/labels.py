@@ -1,0 +1,129 @@
+"""Per-object labels of one rendered view: boxes, visibility, pose in the camera frame.
+
+Box convention (as COCO): pixel column i covers [i, i + 1); boxes are (x1, y1, x2, y2) in
+those continuous coordinates. A projected point at OpenCV pixel coordinate u lies at u + 0.5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from factory.domain.camera import project_points
+from factory.domain.transforms import invert, transform_points
+
+OCCLUSION_ERODE_PX = 2  # ignore raster/renderer disagreement along silhouettes
+
+
+@dataclass(frozen=True)
+class ObjectViewLabel:
+    instance_id: int
+    class_name: str
+    class_id: int
+    amodal_box: tuple[float, float, float, float] | None
+    visible_box: tuple[float, float, float, float] | None
+    visib_fract: float
+    px_count_visib: int
+    px_count_all: int
+    R_cam_obj: np.ndarray
+    t_cam_obj_mm: np.ndarray
+    low_visibility: bool
+    in_view: bool
+
+
+def mask_box(mask: np.ndarray) -> tuple[float, float, float, float] | None:
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return (float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1))
+
+
+def amodal_box(uv: np.ndarray, width: int, height: int) -> tuple[float, float, float, float] | None:
+    """Bounds of projected points, clipped to the image; None when they miss it."""
+    if len(uv) == 0:
+        return None
+    x1, y1 = uv.min(axis=0) + 0.5
+    x2, y2 = uv.max(axis=0) + 0.5
+    x1, x2 = np.clip([x1, x2], 0, width)
+    y1, y2 = np.clip([y1, y2], 0, height)
+    if x2 <= x1 or y2 <= y1:
+        return None
+    return (float(x1), float(y1), float(x2), float(y2))
+
+
+def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Silhouette of a projected triangle mesh (faces whose vertices all project)."""
+    mask = np.zeros((height, width), np.uint8)
+    if len(faces):
+        tris = np.round(uv[faces] * 16).astype(np.int32)  # 4 fractional bits
+        cv2.fillPoly(mask, list(tris), 1, lineType=cv2.LINE_8, shift=4)
+    return mask.astype(bool)
+
+
+def project_mesh(vertices: np.ndarray, faces: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(uv of vertices in front of the camera, faces fully in front, all uv)."""
+    pc = transform_points(T_cam_obj, vertices)
+    front = pc[:, 2] > near
+    uv = np.full((len(pc), 2), np.nan)
+    uv[front] = project_points(K, pc[front])
+    ok_faces = faces[front[faces].all(axis=1)]
+    return uv[front], ok_faces, uv
+
+
+def label_object(
+    *,
+    instance_id: int,
+    class_name: str,
+    class_id: int,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    T_world_obj: np.ndarray,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    near: float,
+    seg: np.ndarray,
+    body: int,
+    min_visible_fraction: float,
+    min_visible_px: int,
+) -> ObjectViewLabel:
+    """Labels of one object, from its mesh and the renderer's segmentation (body ids, -1 = none)."""
+    T_cam_obj = invert(T_world_cam) @ T_world_obj
+    uv_front, ok_faces, uv_all = project_mesh(vertices, faces, T_cam_obj, K, near)
+    box_a = amodal_box(uv_front, width, height)
+    visible = seg == body
+    n_vis = int(visible.sum())
+    occluded = 0
+    if box_a is not None and len(ok_faces):
+        raster = rasterize(uv_all, ok_faces, width, height)
+        kernel = np.ones((2 * OCCLUSION_ERODE_PX + 1,) * 2, np.uint8)
+        core = cv2.erode(raster.astype(np.uint8), kernel).astype(bool)
+        occluded = int((core & (seg >= 0) & ~visible).sum())
+    total = n_vis + occluded
+    fract = n_vis / total if total else 0.0
+    return ObjectViewLabel(
+        instance_id=instance_id,
+        class_name=class_name,
+        class_id=class_id,
+        amodal_box=box_a,
+        visible_box=mask_box(visible),
+        visib_fract=float(fract),
+        px_count_visib=n_vis,
+        px_count_all=total,
+        R_cam_obj=T_cam_obj[:3, :3].copy(),
+        t_cam_obj_mm=T_cam_obj[:3, 3] * 1000.0,
+        low_visibility=bool(fract < min_visible_fraction or n_vis < min_visible_px),
+        in_view=box_a is not None,
+    )
+
+
+def box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0

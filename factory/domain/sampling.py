@@ -1,0 +1,109 @@
+"""Seeded sampling: initial object poses, camera shells, lighting."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from factory.domain.transforms import look_at
+
+STAGE_SIMULATE = 1
+STAGE_RENDER = 2
+STAGE_CAMERAS = 3
+
+
+def rng_for(seed: int, stage: int, *index: int) -> np.random.Generator:
+    """Independent, reproducible stream for (run seed, stage, index...)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), stage, *map(int, index)]))
+
+
+def job_seed(seed: int, stage: int, index: int) -> int:
+    return int(np.random.SeedSequence([int(seed), stage, int(index)]).generate_state(1, np.uint64)[0])
+
+
+def sample_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Uniform on SO(3), as a quaternion (x, y, z, w)."""
+    return Rotation.random(random_state=rng).as_quat()
+
+
+def sample_drop_position(
+    rng: np.random.Generator, x_range: tuple[float, float], y_range: tuple[float, float], z: float
+) -> np.ndarray:
+    return np.array([rng.uniform(*x_range), rng.uniform(*y_range), z])
+
+
+def sample_shell_poses(
+    rng: np.random.Generator,
+    count: int,
+    radius_m: tuple[float, float],
+    elevation_deg: tuple[float, float],
+    azimuth_deg: tuple[float, float],
+    target: np.ndarray,
+) -> list[np.ndarray]:
+    """Camera poses on a spherical shell around `target`, each looking at it."""
+    poses = []
+    for _ in range(count):
+        r = rng.uniform(*radius_m)
+        el = np.radians(rng.uniform(*elevation_deg))
+        az = np.radians(rng.uniform(*azimuth_deg))
+        eye = np.asarray(target, float) + r * np.array(
+            [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
+        )
+        poses.append(look_at(eye, target))
+    return poses
+
+
+@dataclass(frozen=True)
+class Light:
+    direction: tuple[float, float, float]  # towards the light, world frame
+    color: tuple[float, float, float]
+    temperature_k: float
+    intensity: float
+    ambient: float
+    diffuse: float
+    specular: float
+
+
+@dataclass(frozen=True)
+class LightingRanges:
+    enabled: bool = False
+    elevation_deg: tuple[float, float] = (35.0, 85.0)
+    azimuth_deg: tuple[float, float] = (0.0, 360.0)
+    temperature_k: tuple[float, float] = (3000.0, 9000.0)
+    intensity: tuple[float, float] = (0.6, 1.3)
+    ambient: tuple[float, float] = (0.3, 0.7)
+    diffuse: tuple[float, float] = (0.4, 0.8)
+    specular: tuple[float, float] = (0.0, 0.3)
+
+
+DEFAULT_LIGHT = Light((0.4, -0.3, 0.87), (1.0, 1.0, 1.0), 6500.0, 1.0, 0.6, 0.5, 0.1)
+
+
+def color_temperature_rgb(kelvin: float) -> tuple[float, float, float]:
+    """Approximate RGB (0..1) of a black body at `kelvin` (Tanner Helland's fit)."""
+    t = np.clip(kelvin, 1000.0, 40000.0) / 100.0
+    r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
+    g = 99.4708025861 * np.log(t) - 161.1195681661 if t <= 66 else 288.1221695283 * (t - 60) ** -0.0755148492
+    b = 255.0 if t >= 66 else (0.0 if t <= 19 else 138.5177312231 * np.log(t - 10) - 305.0447927307)
+    rgb = np.clip(np.array([r, g, b]) / 255.0, 0.0, 1.0)
+    return (float(rgb[0]), float(rgb[1]), float(rgb[2]))
+
+
+def sample_light(rng: np.random.Generator, ranges: LightingRanges) -> Light:
+    if not ranges.enabled:
+        return DEFAULT_LIGHT
+    el = np.radians(rng.uniform(*ranges.elevation_deg))
+    az = np.radians(rng.uniform(*ranges.azimuth_deg))
+    direction = (float(np.cos(el) * np.cos(az)), float(np.cos(el) * np.sin(az)), float(np.sin(el)))
+    kelvin = float(rng.uniform(*ranges.temperature_k))
+    return Light(
+        direction=direction,
+        color=color_temperature_rgb(kelvin),
+        temperature_k=kelvin,
+        intensity=float(rng.uniform(*ranges.intensity)),
+        ambient=float(rng.uniform(*ranges.ambient)),
+        diffuse=float(rng.uniform(*ranges.diffuse)),
+        specular=float(rng.uniform(*ranges.specular)),
+    )

@@ -1,0 +1,1 @@
+"""Generated protobuf modules (run `make schemas` after editing a .proto file)."""

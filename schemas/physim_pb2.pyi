@@ -1,0 +1,280 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Job(_message.Message):
+    __slots__ = ("job_id", "run", "kind", "index", "seed", "attempt", "payload", "lease_s")
+    JOB_ID_FIELD_NUMBER: _ClassVar[int]
+    RUN_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    ATTEMPT_FIELD_NUMBER: _ClassVar[int]
+    PAYLOAD_FIELD_NUMBER: _ClassVar[int]
+    LEASE_S_FIELD_NUMBER: _ClassVar[int]
+    job_id: str
+    run: str
+    kind: str
+    index: int
+    seed: int
+    attempt: int
+    payload: bytes
+    lease_s: float
+    def __init__(self, job_id: _Optional[str] = ..., run: _Optional[str] = ..., kind: _Optional[str] = ..., index: _Optional[int] = ..., seed: _Optional[int] = ..., attempt: _Optional[int] = ..., payload: _Optional[bytes] = ..., lease_s: _Optional[float] = ...) -> None: ...
+
+class ClaimReply(_message.Message):
+    __slots__ = ("has_job", "job", "reason")
+    HAS_JOB_FIELD_NUMBER: _ClassVar[int]
+    JOB_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    has_job: bool
+    job: Job
+    reason: str
+    def __init__(self, has_job: _Optional[bool] = ..., job: _Optional[_Union[Job, _Mapping]] = ..., reason: _Optional[str] = ...) -> None: ...
+
+class Lease(_message.Message):
+    __slots__ = ("job_id", "worker_id", "attempt")
+    JOB_ID_FIELD_NUMBER: _ClassVar[int]
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    ATTEMPT_FIELD_NUMBER: _ClassVar[int]
+    job_id: str
+    worker_id: str
+    attempt: int
+    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ...) -> None: ...
+
+class Result(_message.Message):
+    __slots__ = ("job_id", "worker_id", "attempt", "status", "error", "retry_delay_s", "payload", "duration_s")
+    class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+        __slots__ = ()
+        OK: _ClassVar[Result.Status]
+        RETRY: _ClassVar[Result.Status]
+        FATAL: _ClassVar[Result.Status]
+        ERROR: _ClassVar[Result.Status]
+    OK: Result.Status
+    RETRY: Result.Status
+    FATAL: Result.Status
+    ERROR: Result.Status
+    JOB_ID_FIELD_NUMBER: _ClassVar[int]
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    ATTEMPT_FIELD_NUMBER: _ClassVar[int]
+    STATUS_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    RETRY_DELAY_S_FIELD_NUMBER: _ClassVar[int]
+    PAYLOAD_FIELD_NUMBER: _ClassVar[int]
+    DURATION_S_FIELD_NUMBER: _ClassVar[int]
+    job_id: str
+    worker_id: str
+    attempt: int
+    status: Result.Status
+    error: str
+    retry_delay_s: float
+    payload: bytes
+    duration_s: float
+    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ..., status: _Optional[_Union[Result.Status, str]] = ..., error: _Optional[str] = ..., retry_delay_s: _Optional[float] = ..., payload: _Optional[bytes] = ..., duration_s: _Optional[float] = ...) -> None: ...
+
+class ResultAck(_message.Message):
+    __slots__ = ("accepted", "duplicate", "reason")
+    ACCEPTED_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    accepted: bool
+    duplicate: bool
+    reason: str
+    def __init__(self, accepted: _Optional[bool] = ..., duplicate: _Optional[bool] = ..., reason: _Optional[str] = ...) -> None: ...
+
+class SimulateJob(_message.Message):
+    __slots__ = ("config_json", "scene_index")
+    CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
+    SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
+    config_json: str
+    scene_index: int
+    def __init__(self, config_json: _Optional[str] = ..., scene_index: _Optional[int] = ...) -> None: ...
+
+class ObjectPose(_message.Message):
+    __slots__ = ("instance_id", "asset", "class_name", "class_id", "T_world_obj")
+    INSTANCE_ID_FIELD_NUMBER: _ClassVar[int]
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    CLASS_NAME_FIELD_NUMBER: _ClassVar[int]
+    CLASS_ID_FIELD_NUMBER: _ClassVar[int]
+    T_WORLD_OBJ_FIELD_NUMBER: _ClassVar[int]
+    instance_id: int
+    asset: str
+    class_name: str
+    class_id: int
+    T_world_obj: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, instance_id: _Optional[int] = ..., asset: _Optional[str] = ..., class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., T_world_obj: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class DroppedObject(_message.Message):
+    __slots__ = ("asset", "reason")
+    ASSET_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    asset: str
+    reason: str
+    def __init__(self, asset: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
+
+class SceneState(_message.Message):
+    __slots__ = ("scene_index", "objects", "dropped", "settle_steps", "settled", "T_world_surface", "seed")
+    SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
+    OBJECTS_FIELD_NUMBER: _ClassVar[int]
+    DROPPED_FIELD_NUMBER: _ClassVar[int]
+    SETTLE_STEPS_FIELD_NUMBER: _ClassVar[int]
+    SETTLED_FIELD_NUMBER: _ClassVar[int]
+    T_WORLD_SURFACE_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    scene_index: int
+    objects: _containers.RepeatedCompositeFieldContainer[ObjectPose]
+    dropped: _containers.RepeatedCompositeFieldContainer[DroppedObject]
+    settle_steps: int
+    settled: bool
+    T_world_surface: _containers.RepeatedScalarFieldContainer[float]
+    seed: int
+    def __init__(self, scene_index: _Optional[int] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., dropped: _Optional[_Iterable[_Union[DroppedObject, _Mapping]]] = ..., settle_steps: _Optional[int] = ..., settled: _Optional[bool] = ..., T_world_surface: _Optional[_Iterable[float]] = ..., seed: _Optional[int] = ...) -> None: ...
+
+class RenderJob(_message.Message):
+    __slots__ = ("config_json", "scene")
+    CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
+    SCENE_FIELD_NUMBER: _ClassVar[int]
+    config_json: str
+    scene: SceneState
+    def __init__(self, config_json: _Optional[str] = ..., scene: _Optional[_Union[SceneState, _Mapping]] = ...) -> None: ...
+
+class Box2D(_message.Message):
+    __slots__ = ("x1", "y1", "x2", "y2")
+    X1_FIELD_NUMBER: _ClassVar[int]
+    Y1_FIELD_NUMBER: _ClassVar[int]
+    X2_FIELD_NUMBER: _ClassVar[int]
+    Y2_FIELD_NUMBER: _ClassVar[int]
+    x1: float
+    y1: float
+    x2: float
+    y2: float
+    def __init__(self, x1: _Optional[float] = ..., y1: _Optional[float] = ..., x2: _Optional[float] = ..., y2: _Optional[float] = ...) -> None: ...
+
+class Lighting(_message.Message):
+    __slots__ = ("direction", "color", "temperature_k", "intensity", "ambient", "diffuse", "specular")
+    DIRECTION_FIELD_NUMBER: _ClassVar[int]
+    COLOR_FIELD_NUMBER: _ClassVar[int]
+    TEMPERATURE_K_FIELD_NUMBER: _ClassVar[int]
+    INTENSITY_FIELD_NUMBER: _ClassVar[int]
+    AMBIENT_FIELD_NUMBER: _ClassVar[int]
+    DIFFUSE_FIELD_NUMBER: _ClassVar[int]
+    SPECULAR_FIELD_NUMBER: _ClassVar[int]
+    direction: _containers.RepeatedScalarFieldContainer[float]
+    color: _containers.RepeatedScalarFieldContainer[float]
+    temperature_k: float
+    intensity: float
+    ambient: float
+    diffuse: float
+    specular: float
+    def __init__(self, direction: _Optional[_Iterable[float]] = ..., color: _Optional[_Iterable[float]] = ..., temperature_k: _Optional[float] = ..., intensity: _Optional[float] = ..., ambient: _Optional[float] = ..., diffuse: _Optional[float] = ..., specular: _Optional[float] = ...) -> None: ...
+
+class ObjectLabel(_message.Message):
+    __slots__ = ("instance_id", "class_name", "class_id", "amodal_box", "visible_box", "visib_fract", "px_count_visib", "px_count_all", "R_cam_obj", "t_cam_obj_mm", "low_visibility", "in_view")
+    INSTANCE_ID_FIELD_NUMBER: _ClassVar[int]
+    CLASS_NAME_FIELD_NUMBER: _ClassVar[int]
+    CLASS_ID_FIELD_NUMBER: _ClassVar[int]
+    AMODAL_BOX_FIELD_NUMBER: _ClassVar[int]
+    VISIBLE_BOX_FIELD_NUMBER: _ClassVar[int]
+    VISIB_FRACT_FIELD_NUMBER: _ClassVar[int]
+    PX_COUNT_VISIB_FIELD_NUMBER: _ClassVar[int]
+    PX_COUNT_ALL_FIELD_NUMBER: _ClassVar[int]
+    R_CAM_OBJ_FIELD_NUMBER: _ClassVar[int]
+    T_CAM_OBJ_MM_FIELD_NUMBER: _ClassVar[int]
+    LOW_VISIBILITY_FIELD_NUMBER: _ClassVar[int]
+    IN_VIEW_FIELD_NUMBER: _ClassVar[int]
+    instance_id: int
+    class_name: str
+    class_id: int
+    amodal_box: Box2D
+    visible_box: Box2D
+    visib_fract: float
+    px_count_visib: int
+    px_count_all: int
+    R_cam_obj: _containers.RepeatedScalarFieldContainer[float]
+    t_cam_obj_mm: _containers.RepeatedScalarFieldContainer[float]
+    low_visibility: bool
+    in_view: bool
+    def __init__(self, instance_id: _Optional[int] = ..., class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., amodal_box: _Optional[_Union[Box2D, _Mapping]] = ..., visible_box: _Optional[_Union[Box2D, _Mapping]] = ..., visib_fract: _Optional[float] = ..., px_count_visib: _Optional[int] = ..., px_count_all: _Optional[int] = ..., R_cam_obj: _Optional[_Iterable[float]] = ..., t_cam_obj_mm: _Optional[_Iterable[float]] = ..., low_visibility: _Optional[bool] = ..., in_view: _Optional[bool] = ...) -> None: ...
+
+class ViewLabels(_message.Message):
+    __slots__ = ("scene_index", "view_index", "width", "height", "K", "T_world_cam", "objects", "lighting", "renderer", "source")
+    SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
+    VIEW_INDEX_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    K_FIELD_NUMBER: _ClassVar[int]
+    T_WORLD_CAM_FIELD_NUMBER: _ClassVar[int]
+    OBJECTS_FIELD_NUMBER: _ClassVar[int]
+    LIGHTING_FIELD_NUMBER: _ClassVar[int]
+    RENDERER_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_FIELD_NUMBER: _ClassVar[int]
+    scene_index: int
+    view_index: int
+    width: int
+    height: int
+    K: _containers.RepeatedScalarFieldContainer[float]
+    T_world_cam: _containers.RepeatedScalarFieldContainer[float]
+    objects: _containers.RepeatedCompositeFieldContainer[ObjectLabel]
+    lighting: Lighting
+    renderer: str
+    source: str
+    def __init__(self, scene_index: _Optional[int] = ..., view_index: _Optional[int] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., K: _Optional[_Iterable[float]] = ..., T_world_cam: _Optional[_Iterable[float]] = ..., objects: _Optional[_Iterable[_Union[ObjectLabel, _Mapping]]] = ..., lighting: _Optional[_Union[Lighting, _Mapping]] = ..., renderer: _Optional[str] = ..., source: _Optional[str] = ...) -> None: ...
+
+class ViewImages(_message.Message):
+    __slots__ = ("view_index", "rgb_png", "depth_mm", "mask", "labels")
+    VIEW_INDEX_FIELD_NUMBER: _ClassVar[int]
+    RGB_PNG_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_MM_FIELD_NUMBER: _ClassVar[int]
+    MASK_FIELD_NUMBER: _ClassVar[int]
+    LABELS_FIELD_NUMBER: _ClassVar[int]
+    view_index: int
+    rgb_png: bytes
+    depth_mm: bytes
+    mask: bytes
+    labels: ViewLabels
+    def __init__(self, view_index: _Optional[int] = ..., rgb_png: _Optional[bytes] = ..., depth_mm: _Optional[bytes] = ..., mask: _Optional[bytes] = ..., labels: _Optional[_Union[ViewLabels, _Mapping]] = ...) -> None: ...
+
+class RenderOutput(_message.Message):
+    __slots__ = ("scene_index", "views")
+    SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
+    VIEWS_FIELD_NUMBER: _ClassVar[int]
+    scene_index: int
+    views: _containers.RepeatedCompositeFieldContainer[ViewImages]
+    def __init__(self, scene_index: _Optional[int] = ..., views: _Optional[_Iterable[_Union[ViewImages, _Mapping]]] = ...) -> None: ...
+
+class Provenance(_message.Message):
+    __slots__ = ("job_id", "kind", "index", "attempt", "worker_id", "seed", "duration_s")
+    JOB_ID_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    ATTEMPT_FIELD_NUMBER: _ClassVar[int]
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    SEED_FIELD_NUMBER: _ClassVar[int]
+    DURATION_S_FIELD_NUMBER: _ClassVar[int]
+    job_id: str
+    kind: str
+    index: int
+    attempt: int
+    worker_id: str
+    seed: int
+    duration_s: float
+    def __init__(self, job_id: _Optional[str] = ..., kind: _Optional[str] = ..., index: _Optional[int] = ..., attempt: _Optional[int] = ..., worker_id: _Optional[str] = ..., seed: _Optional[int] = ..., duration_s: _Optional[float] = ...) -> None: ...
+
+class JobFailure(_message.Message):
+    __slots__ = ("job_id", "kind", "index", "attempts", "error")
+    JOB_ID_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    ATTEMPTS_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    job_id: str
+    kind: str
+    index: int
+    attempts: int
+    error: str
+    def __init__(self, job_id: _Optional[str] = ..., kind: _Optional[str] = ..., index: _Optional[int] = ..., attempts: _Optional[int] = ..., error: _Optional[str] = ...) -> None: ...

@@ -1,0 +1,32 @@
+"""`render` worker: render every view of a settled scene, return RenderOutput."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from factory.config import SceneConfig
+from factory.errors import Fatal
+from schemas import physim_pb2 as pbm
+from workers.render.renderer import Renderer
+from workers.scene.messages import objects_from_proto, view_to_proto
+
+
+def renderer_for(ctx: dict[str, Any], backend: str) -> Renderer:
+    """One renderer per worker process and backend (the EGL plugin is slow to load)."""
+    key = f"renderer:{backend}"
+    if key not in ctx:
+        ctx[key] = Renderer(backend)
+    return ctx[key]
+
+
+def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
+    req = pbm.RenderJob.FromString(job.payload)
+    try:
+        cfg = SceneConfig.from_json(req.config_json)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise Fatal(f"render job {job.job_id}: bad config_json: {exc}") from exc
+    renderer = renderer_for(ctx, cfg.render.backend)
+    views = renderer.render_scene(cfg, req.scene.scene_index, objects_from_proto(req.scene))
+    out = pbm.RenderOutput(scene_index=req.scene.scene_index)
+    out.views.extend(view_to_proto(v, scene_index=req.scene.scene_index, K=cfg.intrinsics.K) for v in views)
+    return out.SerializeToString()

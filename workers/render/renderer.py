@@ -1,0 +1,136 @@
+"""Render settled scenes with pybullet: EGL (Mesa software GL here, the GPU elsewhere),
+TinyRenderer where EGL is unavailable. RGB, metric depth, instance masks and labels."""
+
+from __future__ import annotations
+
+import logging
+import pkgutil
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as pb
+
+from factory.assets import prepare_asset
+from factory.config import SceneConfig, scene_camera_poses
+from factory.domain.camera import gl_projection, gl_view, linearize_depth, to_gl_list
+from factory.domain.labels import ObjectViewLabel, label_object
+from factory.domain.noise import jitter_color, noisy_depth
+from factory.domain.sampling import STAGE_RENDER, Light, rng_for, sample_light
+from workers.scene.bodies import create_object, create_surface, quiet_native_stdout
+from workers.simulate.physics import PlacedObject
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ViewRender:
+    view_index: int
+    rgb: np.ndarray  # HxWx3 uint8
+    depth_mm: np.ndarray  # HxW uint16, 0 = no depth
+    mask: np.ndarray  # HxW uint16 instance ids, 0 = background or surface
+    labels: tuple[ObjectViewLabel, ...]
+    light: Light
+    T_world_cam: np.ndarray
+    renderer: str
+
+
+class Renderer:
+    """One pybullet client kept for many scenes: loading the EGL plugin costs about a second,
+    so it is loaded once and the simulation is reset between scenes."""
+
+    def __init__(self, backend: str = "auto") -> None:
+        self.client = pb.connect(pb.DIRECT)
+        self.backend = "tiny"
+        self._plugin = -1
+        if backend in ("auto", "egl"):
+            self._plugin = self._load_egl()
+            if self._plugin >= 0:
+                self.backend = "egl"
+            elif backend == "egl":
+                self.close()
+                raise RuntimeError("EGL renderer requested but the eglRenderer plugin could not be loaded")
+            else:
+                log.warning("EGL renderer unavailable; falling back to TinyRenderer")
+        self._warm_up()
+
+    def _load_egl(self) -> int:
+        loader = pkgutil.get_loader("eglRenderer")
+        if loader is None:
+            return -1
+        with quiet_native_stdout():
+            return int(pb.loadPlugin(loader.get_filename(), "_eglRendererPlugin", physicsClientId=self.client))  # type: ignore[attr-defined]
+
+    def _warm_up(self) -> None:
+        """The first frames after loading EGL differ slightly; render until stable."""
+        pb.resetSimulation(physicsClientId=self.client)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[0.05] * 3, physicsClientId=self.client)
+        pb.createMultiBody(0, -1, vis, [0, 0, 0], physicsClientId=self.client)
+        view = pb.computeViewMatrix([0.3, 0.3, 0.3], [0, 0, 0], [0, 0, 1])
+        proj = pb.computeProjectionMatrixFOV(60, 4 / 3, 0.01, 2)
+        with quiet_native_stdout():
+            for _ in range(3):
+                pb.getCameraImage(64, 48, view, proj, renderer=self._renderer_flag, physicsClientId=self.client)
+
+    @property
+    def _renderer_flag(self) -> int:
+        return pb.ER_BULLET_HARDWARE_OPENGL if self.backend == "egl" else pb.ER_TINY_RENDERER
+
+    def close(self) -> None:
+        if self.client is not None and pb.isConnected(self.client):
+            with quiet_native_stdout():
+                if self._plugin >= 0:
+                    pb.unloadPlugin(self._plugin, physicsClientId=self.client)
+                pb.disconnect(physicsClientId=self.client)
+        self.client = None  # type: ignore[assignment]
+
+    def __enter__(self) -> Renderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def render_scene(self, cfg: SceneConfig, scene_index: int, objects: tuple[PlacedObject, ...],
+                     lights: list[Light] | None = None) -> list[ViewRender]:
+        """Render every camera view of a settled scene, with labels per object."""
+        c = self.client
+        pb.resetSimulation(physicsClientId=c)
+        create_surface(cfg.surface, c)
+        by_name = {o.name: o for o in cfg.objects}
+        bodies = []
+        for obj in objects:
+            asset = prepare_asset(by_name[obj.asset])
+            bodies.append((obj, asset, create_object(asset, obj.T_world_obj, c, dynamic=False)))
+        intr = cfg.intrinsics
+        proj = to_gl_list(gl_projection(intr))
+        views = []
+        for v, T_world_cam in enumerate(scene_camera_poses(cfg, scene_index)):
+            rng = rng_for(cfg.seed, STAGE_RENDER, scene_index, v)
+            light = lights[v] if lights is not None else sample_light(rng, cfg.lighting)
+            color = np.clip(np.array(light.color) * light.intensity, 0, None)
+            _, _, rgba, zbuf, seg = pb.getCameraImage(
+                intr.width, intr.height, to_gl_list(gl_view(T_world_cam)), proj,
+                lightDirection=list(light.direction), lightColor=color.tolist(), lightDistance=3.0,
+                lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse, lightSpecularCoeff=light.specular,
+                shadow=int(cfg.render.shadows), renderer=self._renderer_flag, physicsClientId=c,
+            )
+            rgb = np.asarray(rgba, np.uint8).reshape(intr.height, intr.width, 4)[..., :3].copy()
+            depth_m = linearize_depth(np.asarray(zbuf, np.float64).reshape(intr.height, intr.width), intr.near, intr.far)
+            seg = np.asarray(seg, np.int64).reshape(intr.height, intr.width)
+            depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+            mask = np.zeros((intr.height, intr.width), np.uint16)
+            labels = []
+            for obj, asset, body in bodies:
+                mask[seg == body] = obj.instance_id
+                labels.append(label_object(
+                    instance_id=obj.instance_id, class_name=obj.class_name, class_id=obj.class_id,
+                    vertices=asset.vertices, faces=asset.faces, T_world_obj=obj.T_world_obj,
+                    T_world_cam=T_world_cam, K=intr.K, width=intr.width, height=intr.height, near=intr.near,
+                    seg=seg, body=body, min_visible_fraction=cfg.scene.min_visible_fraction,
+                    min_visible_px=cfg.scene.min_visible_px,
+                ))
+            if cfg.render.depth_noise:
+                depth_mm = noisy_depth(depth_mm, rng)
+            if cfg.render.color_jitter:
+                rgb = jitter_color(rgb, rng)
+            views.append(ViewRender(v, rgb, depth_mm, mask, tuple(labels), light, T_world_cam, self.backend))
+        return views

@@ -1,0 +1,144 @@
+"""Drop a random subset of objects onto the surface and let pybullet settle them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as pb
+
+from factory.assets import PreparedAsset, prepare_asset
+from factory.config import SceneConfig
+from factory.domain.sampling import STAGE_SIMULATE, rng_for, sample_drop_position, sample_rotation
+from factory.domain.surface import inner_height, support_region
+from factory.domain.transforms import invert, pose_to_matrix, transform_points
+from workers.scene.bodies import create_object, create_surface, object_pose
+
+
+@dataclass(frozen=True)
+class PlacedObject:
+    instance_id: int
+    asset: str
+    class_name: str
+    class_id: int
+    T_world_obj: np.ndarray
+
+
+@dataclass(frozen=True)
+class SettledScene:
+    scene_index: int
+    objects: tuple[PlacedObject, ...]
+    dropped: tuple[tuple[str, str], ...]  # (asset, reason)
+    settle_steps: int
+    settled: bool
+    T_world_surface: np.ndarray
+    initial: tuple[np.ndarray, ...] = field(default=(), compare=False)
+
+
+def choose_objects(cfg: SceneConfig, rng: np.random.Generator) -> list[int]:
+    """Indices into cfg.objects; without replacement while there are enough models."""
+    n = int(rng.integers(cfg.scene.objects_min, cfg.scene.objects_max + 1))
+    replace = n > len(cfg.objects)
+    return [int(i) for i in rng.choice(len(cfg.objects), size=n, replace=replace)]
+
+
+def initial_poses(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.Generator) -> list[np.ndarray]:
+    """x, y uniform over the surface, rotation uniform on SO(3), z fixed above the surface.
+
+    Objects are stacked at increasing heights so no two start interpenetrating; inside a
+    bin or tote the stack is capped below the bin's ceiling.
+    """
+    xr, yr = support_region(cfg.surface, cfg.scene.margin_m)
+    ceiling = inner_height(cfg.surface)
+    base_z = cfg.scene.drop_height_m if cfg.scene.placement == "drop" else 0.0
+    placed: list[tuple[np.ndarray, float]] = []  # (centre in surface frame, radius)
+    poses = []
+    for asset in assets:
+        r = asset.radius_m
+        q = sample_rotation(rng)
+        z = base_z + r
+        if np.isfinite(ceiling):
+            z = min(z, max(r, ceiling - r))
+        for attempt in range(400):
+            p = sample_drop_position(rng, xr, yr, z)
+            if all(np.linalg.norm(p - c) >= r + rc for c, rc in placed):
+                break
+            if attempt % 20 == 19:  # this layer is full: go up one object size
+                z += r
+        placed.append((p, r))
+        poses.append(cfg.surface.T @ pose_to_matrix(p, q))
+    return poses
+
+
+def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
+    """Simulate one scene in its own pybullet client (DIRECT) until everything rests."""
+    rng = rng_for(cfg.seed, STAGE_SIMULATE, scene_index)
+    chosen = choose_objects(cfg, rng)
+    specs = [cfg.objects[i] for i in chosen]
+    assets = [prepare_asset(s) for s in specs]
+    poses = initial_poses(cfg, assets, rng)
+    ph = cfg.physics
+    client = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, -9.81, physicsClientId=client)
+        pb.setTimeStep(1.0 / ph.timestep_hz, physicsClientId=client)
+        pb.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=client)
+        for b in create_surface(cfg.surface, client):
+            pb.changeDynamics(b, -1, lateralFriction=ph.friction, physicsClientId=client)
+        bodies = []
+        for asset, T in zip(assets, poses):
+            b = create_object(asset, T, client)
+            pb.changeDynamics(
+                b, -1, linearDamping=ph.damping, angularDamping=ph.damping, lateralFriction=ph.friction,
+                rollingFriction=0.001, spinningFriction=0.001, physicsClientId=client,
+            )
+            bodies.append(b)
+        alive = dict(enumerate(bodies))
+        fell: set[int] = set()
+        calm, steps, settled = 0, 0, False
+        T_sw = invert(cfg.surface.T)
+        while steps < ph.max_steps:
+            for _ in range(ph.check_every):
+                pb.stepSimulation(physicsClientId=client)
+            steps += ph.check_every
+            moving = False
+            for k, b in list(alive.items()):
+                pos, _ = pb.getBasePositionAndOrientation(b, physicsClientId=client)
+                if transform_points(T_sw, np.array([pos]))[0, 2] < -0.1:
+                    fell.add(k)
+                    pb.removeBody(b, physicsClientId=client)
+                    del alive[k]
+                    continue
+                lin, ang = pb.getBaseVelocity(b, physicsClientId=client)
+                if np.linalg.norm(lin) >= ph.linear_tol_m_s or np.linalg.norm(ang) >= ph.angular_tol_rad_s:
+                    moving = True
+            calm = 0 if moving else calm + 1
+            if calm >= ph.settled_checks:
+                settled = True
+                break
+        return _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses)
+    finally:
+        pb.disconnect(physicsClientId=client)
+
+
+def _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses) -> SettledScene:  # type: ignore[no-untyped-def]
+    (x0, x1), (y0, y1) = support_region(cfg.surface)
+    T_sw = invert(cfg.surface.T)
+    objects, dropped = [], []
+    for k, spec in enumerate(specs):
+        if k in fell:
+            dropped.append((spec.name, "fell_off"))
+            continue
+        b = alive[k]
+        T = object_pose(b, assets[k], client)
+        p = transform_points(T_sw, T[:3, 3][None])[0]
+        tol = 0.02
+        if not (x0 - tol <= p[0] <= x1 + tol and y0 - tol <= p[1] <= y1 + tol):
+            dropped.append((spec.name, "fell_off"))
+            continue
+        lin, ang = pb.getBaseVelocity(b, physicsClientId=client)
+        if np.linalg.norm(lin) >= cfg.physics.linear_tol_m_s * 4 or np.linalg.norm(ang) >= cfg.physics.angular_tol_rad_s * 4:
+            dropped.append((spec.name, "not_settled"))
+            continue
+        objects.append(PlacedObject(len(objects) + 1, spec.name, spec.class_name, cfg.class_id(spec.class_name), T))
+    return SettledScene(scene_index, tuple(objects), tuple(dropped), steps, settled, cfg.surface.T.copy(), tuple(poses))
