@@ -82,6 +82,10 @@ def load_mesh(spec: ObjectSpec, field: str = "objects") -> trimesh.Trimesh:
             loaded = trimesh.load(str(path), process=False)
         except Exception as exc:
             raise AssetError(f"{where}: cannot be read as a mesh: {exc}") from exc
+    if isinstance(loaded, trimesh.Scene):
+        if not loaded.geometry:
+            raise AssetError(f"{where}: mesh is empty (no geometry)")
+        loaded = loaded.to_mesh()
     if isinstance(loaded, trimesh.PointCloud) or (isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) == 0):
         points = np.asarray(loaded.vertices)
         if len(points) >= 4 and np.all(np.isfinite(points)):

@@ -70,6 +70,25 @@ def initial_poses(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.
     return poses
 
 
+def build_world(cfg: SceneConfig, assets: list[PreparedAsset], poses: list[np.ndarray], client: int) -> list[int]:
+    """Surface and dynamic objects with the configured damping and friction; object body ids."""
+    ph = cfg.physics
+    pb.setGravity(0, 0, -9.81, physicsClientId=client)
+    pb.setTimeStep(1.0 / ph.timestep_hz, physicsClientId=client)
+    pb.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=client)
+    for b in create_surface(cfg.surface, client):
+        pb.changeDynamics(b, -1, lateralFriction=ph.friction, physicsClientId=client)
+    bodies = []
+    for asset, T in zip(assets, poses):
+        b = create_object(asset, T, client)
+        pb.changeDynamics(
+            b, -1, linearDamping=ph.damping, angularDamping=ph.damping, lateralFriction=ph.friction,
+            rollingFriction=0.001, spinningFriction=0.001, physicsClientId=client,
+        )
+        bodies.append(b)
+    return bodies
+
+
 def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
     """Simulate one scene in its own pybullet client (DIRECT) until everything rests."""
     rng = rng_for(cfg.seed, STAGE_SIMULATE, scene_index)
@@ -80,19 +99,7 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
     ph = cfg.physics
     client = pb.connect(pb.DIRECT)
     try:
-        pb.setGravity(0, 0, -9.81, physicsClientId=client)
-        pb.setTimeStep(1.0 / ph.timestep_hz, physicsClientId=client)
-        pb.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=client)
-        for b in create_surface(cfg.surface, client):
-            pb.changeDynamics(b, -1, lateralFriction=ph.friction, physicsClientId=client)
-        bodies = []
-        for asset, T in zip(assets, poses):
-            b = create_object(asset, T, client)
-            pb.changeDynamics(
-                b, -1, linearDamping=ph.damping, angularDamping=ph.damping, lateralFriction=ph.friction,
-                rollingFriction=0.001, spinningFriction=0.001, physicsClientId=client,
-            )
-            bodies.append(b)
+        bodies = build_world(cfg, assets, poses, client)
         alive = dict(enumerate(bodies))
         fell: set[int] = set()
         calm, steps, settled = 0, 0, False

@@ -1,0 +1,213 @@
+"""Real pybullet: physics settling, rendering geometry, labels, determinism, lighting."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pybullet as pb
+import pytest
+import trimesh
+from conftest import ROOT, table_config
+
+from factory.assets import prepare_asset
+from factory.config import parse_config
+from factory.domain.camera import backproject_depth
+from factory.domain.labels import project_mesh
+from factory.domain.sampling import LightingRanges, rng_for, sample_light
+from factory.domain.transforms import look_at, make_transform, transform_points
+from workers.simulate.physics import PlacedObject, build_world, settle
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return parse_config(table_config(num_scenes=3, scene={"objects": [4, 6]}))
+
+
+@pytest.fixture(scope="module")
+def scenes(cfg):
+    return [settle(cfg, i) for i in range(3)]
+
+
+def _posed_mesh(cfg, obj: PlacedObject) -> trimesh.Trimesh:
+    a = prepare_asset(next(o for o in cfg.objects if o.name == obj.asset))
+    return trimesh.Trimesh(transform_points(obj.T_world_obj, a.vertices), a.faces, process=False)
+
+
+def test_settled_scenes_are_physical(cfg, scenes):
+    for scene in scenes:
+        assert scene.settled, f"scene {scene.scene_index} did not settle in {scene.settle_steps} steps"
+        assert scene.objects, "every object was dropped"
+        client = pb.connect(pb.DIRECT)
+        try:
+            assets = [prepare_asset(next(o for o in cfg.objects if o.name == p.asset)) for p in scene.objects]
+            bodies = build_world(cfg, assets, [p.T_world_obj for p in scene.objects], client)
+            for i, j in itertools.combinations(range(len(bodies)), 2):
+                pts = pb.getClosestPoints(bodies[i], bodies[j], 0.0, physicsClientId=client)
+                depth = min((c[8] for c in pts), default=0.0)
+                assert depth > -0.003, f"scene {scene.scene_index}: objects {i},{j} interpenetrate by {-depth * 1000:.1f} mm"
+            for k, (p, b) in enumerate(zip(scene.objects, bodies)):
+                lowest = _posed_mesh(cfg, p).vertices[:, 2].min()
+                near_other = any(
+                    pb.getClosestPoints(b, o, 0.003, physicsClientId=client) for o in bodies if o != b
+                )
+                assert lowest > -0.003, f"object {p.asset} sinks {-lowest * 1000:.1f} mm into the surface"
+                assert lowest < 0.003 or near_other, f"object {p.asset} floats {lowest * 1000:.1f} mm above the surface"
+            # stable: another 0.25 s of physics barely moves anything
+            before = [pb.getBasePositionAndOrientation(b, physicsClientId=client)[0] for b in bodies]
+            for _ in range(60):
+                pb.stepSimulation(physicsClientId=client)
+            for b, p0 in zip(bodies, before):
+                moved = np.linalg.norm(np.subtract(pb.getBasePositionAndOrientation(b, physicsClientId=client)[0], p0))
+                assert moved < 0.005, f"scene {scene.scene_index}: a settled object moved {moved * 1000:.1f} mm"
+        finally:
+            pb.disconnect(physicsClientId=client)
+
+
+def test_depth_lands_on_mesh_and_masks_match_projection(cfg, scenes, renderer):
+    scene = scenes[0]
+    views = renderer.render_scene(cfg, scene.scene_index, scene.objects)
+    K = cfg.intrinsics.K
+    checked = 0
+    for v in views:
+        depth_m = v.depth_mm.astype(float) / 1000.0
+        for obj, lab in zip(scene.objects, v.labels):
+            sel = v.mask == obj.instance_id
+            if sel.sum() < 200:
+                continue
+            d = np.where(sel, depth_m, 0.0)
+            pts_world = transform_points(v.T_world_cam, backproject_depth(d, K))
+            pts_world = pts_world[np.random.default_rng(0).choice(len(pts_world), min(1500, len(pts_world)), replace=False)]
+            _, dist, _ = trimesh.proximity.closest_point(_posed_mesh(cfg, obj), pts_world)
+            assert np.median(dist) < 0.002, f"view {v.view_index} {obj.asset}: median {np.median(dist) * 1000:.2f} mm off the mesh"
+            if lab.visib_fract > 0.99:
+                a = prepare_asset(next(o for o in cfg.objects if o.name == obj.asset))
+                uv, _, _ = project_mesh(a.vertices, a.faces, np.linalg.inv(v.T_world_cam) @ obj.T_world_obj, K, 0.01)
+                hull_proj = np.zeros(sel.shape, np.uint8)
+                cv2.fillConvexPoly(hull_proj, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+                ys, xs = np.nonzero(sel)
+                hull_mask = np.zeros(sel.shape, np.uint8)
+                cv2.fillConvexPoly(hull_mask, cv2.convexHull(np.c_[xs, ys].astype(np.int32)), 1)
+                iou = (hull_proj & hull_mask).sum() / (hull_proj | hull_mask).sum()
+                assert iou > 0.9, f"view {v.view_index} {obj.asset}: mask/projection IoU {iou:.3f}"
+            checked += 1
+    assert checked >= 3
+
+
+def test_visible_box_inside_amodal_box(cfg, scenes, renderer):
+    for scene in scenes:
+        for v in renderer.render_scene(cfg, scene.scene_index, scene.objects):
+            for lab in v.labels:
+                if lab.visible_box is None:
+                    continue
+                a, b = lab.amodal_box, lab.visible_box
+                assert a is not None
+                assert b[0] >= a[0] - 1 and b[1] >= a[1] - 1 and b[2] <= a[2] + 1 and b[3] <= a[3] + 1, (a, b)
+                assert 0.0 <= lab.visib_fract <= 1.0
+
+
+def _two_object_scene():
+    data = table_config(objects=[{"builtin": "soccerball"}, {"builtin": "jenga"}],
+                        cameras={"look_at": [{"eye": [0.6, 0.0, 0.08], "target": [0.0, 0.0, 0.035]}]})
+    cfg = parse_config(data)
+    ball = PlacedObject(1, "soccerball", "soccerball", 1, make_transform(np.eye(3), np.array([0.0, 0.0, 0.035])))
+    # a jenga block standing between camera and ball hides part of it
+    Rz = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    block = PlacedObject(2, "jenga", "jenga", 2, make_transform(Rz, np.array([0.2, 0.03, 0.015])))
+    return cfg, ball, block
+
+
+def test_visibility_alone_and_occluded(renderer):
+    cfg, ball, block = _two_object_scene()
+    (alone,) = renderer.render_scene(cfg, 0, (ball,))
+    assert alone.labels[0].visib_fract == pytest.approx(1.0, abs=1e-3)
+    (both,) = renderer.render_scene(cfg, 0, (ball, block))
+    occluded = both.labels[0]
+    assert 0.05 < occluded.visib_fract < 0.95, occluded.visib_fract
+    assert occluded.px_count_visib < alone.labels[0].px_count_visib
+    assert both.labels[1].visib_fract == pytest.approx(1.0, abs=1e-3)
+
+
+def test_low_visibility_is_flagged_not_dropped(renderer):
+    cfg, ball, block = _two_object_scene()
+    cfg2 = parse_config(table_config(objects=[{"builtin": "soccerball"}, {"builtin": "jenga"}],
+                                     cameras={"look_at": [{"eye": [0.6, 0.0, 0.08], "target": [0.0, 0.0, 0.035]}]},
+                                     scene={"objects": [1, 2], "min_visible_fraction": 0.99}))
+    (view,) = renderer.render_scene(cfg2, 0, (ball, block))
+    assert len(view.labels) == 2
+    assert view.labels[0].low_visibility and not view.labels[1].low_visibility
+
+
+def test_lighting_changes_images_with_the_renderer_used(cfg, scenes, renderer):
+    ranges = LightingRanges(enabled=True)
+    l1, l2 = sample_light(rng_for(1, 9, 0), ranges), sample_light(rng_for(1, 9, 1), ranges)
+    objs = scenes[0].objects
+    a = renderer.render_scene(cfg, 0, objs, lights=[l1, l1])[0].rgb
+    b = renderer.render_scene(cfg, 0, objs, lights=[l2, l2])[0].rgb
+    c = renderer.render_scene(cfg, 0, objs, lights=[l1, l1])[0].rgb
+    assert np.array_equal(a, c)
+    assert np.abs(a.astype(int) - b).mean() > 2.0
+
+
+def test_tiny_renderer_fallback_labels_agree(cfg, scenes):
+    from workers.render.renderer import Renderer
+
+    with Renderer("tiny") as tiny:
+        assert tiny.backend == "tiny"
+        views = tiny.render_scene(cfg, 0, scenes[0].objects)
+    assert views[0].renderer == "tiny" and views[0].rgb.std() > 5
+    assert any(lab.px_count_visib > 100 for lab in views[0].labels)
+
+
+DETERMINISM_SCRIPT = """
+import hashlib, json, sys
+sys.path.insert(0, {root!r})
+from factory.config import parse_config
+from workers.render.renderer import Renderer
+from workers.simulate.physics import settle
+cfg = parse_config(json.loads({cfg!r}))
+out = {{}}
+with Renderer("auto") as r:
+    for i in range(2):
+        s = settle(cfg, i)
+        out[f"poses{{i}}"] = hashlib.sha256(b"".join(o.T_world_obj.tobytes() for o in s.objects)).hexdigest()
+        for v in r.render_scene(cfg, i, s.objects):
+            out[f"rgb{{i}}.{{v.view_index}}"] = hashlib.sha256(v.rgb.tobytes()).hexdigest()
+            out[f"mask{{i}}.{{v.view_index}}"] = hashlib.sha256(v.mask.tobytes()).hexdigest()
+            out[f"depth{{i}}.{{v.view_index}}"] = hashlib.sha256(v.depth_mm.tobytes()).hexdigest()
+print("RESULT" + json.dumps(out))
+"""
+
+
+def test_same_seed_in_two_processes_is_byte_identical():
+    data = table_config(lighting={"enabled": True})
+    script = DETERMINISM_SCRIPT.format(root=str(ROOT), cfg=json.dumps(data))
+    runs = []
+    for _ in range(2):
+        proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=True)
+        line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))
+        runs.append(json.loads(line[6:]))
+    assert runs[0] == runs[1]
+    assert len(runs[0]) == 2 + 2 * 2 * 3
+    other = parse_config(dict(data, seed=2))
+    assert hashlib.sha256(b"".join(o.T_world_obj.tobytes() for o in settle(other, 0).objects)).hexdigest() != runs[0]["poses0"]
+
+
+def test_shelf_bin_scene_from_real_calibration(shared_data, renderer):
+    from factory.config import load_config
+
+    cfg = load_config(ROOT / "examples" / "apc_shelf.toml")
+    scene = settle(cfg, 0)
+    assert scene.objects
+    T_sw = np.linalg.inv(cfg.surface.T)
+    for o in scene.objects:  # everything stays inside the bin
+        p = transform_points(T_sw, o.T_world_obj[:3, 3][None])[0]
+        assert abs(p[0]) < 0.16 and abs(p[1]) < 0.22 and -0.005 < p[2] < 0.22
+    views = renderer.render_scene(cfg, 0, scene.objects)
+    assert len(views) == 15
+    assert sum(lab.px_count_visib > 0 for v in views for lab in v.labels) > 0

@@ -1,0 +1,61 @@
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ROOT, table_config
+
+from factory.config import SceneConfig, load_config, parse_config, read_apc_cam_info
+from factory.errors import ConfigError
+
+
+def test_round_trips_through_json():
+    cfg = parse_config(table_config())
+    assert SceneConfig.from_json(cfg.to_json()) == cfg
+
+
+@pytest.mark.parametrize(
+    ("mutate", "field", "needle"),
+    [
+        (lambda c: c["camera"].update(fx=0.0), "camera.fx", "positive"),
+        (lambda c: c["camera"].update(fy=-3.0), "camera.fy", "positive"),
+        (lambda c: c["camera"].update(cx=1000.0), "camera.cx", "within"),
+        (lambda c: c["scene"].update(objects=[5, 2]), "scene.objects", "min <= max"),
+        (lambda c: c["surface"].update(kind="sofa"), "surface.kind", "one of"),
+        (lambda c: c["surface"].update(size=[500, 500, 50]), "surface.size", "millimetres"),
+        (lambda c: c["objects"].append({"builtin": "unicorn"}), "objects[6].builtin", "unknown built-in"),
+        (lambda c: c.update(cameras={"look_at": [{"eye": [0, 0, -1], "target": [0, 0, -2]}]}), "cameras[0]", "sees none"),
+        (lambda c: c.update(cameras={"poses": [[1, 0, 0, 0, 0, 2, 0, 0, 0, 0, 1, 1, 0, 0, 0, 1]]}), "cameras.poses[0]", "rigid"),
+        (lambda c: c.update(colour="red"), "colour", "unknown field"),
+    ],
+)
+def test_bad_values_name_field_and_value(mutate, field, needle):
+    data = copy.deepcopy(table_config())
+    mutate(data)
+    with pytest.raises(ConfigError) as err:
+        parse_config(data, source="bad.toml")
+    assert err.value.field == field
+    assert "bad.toml" in str(err.value) and needle in str(err.value)
+
+
+def test_examples_load(shared_data):
+    for name in ("tabletop", "lmo", "apc_shelf"):
+        cfg = load_config(ROOT / "examples" / f"{name}.toml")
+        assert cfg.objects and cfg.cameras
+    lmo = load_config(ROOT / "examples" / "lmo.toml")
+    assert len(lmo.objects) == 8 and lmo.intrinsics.fx == pytest.approx(572.4114)
+    apc = load_config(ROOT / "examples" / "apc_shelf.toml")
+    assert len(apc.cameras) == 15 and apc.surface.kind == "shelf_bin"
+
+
+def test_apc_cam_info(shared_data):
+    K, poses = read_apc_cam_info(shared_data / "apc" / "shelf-scene-0000" / "cam.info.txt")
+    assert K[0, 0] == pytest.approx(615.195, abs=1e-3) and K[0, 2] == pytest.approx(298.44, abs=0.01)
+    assert len(poses) == 15
+    for T in poses:
+        np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-4)
+
+
+def test_missing_config_file(tmp_path: Path):
+    with pytest.raises(ConfigError, match="no such configuration file"):
+        load_config(tmp_path / "nope.toml")
