@@ -27,6 +27,215 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     return 0
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type: ignore[no-untyped-def]
+    from factory.config import load_config
+    from factory.coordinator import Coordinator
+
+    overrides = {"num_scenes": args.scenes} if getattr(args, "scenes", None) else None
+    cfg = load_config(args.config, overrides=overrides)  # validates meshes before any job exists
+    return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts)
+
+
+def _progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
+    """Live progress per stage until the run is done (or every worker has died)."""
+    import time
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("{task.description:>9}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[extra]}"),
+                  TimeElapsedColumn(), console=console, transient=False) as progress:
+        tasks = {k: progress.add_task(k, total=coord.cfg.num_scenes, extra="") for k in coord.pipeline.kinds}
+        while True:
+            st = coord.status()
+            for kind, task in tasks.items():
+                c = st["counts"].get(kind, {})
+                extra = f"leased {c.get('leased', 0)} failed {c.get('failed', 0)}"
+                if kind == "render":
+                    extra += f"  {st['images']} images  {st['images_per_s']:.1f}/s"
+                progress.update(task, completed=c.get("done", 0) + c.get("failed", 0), extra=extra)
+            if st["done"]:
+                break
+            if workers is not None and all(w.poll() is not None for w in workers):
+                raise RuntimeError("every worker process exited before the run was done")
+            time.sleep(0.2)
+
+
+def _summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
+    from factory.store.dataset import summarize
+
+    st = coord.status()
+    summ = summarize(coord.folder)
+    out = {
+        "run": coord.run, "folder": str(coord.folder), "scenes": summ["scenes_rendered"], "images": summ["images"],
+        "labels": sum(summ["instances_per_class"].values()), "failures": len(st["failures"]),
+        "dropped_objects": summ["dropped_objects"], "elapsed_s": round(elapsed_s, 2),
+        "images_per_s": round(summ["images"] / elapsed_s, 2) if elapsed_s > 0 else 0.0, "rejected": st["rejected"],
+    }
+    from rich.table import Table
+
+    t = Table(title=f"run {coord.run}")
+    for k in ("scenes", "images", "labels", "failures", "elapsed_s", "images_per_s"):
+        t.add_row(k, str(out[k]))
+    console.print(t)
+    for f in st["failures"]:
+        console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {f['error'].strip().splitlines()[-1] if f['error'] else ''}")
+    return out
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    import subprocess
+    import time
+
+    endpoint = f"tcp/127.0.0.1:{args.port or _free_port()}"
+    cfg, coord = _coordinator_from_args(args, [endpoint])
+    workers = []
+    t0 = time.time()
+    with coord:
+        cmd = [sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--kinds", "simulate,render", "--exit-when-done"]
+        for i in range(args.workers):
+            workers.append(subprocess.Popen(cmd + ["--id", f"local-{i}"], stdin=subprocess.DEVNULL))
+        try:
+            _progress(coord, workers)
+        finally:
+            for w in workers:
+                if w.poll() is None:
+                    w.terminate()
+            for w in workers:
+                try:
+                    w.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    w.kill()
+        out = _summary(coord, time.time() - t0)
+    print(json.dumps(out))
+    return 0 if out["failures"] == 0 else 1
+
+
+def _cmd_coordinator(args: argparse.Namespace) -> int:
+    import time
+
+    cfg, coord = _coordinator_from_args(args, args.listen)
+    t0 = time.time()
+    with coord:
+        console.print(f"coordinator for run [bold]{coord.run}[/] listening on {', '.join(args.listen)}; data in {coord.folder}")
+        _progress(coord)
+        out = _summary(coord, time.time() - t0)
+        while args.keep_serving:
+            time.sleep(1)
+    print(json.dumps(out))
+    return 0 if out["failures"] == 0 else 1
+
+
+def _cmd_worker(args: argparse.Namespace) -> int:
+    import multiprocessing as mp
+
+    from factory.runner import Worker
+
+    handlers = dict(h.split("=", 1) for h in args.handler)
+    kinds = [k for k in args.kinds.split(",") if k]
+    if args.n > 1:
+        procs = []
+        for i in range(args.n):
+            a = argparse.Namespace(**{**vars(args), "n": 1, "id": f"{args.id}-{i}" if args.id else None})
+            p = mp.get_context("spawn").Process(target=_cmd_worker, args=(a,))
+            p.start()
+            procs.append(p)
+        for p in procs:
+            p.join()
+        return 0
+    w = Worker(args.connect, kinds, run=args.run, worker_id=args.id, handlers=handlers, exit_when_done=args.exit_when_done)
+    w.install_signal_handlers()
+    return w.serve()
+
+
+def _cmd_status(args: argparse.Namespace) -> int:
+    import zenoh
+    from rich.table import Table
+
+    from factory.transport import keys
+    from factory.transport.session import make_config, payload_bytes
+
+    with zenoh.open(make_config(mode="client", connect=[args.connect])) as s:
+        replies = [json.loads(payload_bytes(r.ok)) for r in s.get(keys.status(args.run), timeout=5.0) if r.ok is not None]
+    if not replies:
+        console.print(f"[red]no coordinator answered at {args.connect}[/]")
+        return 1
+    for st in replies:
+        t = Table(title=f"run {st['run']}: {len(st['workers'])} live workers, {st['images']} images, {st['images_per_s']:.2f} images/s")
+        for col in ("kind", "queued", "leased", "done", "failed"):
+            t.add_column(col)
+        for kind, c in sorted(st["counts"].items()):
+            t.add_row(kind, *(str(c.get(s, 0)) for s in ("queued", "leased", "done", "failed")))
+        console.print(t)
+        for f in st["failures"]:
+            console.print(f"[red]failed[/] {f['job_id']} ({f['attempts']} attempts): {f['error'].strip().splitlines()[0] if f['error'] else ''}")
+        if st["rejected"]:
+            console.print(f"rejected messages: {st['rejected']}")
+    if args.json:
+        print(json.dumps(replies))
+    return 0
+
+
+def _run_folder(path: str) -> Path:
+    from factory.store.reader import shards
+
+    p = Path(path)
+    if shards(p):
+        return p
+    subs = [d for d in sorted(p.iterdir()) if d.is_dir() and shards(d)] if p.is_dir() else []
+    if len(subs) == 1:
+        return subs[0]
+    raise FactoryError(f"{p}: no MCAP shards here" + (f"; runs inside: {', '.join(d.name for d in subs)}" if subs else ""))
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from rich.table import Table
+
+    from factory.store.dataset import summarize
+
+    summ = summarize(_run_folder(args.dir))
+    t = Table(title=f"{summ['folder']}: {len(summ['shards'])} shards")
+    t.add_column("channel")
+    t.add_column("schema")
+    t.add_column("messages", justify="right")
+    for topic, info in summ["channels"].items():
+        t.add_row(topic, info["schema"], str(info["messages"]))
+    console.print(t)
+    console.print(f"scenes settled {summ['scenes_settled']}, rendered {summ['scenes_rendered']}, images {summ['images']}, "
+                  f"mean visible fraction {summ['mean_visib_fract']:.2f}, low-visibility labels {summ['low_visibility_labels']}")
+    console.print(f"images per class: {summ['images_per_class']}")
+    for f in summ["failed_jobs"]:
+        console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {(f['error'] or '').strip()}")
+    print(json.dumps(summ))
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from factory.sheet import DrawBox, color_for, contact_sheet, draw_boxes, write_png
+    from factory.store.dataset import read_views
+    from workers.scene.messages import decode_rgb
+
+    views = read_views(_run_folder(args.dir), args.scene)
+    if not views:
+        raise FactoryError(f"{args.dir}: no rendered views for scene {args.scene}")
+    images, titles = [], []
+    for (scene, v), view in sorted(views.items()):
+        boxes = [DrawBox((o.visible_box.x1, o.visible_box.y1, o.visible_box.x2, o.visible_box.y2), o.class_name,
+                         color_for(o.class_id), o.low_visibility) for o in view.labels.objects if o.px_count_visib > 0]
+        images.append(draw_boxes(decode_rgb(view.rgb_png), boxes))
+        titles.append(f"scene {scene} view {v}")
+    write_png(args.out, contact_sheet(images, titles))
+    console.print(f"[green]wrote[/] {args.out} ({len(images)} views)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="factory", description="physim factory: physics-aware synthetic data for perception")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -36,12 +245,54 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("--out", default="preview.png")
     pv.add_argument("--scene", type=int, default=0)
     pv.set_defaults(func=_cmd_preview)
+
+    def run_opts(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--config", required=True, help="scene configuration (TOML)")
+        sp.add_argument("--out", default="runs", help="data folder; the run goes to OUT/<name>")
+        sp.add_argument("--scenes", type=int, help="override num_scenes")
+        sp.add_argument("--lease-s", type=float, default=10.0)
+        sp.add_argument("--max-attempts", type=int, default=3)
+
+    up = sub.add_parser("up", help="coordinator + N local workers: the embedded default")
+    run_opts(up)
+    up.add_argument("--workers", type=int, default=2)
+    up.add_argument("--port", type=int, default=0, help="loopback port (default: a free one)")
+    up.set_defaults(func=_cmd_up)
+    co = sub.add_parser("coordinator", help="serve a run to workers on other machines")
+    run_opts(co)
+    co.add_argument("--listen", action="append", default=None, help="zenoh endpoint, e.g. tcp/0.0.0.0:7447")
+    co.add_argument("--keep-serving", action="store_true")
+    co.set_defaults(func=_cmd_coordinator)
+    wk = sub.add_parser("worker", help="a stateless worker")
+    wk.add_argument("--connect", action="append", required=True, help="coordinator or router endpoint")
+    wk.add_argument("--kinds", default="simulate,render")
+    wk.add_argument("-n", type=int, default=1, help="worker processes")
+    wk.add_argument("--run", default="*", help="serve only this run")
+    wk.add_argument("--id", default=None)
+    wk.add_argument("--handler", action="append", default=[], help="KIND=module:function")
+    wk.add_argument("--exit-when-done", action="store_true")
+    wk.set_defaults(func=_cmd_worker)
+    stp = sub.add_parser("status", help="per kind: queued, leased, done, failed; workers; images/s")
+    stp.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    stp.add_argument("--run", default="*")
+    stp.add_argument("--json", action="store_true")
+    stp.set_defaults(func=_cmd_status)
+    ins = sub.add_parser("inspect", help="channels, counts, classes, label statistics, failures of a run")
+    ins.add_argument("dir")
+    ins.set_defaults(func=_cmd_inspect)
+    sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
+    sh.add_argument("dir")
+    sh.add_argument("--scene", type=int, default=0)
+    sh.add_argument("--out", default="sheet.png")
+    sh.set_defaults(func=_cmd_show)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if getattr(args, "listen", "") is None:
+        args.listen = ["tcp/127.0.0.1:7447"]
     try:
         return int(args.func(args))
     except FactoryError as exc:

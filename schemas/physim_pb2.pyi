@@ -27,6 +27,14 @@ class Job(_message.Message):
     lease_s: float
     def __init__(self, job_id: _Optional[str] = ..., run: _Optional[str] = ..., kind: _Optional[str] = ..., index: _Optional[int] = ..., seed: _Optional[int] = ..., attempt: _Optional[int] = ..., payload: _Optional[bytes] = ..., lease_s: _Optional[float] = ...) -> None: ...
 
+class ClaimRequest(_message.Message):
+    __slots__ = ("worker_id", "kind")
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    worker_id: str
+    kind: str
+    def __init__(self, worker_id: _Optional[str] = ..., kind: _Optional[str] = ...) -> None: ...
+
 class ClaimReply(_message.Message):
     __slots__ = ("has_job", "job", "reason")
     HAS_JOB_FIELD_NUMBER: _ClassVar[int]

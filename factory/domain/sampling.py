@@ -20,7 +20,8 @@ def rng_for(seed: int, stage: int, *index: int) -> np.random.Generator:
 
 
 def job_seed(seed: int, stage: int, index: int) -> int:
-    return int(np.random.SeedSequence([int(seed), stage, int(index)]).generate_state(1, np.uint64)[0])
+    """63 bits, so it fits a signed 64-bit column."""
+    return int(np.random.SeedSequence([int(seed), stage, int(index)]).generate_state(1, np.uint64)[0]) >> 1
 
 
 def sample_rotation(rng: np.random.Generator) -> np.ndarray:

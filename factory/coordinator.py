@@ -1,0 +1,370 @@
+"""The coordinator: job table + zenoh endpoints + MCAP store, wired together."""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from factory import __version__
+from factory.config import SceneConfig
+from factory.errors import ConfigError, DecodeError
+from factory.jobs.table import DONE, FAILED, JobTable
+from factory.pipeline import RENDER, SIMULATE, GeneratePipeline
+from factory.store.reader import is_complete, iter_messages, recover_shard, shards
+from factory.store.writer import ShardWriter
+from factory.transport import keys
+from factory.transport.session import make_config, payload_bytes
+from schemas import physim_pb2 as pbm
+
+log = logging.getLogger(__name__)
+
+MAX_PAYLOAD_BYTES = 256 * 1024 * 1024
+
+
+@dataclass
+class CoordinatorStats:
+    rejected: Counter[str] = field(default_factory=Counter)
+    images: int = 0
+    started_s: float = field(default_factory=time.time)
+    first_image_s: float | None = None
+    last_image_s: float | None = None
+    recovered_messages: int = 0
+    reconciled_jobs: int = 0
+
+
+def _versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    out = {"physim-factory": __version__}
+    for pkg in ("pybullet", "eclipse-zenoh", "mcap", "numpy", "trimesh", "protobuf"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+class Coordinator:
+    def __init__(self, cfg: SceneConfig, out: Path, *, listen: list[str], mode: str = "router", lease_s: float = 10.0,
+                 max_attempts: int = 3, backoff_base_s: float = 0.5, shard_bytes: int = 256 * 1024 * 1024,
+                 max_payload_bytes: int = MAX_PAYLOAD_BYTES) -> None:
+        self.cfg = cfg
+        self.run = cfg.name
+        self.folder = Path(out) / self.run
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.listen, self.mode = listen, mode
+        self.lease_s = lease_s
+        self.max_payload_bytes = max_payload_bytes
+        self.stats = CoordinatorStats()
+        self.pipeline = GeneratePipeline(cfg)
+        self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
+        self._check_same_config()
+        self.workers: dict[str, set[str]] = {}  # worker id -> kinds
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._store_lock = threading.Lock()
+        self._recover_store()
+        self.writer = ShardWriter(self.folder, metadata=self._metadata(), max_bytes=shard_bytes)
+        self.table.add(self.pipeline.initial_jobs())
+        self.session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+
+    # ---------------------------------------------------------------- set-up and recovery
+    def _check_same_config(self) -> None:
+        stored = self.table.get_meta("config_json")
+        if stored is None:
+            self.table.set_meta("config_json", self.pipeline.config_json)
+        elif stored != self.pipeline.config_json:
+            raise ConfigError(str(self.folder / "jobs.sqlite"), "config",
+                              "this run folder was started with a different configuration; use another --out or run name")
+
+    def _metadata(self) -> dict[str, dict[str, str]]:
+        return {
+            "physim.config": {"config_json": self.pipeline.config_json, "source": self.cfg.source},
+            "physim.run": {"run": self.run, "seed": str(self.cfg.seed), "num_scenes": str(self.cfg.num_scenes),
+                           "class_names": json.dumps(self.cfg.class_names), "source": "synthetic"},
+            "physim.versions": _versions(),
+        }
+
+    def _recover_store(self) -> None:
+        """Repair shards cut short by a crash; mark jobs whose artifacts are stored as done."""
+        for path in shards(self.folder):
+            if not is_complete(path):
+                kept = recover_shard(path)
+                self.stats.recovered_messages += kept
+                log.warning("recovered %s: %d messages kept", path.name, kept)
+        stored: dict[str, pbm.SceneState] = {}
+        done_ids: set[str] = set()
+        for m in iter_messages(self.folder, {"/provenance", "/scene_state"}):
+            if m.topic == "/provenance":
+                done_ids.add(m.message.job_id)
+            else:
+                stored[f"{SIMULATE}-{m.message.scene_index:06d}"] = m.message
+        for jid in sorted(done_ids):
+            row = self.table.get(jid)
+            if row is None or row.state == DONE:
+                continue
+            followups = [self.pipeline.render_job(stored[jid])] if row.kind == SIMULATE and jid in stored else []
+            self.table.complete(jid, followups)
+            self.stats.reconciled_jobs += 1
+        released = self.table.release_all_leases()
+        if released:
+            log.warning("requeued %d jobs leased before the restart", released)
+
+    # ---------------------------------------------------------------- zenoh
+    def start(self) -> Coordinator:
+        self.session = zenoh.open(make_config(mode=self.mode, listen=self.listen))
+        s, run = self.session, self.run
+        self._claims = s.declare_queryable(keys.claim(run, "*"))
+        self._results = s.declare_queryable(keys.result(run, "*"))
+        self._decls += [self._claims, self._results]
+        self._decls.append(s.declare_subscriber(keys.lease(run, "*"), self._guard("lease", self._on_lease)))
+        self._decls.append(s.liveliness().declare_subscriber(keys.alive(run, "*", "*"), self._guard("alive", self._on_alive), history=True))
+        self._decls.append(s.declare_queryable(keys.status(run), self._guard("status", self._on_status)))
+        self._decls.append(s.declare_queryable(keys.store_read(run, "**"), self._guard("store", self._on_store_read)))
+        self._events = s.declare_publisher(keys.events(run, "progress"))
+        for name, target in (("claims", self._serve_claims), ("results", self._serve_results), ("reaper", self._reap)):
+            t = threading.Thread(target=target, name=f"coordinator-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def _guard(self, what: str, fn: Any) -> Any:
+        """zenoh swallows exceptions raised in callbacks: log and count them instead."""
+        def wrapped(arg: Any) -> None:
+            try:
+                fn(arg)
+            except Exception as exc:  # noqa: BLE001
+                self.stats.rejected[f"{what}_error"] += 1
+                log.exception("error in %s callback: %s", what, exc)
+        return wrapped
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.stats.rejected[reason] += 1
+        log.warning("rejected (%s): %s", reason, detail)
+
+    def _serve_claims(self) -> None:
+        while not self._stop.is_set():
+            try:
+                query = self._claims.try_recv()
+            except Exception:  # noqa: BLE001 - closed
+                return
+            if query is None:
+                time.sleep(0.0005)
+                continue
+            try:
+                reply = self._claim(query)
+                query.reply(query.key_expr, reply.SerializeToString())
+            except Exception as exc:  # noqa: BLE001
+                self._reject("claim_error", repr(exc))
+            finally:
+                query.drop()
+
+    def _claim(self, query: zenoh.Query) -> pbm.ClaimReply:
+        kind = keys.last_segment(str(query.key_expr))
+        data = payload_bytes(query)
+        if len(data) > 4096:
+            self._reject("claim_oversized", f"{len(data)} bytes")
+            return pbm.ClaimReply(reason="claim payload too large")
+        try:
+            req = pbm.ClaimRequest.FromString(data)
+        except Exception as exc:  # noqa: BLE001
+            self._reject("claim_malformed", repr(exc))
+            return pbm.ClaimReply(reason="claim payload is not a ClaimRequest")
+        if not req.worker_id or not req.worker_id.isprintable() or req.kind != kind:
+            self._reject("claim_malformed", f"worker_id={req.worker_id!r} kind={req.kind!r} key kind={kind!r}")
+            return pbm.ClaimReply(reason="ClaimRequest needs worker_id and the kind of its key")
+        if kind not in self.pipeline.kinds:
+            return pbm.ClaimReply(reason=f"no {kind} jobs in run {self.run}")
+        row = self.table.claim(kind, req.worker_id, self.lease_s)
+        if row is None:
+            return pbm.ClaimReply(reason="done" if self.table.unfinished() == 0 else "idle")
+        self.workers.setdefault(req.worker_id, set()).add(kind)
+        job = pbm.Job(job_id=row.job_id, run=self.run, kind=row.kind, index=row.index, seed=row.seed,
+                      attempt=row.attempts, payload=row.payload, lease_s=self.lease_s)
+        return pbm.ClaimReply(has_job=True, job=job)
+
+    def _serve_results(self) -> None:
+        while not self._stop.is_set():
+            try:
+                query = self._results.try_recv()
+            except Exception:  # noqa: BLE001
+                return
+            if query is None:
+                time.sleep(0.0005)
+                continue
+            try:
+                ack = self.handle_result(keys.last_segment(str(query.key_expr)), payload_bytes(query))
+                query.reply(query.key_expr, ack.SerializeToString())
+            except Exception as exc:  # noqa: BLE001
+                self._reject("result_error", repr(exc))
+                log.exception("result handling failed")
+            finally:
+                query.drop()
+
+    def handle_result(self, key_job_id: str, data: bytes) -> pbm.ResultAck:
+        """Validate, store durably, then update the table; the ack goes out only after that."""
+        if len(data) > self.max_payload_bytes:
+            self._reject("result_oversized", f"{len(data)} bytes for {key_job_id}")
+            return pbm.ResultAck(reason=f"result larger than {self.max_payload_bytes} bytes")
+        try:
+            res = pbm.Result.FromString(data)
+        except Exception as exc:  # noqa: BLE001
+            self._reject("result_malformed", f"{key_job_id}: {exc!r}")
+            return pbm.ResultAck(reason="payload is not a Result")
+        if res.job_id != key_job_id or not res.worker_id:
+            self._reject("result_malformed", f"job_id {res.job_id!r} on key {key_job_id!r}, worker {res.worker_id!r}")
+            return pbm.ResultAck(reason="Result.job_id must match the key and name its worker")
+        row = self.table.get(res.job_id)
+        if row is None:
+            self._reject("result_unknown_job", res.job_id)
+            return pbm.ResultAck(reason="unknown job")
+        if row.state == DONE:
+            return pbm.ResultAck(accepted=True, duplicate=True, reason="already done")
+        if row.state == FAILED:
+            return pbm.ResultAck(accepted=False, reason="job already failed")
+        if res.status != pbm.Result.OK:
+            return self._record_failure(row, res)
+        try:
+            accepted = self.pipeline.accept(row, res.payload)
+        except DecodeError as exc:
+            self._reject("result_malformed", str(exc))
+            self.table.fail_attempt(row.job_id, f"malformed result from {res.worker_id}: {exc}")
+            return pbm.ResultAck(reason=f"malformed output: {exc}")
+        prov = pbm.Provenance(job_id=row.job_id, kind=row.kind, index=row.index, attempt=res.attempt,
+                              worker_id=res.worker_id, seed=row.seed, duration_s=res.duration_s)
+        with self._store_lock:
+            for topic, msg in accepted.topics:
+                self.writer.write(topic, msg, accepted.log_time_ns)
+            self.writer.write("/provenance", prov, accepted.log_time_ns)
+            self.writer.commit()  # fsynced before the table says done and before the ack
+        self.table.complete(row.job_id, accepted.followups)
+        if row.kind == RENDER:
+            now = time.time()
+            self.stats.images += len(self.cfg.cameras)
+            self.stats.first_image_s = self.stats.first_image_s or now
+            self.stats.last_image_s = now
+        return pbm.ResultAck(accepted=True)
+
+    def _record_failure(self, row: Any, res: pbm.Result) -> pbm.ResultAck:
+        fatal = res.status == pbm.Result.FATAL
+        delay = res.retry_delay_s if res.status == pbm.Result.RETRY and res.retry_delay_s > 0 else None
+        error = res.error or "handler failed without a message"
+        state = self.table.fail_attempt(row.job_id, error, fatal=fatal, delay_s=delay)
+        if state == FAILED:
+            failure = pbm.JobFailure(job_id=row.job_id, kind=row.kind, index=row.index, attempts=row.attempts, error=error)
+            with self._store_lock:
+                self.writer.write("/failures", failure, int(time.time_ns()))
+                self.writer.commit()
+            log.error("job %s failed after %d attempts: %s", row.job_id, row.attempts, error.splitlines()[-1] if error else "")
+        return pbm.ResultAck(accepted=True, reason=state)
+
+    def _on_lease(self, sample: zenoh.Sample) -> None:
+        data = payload_bytes(sample)
+        try:
+            lease = pbm.Lease.FromString(data)
+        except Exception as exc:  # noqa: BLE001
+            self._reject("lease_malformed", repr(exc))
+            return
+        if lease.job_id != keys.last_segment(str(sample.key_expr)):
+            self._reject("lease_malformed", f"lease for {lease.job_id!r} on {sample.key_expr}")
+            return
+        self.table.renew(lease.job_id, lease.worker_id, self.lease_s)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        parts = str(sample.key_expr).split("/")
+        kind, worker = parts[-2], parts[-1]
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.workers.pop(worker, None)
+            requeued = self.table.requeue_worker(worker)
+            if requeued:
+                log.warning("worker %s left; requeued %s", worker, ", ".join(requeued))
+        else:
+            self.workers.setdefault(worker, set()).add(kind)
+
+    def _reap(self) -> None:
+        while not self._stop.wait(0.25):
+            expired = self.table.requeue_expired()
+            if expired:
+                log.warning("leases lapsed: %s", ", ".join(expired))
+            try:
+                self._events.put(json.dumps(self.status()))
+            except Exception:  # noqa: BLE001 - session closing
+                return
+
+    # ---------------------------------------------------------------- status and store reads
+    def status(self) -> dict[str, Any]:
+        st = self.stats
+        span = (st.last_image_s - st.first_image_s) if st.first_image_s and st.last_image_s else 0.0
+        elapsed = time.time() - st.started_s
+        return {
+            "run": self.run,
+            "counts": self.table.counts(),
+            "workers": {w: sorted(k) for w, k in sorted(self.workers.items())},
+            "images": st.images,
+            "images_per_s": st.images / elapsed if elapsed > 0 else 0.0,
+            "images_per_s_steady": (st.images / span) if span > 0 else 0.0,
+            "rejected": dict(st.rejected),
+            "failures": [{"job_id": r.job_id, "attempts": r.attempts, "error": (r.error or "")[-2000:]} for r in self.table.failures()],
+            "done": self.is_done(),
+        }
+
+    def _on_status(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.status()).encode())
+
+    def _on_store_read(self, query: zenoh.Query) -> None:
+        from factory.store.dataset import read_index, read_view
+
+        parts = str(query.key_expr).split("/store/read/", 1)[1].split("/")
+        if parts == ["index"]:
+            query.reply(query.key_expr, json.dumps(read_index(self.folder)).encode())
+        elif len(parts) == 3 and parts[0] == "sample" and parts[1].isdigit() and parts[2].isdigit():
+            view = read_view(self.folder, int(parts[1]), int(parts[2]))
+            if view is None:
+                query.reply_err(f"no sample scene {parts[1]} view {parts[2]}".encode())
+            else:
+                query.reply(query.key_expr, view.SerializeToString())
+        else:
+            query.reply_err(b"store/read/index or store/read/sample/<scene>/<view>")
+
+    # ---------------------------------------------------------------- lifecycle
+    def is_done(self) -> bool:
+        return self.table.unfinished() == 0
+
+    def wait(self, timeout_s: float | None = None, poll_s: float = 0.1) -> bool:
+        deadline = None if timeout_s is None else time.time() + timeout_s
+        while not self.is_done():
+            if deadline is not None and time.time() > deadline:
+                return False
+            time.sleep(poll_s)
+        return True
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5)
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        with self._store_lock:
+            self.writer.finish()
+        self.table.close()
+
+    def __enter__(self) -> Coordinator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

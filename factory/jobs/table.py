@@ -1,0 +1,194 @@
+"""The durable job table: SQLite in WAL mode (survives kill -9 of the coordinator)."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from factory.jobs.backoff import compute_backoff
+
+QUEUED, LEASED, DONE, FAILED = "queued", "leased", "done", "failed"
+STATES = (QUEUED, LEASED, DONE, FAILED)
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+  job_id TEXT PRIMARY KEY, kind TEXT NOT NULL, idx INTEGER NOT NULL, seed INTEGER NOT NULL,
+  payload BLOB NOT NULL, state TEXT NOT NULL, attempts INTEGER NOT NULL DEFAULT 0,
+  worker TEXT, lease_deadline REAL, not_before REAL NOT NULL DEFAULT 0, error TEXT, done_at REAL
+);
+CREATE INDEX IF NOT EXISTS jobs_claim ON jobs(kind, state, not_before, idx);
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+
+@dataclass(frozen=True)
+class JobRow:
+    job_id: str
+    kind: str
+    index: int
+    seed: int
+    payload: bytes
+    state: str
+    attempts: int
+    worker: str | None
+    error: str | None
+
+
+@dataclass(frozen=True)
+class NewJob:
+    job_id: str
+    kind: str
+    index: int
+    seed: int
+    payload: bytes
+
+
+class JobTable:
+    def __init__(self, path: Path, *, max_attempts: int = 3, backoff_base_s: float = 0.5) -> None:
+        self.path = path
+        self.max_attempts = max_attempts
+        self.backoff_base_s = backoff_base_s
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(str(path), check_same_thread=False, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")  # durable against process crashes
+        self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    # -- meta --
+    def get_meta(self, key: str) -> str | None:
+        with self._lock:
+            row = self._db.execute("SELECT value FROM meta WHERE key=?", (key,)).fetchone()
+        return row[0] if row else None
+
+    def set_meta(self, key: str, value: str) -> None:
+        with self._lock:
+            self._db.execute("INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)", (key, value))
+
+    # -- lifecycle --
+    def add(self, jobs: list[NewJob]) -> None:
+        with self._lock:
+            self._add(jobs)
+
+    def _add(self, jobs: list[NewJob]) -> None:
+        self._db.executemany(
+            "INSERT OR IGNORE INTO jobs(job_id, kind, idx, seed, payload, state) VALUES (?,?,?,?,?,?)",
+            [(j.job_id, j.kind, j.index, j.seed, j.payload, QUEUED) for j in jobs],
+        )
+
+    def claim(self, kind: str, worker: str, lease_s: float, now: float | None = None) -> JobRow | None:
+        now = time.time() if now is None else now
+        with self._lock:
+            row = self._db.execute(
+                "SELECT job_id FROM jobs WHERE kind=? AND state=? AND not_before<=? ORDER BY idx LIMIT 1",
+                (kind, QUEUED, now),
+            ).fetchone()
+            if row is None:
+                return None
+            self._db.execute(
+                "UPDATE jobs SET state=?, worker=?, attempts=attempts+1, lease_deadline=? WHERE job_id=?",
+                (LEASED, worker, now + lease_s, row[0]),
+            )
+            return self._get(row[0])
+
+    def renew(self, job_id: str, worker: str, lease_s: float, now: float | None = None) -> bool:
+        now = time.time() if now is None else now
+        with self._lock:
+            cur = self._db.execute(
+                "UPDATE jobs SET lease_deadline=? WHERE job_id=? AND state=? AND worker=?", (now + lease_s, job_id, LEASED, worker)
+            )
+            return cur.rowcount == 1
+
+    def get(self, job_id: str) -> JobRow | None:
+        with self._lock:
+            return self._get(job_id)
+
+    def _get(self, job_id: str) -> JobRow | None:
+        r = self._db.execute(
+            "SELECT job_id, kind, idx, seed, payload, state, attempts, worker, error FROM jobs WHERE job_id=?", (job_id,)
+        ).fetchone()
+        return JobRow(*r) if r else None
+
+    def complete(self, job_id: str, followups: list[NewJob] = ()) -> str:  # type: ignore[assignment]
+        """Mark done and enqueue follow-ups atomically. Returns ok | duplicate | unknown."""
+        with self._lock:
+            row = self._get(job_id)
+            if row is None:
+                return "unknown"
+            if row.state == DONE:
+                return "duplicate"
+            self._db.execute("BEGIN")
+            try:
+                self._db.execute("UPDATE jobs SET state=?, done_at=?, lease_deadline=NULL WHERE job_id=?", (DONE, time.time(), job_id))
+                self._add(list(followups))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            return "ok"
+
+    def fail_attempt(self, job_id: str, error: str, *, fatal: bool = False, delay_s: float | None = None,
+                     now: float | None = None) -> str:
+        """Requeue with backoff, or fail for good. Returns queued | failed | done | unknown."""
+        now = time.time() if now is None else now
+        with self._lock:
+            row = self._get(job_id)
+            if row is None:
+                return "unknown"
+            if row.state in (DONE, FAILED):
+                return row.state
+            if fatal or row.attempts >= self.max_attempts:
+                self._db.execute("UPDATE jobs SET state=?, error=?, lease_deadline=NULL WHERE job_id=?", (FAILED, error, job_id))
+                return FAILED
+            delay = compute_backoff(row.attempts, base_s=self.backoff_base_s) if delay_s is None else delay_s
+            self._db.execute(
+                "UPDATE jobs SET state=?, error=?, worker=NULL, lease_deadline=NULL, not_before=? WHERE job_id=?",
+                (QUEUED, error, now + delay, job_id),
+            )
+            return QUEUED
+
+    def requeue_expired(self, now: float | None = None) -> list[str]:
+        now = time.time() if now is None else now
+        with self._lock:
+            ids = [r[0] for r in self._db.execute("SELECT job_id FROM jobs WHERE state=? AND lease_deadline<?", (LEASED, now))]
+        for j in ids:
+            self.fail_attempt(j, "lease lapsed", delay_s=0.0, now=now)
+        return ids
+
+    def requeue_worker(self, worker: str) -> list[str]:
+        with self._lock:
+            ids = [r[0] for r in self._db.execute("SELECT job_id FROM jobs WHERE state=? AND worker=?", (LEASED, worker))]
+        for j in ids:
+            self.fail_attempt(j, f"worker {worker} disappeared", delay_s=0.0)
+        return ids
+
+    def release_all_leases(self) -> int:
+        """On coordinator start: leases of the previous process are void; requeue them now."""
+        with self._lock:
+            cur = self._db.execute(
+                "UPDATE jobs SET state=?, worker=NULL, lease_deadline=NULL, attempts=MAX(attempts-1, 0) WHERE state=?", (QUEUED, LEASED)
+            )
+            return cur.rowcount
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        with self._lock:
+            rows = self._db.execute("SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state").fetchall()
+        out: dict[str, dict[str, int]] = {}
+        for kind, state, n in rows:
+            out.setdefault(kind, dict.fromkeys(STATES, 0))[state] = n
+        return out
+
+    def failures(self) -> list[JobRow]:
+        with self._lock:
+            ids = [r[0] for r in self._db.execute("SELECT job_id FROM jobs WHERE state=? ORDER BY kind, idx", (FAILED,))]
+            return [r for r in (self._get(j) for j in ids) if r is not None]
+
+    def unfinished(self) -> int:
+        with self._lock:
+            return int(self._db.execute("SELECT COUNT(*) FROM jobs WHERE state IN (?, ?)", (QUEUED, LEASED)).fetchone()[0])

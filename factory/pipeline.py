@@ -1,0 +1,99 @@
+"""The `generate` pipeline: N simulate jobs; each settled scene becomes a render job; every
+result becomes MCAP messages. Pure functions of (config, job, payload)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from factory.config import SceneConfig
+from factory.domain.sampling import STAGE_RENDER, STAGE_SIMULATE, job_seed
+from factory.errors import DecodeError
+from factory.jobs.table import JobRow, NewJob
+from factory.store.channels import scene_log_time_ns, scene_topics, view_topics
+from schemas import physim_pb2 as pbm
+
+SIMULATE, RENDER = "simulate", "render"
+
+
+def job_id(kind: str, index: int) -> str:
+    return f"{kind}-{index:06d}"
+
+
+@dataclass
+class Accepted:
+    topics: list[tuple[str, Any]]
+    log_time_ns: int
+    followups: list[NewJob]
+
+
+class GeneratePipeline:
+    kinds = (SIMULATE, RENDER)
+
+    def __init__(self, cfg: SceneConfig) -> None:
+        self.cfg = cfg
+        self.config_json = cfg.to_json()
+        self._hulls: dict[str, np.ndarray] | None = None
+
+    def initial_jobs(self) -> list[NewJob]:
+        return [
+            NewJob(job_id(SIMULATE, i), SIMULATE, i, job_seed(self.cfg.seed, STAGE_SIMULATE, i),
+                   pbm.SimulateJob(config_json=self.config_json, scene_index=i).SerializeToString())
+            for i in range(self.cfg.num_scenes)
+        ]
+
+    def hulls(self) -> dict[str, np.ndarray]:
+        """Convex hull triangles of each asset (model frame), for the /scene channel."""
+        if self._hulls is None:
+            import trimesh
+
+            from factory.assets import hull_points, load_mesh
+
+            self._hulls = {}
+            for o in self.cfg.objects:
+                hull = trimesh.convex.convex_hull(hull_points(load_mesh(o)))
+                self._hulls[o.name] = np.asarray(hull.triangles, np.float32)
+        return self._hulls
+
+    def render_job(self, scene: pbm.SceneState) -> NewJob:
+        i = scene.scene_index
+        return NewJob(job_id(RENDER, i), RENDER, i, job_seed(self.cfg.seed, STAGE_RENDER, i),
+                      pbm.RenderJob(config_json=self.config_json, scene=scene).SerializeToString())
+
+    def accept(self, row: JobRow, payload: bytes) -> Accepted:
+        """Validate a worker's output and turn it into store messages and follow-up jobs."""
+        try:
+            if row.kind == SIMULATE:
+                scene = pbm.SceneState.FromString(payload)
+                self._check_scene(row, scene)
+                return Accepted([("/scene_state", scene)], scene_log_time_ns(row.index), [self.render_job(scene)])
+            if row.kind == RENDER:
+                out = pbm.RenderOutput.FromString(payload)
+                scene = pbm.RenderJob.FromString(row.payload).scene
+                if out.scene_index != row.index or len(out.views) != len(self.cfg.cameras):
+                    raise DecodeError(f"render output for scene {out.scene_index} with {len(out.views)} views; "
+                                      f"expected scene {row.index} with {len(self.cfg.cameras)}")
+                ns = scene_log_time_ns(row.index)
+                topics: list[tuple[str, Any]] = []
+                for v in out.views:
+                    w, h = v.labels.width, v.labels.height
+                    if len(v.depth_mm) != 2 * w * h or len(v.mask) != 2 * w * h or not v.rgb_png.startswith(b"\x89PNG"):
+                        raise DecodeError(f"view {v.view_index}: image sizes do not match {w}x{h}")
+                    topics.extend(view_topics(v, ns))
+                topics.extend(scene_topics(scene, list(out.views), self.hulls(), ns))
+                return Accepted(topics, ns, [])
+        except DecodeError:
+            raise
+        except Exception as exc:  # protobuf raises its own DecodeError and others
+            raise DecodeError(f"{row.kind} output of {row.job_id} does not decode: {exc}") from exc
+        raise DecodeError(f"no pipeline stage for kind {row.kind!r}")
+
+    def _check_scene(self, row: JobRow, scene: pbm.SceneState) -> None:
+        if scene.scene_index != row.index:
+            raise DecodeError(f"scene_index {scene.scene_index} in the result of {row.job_id}")
+        names = {o.name for o in self.cfg.objects}
+        for o in scene.objects:
+            if o.asset not in names or len(o.T_world_obj) != 16 or not np.all(np.isfinite(o.T_world_obj)):
+                raise DecodeError(f"{row.job_id}: object {o.asset!r} is not a valid posed object")

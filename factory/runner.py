@@ -1,0 +1,192 @@
+"""The generic worker loop: claim -> handle -> ship result, with lease renewal and liveliness.
+
+Stateless: nothing is written locally; a process-level `ctx` dict only caches expensive
+resources (a renderer) between jobs.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+import traceback
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from factory.errors import Fatal, Retry
+from factory.transport import keys
+from factory.transport.session import make_config, payload_bytes
+from schemas import physim_pb2 as pbm
+
+log = logging.getLogger(__name__)
+
+Handler = Callable[[pbm.Job, dict[str, Any]], bytes]
+
+BUILTIN_HANDLERS = {
+    "simulate": "workers.simulate.handler:handle",
+    "render": "workers.render.handler:handle",
+    "noop": "factory.runner:noop_handler",
+}
+
+
+def noop_handler(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
+    """Does nothing; for dispatch benchmarks."""
+    return b""
+
+
+def load_handler(spec: str) -> Handler:
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)  # type: ignore[no-any-return]
+
+
+class Worker:
+    def __init__(self, connect: list[str], kinds: list[str], *, run: str = "*", worker_id: str | None = None,
+                 handlers: dict[str, str] | None = None, idle_max_s: float = 0.5, exit_when_done: bool = False,
+                 max_jobs: int | None = None) -> None:
+        self.connect = connect
+        self.kinds = kinds
+        self.run = run
+        self.worker_id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        specs = {**BUILTIN_HANDLERS, **(handlers or {})}
+        unknown = [k for k in kinds if k not in specs]
+        if unknown:
+            raise ValueError(f"no handler for kinds {unknown}; known: {sorted(specs)}")
+        self._handler_specs = specs
+        self._handlers: dict[str, Handler] = {}
+        self.idle_max_s = idle_max_s
+        self.exit_when_done = exit_when_done
+        self.max_jobs = max_jobs
+        self.ctx: dict[str, Any] = {}
+        self.stop = threading.Event()
+        self.jobs_done = 0
+        self._tokens: dict[tuple[str, str], Any] = {}
+
+    def handler(self, kind: str) -> Handler:
+        if kind not in self._handlers:
+            self._handlers[kind] = load_handler(self._handler_specs[kind])
+        return self._handlers[kind]
+
+    def install_signal_handlers(self) -> None:
+        def on_term(signum: int, frame: Any) -> None:
+            log.warning("signal %d: finishing the current job, then exiting", signum)
+            self.stop.set()
+        signal.signal(signal.SIGTERM, on_term)
+        signal.signal(signal.SIGINT, on_term)
+
+    def serve(self) -> int:
+        conf = make_config(mode="client", connect=self.connect)
+        with zenoh.open(conf) as session:
+            self.session = session
+            idle = 0.01
+            done_seen: set[str] = set()
+            while not self.stop.is_set():
+                got = False
+                for kind in self.kinds:
+                    job, reason = self._claim(session, kind)
+                    if job is None:
+                        if reason == "done":
+                            done_seen.add(kind)
+                        continue
+                    got = True
+                    done_seen.discard(kind)
+                    self._work(session, job)
+                    self.jobs_done += 1
+                    if self.max_jobs is not None and self.jobs_done >= self.max_jobs:
+                        self.stop.set()
+                    break
+                if got:
+                    idle = 0.01
+                    continue
+                if self.exit_when_done and len(done_seen) == len(self.kinds):
+                    break
+                self.stop.wait(idle)
+                idle = min(self.idle_max_s, idle * 2)
+            for token in self._tokens.values():
+                token.undeclare()
+        return 0
+
+    def _claim(self, session: zenoh.Session, kind: str) -> tuple[pbm.Job | None, str]:
+        req = pbm.ClaimRequest(worker_id=self.worker_id, kind=kind).SerializeToString()
+        try:
+            replies = session.get(keys.claim(self.run, kind), payload=req, timeout=5.0)
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                msg = pbm.ClaimReply.FromString(payload_bytes(reply.ok))
+                if msg.has_job:
+                    return msg.job, ""
+                return None, msg.reason
+        except Exception as exc:  # noqa: BLE001 - no coordinator reachable right now
+            log.debug("claim failed: %s", exc)
+        return None, "unreachable"
+
+    def _token(self, session: zenoh.Session, run: str, kind: str) -> None:
+        if (run, kind) not in self._tokens:
+            self._tokens[(run, kind)] = session.liveliness().declare_token(keys.alive(run, kind, self.worker_id))
+
+    def _work(self, session: zenoh.Session, job: pbm.Job) -> None:
+        self._token(session, job.run, job.kind)
+        renewing = threading.Event()
+        lease = pbm.Lease(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt).SerializeToString()
+        lease_key = keys.lease(job.run, job.job_id)
+
+        def renew() -> None:
+            period = max(0.05, (job.lease_s or 10.0) / 3)
+            while not renewing.wait(period):
+                try:
+                    session.put(lease_key, lease)
+                except Exception:  # noqa: BLE001
+                    return
+
+        t = threading.Thread(target=renew, daemon=True)
+        t.start()
+        t0 = time.perf_counter()
+        res = pbm.Result(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt)
+        try:
+            res.payload = self.handler(job.kind)(job, self.ctx)
+            res.status = pbm.Result.OK
+        except Retry as exc:
+            res.status, res.error, res.retry_delay_s = pbm.Result.RETRY, str(exc), exc.delay_s or 0.0
+        except Fatal as exc:
+            res.status, res.error = pbm.Result.FATAL, str(exc)
+        except Exception as exc:  # noqa: BLE001 - reported to the coordinator, which retries
+            res.status = pbm.Result.ERROR
+            res.error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
+        res.duration_s = time.perf_counter() - t0
+        try:
+            self._ship(session, job, res.SerializeToString())
+        finally:
+            renewing.set()
+            t.join()
+
+    def _ship(self, session: zenoh.Session, job: pbm.Job, data: bytes) -> None:
+        """Retry until the coordinator acknowledges (it does so only after storing)."""
+        delay = 0.1
+        key = keys.result(job.run, job.job_id)
+        attempts = 0
+        while True:
+            attempts += 1
+            try:
+                for reply in session.get(key, payload=data, timeout=60.0):
+                    if reply.ok is None:
+                        continue
+                    ack = pbm.ResultAck.FromString(payload_bytes(reply.ok))
+                    if ack.accepted or ack.reason in ("unknown job", "job already failed"):
+                        return
+                    log.warning("result of %s not accepted: %s", job.job_id, ack.reason)
+                    if ack.reason.startswith("malformed"):
+                        return
+            except Exception as exc:  # noqa: BLE001
+                log.warning("shipping %s failed: %s", job.job_id, exc)
+            if self.stop.is_set() and attempts >= 5:
+                log.error("giving up shipping %s at shutdown; its lease will lapse", job.job_id)
+                return
+            time.sleep(delay)
+            delay = min(5.0, delay * 2)

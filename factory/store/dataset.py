@@ -1,0 +1,131 @@
+"""A run folder as a dataset: index, samples, summary statistics (works while being written)."""
+
+from __future__ import annotations
+
+import re
+import sqlite3
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Any
+
+from factory.store.reader import iter_messages, read_metadata, shards
+from schemas import physim_pb2 as pbm
+
+VIEW_TOPIC = re.compile(r"^/cam(\d+)/(rgb|depth|mask|labels)$")
+
+
+def read_index(folder: Path) -> dict[str, Any]:
+    scenes: dict[int, set[int]] = defaultdict(set)
+    for m in iter_messages(folder, decode=False):
+        hit = VIEW_TOPIC.match(m.topic)
+        if hit and hit.group(2) == "labels":
+            lab = pbm.ViewLabels.FromString(m.data)
+            scenes[lab.scene_index].add(lab.view_index)
+    return {"scenes": {str(k): sorted(v) for k, v in sorted(scenes.items())}}
+
+
+def read_views(folder: Path, scene: int | None = None) -> dict[tuple[int, int], pbm.ViewImages]:
+    """Every stored view (or one scene's) as ViewImages, keyed by (scene, view)."""
+    from factory.store.channels import scene_log_time_ns
+
+    want_ns = None if scene is None else scene_log_time_ns(scene)
+    parts: dict[tuple[int, int], dict[str, Any]] = defaultdict(dict)
+    for m in iter_messages(folder, decode=False):
+        hit = VIEW_TOPIC.match(m.topic)
+        if not hit or (want_ns is not None and m.log_time_ns != want_ns):
+            continue
+        scene_index = m.log_time_ns // 1_000_000_000 - 1
+        parts[(scene_index, int(hit.group(1)))][hit.group(2)] = m.data
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    out = {}
+    for key, p in sorted(parts.items()):
+        if len(p) < 4:
+            continue
+        out[key] = pbm.ViewImages(
+            view_index=key[1], rgb_png=CompressedImage.FromString(p["rgb"]).data,
+            depth_mm=RawImage.FromString(p["depth"]).data, mask=RawImage.FromString(p["mask"]).data,
+            labels=pbm.ViewLabels.FromString(p["labels"]),
+        )
+    return out
+
+
+def read_view(folder: Path, scene: int, view: int) -> pbm.ViewImages | None:
+    return read_views(folder, scene).get((scene, view))
+
+
+def summarize(folder: Path) -> dict[str, Any]:
+    """What `factory inspect` reports."""
+    channels: Counter[str] = Counter()
+    schemas: dict[str, str] = {}
+    scenes: set[int] = set()
+    settled_scenes: set[int] = set()
+    per_class_images: Counter[str] = Counter()
+    per_class_instances: Counter[str] = Counter()
+    low_vis = 0
+    visib: list[float] = []
+    dropped: Counter[str] = Counter()
+    failures = []
+    for m in iter_messages(folder):
+        channels[m.topic] += 1
+        schemas[m.topic] = m.schema
+        if m.topic.endswith("/labels"):
+            lab = m.message
+            scenes.add(lab.scene_index)
+            seen = set()
+            for o in lab.objects:
+                if o.px_count_visib > 0:
+                    per_class_instances[o.class_name] += 1
+                    seen.add(o.class_name)
+                    visib.append(o.visib_fract)
+                low_vis += int(o.low_visibility)
+            per_class_images.update(seen)
+        elif m.topic == "/scene_state":
+            settled_scenes.add(m.message.scene_index)
+            dropped.update(d.reason for d in m.message.dropped)
+        elif m.topic == "/failures":
+            failures.append({"job_id": m.message.job_id, "attempts": m.message.attempts, "error": m.message.error})
+    jobs = _job_counts(folder)
+    if not failures and (folder / "jobs.sqlite").is_file():
+        failures = _failed_jobs(folder)
+    meta = read_metadata(folder)
+    return {
+        "folder": str(folder),
+        "shards": [p.name for p in shards(folder)],
+        "channels": {t: {"messages": n, "schema": schemas[t]} for t, n in sorted(channels.items())},
+        "scenes_settled": len(settled_scenes),
+        "scenes_rendered": len(scenes),
+        "images": channels.get("/cam0/rgb", 0) and sum(n for t, n in channels.items() if t.endswith("/rgb")),
+        "images_per_class": dict(sorted(per_class_images.items())),
+        "instances_per_class": dict(sorted(per_class_instances.items())),
+        "mean_visib_fract": sum(visib) / len(visib) if visib else 0.0,
+        "low_visibility_labels": low_vis,
+        "dropped_objects": dict(dropped),
+        "failed_jobs": failures,
+        "jobs": jobs,
+        "metadata": sorted(meta),
+    }
+
+
+def _job_counts(folder: Path) -> dict[str, dict[str, int]]:
+    db = folder / "jobs.sqlite"
+    if not db.is_file():
+        return {}
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        out: dict[str, dict[str, int]] = {}
+        for kind, state, n in con.execute("SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state"):
+            out.setdefault(kind, {})[state] = n
+        return out
+    finally:
+        con.close()
+
+
+def _failed_jobs(folder: Path) -> list[dict[str, Any]]:
+    con = sqlite3.connect(f"file:{folder / 'jobs.sqlite'}?mode=ro", uri=True)
+    try:
+        return [{"job_id": j, "attempts": a, "error": e} for j, a, e in
+                con.execute("SELECT job_id, attempts, error FROM jobs WHERE state='failed' ORDER BY job_id")]
+    finally:
+        con.close()

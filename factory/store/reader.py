@@ -1,0 +1,103 @@
+"""Reading a run folder: every shard, also one still being written or cut short by a crash."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.decoder import DecoderFactory
+
+from factory.store.writer import SHARD_GLOB
+
+
+@dataclass(frozen=True)
+class StoredMessage:
+    topic: str
+    log_time_ns: int
+    schema: str
+    data: bytes
+    message: Any
+
+
+def shards(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.glob(SHARD_GLOB) if p.is_file())
+
+
+def is_complete(path: Path) -> bool:
+    """A finished MCAP file ends with the magic bytes after its footer."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(-8, os.SEEK_END)
+            return f.read(8) == b"\x89MCAP0\r\n"
+    except OSError:
+        return False
+
+
+def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool = True) -> Iterator[StoredMessage]:
+    """Messages of every shard in file order, up to the last complete chunk of each."""
+    factory = DecoderFactory()
+    decoders: dict[int, Any] = {}
+    for path in shards(folder):
+        with open(path, "rb") as f:
+            reader = NonSeekingReader(f, record_size_limit=None)
+            try:
+                for schema, channel, msg in reader.iter_messages(log_time_order=False):
+                    if topics is not None and channel.topic not in topics:
+                        continue
+                    decoded = None
+                    if decode and schema is not None:
+                        if schema.id not in decoders:
+                            decoders[schema.id] = factory.decoder_for(channel.message_encoding, schema)
+                        decoded = decoders[schema.id](msg.data)
+                    yield StoredMessage(channel.topic, msg.log_time, schema.name if schema else "", msg.data, decoded)
+            except (McapError, EOFError, ValueError):
+                continue  # truncated tail: everything before it was returned
+
+
+def read_metadata(folder: Path) -> dict[str, dict[str, str]]:
+    for path in shards(folder):
+        if is_complete(path):
+            with open(path, "rb") as f:
+                try:
+                    return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+                except McapError:
+                    continue
+    return {}
+
+
+def recover_shard(path: Path) -> int:
+    """Rewrite a shard cut short by a crash into a complete, indexed file; returns messages kept."""
+    tmp = path.with_suffix(".recovering")
+    kept = 0
+    with open(path, "rb") as src, open(tmp, "wb") as dst:
+        writer = Writer(dst, compression=CompressionType.ZSTD)
+        writer.start(profile="", library="physim-factory (recovered)")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        from mcap.records import Channel, Message, Metadata, Schema
+
+        try:
+            for record in StreamReader(src, skip_magic=False, record_size_limit=None).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                elif isinstance(record, Channel):
+                    channels[record.id] = writer.register_channel(record.topic, record.message_encoding, schemas.get(record.schema_id, 0), record.metadata)
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    writer.add_message(channels[record.channel_id], record.log_time, record.data, record.publish_time, record.sequence)
+                    kept += 1
+                elif isinstance(record, Metadata):
+                    writer.add_metadata(record.name, record.metadata)
+        except (McapError, EOFError, ValueError):
+            pass
+        writer.finish()
+        dst.flush()
+        os.fsync(dst.fileno())
+    os.replace(tmp, path)
+    return kept

@@ -1,0 +1,37 @@
+"""Zenoh key expressions of the wire protocol, all under factory/v1/<run>/."""
+
+from __future__ import annotations
+
+PREFIX = "factory/v1"
+
+
+def claim(run: str, kind: str) -> str:
+    return f"{PREFIX}/{run}/claim/{kind}"
+
+
+def lease(run: str, job_id: str) -> str:
+    return f"{PREFIX}/{run}/lease/{job_id}"
+
+
+def result(run: str, job_id: str) -> str:
+    return f"{PREFIX}/{run}/result/{job_id}"
+
+
+def alive(run: str, kind: str, worker_id: str) -> str:
+    return f"{PREFIX}/{run}/alive/{kind}/{worker_id}"
+
+
+def status(run: str) -> str:
+    return f"{PREFIX}/{run}/status"
+
+
+def store_read(run: str, *parts: str) -> str:
+    return "/".join([f"{PREFIX}/{run}/store/read", *parts])
+
+
+def events(run: str, topic: str) -> str:
+    return f"{PREFIX}/{run}/events/{topic}"
+
+
+def last_segment(key: str) -> str:
+    return str(key).rsplit("/", 1)[-1]

@@ -1,0 +1,30 @@
+"""One place that turns mode/connect/listen flags into a zenoh.Config."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+
+import zenoh
+
+
+def make_config(*, mode: str = "peer", connect: Sequence[str] = (), listen: Sequence[str] = (),
+                config_file: str | None = None, multicast: bool = False) -> zenoh.Config:
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    # Always explicit: the default listens on every interface.
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    return conf
+
+
+def open_session(**kwargs: object) -> zenoh.Session:
+    return zenoh.open(make_config(**kwargs))  # type: ignore[arg-type]
+
+
+def payload_bytes(obj: object) -> bytes:
+    """Bytes of a query's or sample's payload (b"" when absent)."""
+    p = getattr(obj, "payload", None)
+    return b"" if p is None else p.to_bytes()
