@@ -68,6 +68,7 @@ class Coordinator:
         self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
         self._check_same_config()
         self.workers: dict[str, set[str]] = {}  # worker id -> kinds
+        self._alive: set[str] = set()  # workers whose liveliness token is up
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._store_lock = threading.Lock()
@@ -183,14 +184,17 @@ class Coordinator:
             self._reject("claim_malformed", f"worker_id={req.worker_id!r} kind={req.kind!r} key kind={kind!r}")
             return pbm.ClaimReply(reason="ClaimRequest needs worker_id and the kind of its key")
         if kind not in self.pipeline.kinds:
-            return pbm.ClaimReply(reason=f"no {kind} jobs in run {self.run}")
+            return pbm.ClaimReply(reason=f"no {kind} jobs in run {self.run}", run=self.run)
+        if req.worker_id not in self._alive:
+            # a worker gets jobs only once its liveliness token is seen, so its death requeues them at once
+            return pbm.ClaimReply(reason="no-liveliness", run=self.run)
         row = self.table.claim(kind, req.worker_id, self.lease_s)
         if row is None:
-            return pbm.ClaimReply(reason="done" if self.table.unfinished() == 0 else "idle")
+            return pbm.ClaimReply(reason="done" if self.table.unfinished() == 0 else "idle", run=self.run)
         self.workers.setdefault(req.worker_id, set()).add(kind)
         job = pbm.Job(job_id=row.job_id, run=self.run, kind=row.kind, index=row.index, seed=row.seed,
                       attempt=row.attempts, payload=row.payload, lease_s=self.lease_s)
-        return pbm.ClaimReply(has_job=True, job=job)
+        return pbm.ClaimReply(has_job=True, job=job, run=self.run)
 
     def _serve_results(self) -> None:
         while not self._stop.is_set():
@@ -284,10 +288,12 @@ class Coordinator:
         kind, worker = parts[-2], parts[-1]
         if sample.kind == zenoh.SampleKind.DELETE:
             self.workers.pop(worker, None)
+            self._alive.discard(worker)
             requeued = self.table.requeue_worker(worker)
             if requeued:
                 log.warning("worker %s left; requeued %s", worker, ", ".join(requeued))
         else:
+            self._alive.add(worker)
             self.workers.setdefault(worker, set()).add(kind)
 
     def _reap(self) -> None:

@@ -80,9 +80,23 @@ class Worker:
         signal.signal(signal.SIGTERM, on_term)
         signal.signal(signal.SIGINT, on_term)
 
+    def _open(self) -> zenoh.Session | None:
+        """Connect, waiting for the coordinator (or router) to come up."""
+        delay = 0.1
+        while not self.stop.is_set():
+            try:
+                return zenoh.open(make_config(mode="client", connect=self.connect))
+            except Exception as exc:  # noqa: BLE001 - nobody listening yet
+                log.info("cannot reach %s yet: %s", self.connect, exc)
+                self.stop.wait(delay)
+                delay = min(2.0, delay * 2)
+        return None
+
     def serve(self) -> int:
-        conf = make_config(mode="client", connect=self.connect)
-        with zenoh.open(conf) as session:
+        session = self._open()
+        if session is None:
+            return 0
+        with session:
             self.session = session
             idle = 0.01
             done_seen: set[str] = set()
@@ -122,6 +136,13 @@ class Worker:
                 msg = pbm.ClaimReply.FromString(payload_bytes(reply.ok))
                 if msg.has_job:
                     return msg.job, ""
+                if msg.reason == "no-liveliness" and msg.run:
+                    stale = self._tokens.pop((msg.run, kind), None)
+                    if stale is not None:  # a restarted coordinator never saw it: declare again
+                        stale.undeclare()
+                    self._token(session, msg.run, kind)
+                    time.sleep(0.02)  # let the token reach the coordinator
+                    return self._claim(session, kind)
                 return None, msg.reason
         except Exception as exc:  # noqa: BLE001 - no coordinator reachable right now
             log.debug("claim failed: %s", exc)
@@ -132,7 +153,6 @@ class Worker:
             self._tokens[(run, kind)] = session.liveliness().declare_token(keys.alive(run, kind, self.worker_id))
 
     def _work(self, session: zenoh.Session, job: pbm.Job) -> None:
-        self._token(session, job.run, job.kind)
         renewing = threading.Event()
         lease = pbm.Lease(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt).SerializeToString()
         lease_key = keys.lease(job.run, job.job_id)

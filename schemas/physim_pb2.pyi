@@ -36,14 +36,16 @@ class ClaimRequest(_message.Message):
     def __init__(self, worker_id: _Optional[str] = ..., kind: _Optional[str] = ...) -> None: ...
 
 class ClaimReply(_message.Message):
-    __slots__ = ("has_job", "job", "reason")
+    __slots__ = ("has_job", "job", "reason", "run")
     HAS_JOB_FIELD_NUMBER: _ClassVar[int]
     JOB_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
+    RUN_FIELD_NUMBER: _ClassVar[int]
     has_job: bool
     job: Job
     reason: str
-    def __init__(self, has_job: _Optional[bool] = ..., job: _Optional[_Union[Job, _Mapping]] = ..., reason: _Optional[str] = ...) -> None: ...
+    run: str
+    def __init__(self, has_job: _Optional[bool] = ..., job: _Optional[_Union[Job, _Mapping]] = ..., reason: _Optional[str] = ..., run: _Optional[str] = ...) -> None: ...
 
 class Lease(_message.Message):
     __slots__ = ("job_id", "worker_id", "attempt")

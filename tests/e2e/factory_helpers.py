@@ -1,0 +1,110 @@
+"""Shared helpers for end-to-end tests: small configs, subprocesses, dataset comparison."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from conftest import ROOT
+
+from factory.store.dataset import read_views
+from factory.store.reader import iter_messages
+
+SMALL_CONFIG = """
+name = "{name}"
+seed = 21
+num_scenes = {scenes}
+[[objects]]
+builtin = "duck"
+[[objects]]
+builtin = "mug"
+[[objects]]
+builtin = "lego"
+[[objects]]
+builtin = "soccerball"
+[surface]
+kind = "table"
+size = [0.35, 0.35, 0.05]
+[camera]
+fx = 300.0
+fy = 300.0
+cx = 159.5
+cy = 119.5
+width = 320
+height = 240
+[cameras]
+look_at = [{{ eye = [0.45, 0.0, 0.45], target = [0, 0, 0] }}, {{ eye = [0.0, -0.45, 0.45], target = [0, 0, 0] }}]
+[scene]
+objects = [2, 4]
+[lighting]
+enabled = true
+"""
+
+
+def write_config(folder: Path, name: str = "small", scenes: int = 4) -> Path:
+    p = folder / f"{name}.toml"
+    p.write_text(SMALL_CONFIG.format(name=name, scenes=scenes))
+    return p
+
+
+def env(extra_path: str | None = None) -> dict[str, str]:
+    e = dict(os.environ)
+    paths = [str(ROOT)] + ([extra_path] if extra_path else [])
+    e["PYTHONPATH"] = os.pathsep.join(paths + [e.get("PYTHONPATH", "")])
+    e["PYTHONUNBUFFERED"] = "1"
+    return e
+
+
+def factory(*args: str, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, "-m", "factory.cli", *args], cwd=ROOT, env=env(), capture_output=True,
+                          text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"factory {' '.join(args)} exited {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")
+    return proc
+
+
+def last_json(stdout: str) -> dict:
+    line = [x for x in stdout.splitlines() if x.startswith("{") or x.startswith("[")][-1]
+    return json.loads(line)
+
+
+def spawn_worker(endpoint: str, worker_id: str, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--id", worker_id, "--exit-when-done", *extra],
+        cwd=ROOT, env=env(str(ROOT / "tests" / "e2e")), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def dataset(folder: Path) -> dict:
+    """Per scene and view: label message bytes and image bytes; plus settled scene states."""
+    out: dict = {}
+    for (scene, view), v in read_views(folder).items():
+        assert (scene, view) not in out
+        out[(scene, view)] = (v.labels.SerializeToString(), v.rgb_png, v.depth_mm, v.mask)
+    states = {}
+    for m in iter_messages(folder, {"/scene_state"}):
+        assert m.message.scene_index not in states, f"scene {m.message.scene_index} stored twice"
+        states[m.message.scene_index] = m.data
+    out["states"] = states
+    return out
+
+
+def wait_for(pred, timeout_s: float, what: str, poll_s: float = 0.05):  # type: ignore[no-untyped-def]
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(poll_s)
+    raise AssertionError(f"timed out after {timeout_s}s waiting for {what}")

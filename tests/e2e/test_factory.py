@@ -1,0 +1,218 @@
+"""Coordinator + real worker processes over zenoh on loopback, real MCAP files."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+from factory_helpers import dataset, env, factory, free_endpoint, last_json, spawn_worker, wait_for, write_config
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from conftest import ROOT
+from factory.config import load_config
+from factory.coordinator import Coordinator
+from factory.store.reader import is_complete, shards
+from factory.transport import keys
+from factory.transport.session import make_config, payload_bytes
+from schemas import physim_pb2 as pbm
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """One undisturbed run with a single worker: the dataset every other run must equal."""
+    tmp = tmp_path_factory.mktemp("ref")
+    cfg = write_config(tmp)
+    factory("up", "--config", str(cfg), "--workers", "1", "--out", str(tmp / "runs"))
+    return dataset(tmp / "runs" / "small")
+
+
+def test_up_with_two_workers_end_to_end(tmp_path, reference):
+    cfg = write_config(tmp_path)
+    proc = factory("up", "--config", str(cfg), "--workers", "2", "--out", str(tmp_path / "runs"))
+    summary = last_json(proc.stdout)
+    assert summary["scenes"] == 4 and summary["images"] == 8 and summary["failures"] == 0
+    folder = tmp_path / "runs" / "small"
+    topics_needed = {f"/cam{v}/{c}" for v in range(2) for c in ("rgb", "depth", "mask", "labels", "calibration", "annotations")}
+    seen: dict[str, set[int]] = {t: set() for t in topics_needed}
+    for path in shards(folder):
+        assert is_complete(path)
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, channel, message, decoded in reader.iter_decoded_messages():
+                if channel.topic in seen:
+                    seen[channel.topic].add(message.log_time // 10**9 - 1)
+                if channel.topic.endswith("/depth"):
+                    assert decoded.encoding == "16UC1" and len(decoded.data) == 320 * 240 * 2
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert all(s == {0, 1, 2, 3} for s in seen.values()), seen
+    assert json.loads(meta["physim.config"]["config_json"])["seed"] == 21
+    report = last_json(factory("inspect", str(tmp_path / "runs")).stdout)
+    assert report["scenes_rendered"] == 4 and report["images"] == 8
+    assert report["channels"]["/cam0/rgb"]["schema"] == "foxglove.CompressedImage"
+    assert sum(report["images_per_class"].values()) > 0
+    sheet = tmp_path / "sheet.png"
+    factory("show", str(folder), "--scene", "1", "--out", str(sheet))
+    assert sheet.stat().st_size > 10000
+    # two workers produced the same dataset as one
+    assert dataset(folder) == reference
+
+
+def test_three_workers_give_the_same_dataset(tmp_path, reference):
+    cfg = write_config(tmp_path)
+    factory("up", "--config", str(cfg), "--workers", "3", "--out", str(tmp_path / "runs"))
+    got = dataset(tmp_path / "runs" / "small")
+    assert got.keys() == reference.keys()
+    assert got == reference
+
+
+def test_kill_9_worker_mid_job_requeues_it(tmp_path, reference):
+    cfg = load_config(write_config(tmp_path))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0) as coord:
+        victim = spawn_worker(endpoint, "victim")
+        leased = wait_for(lambda: [r for r in (coord.table.get(f"{k}-{i:06d}") for k in ("simulate", "render") for i in range(4))
+                                   if r is not None and r.state == "leased" and r.worker == "victim"], 60, "a job leased by victim",
+                          poll_s=0.002)
+        victim.send_signal(signal.SIGKILL)
+        victim.wait()
+        job = leased[0].job_id
+        # the liveliness DELETE requeues at once, long before the 30 s lease would lapse
+        wait_for(lambda: coord.table.get(job).state != "leased", 10, f"{job} requeued")
+        helper = spawn_worker(endpoint, "helper")
+        assert coord.wait(timeout_s=120)
+        helper.wait(timeout=30)
+    assert dataset(tmp_path / "runs" / "small") == reference
+
+
+def _done_count(db) -> int:
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        return int(con.execute("SELECT COUNT(*) FROM jobs WHERE state='done'").fetchone()[0])
+    except sqlite3.OperationalError:  # created, schema not written yet
+        return 0
+    finally:
+        con.close()
+
+
+def test_kill_9_coordinator_and_restart(tmp_path, reference):
+    cfg = write_config(tmp_path, scenes=4)
+    endpoint = free_endpoint()
+    args = [sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg), "--out", str(tmp_path / "runs"), "--listen", endpoint]
+    coord = subprocess.Popen(args, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+    worker = spawn_worker(endpoint, "w0")
+    db = tmp_path / "runs" / "small" / "jobs.sqlite"
+    try:
+        wait_for(lambda: db.exists() and _done_count(db) >= 3, 120, "three jobs done")
+        coord.send_signal(signal.SIGKILL)
+        coord.wait()
+        time.sleep(0.5)
+        coord = subprocess.Popen(args, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+        out, err = coord.communicate(timeout=180)
+        assert coord.returncode == 0, err.decode()[-3000:]
+    finally:
+        for p in (coord, worker):
+            if p.poll() is None:
+                p.kill()
+    folder = tmp_path / "runs" / "small"
+    for path in shards(folder):
+        assert is_complete(path), f"{path.name} is not a complete MCAP file"
+    assert dataset(folder) == reference
+
+
+def test_malformed_payloads_are_rejected_and_counted(tmp_path):
+    cfg = load_config(write_config(tmp_path, scenes=1))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint]) as coord, \
+            zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
+        run = coord.run
+
+        def ask(key: str, payload: bytes) -> bytes:
+            replies = [r for r in s.get(key, payload=payload, timeout=10.0) if r.ok is not None]
+            assert replies, f"no reply on {key}"
+            return payload_bytes(replies[0].ok)
+
+        assert not pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), b"\xff\xfe garbage")).has_job
+        wrong = pbm.Lease(job_id="x", worker_id="y").SerializeToString()  # another message's bytes
+        assert not pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), wrong)).has_job
+        assert not pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), b"\x00" * 10_000)).has_job
+        ack = pbm.ResultAck.FromString(ask(keys.result(run, "simulate-000000"), b"\x12\x34garbage"))
+        assert not ack.accepted
+        unknown = pbm.Result(job_id="simulate-999999", worker_id="w").SerializeToString()
+        assert pbm.ResultAck.FromString(ask(keys.result(run, "simulate-999999"), unknown)).reason == "unknown job"
+        mismatched = pbm.Result(job_id="render-000000", worker_id="w").SerializeToString()
+        assert not pbm.ResultAck.FromString(ask(keys.result(run, "simulate-000000"), mismatched)).accepted
+        coord.max_payload_bytes = 1000
+        assert not pbm.ResultAck.FromString(ask(keys.result(run, "simulate-000000"), b"\x0a" * 5000)).accepted
+        coord.max_payload_bytes = 256 * 1024 * 1024
+        # a well-formed claim, then an OK result whose payload is garbage: the attempt fails, the job is requeued
+        no_token = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"),
+                                                 pbm.ClaimRequest(worker_id="w", kind="simulate").SerializeToString()))
+        assert not no_token.has_job and no_token.reason == "no-liveliness"
+        token = s.liveliness().declare_token(keys.alive(run, "simulate", "w"))
+        wait_for(lambda: "w" in coord.workers, 5, "liveliness token seen")
+        job = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"),
+                                            pbm.ClaimRequest(worker_id="w", kind="simulate").SerializeToString())).job
+        bad = pbm.Result(job_id=job.job_id, worker_id="w", attempt=job.attempt, payload=b"\xff" * 64).SerializeToString()
+        assert not pbm.ResultAck.FromString(ask(keys.result(run, job.job_id), bad)).accepted
+        assert coord.table.get(job.job_id).state == "queued"
+        token.undeclare()
+        s.put(keys.lease(run, "simulate-000000"), b"\xff\xff")
+        wait_for(lambda: coord.stats.rejected.get("lease_malformed"), 5, "malformed lease counted")
+        rejected = coord.stats.rejected
+        assert rejected["claim_malformed"] == 2 and rejected["claim_oversized"] == 1
+        assert rejected["result_malformed"] == 3 and rejected["result_unknown_job"] == 1 and rejected["result_oversized"] == 1
+        # and it keeps serving real workers
+        worker = spawn_worker(endpoint, "real")
+        assert coord.wait(timeout_s=120)
+        worker.wait(timeout=30)
+        assert coord.status()["counts"]["render"]["done"] == 1
+
+
+def test_failing_handler_is_retried_then_failed_and_reported(tmp_path):
+    cfg = load_config(write_config(tmp_path, scenes=2))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=3, backoff_base_s=0.2) as coord:
+        worker = spawn_worker(endpoint, "flaky", "--handler", "simulate=e2e_handlers:always_fails")
+        t0 = time.time()
+        assert coord.wait(timeout_s=60)
+        elapsed = time.time() - t0
+        status = json.loads(factory("status", "--connect", endpoint, "--json").stdout.splitlines()[-1])[0]
+        worker.wait(timeout=30)
+    assert elapsed >= 0.2 + 0.4  # two backoffs between three attempts
+    assert status["counts"]["simulate"]["failed"] == 2
+    assert {f["job_id"] for f in status["failures"]} == {"simulate-000000", "simulate-000001"}
+    assert all(f["attempts"] == 3 and "deliberate failure" in f["error"] for f in status["failures"])
+    report = last_json(factory("inspect", str(tmp_path / "runs" / "small")).stdout)
+    assert len(report["failed_jobs"]) == 2 and "deliberate failure" in report["failed_jobs"][0]["error"]
+    assert "render" not in report["jobs"]
+
+
+def test_bad_config_fails_before_any_job(tmp_path):
+    cfg = write_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace('builtin = "mug"', 'path = "missing_mesh.obj"'))
+    proc = factory("up", "--config", str(cfg), "--workers", "1", "--out", str(tmp_path / "runs"), check=False)
+    assert proc.returncode == 2
+    assert "missing_mesh.obj" in proc.stderr and "objects[1].path" in proc.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_sigterm_lets_a_worker_finish_cleanly(tmp_path):
+    cfg = load_config(write_config(tmp_path, scenes=2))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint]) as coord:
+        w = spawn_worker(endpoint, "term")
+        wait_for(lambda: coord.table.counts().get("simulate", {}).get("done", 0) >= 1, 60, "a job done")
+        w.send_signal(signal.SIGTERM)
+        assert w.wait(timeout=30) == 0
+        assert not any(r.state == "leased" for r in (coord.table.get(f"simulate-{i:06d}") for i in range(2)))
+    assert os.path.exists(tmp_path / "runs" / "small" / "jobs.sqlite")

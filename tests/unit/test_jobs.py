@@ -1,0 +1,89 @@
+from pathlib import Path
+
+import pytest
+
+from factory.jobs.backoff import compute_backoff
+from factory.jobs.table import DONE, FAILED, LEASED, QUEUED, JobTable, NewJob
+
+
+def _table(tmp_path: Path, **kw) -> JobTable:
+    t = JobTable(tmp_path / "jobs.sqlite", **kw)
+    t.add([NewJob(f"sim-{i}", "simulate", i, 100 + i, b"p%d" % i) for i in range(3)])
+    return t
+
+
+def test_backoff_is_exponential_and_capped():
+    assert [compute_backoff(a, base_s=0.5, max_s=3.0) for a in range(6)] == [0.0, 0.5, 1.0, 2.0, 3.0, 3.0]
+
+
+def test_claim_in_index_order_and_complete_once(tmp_path):
+    t = _table(tmp_path)
+    a = t.claim("simulate", "w1", 10, now=0)
+    b = t.claim("simulate", "w2", 10, now=0)
+    assert (a.job_id, b.job_id) == ("sim-0", "sim-1") and a.attempts == 1 and a.state == LEASED
+    assert t.claim("render", "w1", 10, now=0) is None
+    assert t.complete("sim-0", [NewJob("ren-0", "render", 0, 1, b"")]) == "ok"
+    assert t.complete("sim-0", [NewJob("ren-0", "render", 0, 1, b"")]) == "duplicate"
+    assert t.complete("nope") == "unknown"
+    assert t.counts() == {"simulate": {QUEUED: 1, LEASED: 1, DONE: 1, FAILED: 0}, "render": {QUEUED: 1, LEASED: 0, DONE: 0, FAILED: 0}}
+
+
+def test_lapsed_lease_requeues_and_renewal_prevents_it(tmp_path):
+    t = _table(tmp_path)
+    t.claim("simulate", "w1", 5, now=0)
+    t.claim("simulate", "w2", 5, now=0)
+    assert t.renew("sim-1", "w2", 5, now=4)
+    assert not t.renew("sim-1", "someone-else", 5, now=4)
+    assert t.requeue_expired(now=6) == ["sim-0"]
+    assert t.get("sim-0").state == QUEUED and t.get("sim-1").state == LEASED
+    again = t.claim("simulate", "w3", 5, now=6)
+    assert again.job_id == "sim-0" and again.attempts == 2
+
+
+def test_worker_loss_requeues_its_jobs(tmp_path):
+    t = _table(tmp_path)
+    t.claim("simulate", "w1", 60, now=0)
+    t.claim("simulate", "w2", 60, now=0)
+    assert t.requeue_worker("w1") == ["sim-0"]
+    assert t.get("sim-0").state == QUEUED and t.get("sim-1").state == LEASED
+
+
+def test_retries_with_backoff_then_fail(tmp_path):
+    t = JobTable(tmp_path / "jobs.sqlite", max_attempts=3, backoff_base_s=1.0)
+    t.add([NewJob("sim-0", "simulate", 0, 1, b"")])
+    now = 100.0
+    for attempt, delay in ((1, 1.0), (2, 2.0)):
+        row = t.claim("simulate", "w", 10, now=now)
+        assert row.attempts == attempt
+        assert t.fail_attempt("sim-0", f"boom {attempt}", now=now) == QUEUED
+        assert t.claim("simulate", "w", 10, now=now + delay - 0.01) is None  # backing off
+        now += delay
+    assert t.claim("simulate", "w", 10, now=now).attempts == 3
+    assert t.fail_attempt("sim-0", "final boom", now=now) == FAILED
+    assert t.get("sim-0").error == "final boom"
+    assert [r.job_id for r in t.failures()] == ["sim-0"]
+    assert t.claim("simulate", "w", 10, now=now + 1e6) is None
+
+
+def test_fatal_fails_at_once(tmp_path):
+    t = _table(tmp_path)
+    t.claim("simulate", "w", 10, now=0)
+    assert t.fail_attempt("sim-0", "never", fatal=True) == FAILED
+
+
+def test_durable_across_reopen(tmp_path):
+    t = _table(tmp_path)
+    t.claim("simulate", "w", 10, now=0)
+    t.complete("sim-1")
+    t.close()
+    t2 = JobTable(tmp_path / "jobs.sqlite")
+    assert t2.release_all_leases() == 1
+    assert t2.get("sim-0").state == QUEUED and t2.get("sim-0").attempts == 0
+    assert t2.get("sim-1").state == DONE
+
+
+@pytest.mark.parametrize("n", [1, 50])
+def test_unfinished(tmp_path, n):
+    t = JobTable(tmp_path / "j.sqlite")
+    t.add([NewJob(f"j{i}", "noop", i, 0, b"") for i in range(n)])
+    assert t.unfinished() == n

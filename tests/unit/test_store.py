@@ -1,0 +1,69 @@
+import io
+from pathlib import Path
+
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from factory.store.reader import is_complete, iter_messages, read_metadata, recover_shard, shards
+from factory.store.writer import ShardWriter
+from schemas import physim_pb2 as pbm
+
+
+def _write(folder: Path, n: int, **kw) -> ShardWriter:
+    w = ShardWriter(folder, metadata={"physim.run": {"run": "t"}}, **kw)
+    for i in range(n):
+        w.write("/provenance", pbm.Provenance(job_id=f"j{i}", index=i), (i + 1) * 10**9)
+        w.write("/cam0/rgb", CompressedImage(format="png", data=bytes(1000)), (i + 1) * 10**9)
+        w.commit()
+    return w
+
+
+def test_round_trip_with_official_decoders(tmp_path):
+    _write(tmp_path, 5).finish()
+    (path,) = shards(tmp_path)
+    assert is_complete(path)
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        ids = [m.job_id for _, ch, _, m in reader.iter_decoded_messages(topics=["/provenance"])]
+    assert ids == [f"j{i}" for i in range(5)]
+    assert read_metadata(tmp_path)["physim.run"] == {"run": "t"}
+
+
+def test_rotation_by_size(tmp_path):
+    _write(tmp_path, 20, max_bytes=2000).finish()
+    assert len(shards(tmp_path)) >= 5
+    assert sum(1 for m in iter_messages(tmp_path, {"/provenance"})) == 20
+
+
+def test_committed_messages_survive_a_crash_and_recover(tmp_path):
+    w = _write(tmp_path, 4)
+    w.write("/provenance", pbm.Provenance(job_id="uncommitted"), 99 * 10**9)  # still in the open chunk
+    (path,) = shards(tmp_path)
+    # simulate kill -9: the file is left as is, and a partial record is appended
+    w._file.flush()
+    with open(path, "ab") as f:
+        f.write(b"\x05garbage-partial-record")
+    assert not is_complete(path)
+    assert [m.message.job_id for m in iter_messages(tmp_path, {"/provenance"})] == ["j0", "j1", "j2", "j3"]
+    kept = recover_shard(path)
+    assert kept == 8 and is_complete(path)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary.statistics.message_count == 8
+
+
+def test_bytesio_round_trip():
+    from mcap.writer import Writer
+    from mcap_protobuf.schema import register_schema
+
+    buf = io.BytesIO()
+    w = Writer(buf)
+    w.start()
+    sid = register_schema(w, pbm.SceneState)
+    ch = w.register_channel("/scene_state", "protobuf", sid)
+    w.add_message(ch, 1, pbm.SceneState(scene_index=7).SerializeToString(), 1)
+    w.finish()
+    buf.seek(0)
+    msgs = list(make_reader(buf, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert msgs[0][3].scene_index == 7
