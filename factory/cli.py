@@ -41,7 +41,8 @@ def _coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type
 
     overrides = {"num_scenes": args.scenes} if getattr(args, "scenes", None) else None
     cfg = load_config(args.config, overrides=overrides)  # validates meshes before any job exists
-    return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts)
+    return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
+                            zenoh_config=getattr(args, "zenoh_config", None))
 
 
 def _progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
@@ -150,7 +151,8 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         for p in procs:
             p.join()
         return 0
-    w = Worker(args.connect, kinds, run=args.run, worker_id=args.id, handlers=handlers, exit_when_done=args.exit_when_done)
+    w = Worker(args.connect, kinds, run=args.run, worker_id=args.id, handlers=handlers, exit_when_done=args.exit_when_done,
+               zenoh_config=args.zenoh_config)
     w.install_signal_handlers()
     return w.serve()
 
@@ -262,6 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     run_opts(co)
     co.add_argument("--listen", action="append", default=None, help="zenoh endpoint, e.g. tcp/0.0.0.0:7447")
     co.add_argument("--keep-serving", action="store_true")
+    co.add_argument("--zenoh-config", help="zenoh JSON5 file (see deploy/coordinator.json5)")
     co.set_defaults(func=_cmd_coordinator)
     wk = sub.add_parser("worker", help="a stateless worker")
     wk.add_argument("--connect", action="append", required=True, help="coordinator or router endpoint")
@@ -271,6 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     wk.add_argument("--id", default=None)
     wk.add_argument("--handler", action="append", default=[], help="KIND=module:function")
     wk.add_argument("--exit-when-done", action="store_true")
+    wk.add_argument("--zenoh-config", help="zenoh JSON5 file (see deploy/worker.json5)")
     wk.set_defaults(func=_cmd_worker)
     stp = sub.add_parser("status", help="per kind: queued, leased, done, failed; workers; images/s")
     stp.add_argument("--connect", default="tcp/127.0.0.1:7447")

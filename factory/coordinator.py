@@ -17,7 +17,7 @@ from factory import __version__
 from factory.config import SceneConfig
 from factory.errors import ConfigError, DecodeError
 from factory.jobs.table import DONE, FAILED, JobTable
-from factory.pipeline import RENDER, SIMULATE, GeneratePipeline
+from factory.pipeline import SIMULATE, GeneratePipeline
 from factory.store.reader import is_complete, iter_messages, recover_shard, shards
 from factory.store.writer import ShardWriter
 from factory.transport import keys
@@ -55,7 +55,7 @@ def _versions() -> dict[str, str]:
 class Coordinator:
     def __init__(self, cfg: SceneConfig, out: Path, *, listen: list[str], mode: str = "router", lease_s: float = 10.0,
                  max_attempts: int = 3, backoff_base_s: float = 0.5, shard_bytes: int = 256 * 1024 * 1024,
-                 max_payload_bytes: int = MAX_PAYLOAD_BYTES) -> None:
+                 max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Any = None, zenoh_config: str | None = None) -> None:
         self.cfg = cfg
         self.run = cfg.name
         self.folder = Path(out) / self.run
@@ -64,7 +64,8 @@ class Coordinator:
         self.lease_s = lease_s
         self.max_payload_bytes = max_payload_bytes
         self.stats = CoordinatorStats()
-        self.pipeline = GeneratePipeline(cfg)
+        self.pipeline = pipeline or GeneratePipeline(cfg)
+        self.zenoh_config = zenoh_config
         self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
         self._check_same_config()
         self.workers: dict[str, set[str]] = {}  # worker id -> kinds
@@ -122,7 +123,7 @@ class Coordinator:
 
     # ---------------------------------------------------------------- zenoh
     def start(self) -> Coordinator:
-        self.session = zenoh.open(make_config(mode=self.mode, listen=self.listen))
+        self.session = zenoh.open(make_config(mode=self.mode, listen=self.listen, config_file=self.zenoh_config))
         s, run = self.session, self.run
         self._claims = s.declare_queryable(keys.claim(run, "*"))
         self._results = s.declare_queryable(keys.result(run, "*"))
@@ -155,12 +156,9 @@ class Coordinator:
     def _serve_claims(self) -> None:
         while not self._stop.is_set():
             try:
-                query = self._claims.try_recv()
-            except Exception:  # noqa: BLE001 - closed
+                query = self._claims.recv()
+            except Exception:  # noqa: BLE001 - undeclared at close
                 return
-            if query is None:
-                time.sleep(0.0005)
-                continue
             try:
                 reply = self._claim(query)
                 query.reply(query.key_expr, reply.SerializeToString())
@@ -183,6 +181,10 @@ class Coordinator:
         if not req.worker_id or not req.worker_id.isprintable() or req.kind != kind:
             self._reject("claim_malformed", f"worker_id={req.worker_id!r} kind={req.kind!r} key kind={kind!r}")
             return pbm.ClaimReply(reason="ClaimRequest needs worker_id and the kind of its key")
+        return self._claim_for(req.worker_id, kind)
+
+    def _claim_for(self, worker_id: str, kind: str) -> pbm.ClaimReply:
+        req = pbm.ClaimRequest(worker_id=worker_id, kind=kind)
         if kind not in self.pipeline.kinds:
             return pbm.ClaimReply(reason=f"no {kind} jobs in run {self.run}", run=self.run)
         if req.worker_id not in self._alive:
@@ -197,25 +199,64 @@ class Coordinator:
         return pbm.ClaimReply(has_job=True, job=job, run=self.run)
 
     def _serve_results(self) -> None:
+        """Results in batches: one fsync covers every result that arrived meanwhile (group commit)."""
         while not self._stop.is_set():
             try:
-                query = self._results.try_recv()
-            except Exception:  # noqa: BLE001
+                batch = [self._results.recv()]
+            except Exception:  # noqa: BLE001 - undeclared at close
                 return
-            if query is None:
-                time.sleep(0.0005)
-                continue
+            while len(batch) < 128:
+                nxt = self._results.try_recv()
+                if nxt is None:
+                    break
+                batch.append(nxt)
+            self._answer_results(batch)
+
+    def _answer_results(self, batch: list[Any]) -> None:
+        prepared: list[tuple[Any, Any, tuple[str, str] | None]] = []
+        in_batch: set[str] = set()
+        wrote = False
+        for query in batch:
+            askers: list[tuple[str, str]] = []
             try:
-                ack = self.handle_result(keys.last_segment(str(query.key_expr)), payload_bytes(query))
-                query.reply(query.key_expr, ack.SerializeToString())
+                p = self._prepare_result(keys.last_segment(str(query.key_expr)), payload_bytes(query), in_batch, askers)
+                wrote |= callable(p) and self.writer.dirty
+                prepared.append((query, p, askers[0] if askers else None))
             except Exception as exc:  # noqa: BLE001
                 self._reject("result_error", repr(exc))
                 log.exception("result handling failed")
+                prepared.append((query, pbm.ResultAck(reason=f"coordinator error: {exc}"), None))
+        if wrote:
+            with self._store_lock:
+                self.writer.commit()  # fsynced before the table says done and before any ack
+        for query, p, asker in prepared:
+            try:
+                ack = p() if callable(p) else p
+                self._piggyback_claim(asker, ack)
+                query.reply(query.key_expr, ack.SerializeToString())
+            except Exception as exc:  # noqa: BLE001
+                self._reject("result_error", repr(exc))
             finally:
                 query.drop()
 
+    def _piggyback_claim(self, asker: tuple[str, str] | None, ack: pbm.ResultAck) -> None:
+        """Hand the next job in the same round trip when the worker asked for one."""
+        if ack.accepted and asker is not None and asker[1]:
+            ack.next.CopyFrom(self._claim_for(*asker))
+
     def handle_result(self, key_job_id: str, data: bytes) -> pbm.ResultAck:
-        """Validate, store durably, then update the table; the ack goes out only after that."""
+        """One result, stored and acknowledged (the batch path's single-result form)."""
+        p = self._prepare_result(key_job_id, data, set())
+        if callable(p) and self.writer.dirty:
+            with self._store_lock:
+                self.writer.commit()
+            return p()
+        return p
+
+    def _prepare_result(self, key_job_id: str, data: bytes, in_batch: set[str],
+                        askers: list[tuple[str, str]] | None = None) -> Any:
+        """Validate and write a result's messages (not yet durable). Returns an ack, or a
+        callable that marks the job done once the batch is fsynced and returns the ack."""
         if len(data) > self.max_payload_bytes:
             self._reject("result_oversized", f"{len(data)} bytes for {key_job_id}")
             return pbm.ResultAck(reason=f"result larger than {self.max_payload_bytes} bytes")
@@ -227,11 +268,13 @@ class Coordinator:
         if res.job_id != key_job_id or not res.worker_id:
             self._reject("result_malformed", f"job_id {res.job_id!r} on key {key_job_id!r}, worker {res.worker_id!r}")
             return pbm.ResultAck(reason="Result.job_id must match the key and name its worker")
+        if askers is not None:
+            askers.append((res.worker_id, res.next_kind))
         row = self.table.get(res.job_id)
         if row is None:
             self._reject("result_unknown_job", res.job_id)
             return pbm.ResultAck(reason="unknown job")
-        if row.state == DONE:
+        if row.state == DONE or res.job_id in in_batch:
             return pbm.ResultAck(accepted=True, duplicate=True, reason="already done")
         if row.state == FAILED:
             return pbm.ResultAck(accepted=False, reason="job already failed")
@@ -245,18 +288,23 @@ class Coordinator:
             return pbm.ResultAck(reason=f"malformed output: {exc}")
         prov = pbm.Provenance(job_id=row.job_id, kind=row.kind, index=row.index, attempt=res.attempt,
                               worker_id=res.worker_id, seed=row.seed, duration_s=res.duration_s)
-        with self._store_lock:
-            for topic, msg in accepted.topics:
-                self.writer.write(topic, msg, accepted.log_time_ns)
-            self.writer.write("/provenance", prov, accepted.log_time_ns)
-            self.writer.commit()  # fsynced before the table says done and before the ack
-        self.table.complete(row.job_id, accepted.followups)
-        if row.kind == RENDER:
-            now = time.time()
-            self.stats.images += len(self.cfg.cameras)
-            self.stats.first_image_s = self.stats.first_image_s or now
-            self.stats.last_image_s = now
-        return pbm.ResultAck(accepted=True)
+        if accepted.topics:  # a job without artifacts (no-op) is only recorded in the job table
+            with self._store_lock:
+                for topic, msg in accepted.topics:
+                    self.writer.write(topic, msg, accepted.log_time_ns)
+                self.writer.write("/provenance", prov, accepted.log_time_ns)
+        in_batch.add(row.job_id)
+
+        def finalize() -> pbm.ResultAck:
+            self.table.complete(row.job_id, accepted.followups)
+            if accepted.images:
+                now = time.time()
+                self.stats.images += accepted.images
+                self.stats.first_image_s = self.stats.first_image_s or now
+                self.stats.last_image_s = now
+            return pbm.ResultAck(accepted=True)
+
+        return finalize
 
     def _record_failure(self, row: Any, res: pbm.Result) -> pbm.ResultAck:
         fatal = res.status == pbm.Result.FATAL
@@ -355,13 +403,13 @@ class Coordinator:
 
     def close(self) -> None:
         self._stop.set()
-        for t in self._threads:
-            t.join(timeout=5)
-        for d in reversed(self._decls):
+        for d in reversed(self._decls):  # undeclaring ends the blocking recv() of the serving threads
             try:
                 d.undeclare()
             except Exception:  # noqa: BLE001
                 pass
+        for t in self._threads:
+            t.join(timeout=5)
         if self.session is not None:
             self.session.close()
             self.session = None

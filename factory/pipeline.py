@@ -27,6 +27,7 @@ class Accepted:
     topics: list[tuple[str, Any]]
     log_time_ns: int
     followups: list[NewJob]
+    images: int = 0
 
 
 class GeneratePipeline:
@@ -83,7 +84,7 @@ class GeneratePipeline:
                         raise DecodeError(f"view {v.view_index}: image sizes do not match {w}x{h}")
                     topics.extend(view_topics(v, ns))
                 topics.extend(scene_topics(scene, list(out.views), self.hulls(), ns))
-                return Accepted(topics, ns, [])
+                return Accepted(topics, ns, [], images=len(out.views))
         except DecodeError:
             raise
         except Exception as exc:  # protobuf raises its own DecodeError and others
@@ -97,3 +98,22 @@ class GeneratePipeline:
         for o in scene.objects:
             if o.asset not in names or len(o.T_world_obj) != 16 or not np.all(np.isfinite(o.T_world_obj)):
                 raise DecodeError(f"{row.job_id}: object {o.asset!r} is not a valid posed object")
+
+
+class NoopPipeline:
+    """N jobs whose handlers do nothing: measures the queue itself."""
+
+    kinds = ("noop",)
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.config_json = f'{{"noop": {n}}}'
+
+    def initial_jobs(self) -> list[NewJob]:
+        return [NewJob(job_id("noop", i), "noop", i, i, b"") for i in range(self.n)]
+
+    def render_job(self, scene: pbm.SceneState) -> NewJob:  # never called: no scenes
+        raise NotImplementedError
+
+    def accept(self, row: JobRow, payload: bytes) -> Accepted:
+        return Accepted([], row.index + 1, [])

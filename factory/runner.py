@@ -49,7 +49,8 @@ def load_handler(spec: str) -> Handler:
 class Worker:
     def __init__(self, connect: list[str], kinds: list[str], *, run: str = "*", worker_id: str | None = None,
                  handlers: dict[str, str] | None = None, idle_max_s: float = 0.5, exit_when_done: bool = False,
-                 max_jobs: int | None = None) -> None:
+                 max_jobs: int | None = None, zenoh_config: str | None = None) -> None:
+        self.zenoh_config = zenoh_config
         self.connect = connect
         self.kinds = kinds
         self.run = run
@@ -67,6 +68,9 @@ class Worker:
         self.stop = threading.Event()
         self.jobs_done = 0
         self._tokens: dict[tuple[str, str], Any] = {}
+        self._current: tuple[str, bytes, float, float] | None = None  # lease key, lease, lease_s, last put
+        self._current_lock = threading.Lock()
+        self._halt_renewer = threading.Event()
 
     def handler(self, kind: str) -> Handler:
         if kind not in self._handlers:
@@ -85,7 +89,7 @@ class Worker:
         delay = 0.1
         while not self.stop.is_set():
             try:
-                return zenoh.open(make_config(mode="client", connect=self.connect))
+                return zenoh.open(make_config(mode="client", connect=self.connect, config_file=self.zenoh_config))
             except Exception as exc:  # noqa: BLE001 - nobody listening yet
                 log.info("cannot reach %s yet: %s", self.connect, exc)
                 self.stop.wait(delay)
@@ -98,33 +102,60 @@ class Worker:
             return 0
         with session:
             self.session = session
+            renewer = threading.Thread(target=self._renew_leases, args=(session,), daemon=True)
+            renewer.start()
             idle = 0.01
             done_seen: set[str] = set()
+            turn = 0
             while not self.stop.is_set():
-                got = False
-                for kind in self.kinds:
+                job = None
+                for k in range(len(self.kinds)):
+                    kind = self.kinds[(turn + k) % len(self.kinds)]
                     job, reason = self._claim(session, kind)
-                    if job is None:
-                        if reason == "done":
-                            done_seen.add(kind)
-                        continue
-                    got = True
-                    done_seen.discard(kind)
-                    self._work(session, job)
+                    if job is not None:
+                        break
+                    if reason == "done":
+                        done_seen.add(kind)
+                turn += 1
+                if job is None:
+                    if self.exit_when_done and len(done_seen) == len(self.kinds):
+                        break
+                    self.stop.wait(idle)
+                    idle = min(self.idle_max_s, idle * 2)
+                    continue
+                idle = 0.01
+                done_seen.clear()
+                while job is not None:  # the ack of each result may carry the next job
+                    job = self._work(session, job)
                     self.jobs_done += 1
                     if self.max_jobs is not None and self.jobs_done >= self.max_jobs:
                         self.stop.set()
-                    break
-                if got:
-                    idle = 0.01
-                    continue
-                if self.exit_when_done and len(done_seen) == len(self.kinds):
-                    break
-                self.stop.wait(idle)
-                idle = min(self.idle_max_s, idle * 2)
+                    if self.stop.is_set():
+                        break
+            self._halt_renewer.set()
+            renewer.join()
             for token in self._tokens.values():
                 token.undeclare()
         return 0
+
+    def _renew_leases(self, session: zenoh.Session) -> None:
+        """One thread renews the lease of whatever job is running."""
+        while not self._halt_renewer.is_set():
+            with self._current_lock:
+                current = self._current
+            period = 0.05
+            if current is not None:
+                key, lease, lease_s, since = current
+                period = max(0.05, lease_s / 3)
+                if time.monotonic() - since >= period:
+                    try:
+                        session.put(key, lease)
+                    except Exception:  # noqa: BLE001
+                        pass
+                    with self._current_lock:
+                        if self._current is current:
+                            self._current = (key, lease, lease_s, time.monotonic())
+            self._halt_renewer.wait(min(period, 0.05))
 
     def _claim(self, session: zenoh.Session, kind: str) -> tuple[pbm.Job | None, str]:
         req = pbm.ClaimRequest(worker_id=self.worker_id, kind=kind).SerializeToString()
@@ -152,21 +183,11 @@ class Worker:
         if (run, kind) not in self._tokens:
             self._tokens[(run, kind)] = session.liveliness().declare_token(keys.alive(run, kind, self.worker_id))
 
-    def _work(self, session: zenoh.Session, job: pbm.Job) -> None:
-        renewing = threading.Event()
+    def _work(self, session: zenoh.Session, job: pbm.Job) -> pbm.Job | None:
+        """Run one job, ship its result; returns the next job if the ack carried one."""
         lease = pbm.Lease(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt).SerializeToString()
-        lease_key = keys.lease(job.run, job.job_id)
-
-        def renew() -> None:
-            period = max(0.05, (job.lease_s or 10.0) / 3)
-            while not renewing.wait(period):
-                try:
-                    session.put(lease_key, lease)
-                except Exception:  # noqa: BLE001
-                    return
-
-        t = threading.Thread(target=renew, daemon=True)
-        t.start()
+        with self._current_lock:
+            self._current = (keys.lease(job.run, job.job_id), lease, job.lease_s or 10.0, time.monotonic())
         t0 = time.perf_counter()
         res = pbm.Result(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt)
         try:
@@ -180,13 +201,18 @@ class Worker:
             res.status = pbm.Result.ERROR
             res.error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
         res.duration_s = time.perf_counter() - t0
+        if not self.stop.is_set() and (self.max_jobs is None or self.jobs_done + 1 < self.max_jobs):
+            res.next_kind = job.kind
         try:
-            self._ship(session, job, res.SerializeToString())
+            ack = self._ship(session, job, res.SerializeToString())
         finally:
-            renewing.set()
-            t.join()
+            with self._current_lock:
+                self._current = None
+        if ack is not None and ack.next.has_job and not self.stop.is_set():
+            return ack.next.job
+        return None
 
-    def _ship(self, session: zenoh.Session, job: pbm.Job, data: bytes) -> None:
+    def _ship(self, session: zenoh.Session, job: pbm.Job, data: bytes) -> pbm.ResultAck | None:
         """Retry until the coordinator acknowledges (it does so only after storing)."""
         delay = 0.1
         key = keys.result(job.run, job.job_id)
@@ -199,14 +225,14 @@ class Worker:
                         continue
                     ack = pbm.ResultAck.FromString(payload_bytes(reply.ok))
                     if ack.accepted or ack.reason in ("unknown job", "job already failed"):
-                        return
+                        return ack
                     log.warning("result of %s not accepted: %s", job.job_id, ack.reason)
                     if ack.reason.startswith("malformed"):
-                        return
+                        return ack
             except Exception as exc:  # noqa: BLE001
                 log.warning("shipping %s failed: %s", job.job_id, exc)
             if self.stop.is_set() and attempts >= 5:
                 log.error("giving up shipping %s at shutdown; its lease will lapse", job.job_id)
-                return
+                return None
             time.sleep(delay)
             delay = min(5.0, delay * 2)

@@ -58,7 +58,7 @@ class Lease(_message.Message):
     def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ...) -> None: ...
 
 class Result(_message.Message):
-    __slots__ = ("job_id", "worker_id", "attempt", "status", "error", "retry_delay_s", "payload", "duration_s")
+    __slots__ = ("job_id", "worker_id", "attempt", "status", "error", "retry_delay_s", "payload", "duration_s", "next_kind")
     class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         OK: _ClassVar[Result.Status]
@@ -77,6 +77,7 @@ class Result(_message.Message):
     RETRY_DELAY_S_FIELD_NUMBER: _ClassVar[int]
     PAYLOAD_FIELD_NUMBER: _ClassVar[int]
     DURATION_S_FIELD_NUMBER: _ClassVar[int]
+    NEXT_KIND_FIELD_NUMBER: _ClassVar[int]
     job_id: str
     worker_id: str
     attempt: int
@@ -85,17 +86,20 @@ class Result(_message.Message):
     retry_delay_s: float
     payload: bytes
     duration_s: float
-    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ..., status: _Optional[_Union[Result.Status, str]] = ..., error: _Optional[str] = ..., retry_delay_s: _Optional[float] = ..., payload: _Optional[bytes] = ..., duration_s: _Optional[float] = ...) -> None: ...
+    next_kind: str
+    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ..., status: _Optional[_Union[Result.Status, str]] = ..., error: _Optional[str] = ..., retry_delay_s: _Optional[float] = ..., payload: _Optional[bytes] = ..., duration_s: _Optional[float] = ..., next_kind: _Optional[str] = ...) -> None: ...
 
 class ResultAck(_message.Message):
-    __slots__ = ("accepted", "duplicate", "reason")
+    __slots__ = ("accepted", "duplicate", "reason", "next")
     ACCEPTED_FIELD_NUMBER: _ClassVar[int]
     DUPLICATE_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
+    NEXT_FIELD_NUMBER: _ClassVar[int]
     accepted: bool
     duplicate: bool
     reason: str
-    def __init__(self, accepted: _Optional[bool] = ..., duplicate: _Optional[bool] = ..., reason: _Optional[str] = ...) -> None: ...
+    next: ClaimReply
+    def __init__(self, accepted: _Optional[bool] = ..., duplicate: _Optional[bool] = ..., reason: _Optional[str] = ..., next: _Optional[_Union[ClaimReply, _Mapping]] = ...) -> None: ...
 
 class SimulateJob(_message.Message):
     __slots__ = ("config_json", "scene_index")

@@ -28,6 +28,7 @@ class ShardWriter:
         self._writer: Writer | None = None
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
+        self.dirty = False  # messages written since the last commit
 
     @property
     def current_path(self) -> Path | None:
@@ -53,6 +54,7 @@ class ShardWriter:
             if type_name not in self._schemas:
                 self._schemas[type_name] = register_schema(self._writer, type(message))
             self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=self._schemas[type_name])
+        self.dirty = True
         self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=message.SerializeToString(),
                                  publish_time=publish_time_ns if publish_time_ns is not None else log_time_ns)
 
@@ -64,10 +66,11 @@ class ShardWriter:
         self._writer.add_attachment(now, now, name, media_type, data)
 
     def commit(self) -> None:
-        if self._writer is None:
+        if self._writer is None or not self.dirty:
             return
         self._writer.flush()
         os.fsync(self._file.fileno())
+        self.dirty = False
         if self._file.tell() >= self.max_bytes:
             self.finish()
 

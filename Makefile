@@ -1,0 +1,46 @@
+# physim factory: `make demo` runs the embedded default, `make test` runs the tests.
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
+PYTEST_ARGS ?=
+
+.PHONY: setup demo test bench schemas check-schemas lint clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  (apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1)) \
+	    || echo "warning: could not install libusb-1.0-0; open3d will not import"; \
+	fi
+	@test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip >/dev/null
+	$(PY) -m pip install -q -e '.[dev]'
+	@rm -f $(VENV)/.installed-*
+	@touch $@
+
+demo: setup
+	$(VENV)/bin/factory up --config examples/tabletop.toml --workers 2 --out runs/
+
+test: setup check-schemas
+	$(PY) -m pytest -q tests/unit tests/integration tests/e2e $(PYTEST_ARGS)
+
+bench: setup
+	$(PY) tests/bench/bench_scenes.py
+	$(PY) tests/bench/bench_factory.py
+
+schemas: setup
+	$(PY) -m grpc_tools.protoc -Ischemas --python_out=schemas --pyi_out=schemas schemas/physim.proto
+
+# The generated Python must match the .proto files.
+check-schemas: setup
+	@tmp=$$(mktemp -d) && $(PY) -m grpc_tools.protoc -Ischemas --python_out=$$tmp --pyi_out=$$tmp schemas/physim.proto \
+	  && diff -q $$tmp/physim_pb2.py schemas/physim_pb2.py && diff -q $$tmp/physim_pb2.pyi schemas/physim_pb2.pyi \
+	  && echo "schemas are current" ; rc=$$?; rm -rf $$tmp; exit $$rc
+
+lint: setup
+	$(VENV)/bin/ruff check factory workers tests
+
+clean:
+	rm -rf runs .cache
