@@ -125,6 +125,7 @@ class Coordinator:
     def start(self) -> Coordinator:
         self.session = zenoh.open(make_config(mode=self.mode, listen=self.listen, config_file=self.zenoh_config))
         s, run = self.session, self.run
+        # Served by our own threads from zenoh's FIFO channels (blocking recv is the fastest path).
         self._claims = s.declare_queryable(keys.claim(run, "*"))
         self._results = s.declare_queryable(keys.result(run, "*"))
         self._decls += [self._claims, self._results]
@@ -157,7 +158,10 @@ class Coordinator:
         while not self._stop.is_set():
             try:
                 query = self._claims.recv()
-            except Exception:  # noqa: BLE001 - undeclared at close
+            except Exception:  # noqa: BLE001 - closed
+                return
+            if self._stop.is_set():
+                query.drop()
                 return
             try:
                 reply = self._claim(query)
@@ -203,13 +207,17 @@ class Coordinator:
         while not self._stop.is_set():
             try:
                 batch = [self._results.recv()]
-            except Exception:  # noqa: BLE001 - undeclared at close
+            except Exception:  # noqa: BLE001 - closed
                 return
             while len(batch) < 128:
                 nxt = self._results.try_recv()
                 if nxt is None:
                     break
                 batch.append(nxt)
+            if self._stop.is_set():
+                for q in batch:
+                    q.drop()
+                return
             self._answer_results(batch)
 
     def _answer_results(self, batch: list[Any]) -> None:
@@ -403,13 +411,20 @@ class Coordinator:
 
     def close(self) -> None:
         self._stop.set()
-        for d in reversed(self._decls):  # undeclaring ends the blocking recv() of the serving threads
+        if self.session is not None:  # wake the threads blocked in recv()
+            for key in (keys.claim(self.run, "_wake"), keys.result(self.run, "_wake")):
+                try:
+                    for _ in self.session.get(key, timeout=1.0):
+                        pass
+                except Exception:  # noqa: BLE001
+                    pass
+        for t in self._threads:
+            t.join(timeout=5)
+        for d in reversed(self._decls):
             try:
                 d.undeclare()
             except Exception:  # noqa: BLE001
                 pass
-        for t in self._threads:
-            t.join(timeout=5)
         if self.session is not None:
             self.session.close()
             self.session = None

@@ -42,9 +42,9 @@ def is_complete(path: Path) -> bool:
 
 def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool = True) -> Iterator[StoredMessage]:
     """Messages of every shard in file order, up to the last complete chunk of each."""
-    factory = DecoderFactory()
-    decoders: dict[int, Any] = {}
     for path in shards(folder):
+        factory = DecoderFactory()  # schema ids are per file, and the factory caches by id
+        decoders: dict[int, Any] = {}
         with open(path, "rb") as f:
             reader = NonSeekingReader(f, record_size_limit=None)
             try:

@@ -67,3 +67,14 @@ def test_bytesio_round_trip():
     buf.seek(0)
     msgs = list(make_reader(buf, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
     assert msgs[0][3].scene_index == 7
+
+
+def test_schema_ids_are_per_shard(tmp_path):
+    a = ShardWriter(tmp_path, metadata={})
+    a.write("/provenance", pbm.Provenance(job_id="p"), 1)
+    a.finish()
+    b = ShardWriter(tmp_path, metadata={})
+    b.write("/scene_state", pbm.SceneState(scene_index=3), 2)  # schema id 1 in this file is another type
+    b.finish()
+    got = [(m.topic, type(m.message).__name__) for m in iter_messages(tmp_path)]
+    assert got == [("/provenance", "Provenance"), ("/scene_state", "SceneState")]
