@@ -59,7 +59,12 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int) -> np.
     mask = np.zeros((height, width), np.uint8)
     if len(faces):
         tris = np.round(uv[faces] * 16).astype(np.int32)  # 4 fractional bits
-        cv2.fillPoly(mask, list(tris), 1, lineType=cv2.LINE_8, shift=4)
+        # Every silhouette pixel of a closed surface is covered by faces of both orientations:
+        # filling one orientation (the larger set, robust to flipped windings) is enough.
+        e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+        area2 = e1[:, 0].astype(np.int64) * e2[:, 1] - e1[:, 1].astype(np.int64) * e2[:, 0]
+        front, back = tris[area2 > 0], tris[area2 < 0]
+        cv2.fillPoly(mask, list(front if len(front) >= len(back) else back), 1, lineType=cv2.LINE_8, shift=4)
     return mask.astype(bool)
 
 

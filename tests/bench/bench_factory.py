@@ -21,7 +21,7 @@ import psutil
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from factory.config import load_config, parse_config  # noqa: E402
+from factory.config import parse_config  # noqa: E402
 from factory.coordinator import Coordinator  # noqa: E402
 from factory.pipeline import NoopPipeline  # noqa: E402
 

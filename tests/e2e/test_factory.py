@@ -12,11 +12,11 @@ import time
 
 import pytest
 import zenoh
+from conftest import ROOT
 from factory_helpers import dataset, env, factory, free_endpoint, last_json, spawn_worker, wait_for, write_config
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from conftest import ROOT
 from factory.config import load_config
 from factory.coordinator import Coordinator
 from factory.store.reader import is_complete, shards

@@ -20,7 +20,7 @@ from factory.config import parse_config
 from factory.domain.camera import backproject_depth
 from factory.domain.labels import project_mesh
 from factory.domain.sampling import LightingRanges, rng_for, sample_light
-from factory.domain.transforms import look_at, make_transform, transform_points
+from factory.domain.transforms import make_transform, transform_points
 from workers.simulate.physics import PlacedObject, build_world, settle
 
 
@@ -51,7 +51,7 @@ def test_settled_scenes_are_physical(cfg, scenes):
                 pts = pb.getClosestPoints(bodies[i], bodies[j], 0.0, physicsClientId=client)
                 depth = min((c[8] for c in pts), default=0.0)
                 assert depth > -0.003, f"scene {scene.scene_index}: objects {i},{j} interpenetrate by {-depth * 1000:.1f} mm"
-            for k, (p, b) in enumerate(zip(scene.objects, bodies)):
+            for p, b in zip(scene.objects, bodies):
                 lowest = _posed_mesh(cfg, p).vertices[:, 2].min()
                 near_other = any(
                     pb.getClosestPoints(b, o, 0.003, physicsClientId=client) for o in bodies if o != b

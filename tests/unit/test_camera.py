@@ -3,7 +3,13 @@ import pybullet as pb
 from numpy.testing import assert_allclose
 
 from factory.domain.camera import (
-    Intrinsics, from_gl_list, gl_projection, gl_view, intrinsics_from_gl, pose_from_gl_view, project_points,
+    Intrinsics,
+    from_gl_list,
+    gl_projection,
+    gl_view,
+    intrinsics_from_gl,
+    pose_from_gl_view,
+    project_points,
     to_gl_list,
 )
 from factory.domain.transforms import invert, look_at, transform_points
