@@ -238,6 +238,23 @@ def _cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_import(args: argparse.Namespace) -> int:
+    from factory.importers import import_apc, import_bop
+
+    src = Path(args.dir)
+    if args.format == "bop":
+        scene_dir = src / "test" / args.scene if (src / "test" / args.scene).is_dir() else src / args.scene if args.scene else src
+        if not (scene_dir / "scene_gt.json").is_file():
+            raise FactoryError(f"{scene_dir}: not a BOP scene folder (no scene_gt.json); give the dataset root and --scene")
+        rep = import_bop(scene_dir, Path(args.out))
+    else:
+        rep = import_apc(src, Path(args.out))
+    console.print(f"[green]imported[/] {rep.views} views of {rep.scenes} scenes, {rep.objects} labels, classes {rep.class_names} -> {rep.folder}")
+    print(json.dumps({"folder": str(rep.folder), "scenes": rep.scenes, "views": rep.views, "objects": rep.objects,
+                      "class_names": rep.class_names}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="factory", description="physim factory: physics-aware synthetic data for perception")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -284,6 +301,12 @@ def build_parser() -> argparse.ArgumentParser:
     ins = sub.add_parser("inspect", help="channels, counts, classes, label statistics, failures of a run")
     ins.add_argument("dir")
     ins.set_defaults(func=_cmd_inspect)
+    im = sub.add_parser("import", help="real data into the MCAP layout (source=real)")
+    im.add_argument("format", choices=["bop", "apc"])
+    im.add_argument("dir")
+    im.add_argument("--scene", default="", help="BOP scene id, e.g. 000002")
+    im.add_argument("--out", required=True, help="run folder to create")
+    im.set_defaults(func=_cmd_import)
     sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
     sh.add_argument("dir")
     sh.add_argument("--scene", type=int, default=0)
