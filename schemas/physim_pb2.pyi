@@ -292,3 +292,26 @@ class JobFailure(_message.Message):
     attempts: int
     error: str
     def __init__(self, job_id: _Optional[str] = ..., kind: _Optional[str] = ..., index: _Optional[int] = ..., attempts: _Optional[int] = ..., error: _Optional[str] = ...) -> None: ...
+
+class TrainMetrics(_message.Message):
+    __slots__ = ("step", "loss", "terms", "lr", "images_per_s", "eta_s")
+    class TermsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    STEP_FIELD_NUMBER: _ClassVar[int]
+    LOSS_FIELD_NUMBER: _ClassVar[int]
+    TERMS_FIELD_NUMBER: _ClassVar[int]
+    LR_FIELD_NUMBER: _ClassVar[int]
+    IMAGES_PER_S_FIELD_NUMBER: _ClassVar[int]
+    ETA_S_FIELD_NUMBER: _ClassVar[int]
+    step: int
+    loss: float
+    terms: _containers.ScalarMap[str, float]
+    lr: float
+    images_per_s: float
+    eta_s: float
+    def __init__(self, step: _Optional[int] = ..., loss: _Optional[float] = ..., terms: _Optional[_Mapping[str, float]] = ..., lr: _Optional[float] = ..., images_per_s: _Optional[float] = ..., eta_s: _Optional[float] = ...) -> None: ...
