@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	fi
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip >/dev/null
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,ml]'
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 

@@ -255,6 +255,66 @@ def _cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _progress_bar(total: int, label: str):  # type: ignore[no-untyped-def]
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[extra]}"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+
+
+def _sources(paths: list[str], connect: str | None):  # type: ignore[no-untyped-def]
+    """Runs by folder, or by name from a coordinator's store API (--connect)."""
+    from workers.train.data import LocalRun, RemoteRun
+
+    if connect:
+        import zenoh
+
+        from factory.transport.session import make_config
+
+        session = zenoh.open(make_config(mode="client", connect=[connect]))
+        return [RemoteRun(session, p) for p in paths]
+    return [LocalRun(_run_folder(p)) for p in paths]
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from workers.train.trainer import TrainConfig, train
+
+    cfg = TrainConfig(arch=args.arch, steps=args.steps, batch=args.batch, lr=args.lr, min_size=args.min_size,
+                      max_size=args.max_size, seed=args.seed, checkpoint_every=args.checkpoint_every,
+                      backbone_weights=args.backbone_weights)
+    with _progress_bar(args.steps, "train") as bar:
+        task = bar.add_task("train", total=args.steps, extra="")
+
+        def show(step: int, total: int, loss: float, terms: dict, ips: float) -> None:
+            bar.update(task, completed=step, extra=f"loss {loss:.3f}  {ips:.1f} img/s")
+
+        res = train(cfg, _sources(args.data, args.connect), Path(args.out), progress=show)
+    console.print(f"[green]trained[/] {res['steps']} steps on {res['images']} images ({res['device']}); final loss {res['final_loss']:.3f}")
+    print(json.dumps(res))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from workers.train.trainer import evaluate, load_model
+
+    model, classes, _ = load_model(Path(args.model))
+    (source,) = _sources([args.on], args.connect)
+    report = evaluate(model, classes, source, score_threshold=args.score_threshold, out_dir=Path(args.out))
+    console.print(f"success rate {report['success_rate']:.3f} (IoU > 0.5, score >= {args.score_threshold}), "
+                  f"AP {report['AP']:.3f}, AP50 {report['AP50']:.3f} on {report['objects']} objects; wrote {args.out}")
+    print(json.dumps(report))
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from factory.export import export_coco
+
+    res = export_coco(_run_folder(args.run), Path(args.out))
+    console.print(f"[green]exported[/] {res['images']} images, {res['annotations']} annotations -> {res['path']}")
+    print(json.dumps(res))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="factory", description="physim factory: physics-aware synthetic data for perception")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -307,6 +367,32 @@ def build_parser() -> argparse.ArgumentParser:
     im.add_argument("--scene", default="", help="BOP scene id, e.g. 000002")
     im.add_argument("--out", required=True, help="run folder to create")
     im.set_defaults(func=_cmd_import)
+    tr = sub.add_parser("train", help="train a Faster R-CNN on one or more runs")
+    tr.add_argument("--data", action="append", required=True, help="run folder (or run name with --connect)")
+    tr.add_argument("--connect", help="read the runs from a coordinator's store API instead")
+    tr.add_argument("--out", required=True, help="training run folder (checkpoints are its MCAP attachments); resumes if it exists")
+    tr.add_argument("--arch", default="mobilenet_v3_large_fpn", choices=["mobilenet_v3_large_fpn", "resnet50_fpn"])
+    tr.add_argument("--steps", type=int, default=2000)
+    tr.add_argument("--batch", type=int, default=4)
+    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--min-size", type=int, default=480)
+    tr.add_argument("--max-size", type=int, default=640)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--checkpoint-every", type=int, default=200)
+    tr.add_argument("--backbone-weights", help="local file of backbone weights (nothing is downloaded)")
+    tr.set_defaults(func=_cmd_train)
+    ev = sub.add_parser("evaluate", help="success rate and COCO AP of a detector on a run")
+    ev.add_argument("--model", required=True, help="training run folder or checkpoint .pt")
+    ev.add_argument("--on", required=True, help="run folder (or name with --connect)")
+    ev.add_argument("--connect")
+    ev.add_argument("--score-threshold", type=float, default=0.5)
+    ev.add_argument("--out", default="eval", help="folder for report.json and detections.png")
+    ev.set_defaults(func=_cmd_evaluate)
+    ex = sub.add_parser("export", help="export a run")
+    ex.add_argument("format", choices=["coco"])
+    ex.add_argument("run")
+    ex.add_argument("out")
+    ex.set_defaults(func=_cmd_export)
     sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
     sh.add_argument("dir")
     sh.add_argument("--scene", type=int, default=0)

@@ -82,9 +82,15 @@ class Coordinator:
     # ---------------------------------------------------------------- set-up and recovery
     def _check_same_config(self) -> None:
         stored = self.table.get_meta("config_json")
+
+        def essence(text: str) -> dict[str, Any]:  # where the file lives does not change the run
+            d = json.loads(text)
+            d.pop("source", None)
+            return d
+
         if stored is None:
             self.table.set_meta("config_json", self.pipeline.config_json)
-        elif stored != self.pipeline.config_json:
+        elif essence(stored) != essence(self.pipeline.config_json):
             raise ConfigError(str(self.folder / "jobs.sqlite"), "config",
                               "this run folder was started with a different configuration; use another --out or run name")
 
@@ -387,7 +393,9 @@ class Coordinator:
 
         parts = str(query.key_expr).split("/store/read/", 1)[1].split("/")
         if parts == ["index"]:
-            query.reply(query.key_expr, json.dumps(read_index(self.folder)).encode())
+            index = read_index(self.folder)
+            index["class_names"] = self.cfg.class_names
+            query.reply(query.key_expr, json.dumps(index).encode())
         elif len(parts) == 3 and parts[0] == "sample" and parts[1].isdigit() and parts[2].isdigit():
             view = read_view(self.folder, int(parts[1]), int(parts[2]))
             if view is None:

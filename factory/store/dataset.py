@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import sqlite3
 from collections import Counter, defaultdict
@@ -21,7 +22,8 @@ def read_index(folder: Path) -> dict[str, Any]:
         if hit and hit.group(2) == "labels":
             lab = pbm.ViewLabels.FromString(m.data)
             scenes[lab.scene_index].add(lab.view_index)
-    return {"scenes": {str(k): sorted(v) for k, v in sorted(scenes.items())}}
+    names = json.loads(read_metadata(folder).get("physim.run", {}).get("class_names", "[]"))
+    return {"scenes": {str(k): sorted(v) for k, v in sorted(scenes.items())}, "class_names": names}
 
 
 def read_views(folder: Path, scene: int | None = None) -> dict[tuple[int, int], pbm.ViewImages]:

@@ -113,6 +113,7 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
         model.load_state_dict(resumed["model"])
         opt.load_state_dict(resumed["optimizer"])
         sched.load_state_dict(resumed["lr_scheduler"])
+        torch.set_rng_state(resumed["torch_rng"])
         start = int(resumed["step"])
     writer = ShardWriter(out, metadata={"physim.train": {"args": json.dumps(asdict(cfg)), "classes": json.dumps(classes),
                                                           "data": json.dumps([s.name for s in sources]), "device": str(dev)}})
@@ -153,7 +154,8 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
                 progress(done, cfg.steps, last_loss, terms, ips)
             if done % cfg.checkpoint_every == 0 or done == cfg.steps:
                 ckpt = {"model": model.state_dict(), "optimizer": opt.state_dict(), "lr_scheduler": sched.state_dict(),
-                        "args": asdict(cfg), "step": done, "classes": classes, "loss": last_loss}
+                        "args": asdict(cfg), "step": done, "classes": classes, "loss": last_loss,
+                        "torch_rng": torch.get_rng_state()}
                 writer.attach(f"checkpoint-{done:07d}.pt", "application/x-pytorch", _checkpoint_bytes(ckpt))
                 writer.commit()
     finally:
