@@ -315,6 +315,22 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from factory.config import load_config
+    from factory.experiment import BUDGETS, run_table1
+
+    cfg = load_config(args.config)
+    real = Path(args.real)
+    if not (real.is_dir() and any(real.glob("shard-*.mcap"))):
+        raise FactoryError(f"{real}: not an imported run; create one with `factory import bop ... --out {real}`")
+    with console.status("table1") as status:
+        report = run_table1(cfg, real, Path(args.out), BUDGETS[args.budget], score_threshold=args.score_threshold,
+                            progress=lambda m: status.update(f"table1: {m}"))
+    console.print((Path(args.out) / "table1.md").read_text())
+    print(json.dumps(report))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="factory", description="physim factory: physics-aware synthetic data for perception")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -393,6 +409,14 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("run")
     ex.add_argument("out")
     ex.set_defaults(func=_cmd_export)
+    xp = sub.add_parser("experiment", help="the paper's Table I comparison")
+    xp.add_argument("name", choices=["table1"])
+    xp.add_argument("--config", required=True, help="scene configuration whose classes match the real run (examples/lmo.toml)")
+    xp.add_argument("--real", required=True, help="imported real run to evaluate on")
+    xp.add_argument("--budget", default="smoke", choices=["smoke", "small", "full"])
+    xp.add_argument("--score-threshold", type=float, default=0.5)
+    xp.add_argument("--out", default="runs/table1")
+    xp.set_defaults(func=_cmd_experiment)
     sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
     sh.add_argument("dir")
     sh.add_argument("--scene", type=int, default=0)

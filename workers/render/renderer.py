@@ -90,11 +90,13 @@ class Renderer:
         self.close()
 
     def render_scene(self, cfg: SceneConfig, scene_index: int, objects: tuple[PlacedObject, ...],
-                     lights: list[Light] | None = None) -> list[ViewRender]:
+                     lights: list[Light] | None = None, *, camera_poses: list[np.ndarray] | None = None,
+                     with_surface: bool = True) -> list[ViewRender]:
         """Render every camera view of a settled scene, with labels per object."""
         c = self.client
         pb.resetSimulation(physicsClientId=c)
-        create_surface(cfg.surface, c)
+        if with_surface:
+            create_surface(cfg.surface, c)
         by_name = {o.name: o for o in cfg.objects}
         bodies = []
         for obj in objects:
@@ -103,7 +105,8 @@ class Renderer:
         intr = cfg.intrinsics
         proj = to_gl_list(gl_projection(intr))
         views = []
-        for v, T_world_cam in enumerate(scene_camera_poses(cfg, scene_index)):
+        poses = camera_poses if camera_poses is not None else scene_camera_poses(cfg, scene_index)
+        for v, T_world_cam in enumerate(poses):
             rng = rng_for(cfg.seed, STAGE_RENDER, scene_index, v)
             light = lights[v] if lights is not None else sample_light(rng, cfg.lighting)
             color = np.clip(np.array(light.color) * light.intensity, 0, None)

@@ -1,0 +1,44 @@
+"""The Table I experiment end to end at the smoke budget, on the real LM-O frames."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from factory_helpers import factory, last_json
+
+from conftest import ROOT
+from factory.domain.transforms import make_transform
+from factory.experiment import matches_reference
+
+pytestmark = pytest.mark.slow
+
+
+def test_pose_matching_thresholds():
+    Rz = lambda deg: np.array([[np.cos(np.radians(deg)), -np.sin(np.radians(deg)), 0],  # noqa: E731
+                               [np.sin(np.radians(deg)), np.cos(np.radians(deg)), 0], [0, 0, 1]])
+    ref = [make_transform(np.eye(3), np.array([0.1, 0.0, 0.8]))]
+    assert matches_reference(make_transform(Rz(10), np.array([0.13, 0.0, 0.8])), ref)
+    assert not matches_reference(make_transform(Rz(20), np.array([0.1, 0.0, 0.8])), ref)
+    assert not matches_reference(make_transform(np.eye(3), np.array([0.1, 0.06, 0.8])), ref)
+
+
+def test_table1_smoke(shared_data, tmp_path):
+    real = tmp_path / "lmo-real"
+    factory("import", "bop", str(shared_data / "lmo"), "--scene", "000002", "--out", str(real))
+    out = tmp_path / "table1"
+    proc = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
+                   "--budget", "smoke", "--out", str(out), timeout=900)
+    report = last_json(proc.stdout)
+    methods = [r["method"] for r in report["rows"]]
+    assert methods == ["uniform", "physics", "physics_light", "test_distribution"]
+    sizes = {r["training_images"] for r in report["rows"]}
+    assert len(sizes) == 1 and sizes.pop() > 0  # equal-size training sets
+    for r in report["rows"]:
+        assert 0.0 <= r["success_rate"] <= 1.0 and 0.0 <= r["AP50"] <= 1.0 and np.isfinite(r["final_loss"])
+    assert json.loads((out / "table1.json").read_text())["rows"] == report["rows"]
+    assert "| physics_light |" in (out / "table1.md").read_text()
+    assert (out / "table1.png").stat().st_size > 5000
+    for m in methods:
+        assert (out / f"eval-{m}" / "report.json").is_file() and (out / f"eval-{m}" / "detections.png").is_file()
