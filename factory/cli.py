@@ -41,8 +41,17 @@ def _coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type
 
     overrides = {"num_scenes": args.scenes} if getattr(args, "scenes", None) else None
     cfg = load_config(args.config, overrides=overrides)  # validates meshes before any job exists
+    train_json = None
+    if getattr(args, "train_steps", 0):
+        from dataclasses import asdict
+
+        from workers.train.trainer import TrainConfig
+
+        tc = TrainConfig(steps=args.train_steps, min_size=min(480, cfg.intrinsics.height), max_size=max(cfg.intrinsics.width, cfg.intrinsics.height),
+                         checkpoint_every=args.train_steps, seed=cfg.seed)
+        train_json = json.dumps(asdict(tc))
     return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
-                            zenoh_config=getattr(args, "zenoh_config", None))
+                            zenoh_config=getattr(args, "zenoh_config", None), train_args_json=train_json)
 
 
 def _progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
@@ -53,7 +62,7 @@ def _progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
 
     with Progress(TextColumn("{task.description:>9}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[extra]}"),
                   TimeElapsedColumn(), console=console, transient=False) as progress:
-        tasks = {k: progress.add_task(k, total=coord.cfg.num_scenes, extra="") for k in coord.pipeline.kinds}
+        tasks = {k: progress.add_task(k, total=1 if k == "train" else coord.cfg.num_scenes, extra="") for k in coord.pipeline.kinds}
         while True:
             st = coord.status()
             for kind, task in tasks.items():
@@ -100,7 +109,8 @@ def _cmd_up(args: argparse.Namespace) -> int:
     workers = []
     t0 = time.time()
     with coord:
-        cmd = [sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--kinds", "simulate,render", "--exit-when-done"]
+        cmd = [sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--kinds", ",".join(coord.pipeline.kinds),
+               "--exit-when-done"]
         for i in range(args.workers):
             workers.append(subprocess.Popen(cmd + ["--id", f"local-{i}"], stdin=subprocess.DEVNULL))
         try:
@@ -347,6 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--scenes", type=int, help="override num_scenes")
         sp.add_argument("--lease-s", type=float, default=10.0)
         sp.add_argument("--max-attempts", type=int, default=3)
+        sp.add_argument("--train-steps", type=int, default=0, help="then train a detector on the run as a train job")
 
     up = sub.add_parser("up", help="coordinator + N local workers: the embedded default")
     run_opts(up)

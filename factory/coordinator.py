@@ -55,7 +55,8 @@ def _versions() -> dict[str, str]:
 class Coordinator:
     def __init__(self, cfg: SceneConfig, out: Path, *, listen: list[str], mode: str = "router", lease_s: float = 10.0,
                  max_attempts: int = 3, backoff_base_s: float = 0.5, shard_bytes: int = 256 * 1024 * 1024,
-                 max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Any = None, zenoh_config: str | None = None) -> None:
+                 max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Any = None, zenoh_config: str | None = None,
+                 train_args_json: str | None = None) -> None:
         self.cfg = cfg
         self.run = cfg.name
         self.folder = Path(out) / self.run
@@ -64,7 +65,7 @@ class Coordinator:
         self.lease_s = lease_s
         self.max_payload_bytes = max_payload_bytes
         self.stats = CoordinatorStats()
-        self.pipeline = pipeline or GeneratePipeline(cfg)
+        self.pipeline = pipeline or GeneratePipeline(cfg, train_args_json)
         self.zenoh_config = zenoh_config
         self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
         self._check_same_config()
@@ -73,9 +74,11 @@ class Coordinator:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._store_lock = threading.Lock()
+        self._stage_lock = threading.Lock()
         self._recover_store()
         self.writer = ShardWriter(self.folder, metadata=self._metadata(), max_bytes=shard_bytes)
         self.table.add(self.pipeline.initial_jobs())
+        self.table.add(self.pipeline.stage_jobs(self.table.counts()))  # a restart after the last render
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []
 
@@ -202,7 +205,9 @@ class Coordinator:
             return pbm.ClaimReply(reason="no-liveliness", run=self.run)
         row = self.table.claim(kind, req.worker_id, self.lease_s)
         if row is None:
-            return pbm.ClaimReply(reason="done" if self.table.unfinished() == 0 else "idle", run=self.run)
+            with self._stage_lock:
+                done = self.table.unfinished() == 0
+            return pbm.ClaimReply(reason="done" if done else "idle", run=self.run)
         self.workers.setdefault(req.worker_id, set()).add(kind)
         job = pbm.Job(job_id=row.job_id, run=self.run, kind=row.kind, index=row.index, seed=row.seed,
                       attempt=row.attempts, payload=row.payload, lease_s=self.lease_s)
@@ -302,15 +307,21 @@ class Coordinator:
             return pbm.ResultAck(reason=f"malformed output: {exc}")
         prov = pbm.Provenance(job_id=row.job_id, kind=row.kind, index=row.index, attempt=res.attempt,
                               worker_id=res.worker_id, seed=row.seed, duration_s=res.duration_s)
-        if accepted.topics:  # a job without artifacts (no-op) is only recorded in the job table
+        if accepted.topics or accepted.attachments:  # a job without artifacts (no-op) is only in the job table
             with self._store_lock:
                 for topic, msg in accepted.topics:
                     self.writer.write(topic, msg, accepted.log_time_ns)
+                for name, media_type, blob in accepted.attachments:
+                    self.writer.attach(name, media_type, blob)
                 self.writer.write("/provenance", prov, accepted.log_time_ns)
         in_batch.add(row.job_id)
 
         def finalize() -> pbm.ResultAck:
-            self.table.complete(row.job_id, accepted.followups)
+            with self._stage_lock:  # no claim may see the run as done between these two
+                self.table.complete(row.job_id, accepted.followups)
+                later = self.pipeline.stage_jobs(self.table.counts())
+                if later:
+                    self.table.add(later)
             if accepted.images:
                 now = time.time()
                 self.stats.images += accepted.images

@@ -3,7 +3,8 @@ result becomes MCAP messages. Pure functions of (config, job, payload)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+import json
 from typing import Any
 
 import numpy as np
@@ -15,7 +16,7 @@ from factory.jobs.table import JobRow, NewJob
 from factory.store.channels import scene_log_time_ns, scene_topics, view_topics
 from schemas import physim_pb2 as pbm
 
-SIMULATE, RENDER = "simulate", "render"
+SIMULATE, RENDER, TRAIN = "simulate", "render", "train"
 
 
 def job_id(kind: str, index: int) -> str:
@@ -28,15 +29,28 @@ class Accepted:
     log_time_ns: int
     followups: list[NewJob]
     images: int = 0
+    attachments: list[tuple[str, str, bytes]] = field(default_factory=list)
 
 
 class GeneratePipeline:
-    kinds = (SIMULATE, RENDER)
+    """simulate -> render for every scene; then, if asked, one train job on the finished run."""
 
-    def __init__(self, cfg: SceneConfig) -> None:
+    def __init__(self, cfg: SceneConfig, train_args_json: str | None = None) -> None:
         self.cfg = cfg
         self.config_json = cfg.to_json()
+        self.train_args_json = train_args_json
+        self.kinds: tuple[str, ...] = (SIMULATE, RENDER, TRAIN) if train_args_json else (SIMULATE, RENDER)
         self._hulls: dict[str, np.ndarray] | None = None
+
+    def stage_jobs(self, counts: dict[str, dict[str, int]]) -> list[NewJob]:
+        """Jobs of a later stage, once the earlier stages have drained (idempotent)."""
+        if not self.train_args_json or TRAIN in counts:
+            return []
+        busy = sum(counts.get(k, {}).get(s, 0) for k in (SIMULATE, RENDER) for s in ("queued", "leased"))
+        if busy or counts.get(RENDER, {}).get("done", 0) == 0 or counts.get(SIMULATE, {}).get("queued", 0):
+            return []
+        payload = pbm.TrainJob(args_json=self.train_args_json, runs=[self.cfg.name]).SerializeToString()
+        return [NewJob(job_id(TRAIN, 0), TRAIN, 0, self.cfg.seed, payload)]
 
     def initial_jobs(self) -> list[NewJob]:
         return [
@@ -85,6 +99,15 @@ class GeneratePipeline:
                     topics.extend(view_topics(v, ns))
                 topics.extend(scene_topics(scene, list(out.views), self.hulls(), ns))
                 return Accepted(topics, ns, [], images=len(out.views))
+            if row.kind == TRAIN:
+                res = pbm.TrainResult.FromString(payload)
+                summary = json.loads(res.summary_json)
+                if not res.checkpoint.startswith(b"PK"):  # torch.save writes a zip archive
+                    raise DecodeError(f"{row.job_id}: checkpoint is not a torch archive")
+                ns = (self.cfg.num_scenes + 1) * 1_000_000_000
+                metrics = [("/train/metrics", m) for m in res.metrics]
+                name = f"checkpoint-{int(summary['steps']):07d}.pt"
+                return Accepted(metrics, ns, [], attachments=[(name, "application/x-pytorch", res.checkpoint)])
         except DecodeError:
             raise
         except Exception as exc:  # protobuf raises its own DecodeError and others
@@ -104,6 +127,9 @@ class NoopPipeline:
     """N jobs whose handlers do nothing: measures the queue itself."""
 
     kinds = ("noop",)
+
+    def stage_jobs(self, counts: dict[str, dict[str, int]]) -> list[NewJob]:
+        return []
 
     def __init__(self, n: int) -> None:
         self.n = n

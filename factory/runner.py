@@ -33,6 +33,7 @@ BUILTIN_HANDLERS = {
     "simulate": "workers.simulate.handler:handle",
     "render": "workers.render.handler:handle",
     "noop": "factory.runner:noop_handler",
+    "train": "workers.train.handler:handle",
 }
 
 
@@ -61,6 +62,11 @@ class Worker:
             raise ValueError(f"no handler for kinds {unknown}; known: {sorted(specs)}")
         self._handler_specs = specs
         self._handlers: dict[str, Handler] = {}
+        # torch must be loaded before the EGL renderer's libraries (the reverse order crashes
+        # torchvision's import), so the train handler is imported first, up front.
+        for kind in sorted(kinds, key=lambda k: k != "train"):
+            if kind == "train":
+                self.handler(kind)
         self.idle_max_s = idle_max_s
         self.exit_when_done = exit_when_done
         self.max_jobs = max_jobs
@@ -102,6 +108,7 @@ class Worker:
             return 0
         with session:
             self.session = session
+            self.ctx["session"] = session  # handlers that read the store API (train) use it
             renewer = threading.Thread(target=self._renew_leases, args=(session,), daemon=True)
             renewer.start()
             idle = 0.01

@@ -315,3 +315,21 @@ class TrainMetrics(_message.Message):
     images_per_s: float
     eta_s: float
     def __init__(self, step: _Optional[int] = ..., loss: _Optional[float] = ..., terms: _Optional[_Mapping[str, float]] = ..., lr: _Optional[float] = ..., images_per_s: _Optional[float] = ..., eta_s: _Optional[float] = ...) -> None: ...
+
+class TrainJob(_message.Message):
+    __slots__ = ("args_json", "runs")
+    ARGS_JSON_FIELD_NUMBER: _ClassVar[int]
+    RUNS_FIELD_NUMBER: _ClassVar[int]
+    args_json: str
+    runs: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, args_json: _Optional[str] = ..., runs: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class TrainResult(_message.Message):
+    __slots__ = ("checkpoint", "summary_json", "metrics")
+    CHECKPOINT_FIELD_NUMBER: _ClassVar[int]
+    SUMMARY_JSON_FIELD_NUMBER: _ClassVar[int]
+    METRICS_FIELD_NUMBER: _ClassVar[int]
+    checkpoint: bytes
+    summary_json: str
+    metrics: _containers.RepeatedCompositeFieldContainer[TrainMetrics]
+    def __init__(self, checkpoint: _Optional[bytes] = ..., summary_json: _Optional[str] = ..., metrics: _Optional[_Iterable[_Union[TrainMetrics, _Mapping]]] = ...) -> None: ...

@@ -216,3 +216,19 @@ def test_sigterm_lets_a_worker_finish_cleanly(tmp_path):
         assert w.wait(timeout=30) == 0
         assert not any(r.state == "leased" for r in (coord.table.get(f"simulate-{i:06d}") for i in range(2)))
     assert os.path.exists(tmp_path / "runs" / "small" / "jobs.sqlite")
+
+
+def test_train_job_through_the_factory(tmp_path):
+    """`factory up --train-steps`: after the last render a train job reads the run through the
+    store API; its checkpoint becomes an MCAP attachment that `factory evaluate` loads."""
+    cfg = write_config(tmp_path, scenes=2)
+    out = tmp_path / "runs"
+    summary = last_json(factory("up", "--config", str(cfg), "--workers", "2", "--out", str(out), "--train-steps", "3").stdout)
+    assert summary["failures"] == 0
+    report = last_json(factory("inspect", str(out / "small")).stdout)
+    assert report["jobs"]["train"] == {"done": 1}
+    assert report["channels"]["/train/metrics"]["messages"] >= 1
+    ev = last_json(factory("evaluate", "--model", str(out / "small"), "--on", str(out / "small"),
+                           "--out", str(tmp_path / "eval"), "--score-threshold", "0.01").stdout)
+    assert ev["images"] == 4 and 0.0 <= ev["success_rate"] <= 1.0
+    assert (tmp_path / "eval" / "detections.png").is_file()

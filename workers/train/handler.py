@@ -1,0 +1,40 @@
+"""`train` worker: train a detector on runs read through the coordinator's store API."""
+
+from __future__ import annotations
+
+import io
+import json
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from factory.errors import Fatal
+from factory.store.reader import iter_messages
+from schemas import physim_pb2 as pbm
+from workers.train.data import RemoteRun
+from workers.train.trainer import TrainConfig, latest_checkpoint, train
+
+
+def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
+    req = pbm.TrainJob.FromString(job.payload)
+    try:
+        cfg = TrainConfig(**json.loads(req.args_json))
+    except (TypeError, ValueError) as exc:
+        raise Fatal(f"train job {job.job_id}: bad args_json: {exc}") from exc
+    session = ctx.get("session")
+    if session is None:
+        raise Fatal("the train handler needs the worker's zenoh session (ctx['session'])")
+    sources = [RemoteRun(session, run) for run in req.runs]
+    with tempfile.TemporaryDirectory(prefix="physim-train-") as tmp:  # scratch only; the result carries everything
+        out = Path(tmp) / "train"
+        summary = train(cfg, sources, out)
+        ckpt = latest_checkpoint(out)
+        assert ckpt is not None
+        slim = {k: ckpt[k] for k in ("model", "args", "classes", "step", "loss")}
+        buf = io.BytesIO()
+        torch.save(slim, buf)
+        res = pbm.TrainResult(checkpoint=buf.getvalue(), summary_json=json.dumps({k: v for k, v in summary.items() if k != "history"}))
+        res.metrics.extend(pbm.TrainMetrics.FromString(m.data) for m in iter_messages(out, {"/train/metrics"}, decode=False))
+    return res.SerializeToString()
