@@ -93,7 +93,6 @@ def generate_physics(cfg: SceneConfig, folder: Path, scene_indices: list[int] | 
 def generate_uniform(cfg: SceneConfig, folder: Path, n_images: int, views_per_object: int = 12) -> int:
     """Objects rendered alone on a view sphere, cut out and pasted onto empty-surface renders."""
     from workers.render.renderer import Renderer
-    from workers.scene.messages import view_to_proto
     from workers.simulate.physics import PlacedObject
 
     intr = cfg.intrinsics
@@ -161,7 +160,6 @@ def generate_uniform(cfg: SceneConfig, folder: Path, n_images: int, views_per_ob
             writer.commit()
     finally:
         writer.finish()
-    del view_to_proto
     return n_images
 
 

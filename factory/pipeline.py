@@ -3,8 +3,8 @@ result becomes MCAP messages. Pure functions of (config, job, payload)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 import json
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np

@@ -6,9 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from conftest import ROOT
 from factory_helpers import factory, last_json
 
-from conftest import ROOT
 from factory.domain.transforms import make_transform
 from factory.experiment import matches_reference
 

@@ -66,7 +66,7 @@ def test_apc_boxes_are_segmentation_bounds(shared_data, apc_run):
     src = shared_data / "apc" / "shelf-scene-0000"
     views = read_views(apc_run)
     assert len(views) == 15
-    for (scene, v), view in views.items():
+    for (_scene, v), view in views.items():
         seg = cv2.imread(str(src / "segm" / f"frame-{v:06d}.segm.png"), cv2.IMREAD_UNCHANGED)
         mask = decode_u16(view.mask, 640, 480)
         for o in view.labels.objects:
@@ -85,7 +85,7 @@ def test_apc_depth_agrees_across_views_in_world_frame(shared_data, apc_run):
     views = read_views(apc_run)
     for name in ("kleenex_tissue_box",):  # a compact object seen whole; a flat book leaning at the side spreads ~5 cm
         centroids = []
-        for (_, v), view in sorted(views.items()):
+        for (_, _v), view in sorted(views.items()):
             lab = view.labels
             obj = next(o for o in lab.objects if o.class_name == name)
             mask = cv2.erode((decode_u16(view.mask, 640, 480) == obj.instance_id).astype(np.uint8), np.ones((7, 7), np.uint8))
