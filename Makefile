@@ -29,6 +29,7 @@ test: setup check-schemas
 bench: setup
 	$(PY) tests/bench/bench_scenes.py
 	$(PY) tests/bench/bench_factory.py
+	$(PY) tests/bench/bench_train.py
 
 schemas: setup
 	$(PY) -m grpc_tools.protoc -Ischemas --python_out=schemas --pyi_out=schemas schemas/physim.proto

@@ -333,8 +333,12 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     real = Path(args.real)
     if not (real.is_dir() and any(real.glob("shard-*.mcap"))):
         raise FactoryError(f"{real}: not an imported run; create one with `factory import bop ... --out {real}`")
+    from dataclasses import replace
+
+    budget = BUDGETS[args.budget]
+    budget = replace(budget, scenes=args.scenes or budget.scenes, steps=args.steps or budget.steps)
     with console.status("table1") as status:
-        report = run_table1(cfg, real, Path(args.out), BUDGETS[args.budget], score_threshold=args.score_threshold,
+        report = run_table1(cfg, real, Path(args.out), budget, score_threshold=args.score_threshold,
                             progress=lambda m: status.update(f"table1: {m}"))
     console.print((Path(args.out) / "table1.md").read_text())
     print(json.dumps(report))
@@ -426,6 +430,8 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--real", required=True, help="imported real run to evaluate on")
     xp.add_argument("--budget", default="smoke", choices=["smoke", "small", "full"])
     xp.add_argument("--score-threshold", type=float, default=0.5)
+    xp.add_argument("--scenes", type=int, help="override the budget's scenes per training set")
+    xp.add_argument("--steps", type=int, help="override the budget's training steps")
     xp.add_argument("--out", default="runs/table1")
     xp.set_defaults(func=_cmd_experiment)
     sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")

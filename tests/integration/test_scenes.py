@@ -211,3 +211,27 @@ def test_shelf_bin_scene_from_real_calibration(shared_data, renderer):
     views = renderer.render_scene(cfg, 0, scene.objects)
     assert len(views) == 15
     assert sum(lab.px_count_visib > 0 for v in views for lab in v.labels) > 0
+
+
+def test_preview_writes_a_contact_sheet(tmp_path):
+    import subprocess
+
+    cfg = tmp_path / "t.toml"
+    cfg.write_text((ROOT / "examples" / "tabletop.toml").read_text())
+    out = tmp_path / "preview.png"
+    proc = subprocess.run([sys.executable, "-m", "factory.cli", "preview", "--config", str(cfg), "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    img = cv2.imread(str(out))
+    assert info["views"] == 4 and img.shape[1] == 4 * 640 and img.shape[0] == 480 + 22
+
+
+def test_depth_noise_and_jitter_take_effect_when_enabled(cfg, scenes, renderer):
+    from dataclasses import replace
+
+    noisy = replace(cfg, render=replace(cfg.render, depth_noise=True, color_jitter=True))
+    clean_v = renderer.render_scene(cfg, 0, scenes[0].objects)[0]
+    noisy_v = renderer.render_scene(noisy, 0, scenes[0].objects)[0]
+    assert not np.array_equal(clean_v.depth_mm, noisy_v.depth_mm) and not np.array_equal(clean_v.rgb, noisy_v.rgb)
+    assert np.array_equal(clean_v.mask, noisy_v.mask)
