@@ -65,8 +65,8 @@ class Worker:
         # torch must be loaded before the EGL renderer's libraries (the reverse order crashes
         # torchvision's import), so the train handler is imported first, up front.
         for kind in sorted(kinds, key=lambda k: k != "train"):
-            if kind == "train":
-                self.handler(kind)
+            self.handler(kind)
+
         self.idle_max_s = idle_max_s
         self.exit_when_done = exit_when_done
         self.max_jobs = max_jobs
@@ -77,6 +77,13 @@ class Worker:
         self._current: tuple[str, bytes, float, float] | None = None  # lease key, lease, lease_s, last put
         self._current_lock = threading.Lock()
         self._halt_renewer = threading.Event()
+
+    def warm_up(self) -> None:
+        """Let handlers prepare expensive resources (the EGL renderer) before the first claim."""
+        for kind in self.kinds:
+            module = importlib.import_module(self._handler_specs[kind].partition(":")[0])
+            if hasattr(module, "warm_up"):
+                module.warm_up(self.ctx)
 
     def handler(self, kind: str) -> Handler:
         if kind not in self._handlers:
@@ -103,6 +110,7 @@ class Worker:
         return None
 
     def serve(self) -> int:
+        self.warm_up()
         session = self._open()
         if session is None:
             return 0

@@ -73,7 +73,7 @@ def in_process_loop(cfg_dict: dict) -> float:
 
     cfg = parse_config(cfg_dict)
     ctx: dict = {}
-    render.renderer_for(ctx, cfg.render.backend)  # same warm-up as a worker gets
+    render.warm_up(ctx)  # the same warm-up a worker does before its first claim
     t0 = time.perf_counter()
     for i in range(cfg.num_scenes):
         job = pbm.Job(payload=pbm.SimulateJob(config_json=cfg.to_json(), scene_index=i).SerializeToString())

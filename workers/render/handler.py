@@ -19,6 +19,11 @@ def renderer_for(ctx: dict[str, Any], backend: str) -> Renderer:
     return ctx[key]
 
 
+def warm_up(ctx: dict[str, Any]) -> None:
+    """Load the EGL plugin before the first job (about a second)."""
+    renderer_for(ctx, "auto")
+
+
 def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
     req = pbm.RenderJob.FromString(job.payload)
     try:

@@ -68,8 +68,8 @@ class Renderer:
         view = pb.computeViewMatrix([0.3, 0.3, 0.3], [0, 0, 0], [0, 0, 1])
         proj = pb.computeProjectionMatrixFOV(60, 4 / 3, 0.01, 2)
         with quiet_native_stdout():
-            for _ in range(3):
-                pb.getCameraImage(64, 48, view, proj, renderer=self._renderer_flag, physicsClientId=self.client)
+            for size in ((64, 48), (64, 48), (640, 480), (640, 480)):  # also sizes the framebuffer once
+                pb.getCameraImage(*size, view, proj, renderer=self._renderer_flag, physicsClientId=self.client)
 
     @property
     def _renderer_flag(self) -> int:
