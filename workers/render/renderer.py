@@ -16,7 +16,8 @@ from factory.domain.camera import gl_projection, gl_view, linearize_depth, to_gl
 from factory.domain.labels import ObjectViewLabel, label_object
 from factory.domain.noise import jitter_color, noisy_depth
 from factory.domain.sampling import STAGE_RENDER, Light, rng_for, sample_light
-from workers.scene.bodies import create_object, create_surface, quiet_native_stdout
+from factory.domain.surface import SurfaceSpec
+from workers.scene.bodies import create_object, create_surface, quiet_native_stdout, set_object_pose
 from workers.simulate.physics import PlacedObject
 
 log = logging.getLogger(__name__)
@@ -34,14 +35,21 @@ class ViewRender:
     renderer: str
 
 
+PARKED = [0.0, 0.0, -1000.0]  # far outside every view frustum
+
+
 class Renderer:
     """One pybullet client kept for many scenes: loading the EGL plugin costs about a second,
-    so it is loaded once and the simulation is reset between scenes."""
+    so it is loaded once. Bodies are pooled per asset and moved between scenes rather than
+    re-created: the EGL plugin never frees the graphics of removed bodies (memory would grow
+    by megabytes per scene) and re-parsing meshes per scene is slow."""
 
     def __init__(self, backend: str = "auto") -> None:
         self.client = pb.connect(pb.DIRECT)
         self.backend = "tiny"
         self._plugin = -1
+        self._pool: dict[str, list[int]] = {}  # asset digest -> bodies
+        self._surfaces: dict[str, list[tuple[int, list[float], list[float]]]] = {}  # spec -> (body, pos, quat)
         if backend in ("auto", "egl"):
             self._plugin = self._load_egl()
             if self._plugin >= 0:
@@ -64,12 +72,25 @@ class Renderer:
         """The first frames after loading EGL differ slightly; render until stable."""
         pb.resetSimulation(physicsClientId=self.client)
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[0.05] * 3, physicsClientId=self.client)
-        pb.createMultiBody(0, -1, vis, [0, 0, 0], physicsClientId=self.client)
+        probe = pb.createMultiBody(0, -1, vis, [0, 0, 0], physicsClientId=self.client)
         view = pb.computeViewMatrix([0.3, 0.3, 0.3], [0, 0, 0], [0, 0, 1])
         proj = pb.computeProjectionMatrixFOV(60, 4 / 3, 0.01, 2)
         with quiet_native_stdout():
             for size in ((64, 48), (64, 48), (640, 480), (640, 480)):  # also sizes the framebuffer once
                 pb.getCameraImage(*size, view, proj, renderer=self._renderer_flag, physicsClientId=self.client)
+        pb.resetBasePositionAndOrientation(probe, PARKED, [0, 0, 0, 1], physicsClientId=self.client)
+
+    def _place_surface(self, spec: SurfaceSpec | None) -> None:
+        key = repr(spec) if spec is not None else None
+        if key is not None and key not in self._surfaces:
+            created = []
+            for b in create_surface(spec, self.client):
+                pos, quat = pb.getBasePositionAndOrientation(b, physicsClientId=self.client)
+                created.append((b, list(pos), list(quat)))
+            self._surfaces[key] = created
+        for k, boxes in self._surfaces.items():
+            for b, pos, quat in boxes:
+                pb.resetBasePositionAndOrientation(b, pos if k == key else PARKED, quat, physicsClientId=self.client)
 
     @property
     def _renderer_flag(self) -> int:
@@ -94,14 +115,22 @@ class Renderer:
                      with_surface: bool = True) -> list[ViewRender]:
         """Render every camera view of a settled scene, with labels per object."""
         c = self.client
-        pb.resetSimulation(physicsClientId=c)
-        if with_surface:
-            create_surface(cfg.surface, c)
+        self._place_surface(cfg.surface if with_surface else None)
         by_name = {o.name: o for o in cfg.objects}
         bodies = []
+        taken: dict[str, int] = {}
         for obj in objects:
             asset = prepare_asset(by_name[obj.asset])
-            bodies.append((obj, asset, create_object(asset, obj.T_world_obj, c, dynamic=False)))
+            pool = self._pool.setdefault(asset.digest, [])
+            k = taken.get(asset.digest, 0)
+            taken[asset.digest] = k + 1
+            if k == len(pool):
+                pool.append(create_object(asset, obj.T_world_obj, c, dynamic=False))
+            set_object_pose(pool[k], asset, obj.T_world_obj, c)
+            bodies.append((obj, asset, pool[k]))
+        for digest, pool in self._pool.items():  # park what this scene does not use
+            for body in pool[taken.get(digest, 0):]:
+                pb.resetBasePositionAndOrientation(body, PARKED, [0, 0, 0, 1], physicsClientId=c)
         intr = cfg.intrinsics
         proj = to_gl_list(gl_projection(intr))
         views = []

@@ -98,6 +98,12 @@ def create_object(asset: PreparedAsset, T_world_obj: np.ndarray, client: int, *,
     return body
 
 
+def set_object_pose(body: int, asset: PreparedAsset, T_world_obj: np.ndarray, client: int) -> None:
+    """Move a body created by `create_object` (pybullet resets the inertial frame, not the link)."""
+    pos, quat = matrix_to_pose(T_world_obj @ _inertial_frame(asset))
+    pb.resetBasePositionAndOrientation(body, pos.tolist(), quat.tolist(), physicsClientId=client)
+
+
 def object_pose(body: int, asset: PreparedAsset, client: int) -> np.ndarray:
     """T_world_obj (model frame) of a body created by `create_object`."""
     pos, quat = pb.getBasePositionAndOrientation(body, physicsClientId=client)
