@@ -120,6 +120,8 @@ def bench_rss(scenes: int) -> dict:
                     samples.append({"scenes": done, "coordinator_mb": round(me.memory_info().rss / 2**20, 1),
                                     "workers_mb": [round(p.memory_info().rss / 2**20, 1) for p in ps if p.is_running()]})
                 time.sleep(0.01)
+            samples.append({"scenes": scenes, "coordinator_mb": round(me.memory_info().rss / 2**20, 1),
+                            "workers_mb": [round(p.memory_info().rss / 2**20, 1) for p in ps if p.is_running()]})
             for p in procs:
                 p.wait(timeout=30)
     warm = samples[0]

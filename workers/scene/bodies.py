@@ -74,14 +74,15 @@ def _inertial_frame(asset: PreparedAsset) -> np.ndarray:
     return pose_to_matrix(np.array(asset.mass.com), np.array(asset.mass.principal_quat))
 
 
-def create_object(asset: PreparedAsset, T_world_obj: np.ndarray, client: int, *, dynamic: bool = True) -> int:
+def create_object(asset: PreparedAsset, T_world_obj: np.ndarray, client: int, *, dynamic: bool = True,
+                  visual: bool = True) -> int:
     pos, quat = matrix_to_pose(T_world_obj)  # createMultiBody takes the link (model) frame
     if dynamic:
         col = collision_shape(asset, client)
         mass = asset.mass.mass_kg
     else:
         col, mass = -1, 0.0
-    vis = visual_shape(asset, client)
+    vis = visual_shape(asset, client) if visual else -1  # physics alone needs no (slow to parse) visual mesh
     # Shapes are in the link frame; getBasePositionAndOrientation reports the inertial frame.
     body = pb.createMultiBody(
         baseMass=mass,

@@ -80,7 +80,7 @@ def build_world(cfg: SceneConfig, assets: list[PreparedAsset], poses: list[np.nd
         pb.changeDynamics(b, -1, lateralFriction=ph.friction, physicsClientId=client)
     bodies = []
     for asset, T in zip(assets, poses):
-        b = create_object(asset, T, client)
+        b = create_object(asset, T, client, visual=False)
         pb.changeDynamics(
             b, -1, linearDamping=ph.damping, angularDamping=ph.damping, lateralFriction=ph.friction,
             rollingFriction=0.001, spinningFriction=0.001, physicsClientId=client,
