@@ -17,19 +17,12 @@ from factory.store.reader import iter_messages
 
 SMALL_CONFIG = """
 name = "{name}"
-seed = 21
+seed = {seed}
 num_scenes = {scenes}
-[[objects]]
-builtin = "duck"
-[[objects]]
-builtin = "mug"
-[[objects]]
-builtin = "lego"
-[[objects]]
-builtin = "soccerball"
+{objects}
 [surface]
 kind = "table"
-size = [0.35, 0.35, 0.05]
+size = [{table}, {table}, 0.05]
 [camera]
 fx = 300.0
 fy = 300.0
@@ -38,17 +31,22 @@ cy = 119.5
 width = 320
 height = 240
 [cameras]
-look_at = [{{ eye = [0.45, 0.0, 0.45], target = [0, 0, 0] }}, {{ eye = [0.0, -0.45, 0.45], target = [0, 0, 0] }}]
+look_at = [{{ eye = [{eye}, 0.0, {eye}], target = [0, 0, 0] }}, {{ eye = [0.0, -{eye}, {eye}], target = [0, 0, 0] }}]
 [scene]
-objects = [2, 4]
+objects = [2, {max_objects}]
 [lighting]
-enabled = true
+enabled = {lighting}
 """
 
 
-def write_config(folder: Path, name: str = "small", scenes: int = 4) -> Path:
+def write_config(folder: Path, name: str = "small", scenes: int = 4, *, seed: int = 21,
+                 objects: tuple[str, ...] = ("duck", "mug", "lego", "soccerball"), table: float = 0.35,
+                 eye: float = 0.45, max_objects: int = 4, lighting: bool = True) -> Path:
+    """A small table-top configuration (320x240, two cameras) written as TOML."""
     p = folder / f"{name}.toml"
-    p.write_text(SMALL_CONFIG.format(name=name, scenes=scenes))
+    objs = "\n".join(f'[[objects]]\nbuiltin = "{o}"' for o in objects)
+    p.write_text(SMALL_CONFIG.format(name=name, seed=seed, scenes=scenes, objects=objs, table=table, eye=eye,
+                                     max_objects=max_objects, lighting=str(lighting).lower()))
     return p
 
 

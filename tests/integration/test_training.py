@@ -23,31 +23,10 @@ from workers.train.trainer import TrainConfig, evaluate, latest_checkpoint, load
 pytestmark = pytest.mark.slow
 torch.set_num_threads(2)
 
-TRAIN_TOML = """
-name = "{name}"
-seed = {seed}
-num_scenes = {scenes}
-[[objects]]
-builtin = "duck"
-[[objects]]
-builtin = "lego"
-[[objects]]
-builtin = "soccerball"
-[surface]
-kind = "table"
-size = [0.3, 0.3, 0.05]
-[camera]
-fx = 300.0
-fy = 300.0
-cx = 159.5
-cy = 119.5
-width = 320
-height = 240
-[cameras]
-look_at = [{{ eye = [0.35, 0.0, 0.35], target = [0, 0, 0] }}, {{ eye = [0.0, -0.35, 0.35], target = [0, 0, 0] }}]
-[scene]
-objects = [2, 3]
-"""
+def train_config(folder: Path, name: str, seed: int, scenes: int) -> Path:
+    return write_config(folder, name, scenes, seed=seed, objects=("duck", "lego", "soccerball"), table=0.3, eye=0.35,
+                        max_objects=3, lighting=False)
+
 
 SMALL = {"min_size": 240, "max_size": 320, "warmup_steps": 10, "log_every": 5}
 
@@ -56,9 +35,7 @@ SMALL = {"min_size": 240, "max_size": 320, "warmup_steps": 10, "log_every": 5}
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("train")
     for name, seed, scenes in (("trainset", 101, 30), ("heldout", 202, 8)):
-        p = tmp / f"{name}.toml"
-        p.write_text(TRAIN_TOML.format(name=name, seed=seed, scenes=scenes))
-        factory("up", "--config", str(p), "--workers", "2", "--out", str(tmp / "runs"))
+        factory("up", "--config", str(train_config(tmp, name, seed, scenes)), "--workers", "2", "--out", str(tmp / "runs"))
     return tmp / "runs"
 
 
@@ -124,8 +101,7 @@ def test_train_worker_reads_through_the_store_api(runs, tmp_path):
     from factory.coordinator import Coordinator
     from factory.transport.session import make_config
 
-    cfg_path = tmp_path / "heldout.toml"
-    cfg_path.write_text(TRAIN_TOML.format(name="heldout", seed=202, scenes=8))
+    cfg_path = train_config(tmp_path, "heldout", 202, 8)
     endpoint = free_endpoint()
     with Coordinator(load_config(cfg_path), runs, listen=[endpoint]) as coord:
         assert coord.is_done()
