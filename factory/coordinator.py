@@ -78,7 +78,7 @@ class Coordinator:
         self._recover_store()
         self.writer = ShardWriter(self.folder, metadata=self._metadata(), max_bytes=shard_bytes)
         self.table.add(self.pipeline.initial_jobs())
-        self.table.add(self.pipeline.stage_jobs(self.table.counts()))  # a restart after the last render
+        self.table.add(self.pipeline.stage_jobs(self.table))  # a restart after the last render
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []
 
@@ -319,7 +319,7 @@ class Coordinator:
         def finalize() -> pbm.ResultAck:
             with self._stage_lock:  # no claim may see the run as done between these two
                 self.table.complete(row.job_id, accepted.followups)
-                later = self.pipeline.stage_jobs(self.table.counts())
+                later = self.pipeline.stage_jobs(self.table)
                 if later:
                     self.table.add(later)
             if accepted.images:

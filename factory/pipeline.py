@@ -12,7 +12,7 @@ import numpy as np
 from factory.config import SceneConfig
 from factory.domain.sampling import STAGE_RENDER, STAGE_SIMULATE, job_seed
 from factory.errors import DecodeError
-from factory.jobs.table import JobRow, NewJob
+from factory.jobs.table import JobRow, JobTable, NewJob
 from factory.store.channels import scene_log_time_ns, scene_topics, view_topics
 from schemas import physim_pb2 as pbm
 
@@ -42,9 +42,12 @@ class GeneratePipeline:
         self.kinds: tuple[str, ...] = (SIMULATE, RENDER, TRAIN) if train_args_json else (SIMULATE, RENDER)
         self._hulls: dict[str, np.ndarray] | None = None
 
-    def stage_jobs(self, counts: dict[str, dict[str, int]]) -> list[NewJob]:
+    def stage_jobs(self, table: JobTable) -> list[NewJob]:
         """Jobs of a later stage, once the earlier stages have drained (idempotent)."""
-        if not self.train_args_json or TRAIN in counts:
+        if not self.train_args_json:
+            return []
+        counts = table.counts()
+        if TRAIN in counts:
             return []
         busy = sum(counts.get(k, {}).get(s, 0) for k in (SIMULATE, RENDER) for s in ("queued", "leased"))
         if busy or counts.get(RENDER, {}).get("done", 0) == 0 or counts.get(SIMULATE, {}).get("queued", 0):
@@ -128,7 +131,7 @@ class NoopPipeline:
 
     kinds = ("noop",)
 
-    def stage_jobs(self, counts: dict[str, dict[str, int]]) -> list[NewJob]:
+    def stage_jobs(self, table: JobTable) -> list[NewJob]:
         return []
 
     def __init__(self, n: int) -> None:

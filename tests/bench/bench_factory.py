@@ -50,18 +50,24 @@ def workers(ep: str, n: int, kinds: str) -> list[subprocess.Popen]:
 
 def bench_dispatch(n_jobs: int, n_workers: int) -> dict:
     cfg = parse_config(dict(BENCH_SCENE, name="bench-noop"))
+    dt = timed_run(cfg, n_workers, "noop", NoopPipeline(n_jobs))
+    return {"jobs": n_jobs, "workers": n_workers, "seconds": round(dt, 3), "jobs_per_s": round(n_jobs / dt, 1)}
+
+
+def timed_run(cfg, n_workers: int, kinds: str, pipeline=None) -> float:  # type: ignore[no-untyped-def]
+    """Seconds from the first claim to the end of the run (worker start-up is not counted)."""
     with tempfile.TemporaryDirectory() as tmp:
         ep = endpoint()
-        with Coordinator(cfg, Path(tmp), listen=[ep], pipeline=NoopPipeline(n_jobs)) as coord:
-            procs = workers(ep, n_workers, "noop")
-            while not coord.table.counts().get("noop", {}).get("leased") and not coord.is_done():
+        with Coordinator(cfg, Path(tmp), listen=[ep], pipeline=pipeline) as coord:
+            procs = workers(ep, n_workers, kinds)
+            while not any(c.get("leased") or c.get("done") for c in coord.table.counts().values()):
                 time.sleep(0.001)
             t0 = time.perf_counter()
             coord.wait(poll_s=0.005)
             dt = time.perf_counter() - t0
             for p in procs:
                 p.wait(timeout=30)
-    return {"jobs": n_jobs, "workers": n_workers, "seconds": round(dt, 3), "jobs_per_s": round(n_jobs / dt, 1)}
+    return dt
 
 
 def in_process_loop(cfg_dict: dict) -> float:
@@ -83,20 +89,9 @@ def in_process_loop(cfg_dict: dict) -> float:
 
 
 def bench_up(cfg_dict: dict, n_workers: int) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        cfg = parse_config(dict(cfg_dict, name=f"bench-up-{n_workers}"))
-        ep = endpoint()
-        with Coordinator(cfg, Path(tmp), listen=[ep]) as coord:
-            procs = workers(ep, n_workers, "simulate,render")
-            # time from the first claim, so worker start-up (imports, EGL) is not counted
-            while not any(c.get("leased") or c.get("done") for c in coord.table.counts().values()):
-                time.sleep(0.005)
-            t0 = time.perf_counter()
-            coord.wait(poll_s=0.02)
-            dt = time.perf_counter() - t0
-            for p in procs:
-                p.wait(timeout=30)
-        images = cfg.num_scenes * len(cfg.cameras)
+    cfg = parse_config(dict(cfg_dict, name=f"bench-up-{n_workers}"))
+    dt = timed_run(cfg, n_workers, "simulate,render")
+    images = cfg.num_scenes * len(cfg.cameras)
     return {"workers": n_workers, "images": images, "seconds": round(dt, 2), "images_per_s": round(images / dt, 2)}
 
 
