@@ -197,18 +197,17 @@ class Coordinator:
         return self._claim_for(req.worker_id, kind)
 
     def _claim_for(self, worker_id: str, kind: str) -> pbm.ClaimReply:
-        req = pbm.ClaimRequest(worker_id=worker_id, kind=kind)
         if kind not in self.pipeline.kinds:
             return pbm.ClaimReply(reason=f"no {kind} jobs in run {self.run}", run=self.run)
-        if req.worker_id not in self._alive:
+        if worker_id not in self._alive:
             # a worker gets jobs only once its liveliness token is seen, so its death requeues them at once
             return pbm.ClaimReply(reason="no-liveliness", run=self.run)
-        row = self.table.claim(kind, req.worker_id, self.lease_s)
+        row = self.table.claim(kind, worker_id, self.lease_s)
         if row is None:
             with self._stage_lock:
                 done = self.table.unfinished() == 0
             return pbm.ClaimReply(reason="done" if done else "idle", run=self.run)
-        self.workers.setdefault(req.worker_id, set()).add(kind)
+        self.workers.setdefault(worker_id, set()).add(kind)
         job = pbm.Job(job_id=row.job_id, run=self.run, kind=row.kind, index=row.index, seed=row.seed,
                       attempt=row.attempts, payload=row.payload, lease_s=self.lease_s)
         return pbm.ClaimReply(has_job=True, job=job, run=self.run)
@@ -262,15 +261,6 @@ class Coordinator:
         """Hand the next job in the same round trip when the worker asked for one."""
         if ack.accepted and asker is not None and asker[1]:
             ack.next.CopyFrom(self._claim_for(*asker))
-
-    def handle_result(self, key_job_id: str, data: bytes) -> pbm.ResultAck:
-        """One result, stored and acknowledged (the batch path's single-result form)."""
-        p = self._prepare_result(key_job_id, data, set())
-        if callable(p) and self.writer.dirty:
-            with self._store_lock:
-                self.writer.commit()
-            return p()
-        return p
 
     def _prepare_result(self, key_job_id: str, data: bytes, in_batch: set[str],
                         askers: list[tuple[str, str]] | None = None) -> Any:

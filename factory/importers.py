@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from factory.config import read_apc_cam_info
+from factory.domain.labels import mask_box
 from factory.errors import ConfigError
 from factory.store.channels import scene_log_time_ns, view_topics
 from factory.store.writer import ShardWriter
@@ -189,10 +190,9 @@ def import_apc(scene_dir: Path, out: Path) -> ImportReport:
                 mask[sel] = k + 1
                 lab = labels.objects.add(instance_id=k + 1, class_name=APC_2016[apc_index - 1], class_id=k + 1,
                                          px_count_visib=int(sel.sum()), in_view=bool(sel.any()))
-                if sel.any():
-                    rows, cols = np.flatnonzero(sel.any(axis=1)), np.flatnonzero(sel.any(axis=0))
-                    lab.visible_box.x1, lab.visible_box.y1 = float(cols[0]), float(rows[0])
-                    lab.visible_box.x2, lab.visible_box.y2 = float(cols[-1] + 1), float(rows[-1] + 1)
+                box = mask_box(sel)
+                if box is not None:
+                    lab.visible_box.x1, lab.visible_box.y1, lab.visible_box.x2, lab.visible_box.y2 = box
                     lab.amodal_box.CopyFrom(lab.visible_box)  # unknown without a pose: the visible box
                     n_obj += 1
             for topic, msg in view_topics(_view(labels, c.read_bytes(), depth, mask), scene_log_time_ns(0)):

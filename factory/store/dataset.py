@@ -89,7 +89,7 @@ def summarize(folder: Path) -> dict[str, Any]:
         elif m.topic == "/failures":
             failures.append({"job_id": m.message.job_id, "attempts": m.message.attempts, "error": m.message.error})
     jobs = _job_counts(folder)
-    if not failures and (folder / "jobs.sqlite").is_file():
+    if not failures:
         failures = _failed_jobs(folder)
     meta = read_metadata(folder)
     return {
@@ -110,24 +110,25 @@ def summarize(folder: Path) -> dict[str, Any]:
     }
 
 
-def _job_counts(folder: Path) -> dict[str, dict[str, int]]:
+def _query(folder: Path, sql: str) -> list[tuple[Any, ...]]:
+    """Rows from the run's job table, read-only (the coordinator may be writing it)."""
     db = folder / "jobs.sqlite"
     if not db.is_file():
-        return {}
+        return []
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     try:
-        out: dict[str, dict[str, int]] = {}
-        for kind, state, n in con.execute("SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state"):
-            out.setdefault(kind, {})[state] = n
-        return out
+        return list(con.execute(sql))
     finally:
         con.close()
+
+
+def _job_counts(folder: Path) -> dict[str, dict[str, int]]:
+    out: dict[str, dict[str, int]] = {}
+    for kind, state, n in _query(folder, "SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state"):
+        out.setdefault(kind, {})[state] = n
+    return out
 
 
 def _failed_jobs(folder: Path) -> list[dict[str, Any]]:
-    con = sqlite3.connect(f"file:{folder / 'jobs.sqlite'}?mode=ro", uri=True)
-    try:
-        return [{"job_id": j, "attempts": a, "error": e} for j, a, e in
-                con.execute("SELECT job_id, attempts, error FROM jobs WHERE state='failed' ORDER BY job_id")]
-    finally:
-        con.close()
+    rows = _query(folder, "SELECT job_id, attempts, error FROM jobs WHERE state='failed' ORDER BY job_id")
+    return [{"job_id": j, "attempts": a, "error": e} for j, a, e in rows]

@@ -20,10 +20,6 @@ def make_config(*, mode: str = "peer", connect: Sequence[str] = (), listen: Sequ
     return conf
 
 
-def open_session(**kwargs: object) -> zenoh.Session:
-    return zenoh.open(make_config(**kwargs))  # type: ignore[arg-type]
-
-
 def payload_bytes(obj: object) -> bytes:
     """Bytes of a query's or sample's payload (b"" when absent)."""
     p = getattr(obj, "payload", None)

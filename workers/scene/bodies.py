@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import os
 import sys
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pybullet as pb
@@ -125,13 +123,3 @@ def create_surface(spec: SurfaceSpec, client: int, *, texture: int | None = None
             pb.changeVisualShape(b, -1, textureUniqueId=texture, physicsClientId=client)
         bodies.append(b)
     return bodies
-
-
-def content_key(*parts: str) -> str:
-    return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
-
-
-def data_path(name: str) -> Path:
-    import pybullet_data
-
-    return Path(pybullet_data.getDataPath()) / name
