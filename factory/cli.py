@@ -50,8 +50,11 @@ def _coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type
         tc = TrainConfig(steps=args.train_steps, min_size=min(480, cfg.intrinsics.height), max_size=max(cfg.intrinsics.width, cfg.intrinsics.height),
                          checkpoint_every=args.train_steps, seed=cfg.seed)
         train_json = json.dumps(asdict(tc))
+    from factory.pipeline import make_pipeline
+
+    cfg, pipe = make_pipeline(cfg, args.pipeline, reference_run=args.reference, train_args_json=train_json)
     return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
-                            zenoh_config=getattr(args, "zenoh_config", None), train_args_json=train_json)
+                            zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe)
 
 
 def _progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
@@ -100,21 +103,21 @@ def _summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
     return out
 
 
-def _cmd_up(args: argparse.Namespace) -> int:
+def serve_locally(coord, n_workers: int, endpoint: str, *, quiet: bool = False) -> dict:  # type: ignore[no-untyped-def]
+    """Run a coordinator until its run is done, with `n_workers` local worker processes (0: only
+    workers that connect from elsewhere); the run's summary."""
     import subprocess
     import time
 
-    endpoint = f"tcp/127.0.0.1:{args.port or _free_port()}"
-    cfg, coord = _coordinator_from_args(args, [endpoint])
     workers = []
     t0 = time.time()
     with coord:
         cmd = [sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--kinds", ",".join(coord.pipeline.kinds),
-               "--exit-when-done"]
-        for i in range(args.workers):
-            workers.append(subprocess.Popen(cmd + ["--id", f"local-{i}"], stdin=subprocess.DEVNULL))
+               "--exit-when-done", "--run", coord.run]
+        for i in range(n_workers):
+            workers.append(subprocess.Popen(cmd + ["--id", f"local-{coord.run}-{i}"], stdin=subprocess.DEVNULL))
         try:
-            _progress(coord, workers)
+            _progress(coord, workers or None)
         finally:
             for w in workers:
                 if w.poll() is None:
@@ -124,7 +127,13 @@ def _cmd_up(args: argparse.Namespace) -> int:
                     w.wait(timeout=20)
                 except subprocess.TimeoutExpired:
                     w.kill()
-        out = _summary(coord, time.time() - t0)
+        return _summary(coord, time.time() - t0)
+
+
+def _cmd_up(args: argparse.Namespace) -> int:
+    endpoint = f"tcp/127.0.0.1:{args.port or _free_port()}"
+    cfg, coord = _coordinator_from_args(args, [endpoint])
+    out = serve_locally(coord, args.workers, endpoint)
     print(json.dumps(out))
     return 0 if out["failures"] == 0 else 1
 
@@ -289,9 +298,10 @@ def _sources(paths: list[str], connect: str | None):  # type: ignore[no-untyped-
 def _cmd_train(args: argparse.Namespace) -> int:
     from workers.train.trainer import TrainConfig, train
 
-    cfg = TrainConfig(arch=args.arch, steps=args.steps, batch=args.batch, lr=args.lr, min_size=args.min_size,
-                      max_size=args.max_size, seed=args.seed, checkpoint_every=args.checkpoint_every,
-                      backbone_weights=args.backbone_weights)
+    cfg = TrainConfig(arch=args.arch, pretrained=args.pretrained, steps=args.steps, batch=args.batch, lr=args.lr,
+                      backbone_lr=args.backbone_lr, min_size=args.min_size, max_size=args.max_size, seed=args.seed,
+                      checkpoint_every=args.checkpoint_every, backbone_weights=args.backbone_weights,
+                      loader_workers=args.loader_workers)
     with _progress_bar(args.steps, "train") as bar:
         task = bar.add_task("train", total=args.steps, extra="")
 
@@ -299,7 +309,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
             bar.update(task, completed=step, extra=f"loss {loss:.3f}  {ips:.1f} img/s")
 
         res = train(cfg, _sources(args.data, args.connect), Path(args.out), progress=show)
-    console.print(f"[green]trained[/] {res['steps']} steps on {res['images']} images ({res['device']}); final loss {res['final_loss']:.3f}")
+    console.print(f"[green]trained[/] {res['steps']} steps on {res['images']} images ({res['device']}, "
+                  f"{res['images_per_s']:.2f} images/s); final loss {res['final_loss']:.3f}")
     print(json.dumps(res))
     return 0
 
@@ -311,7 +322,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     (source,) = _sources([args.on], args.connect)
     report = evaluate(model, classes, source, score_threshold=args.score_threshold, out_dir=Path(args.out))
     console.print(f"success rate {report['success_rate']:.3f} (IoU > 0.5, score >= {args.score_threshold}), "
-                  f"AP {report['AP']:.3f}, AP50 {report['AP50']:.3f} on {report['objects']} objects; wrote {args.out}")
+                  f"AP {report['AP']:.3f}, AP50 {report['AP50']:.3f} on {report['objects']} objects; "
+                  f"{report['ms_per_image']:.0f} ms/image ({report['device']}); wrote {args.out}")
     print(json.dumps(report))
     return 0
 
@@ -327,6 +339,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 def _cmd_experiment(args: argparse.Namespace) -> int:
     from factory.config import load_config
+    from factory.coordinator import Coordinator
     from factory.experiment import BUDGETS, run_table1
 
     cfg = load_config(args.config)
@@ -337,12 +350,34 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
     budget = BUDGETS[args.budget]
     budget = replace(budget, scenes=args.scenes or budget.scenes, steps=args.steps or budget.steps)
-    with console.status("table1") as status:
-        report = run_table1(cfg, real, Path(args.out), budget, score_threshold=args.score_threshold,
-                            progress=lambda m: status.update(f"table1: {m}"))
+    listen = args.listen or [f"tcp/127.0.0.1:{_free_port()}"]
+    if args.workers == 0 and not args.listen:
+        raise FactoryError("--workers 0 needs --listen ENDPOINT for workers on other machines to connect to")
+
+    def generate(gcfg, pipe, data: Path) -> dict:  # type: ignore[no-untyped-def]
+        """Each training set is a run of the factory: a coordinator, local and remote workers."""
+        coord = Coordinator(gcfg, data, listen=listen, pipeline=pipe)
+        summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"))
+        if summary["failures"]:
+            raise FactoryError(f"run {gcfg.name}: {summary['failures']} jobs failed; see `factory inspect {data / gcfg.name}`")
+        from factory.store.reader import iter_messages
+
+        states = [m.message for m in iter_messages(data / gcfg.name, {"/scene_state"})]
+        summary["reference_matches"] = sum(s.reference_matches for s in states)
+        summary["objects"] = sum(len(s.objects) for s in states)
+        summary["solved_cameras"] = sum(s.solved_cameras for s in states)
+        return summary
+
+    methods = tuple(m for m in args.methods.split(",") if m)
+    report = run_table1(cfg, real, Path(args.out), budget, generate, score_threshold=args.score_threshold,
+                        arch=args.arch, pretrained=args.pretrained, methods=methods,
+                        progress=lambda m: console.print(f"[bold]table1[/]: {m}"))
     console.print((Path(args.out) / "table1.md").read_text())
     print(json.dumps(report))
     return 0
+
+
+ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")  # workers.train.model.ARCHS, without importing torch
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -362,6 +397,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--lease-s", type=float, default=10.0)
         sp.add_argument("--max-attempts", type=int, default=3)
         sp.add_argument("--train-steps", type=int, default=0, help="then train a detector on the run as a train job")
+        sp.add_argument("--pipeline", default="generate", choices=["generate", "physics", "physics_light", "test_distribution", "uniform"],
+                        help="generator: the config as written, or one of Table I's (the run is named <name>-<pipeline>)")
+        sp.add_argument("--reference", help="test_distribution: a real run with 6D poses (e.g. a `factory import bop` run)")
 
     up = sub.add_parser("up", help="coordinator + N local workers: the embedded default")
     run_opts(up)
@@ -402,10 +440,14 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--data", action="append", required=True, help="run folder (or run name with --connect)")
     tr.add_argument("--connect", help="read the runs from a coordinator's store API instead")
     tr.add_argument("--out", required=True, help="training run folder (checkpoints are its MCAP attachments); resumes if it exists")
-    tr.add_argument("--arch", default="mobilenet_v3_large_fpn", choices=["mobilenet_v3_large_fpn", "resnet50_fpn"])
+    tr.add_argument("--arch", default="efficientnet_lite0_fpn", choices=list(ARCHS))
+    tr.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"],
+                    help="imagenet: weights shipped in a PyPI wheel (efficientnet_lite0_fpn); none: from scratch")
     tr.add_argument("--steps", type=int, default=2000)
     tr.add_argument("--batch", type=int, default=4)
-    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--lr", type=float, default=4e-4, help="heads (FPN, RPN, box head)")
+    tr.add_argument("--backbone-lr", type=float, default=1e-4, help="the pretrained backbone body")
+    tr.add_argument("--loader-workers", type=int, default=-1, help="DataLoader processes (-1: 0 on CPU, 4 on CUDA)")
     tr.add_argument("--min-size", type=int, default=480)
     tr.add_argument("--max-size", type=int, default=640)
     tr.add_argument("--seed", type=int, default=0)
@@ -428,7 +470,13 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("name", choices=["table1"])
     xp.add_argument("--config", required=True, help="scene configuration whose classes match the real run (examples/lmo.toml)")
     xp.add_argument("--real", required=True, help="imported real run to evaluate on")
-    xp.add_argument("--budget", default="smoke", choices=["smoke", "small", "full"])
+    xp.add_argument("--budget", default="smoke", choices=["smoke", "small", "cpu", "full"])
+    xp.add_argument("--workers", type=int, default=2, help="local worker processes per training set (0: remote workers only)")
+    xp.add_argument("--listen", action="append", default=None,
+                    help="coordinator endpoint for workers on other machines (default: a loopback port)")
+    xp.add_argument("--methods", default="physics,uniform,physics_light,test_distribution")
+    xp.add_argument("--arch", default=None, choices=list(ARCHS))
+    xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"])
     xp.add_argument("--score-threshold", type=float, default=0.5)
     xp.add_argument("--scenes", type=int, help="override the budget's scenes per training set")
     xp.add_argument("--steps", type=int, help="override the budget's training steps")

@@ -45,6 +45,8 @@ class SceneSampling:
     margin_m: float = 0.03
     min_visible_fraction: float = 0.1
     min_visible_px: int = 100
+    drop_region_m: tuple[float, float] | None = None  # x, y size of a centred drop area (piles); None: whole surface
+    redrops: int = 0  # times an object that fell off the surface is dropped again onto the pile
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,10 @@ class CameraShell:
     azimuth_deg: tuple[float, float]
     target: tuple[float, float, float]
     per_scene: bool = False
+    # (distance m, elevation deg) pairs measured on real frames: when given, each camera draws
+    # one pair (radius_m / elevation_deg are then only their bounds); see `from_bop_scene`.
+    samples: tuple[tuple[float, float], ...] = ()
+    target_jitter_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -315,7 +321,8 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
     seed = top.integer("seed", 0)
     cameras, shell = _parse_cameras(top.sub("cameras"), seed, base_dir)
     sc = top.sub("scene")
-    sc.unknown({"objects", "drop_height_m", "placement", "margin_m", "min_visible_fraction", "min_visible_px"})
+    sc.unknown({"objects", "drop_height_m", "placement", "margin_m", "min_visible_fraction", "min_visible_px",
+                "drop_region_m", "redrops"})
     lo, hi = sc.vector("objects", 2, (3, 6))
     if not (1 <= lo <= hi) or lo != int(lo) or hi != int(hi):
         raise sc.error("objects", f"must be [min, max] whole numbers with 1 <= min <= max, got {[lo, hi]}")
@@ -327,7 +334,11 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         margin_m=sc.number("margin_m", 0.03, minimum=0.0),
         min_visible_fraction=sc.number("min_visible_fraction", 0.1, minimum=0.0),
         min_visible_px=sc.integer("min_visible_px", 100),
+        drop_region_m=sc.vector("drop_region_m", 2) if "drop_region_m" in sc.table else None,
+        redrops=sc.integer("redrops", 0),
     )
+    if scene.drop_region_m is not None and min(scene.drop_region_m) <= 0:
+        raise sc.error("drop_region_m", f"must be two positive sizes in metres, got {list(scene.drop_region_m)}")
     ph = top.sub("physics")
     ph.unknown(set(PhysicsSettings.__dataclass_fields__))
     base = PhysicsSettings()
@@ -509,7 +520,12 @@ def _parse_cameras(f: _Fields, seed: int, base_dir: Path) -> tuple[tuple[tuple[f
         poses.extend(read_apc_cam_info(p)[1])
     if "shell" in f.table:
         s = f.sub("shell")
-        s.unknown({"count", "radius_m", "elevation_deg", "azimuth_deg", "target", "per_scene"})
+        s.unknown({"count", "radius_m", "elevation_deg", "azimuth_deg", "target", "per_scene", "from_bop_scene",
+                   "target_jitter_m"})
+        samples: tuple[tuple[float, float], ...] = ()
+        if "from_bop_scene" in s.table:
+            scene_dir = _resolve_path(s.string("from_bop_scene"), base_dir, s, "from_bop_scene", directory=True)
+            samples = bop_camera_samples(scene_dir)
         shell = CameraShell(
             count=s.integer("count", minimum=1),
             radius_m=s.range("radius_m", (0.5, 1.0)),
@@ -517,7 +533,12 @@ def _parse_cameras(f: _Fields, seed: int, base_dir: Path) -> tuple[tuple[tuple[f
             azimuth_deg=s.range("azimuth_deg", (0.0, 360.0)),
             target=s.vector("target", 3, (0.0, 0.0, 0.0)),
             per_scene=s.boolean("per_scene", False),
+            samples=samples,
+            target_jitter_m=s.number("target_jitter_m", 0.0, minimum=0.0),
         )
+        if samples:
+            d, e = np.array(samples).T
+            shell = replace(shell, radius_m=(float(d.min()), float(d.max())), elevation_deg=(float(e.min()), float(e.max())))
         if shell.radius_m[0] <= 0:
             raise s.error("radius_m", f"must be positive, got {list(shell.radius_m)}")
         poses.extend(shell_poses(shell, seed, 0))
@@ -529,7 +550,40 @@ def _parse_cameras(f: _Fields, seed: int, base_dir: Path) -> tuple[tuple[tuple[f
 def shell_poses(shell: CameraShell, seed: int, scene_index: int) -> list[np.ndarray]:
     """The rig of a shell: fixed per run, or re-sampled per scene when `per_scene`."""
     rng = rng_for(seed, STAGE_CAMERAS, scene_index if shell.per_scene else 0)
-    return sample_shell_poses(rng, shell.count, shell.radius_m, shell.elevation_deg, shell.azimuth_deg, np.array(shell.target))
+    return sample_shell_poses(rng, shell.count, shell.radius_m, shell.elevation_deg, shell.azimuth_deg, np.array(shell.target),
+                              samples=shell.samples, target_jitter_m=shell.target_jitter_m)
+
+
+def bop_camera_samples(scene_dir: Path) -> tuple[tuple[float, float], ...]:
+    """(distance m, elevation deg) of the camera over the objects in every frame of a BOP scene.
+
+    The objects' centroid is the target; the resting plane's normal is the mean model z axis
+    (BOP models of table-top sets stand on their z = 0 plane, so z is up)."""
+    path = scene_dir / "scene_gt.json"
+    if not path.is_file():
+        raise ConfigError(str(scene_dir), "scene_gt.json", "missing: a BOP scene folder has one")
+    try:
+        gt = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(str(path), "<file>", f"not valid JSON: {exc}") from exc
+    out = []
+    for frame, objs in sorted(gt.items(), key=lambda kv: int(kv[0])):
+        try:
+            t = np.array([o["cam_t_m2c"] for o in objs], float) / 1000.0
+            z = np.array([np.asarray(o["cam_R_m2c"], float).reshape(3, 3)[:, 2] for o in objs])
+        except (KeyError, ValueError) as exc:
+            raise ConfigError(str(path), frame, f"bad cam_R_m2c / cam_t_m2c: {exc}") from exc
+        if not len(objs):
+            continue
+        up = z.mean(axis=0)
+        up /= max(np.linalg.norm(up), 1e-9)
+        c = t.mean(axis=0)
+        dist = float(np.linalg.norm(c))
+        elev = float(np.degrees(np.arcsin(np.clip(-(c / dist) @ up, -1.0, 1.0))))
+        out.append((round(dist, 4), round(elev, 2)))
+    if not out:
+        raise ConfigError(str(path), "<file>", "no annotated frames")
+    return tuple(out)
 
 
 def scene_camera_poses(cfg: SceneConfig, scene_index: int) -> list[np.ndarray]:

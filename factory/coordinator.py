@@ -91,9 +91,11 @@ class Coordinator:
             d.pop("source", None)
             return d
 
+        generator = getattr(self.pipeline, "generator", "generate")
         if stored is None:
             self.table.set_meta("config_json", self.pipeline.config_json)
-        elif essence(stored) != essence(self.pipeline.config_json):
+            self.table.set_meta("generator", generator)
+        elif essence(stored) != essence(self.pipeline.config_json) or (self.table.get_meta("generator") or "generate") != generator:
             raise ConfigError(str(self.folder / "jobs.sqlite"), "config",
                               "this run folder was started with a different configuration; use another --out or run name")
 
@@ -101,7 +103,8 @@ class Coordinator:
         return {
             "physim.config": {"config_json": self.pipeline.config_json, "source": self.cfg.source},
             "physim.run": {"run": self.run, "seed": str(self.cfg.seed), "num_scenes": str(self.cfg.num_scenes),
-                           "class_names": json.dumps(self.cfg.class_names), "source": "synthetic"},
+                           "class_names": json.dumps(self.cfg.class_names), "source": "synthetic",
+                           "generator": getattr(self.pipeline, "generator", "generate")},
             "physim.versions": _versions(),
         }
 

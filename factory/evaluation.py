@@ -110,3 +110,33 @@ def coco_ap(gts: list[GroundTruth], dets: list[Detection], class_ids: list[int],
     for k, c in enumerate(ev.params.catIds):
         per_class[c] = {"AP": ap(prec[:, :, k, 0, -1]), "AP50": ap(prec[0, :, k, 0, -1])}
     return {"AP": float(max(ev.stats[0], 0.0)), "AP50": float(max(ev.stats[1], 0.0)), "per_class": per_class}
+
+
+def per_image_hits(gts: list[GroundTruth], dets: list[Detection], *, iou: float = 0.5,
+                   score_threshold: float = 0.5) -> dict[int, tuple[int, int]]:
+    """image id -> (objects found, objects) for a paired bootstrap over frames."""
+    m = match(gts, dets, iou=iou, score_threshold=score_threshold)
+    out: dict[int, list[int]] = defaultdict(lambda: [0, 0])
+    for g in gts:
+        out[g.image_id][1] += 1
+    for g in m.hits:
+        out[g.image_id][0] += 1
+    return {k: (v[0], v[1]) for k, v in sorted(out.items())}
+
+
+def bootstrap_difference(a: dict[int, tuple[int, int]], b: dict[int, tuple[int, int]], *, samples: int = 10_000,
+                         seed: int = 0, level: float = 0.95) -> dict[str, float]:
+    """Success rate of `a` minus `b` with a paired percentile bootstrap over frames (the same
+    frames resampled for both): the difference and its `level` interval."""
+    frames = sorted(set(a) & set(b))
+    if not frames:
+        return {"difference": 0.0, "low": 0.0, "high": 0.0, "frames": 0}
+    ha, hb = np.array([a[f][0] for f in frames], float), np.array([b[f][0] for f in frames], float)
+    n = np.array([a[f][1] for f in frames], float)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(frames), (samples, len(frames)))
+    tot = n[idx].sum(axis=1)
+    diff = (ha[idx].sum(axis=1) - hb[idx].sum(axis=1)) / np.maximum(tot, 1)
+    lo, hi = np.quantile(diff, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return {"difference": float((ha.sum() - hb.sum()) / max(n.sum(), 1)), "low": float(lo), "high": float(hi),
+            "frames": len(frames), "level": level}

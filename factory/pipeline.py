@@ -1,5 +1,15 @@
-"""The `generate` pipeline: N simulate jobs; each settled scene becomes a render job; every
-result becomes MCAP messages. Pure functions of (config, job, payload)."""
+"""The generator pipelines: N simulate jobs; each settled scene becomes a render job; every
+result becomes MCAP messages. Pure functions of (config, job, payload).
+
+Generators (Table I of the paper), all served to workers like any other run:
+- `generate`: the configuration as written.
+- `physics`: physics-aware piles under the fixed default light.
+- `physics_light`: the same with lighting randomised per image.
+- `test_distribution`: physics piles seen by cameras solved so that objects appear at the
+  object-in-camera poses of real test frames (the upper bound).
+- `uniform`: objects rendered alone in uniform random poses, pasted on empty-surface renders
+  (render jobs in `paste` mode; no physics).
+"""
 
 from __future__ import annotations
 
@@ -17,6 +27,23 @@ from factory.store.channels import scene_log_time_ns, scene_topics, view_topics
 from schemas import physim_pb2 as pbm
 
 SIMULATE, RENDER, TRAIN = "simulate", "render", "train"
+GENERATORS = ("generate", "physics", "physics_light", "test_distribution", "uniform")
+
+
+def generator_config(cfg: SceneConfig, generator: str) -> SceneConfig:
+    """The configuration a generator runs: lighting fixed or randomised, the run named after it."""
+    from dataclasses import replace
+
+    if generator not in GENERATORS:
+        raise ValueError(f"pipeline must be one of {', '.join(GENERATORS)}; got {generator!r}")
+    if generator == "generate":
+        return cfg
+    lit = generator == "physics_light"
+    return replace(cfg, name=f"{cfg.name}-{generator}", lighting=replace(cfg.lighting, enabled=lit))
+
+
+def reference_poses_proto(refs: dict[str, list[np.ndarray]]) -> list[pbm.ReferencePose]:
+    return [pbm.ReferencePose(class_name=c, T_cam_obj=T.reshape(-1).tolist()) for c in sorted(refs) for T in refs[c]]
 
 
 def job_id(kind: str, index: int) -> str:
@@ -35,11 +62,17 @@ class Accepted:
 class GeneratePipeline:
     """simulate -> render for every scene; then, if asked, one train job on the finished run."""
 
-    def __init__(self, cfg: SceneConfig, train_args_json: str | None = None) -> None:
+    def __init__(self, cfg: SceneConfig, train_args_json: str | None = None, *, generator: str = "generate",
+                 references: list[pbm.ReferencePose] | None = None) -> None:
+        if generator == "test_distribution" and not references:
+            raise ValueError("the test_distribution pipeline needs reference poses (--reference REAL_RUN with 6D poses)")
         self.cfg = cfg
+        self.generator = generator
+        self.references = list(references or [])
         self.config_json = cfg.to_json()
         self.train_args_json = train_args_json
-        self.kinds: tuple[str, ...] = (SIMULATE, RENDER, TRAIN) if train_args_json else (SIMULATE, RENDER)
+        first = (RENDER,) if generator == "uniform" else (SIMULATE, RENDER)
+        self.kinds: tuple[str, ...] = first + (TRAIN,) if train_args_json else first
         self._hulls: dict[str, np.ndarray] | None = None
 
     def stage_jobs(self, table: JobTable) -> list[NewJob]:
@@ -50,15 +83,20 @@ class GeneratePipeline:
         if TRAIN in counts:
             return []
         busy = sum(counts.get(k, {}).get(s, 0) for k in (SIMULATE, RENDER) for s in ("queued", "leased"))
-        if busy or counts.get(RENDER, {}).get("done", 0) == 0 or counts.get(SIMULATE, {}).get("queued", 0):
+        if busy or counts.get(RENDER, {}).get("done", 0) == 0:
             return []
         payload = pbm.TrainJob(args_json=self.train_args_json, runs=[self.cfg.name]).SerializeToString()
         return [NewJob(job_id(TRAIN, 0), TRAIN, 0, self.cfg.seed, payload)]
 
     def initial_jobs(self) -> list[NewJob]:
+        if self.generator == "uniform":
+            return [NewJob(job_id(RENDER, i), RENDER, i, job_seed(self.cfg.seed, STAGE_RENDER, i),
+                           pbm.RenderJob(config_json=self.config_json, scene=pbm.SceneState(scene_index=i, seed=self.cfg.seed),
+                                         mode="paste").SerializeToString())
+                    for i in range(self.cfg.num_scenes)]
         return [
             NewJob(job_id(SIMULATE, i), SIMULATE, i, job_seed(self.cfg.seed, STAGE_SIMULATE, i),
-                   pbm.SimulateJob(config_json=self.config_json, scene_index=i).SerializeToString())
+                   pbm.SimulateJob(config_json=self.config_json, scene_index=i, references=self.references).SerializeToString())
             for i in range(self.cfg.num_scenes)
         ]
 
@@ -86,10 +124,14 @@ class GeneratePipeline:
             if row.kind == SIMULATE:
                 scene = pbm.SceneState.FromString(payload)
                 self._check_scene(row, scene)
+                if self.generator == "test_distribution" and len(scene.T_world_cams) != 16 * len(self.cfg.cameras):
+                    raise DecodeError(f"{row.job_id}: {len(scene.T_world_cams)} camera numbers; expected "
+                                      f"{16 * len(self.cfg.cameras)} (solved cameras)")
                 return Accepted([("/scene_state", scene)], scene_log_time_ns(row.index), [self.render_job(scene)])
             if row.kind == RENDER:
                 out = pbm.RenderOutput.FromString(payload)
-                scene = pbm.RenderJob.FromString(row.payload).scene
+                job = pbm.RenderJob.FromString(row.payload)
+                scene = job.scene
                 if out.scene_index != row.index or len(out.views) != len(self.cfg.cameras):
                     raise DecodeError(f"render output for scene {out.scene_index} with {len(out.views)} views; "
                                       f"expected scene {row.index} with {len(self.cfg.cameras)}")
@@ -100,7 +142,8 @@ class GeneratePipeline:
                     if len(v.depth_mm) != 2 * w * h or len(v.mask) != 2 * w * h or not v.rgb_png.startswith(b"\x89PNG"):
                         raise DecodeError(f"view {v.view_index}: image sizes do not match {w}x{h}")
                     topics.extend(view_topics(v, ns))
-                topics.extend(scene_topics(scene, list(out.views), self.hulls(), ns))
+                if job.mode != "paste":
+                    topics.extend(scene_topics(scene, list(out.views), self.hulls(), ns))
                 return Accepted(topics, ns, [], images=len(out.views))
             if row.kind == TRAIN:
                 res = pbm.TrainResult.FromString(payload)
@@ -146,3 +189,42 @@ class NoopPipeline:
 
     def accept(self, row: JobRow, payload: bytes) -> Accepted:
         return Accepted([], row.index + 1, [])
+
+
+def load_reference_poses(run: Any) -> dict[str, list[np.ndarray]]:
+    """Ground-truth object poses in the camera frame (T_cam_obj, metres) per class of a real run."""
+    from pathlib import Path
+
+    from factory.domain.transforms import make_transform
+    from factory.errors import ConfigError
+    from factory.store.dataset import read_views
+
+    out: dict[str, list[np.ndarray]] = {}
+    for v in read_views(Path(run)).values():
+        for o in v.labels.objects:
+            if len(o.R_cam_obj) == 9 and len(o.t_cam_obj_mm) == 3:
+                T = make_transform(np.asarray(o.R_cam_obj).reshape(3, 3), np.asarray(o.t_cam_obj_mm) / 1000.0)
+                out.setdefault(o.class_name, []).append(T)
+    if not out:
+        raise ConfigError(str(run), "--reference", "no 6D object poses in this run (import a BOP scene)")
+    return out
+
+
+def make_pipeline(cfg: SceneConfig, generator: str = "generate", *, reference_run: Any = None,
+                  train_args_json: str | None = None) -> tuple[SceneConfig, GeneratePipeline]:
+    """The configuration and pipeline a generator runs; bad input is refused before any job."""
+    from factory.errors import ConfigError
+
+    if generator not in GENERATORS:
+        raise ConfigError("<args>", "--pipeline", f"must be one of {', '.join(GENERATORS)}; got {generator!r}")
+    gcfg = generator_config(cfg, generator)
+    refs = None
+    if generator == "test_distribution":
+        if reference_run is None:
+            raise ConfigError("<args>", "--reference", "the test_distribution pipeline needs a real run with 6D poses")
+        known = set(cfg.class_names)
+        poses = {c: v for c, v in load_reference_poses(reference_run).items() if c in known}
+        if not poses:
+            raise ConfigError(str(reference_run), "--reference", f"no reference pose of any class of {cfg.name}")
+        refs = reference_poses_proto(poses)
+    return gcfg, GeneratePipeline(gcfg, train_args_json, generator=generator, references=refs)

@@ -102,12 +102,22 @@ class ResultAck(_message.Message):
     def __init__(self, accepted: _Optional[bool] = ..., duplicate: _Optional[bool] = ..., reason: _Optional[str] = ..., next: _Optional[_Union[ClaimReply, _Mapping]] = ...) -> None: ...
 
 class SimulateJob(_message.Message):
-    __slots__ = ("config_json", "scene_index")
+    __slots__ = ("config_json", "scene_index", "references")
     CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
     SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
+    REFERENCES_FIELD_NUMBER: _ClassVar[int]
     config_json: str
     scene_index: int
-    def __init__(self, config_json: _Optional[str] = ..., scene_index: _Optional[int] = ...) -> None: ...
+    references: _containers.RepeatedCompositeFieldContainer[ReferencePose]
+    def __init__(self, config_json: _Optional[str] = ..., scene_index: _Optional[int] = ..., references: _Optional[_Iterable[_Union[ReferencePose, _Mapping]]] = ...) -> None: ...
+
+class ReferencePose(_message.Message):
+    __slots__ = ("class_name", "T_cam_obj")
+    CLASS_NAME_FIELD_NUMBER: _ClassVar[int]
+    T_CAM_OBJ_FIELD_NUMBER: _ClassVar[int]
+    class_name: str
+    T_cam_obj: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, class_name: _Optional[str] = ..., T_cam_obj: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class ObjectPose(_message.Message):
     __slots__ = ("instance_id", "asset", "class_name", "class_id", "T_world_obj")
@@ -132,7 +142,7 @@ class DroppedObject(_message.Message):
     def __init__(self, asset: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class SceneState(_message.Message):
-    __slots__ = ("scene_index", "objects", "dropped", "settle_steps", "settled", "T_world_surface", "seed")
+    __slots__ = ("scene_index", "objects", "dropped", "settle_steps", "settled", "T_world_surface", "seed", "T_world_cams", "reference_matches", "solved_cameras")
     SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
     OBJECTS_FIELD_NUMBER: _ClassVar[int]
     DROPPED_FIELD_NUMBER: _ClassVar[int]
@@ -140,6 +150,9 @@ class SceneState(_message.Message):
     SETTLED_FIELD_NUMBER: _ClassVar[int]
     T_WORLD_SURFACE_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
+    T_WORLD_CAMS_FIELD_NUMBER: _ClassVar[int]
+    REFERENCE_MATCHES_FIELD_NUMBER: _ClassVar[int]
+    SOLVED_CAMERAS_FIELD_NUMBER: _ClassVar[int]
     scene_index: int
     objects: _containers.RepeatedCompositeFieldContainer[ObjectPose]
     dropped: _containers.RepeatedCompositeFieldContainer[DroppedObject]
@@ -147,15 +160,20 @@ class SceneState(_message.Message):
     settled: bool
     T_world_surface: _containers.RepeatedScalarFieldContainer[float]
     seed: int
-    def __init__(self, scene_index: _Optional[int] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., dropped: _Optional[_Iterable[_Union[DroppedObject, _Mapping]]] = ..., settle_steps: _Optional[int] = ..., settled: _Optional[bool] = ..., T_world_surface: _Optional[_Iterable[float]] = ..., seed: _Optional[int] = ...) -> None: ...
+    T_world_cams: _containers.RepeatedScalarFieldContainer[float]
+    reference_matches: int
+    solved_cameras: int
+    def __init__(self, scene_index: _Optional[int] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., dropped: _Optional[_Iterable[_Union[DroppedObject, _Mapping]]] = ..., settle_steps: _Optional[int] = ..., settled: _Optional[bool] = ..., T_world_surface: _Optional[_Iterable[float]] = ..., seed: _Optional[int] = ..., T_world_cams: _Optional[_Iterable[float]] = ..., reference_matches: _Optional[int] = ..., solved_cameras: _Optional[int] = ...) -> None: ...
 
 class RenderJob(_message.Message):
-    __slots__ = ("config_json", "scene")
+    __slots__ = ("config_json", "scene", "mode")
     CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
     SCENE_FIELD_NUMBER: _ClassVar[int]
+    MODE_FIELD_NUMBER: _ClassVar[int]
     config_json: str
     scene: SceneState
-    def __init__(self, config_json: _Optional[str] = ..., scene: _Optional[_Union[SceneState, _Mapping]] = ...) -> None: ...
+    mode: str
+    def __init__(self, config_json: _Optional[str] = ..., scene: _Optional[_Union[SceneState, _Mapping]] = ..., mode: _Optional[str] = ...) -> None: ...
 
 class Box2D(_message.Message):
     __slots__ = ("x1", "y1", "x2", "y2")

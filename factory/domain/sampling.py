@@ -42,17 +42,27 @@ def sample_shell_poses(
     elevation_deg: tuple[float, float],
     azimuth_deg: tuple[float, float],
     target: np.ndarray,
+    *,
+    samples: tuple[tuple[float, float], ...] | list = (),
+    target_jitter_m: float = 0.0,
 ) -> list[np.ndarray]:
-    """Camera poses on a spherical shell around `target`, each looking at it."""
+    """Camera poses on a spherical shell around `target`, each looking at it. With `samples`,
+    (distance, elevation) pairs are drawn from them (an empirical distribution) instead of
+    uniformly from the ranges; the target may be jittered so objects are not always centred."""
     poses = []
     for _ in range(count):
-        r = rng.uniform(*radius_m)
-        el = np.radians(rng.uniform(*elevation_deg))
+        if len(samples):
+            r, el_deg = samples[int(rng.integers(len(samples)))]
+            el = np.radians(el_deg)
+        else:
+            r = rng.uniform(*radius_m)
+            el = np.radians(rng.uniform(*elevation_deg))
         az = np.radians(rng.uniform(*azimuth_deg))
-        eye = np.asarray(target, float) + r * np.array(
-            [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
-        )
-        poses.append(look_at(eye, target))
+        tgt = np.asarray(target, float).copy()
+        if target_jitter_m > 0:
+            tgt[:2] += rng.uniform(-target_jitter_m, target_jitter_m, 2)
+        eye = tgt + r * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        poses.append(look_at(eye, tgt))
     return poses
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from factory.config import SceneConfig
 from factory.errors import Fatal
 from schemas import physim_pb2 as pbm
@@ -31,7 +33,17 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
     except (KeyError, TypeError, ValueError) as exc:
         raise Fatal(f"render job {job.job_id}: bad config_json: {exc}") from exc
     renderer = renderer_for(ctx, cfg.render.backend)
-    views = renderer.render_scene(cfg, req.scene.scene_index, objects_from_proto(req.scene))
+    if req.mode == "paste":
+        from workers.render.paste import render_pasted
+
+        return render_pasted(cfg, req.scene.scene_index, renderer).SerializeToString()
+    if req.mode:
+        raise Fatal(f"render job {job.job_id}: unknown mode {req.mode!r}")
+    cams = np.asarray(req.scene.T_world_cams, float)
+    if cams.size % 16:
+        raise Fatal(f"render job {job.job_id}: T_world_cams has {cams.size} numbers, not a multiple of 16")
+    poses = list(cams.reshape(-1, 4, 4)) if cams.size else None
+    views = renderer.render_scene(cfg, req.scene.scene_index, objects_from_proto(req.scene), camera_poses=poses)
     out = pbm.RenderOutput(scene_index=req.scene.scene_index)
     out.views.extend(view_to_proto(v, scene_index=req.scene.scene_index, K=cfg.intrinsics.K) for v in views)
     return out.SerializeToString()

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from factory.config import SceneConfig
+import numpy as np
+
+from factory.config import SceneConfig, scene_camera_poses
+from factory.domain.reference import SolvedRig, solve_rig
+from factory.domain.sampling import rng_for
 from factory.errors import Fatal
 from schemas import physim_pb2 as pbm
 from workers.scene.messages import scene_to_proto
-from workers.simulate.physics import settle
+from workers.simulate.physics import SettledScene, settle
 
 
 def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
@@ -18,4 +22,25 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
     except (KeyError, TypeError, ValueError) as exc:
         raise Fatal(f"simulate job {job.job_id}: bad config_json: {exc}") from exc
     scene = settle(cfg, req.scene_index)
-    return scene_to_proto(scene, seed=cfg.seed).SerializeToString()
+    msg = scene_to_proto(scene, seed=cfg.seed)
+    if req.references:
+        rig = solve_cameras(cfg, scene, req.references)
+        msg.T_world_cams.extend(np.concatenate([T.reshape(-1) for T in rig.T_world_cams]).tolist())
+        msg.reference_matches, msg.solved_cameras = rig.matches, rig.solved
+    return msg.SerializeToString()
+
+
+STAGE_REFERENCE_CAMERAS = 12
+
+
+def solve_cameras(cfg: SceneConfig, scene: SettledScene, references: Any) -> SolvedRig:
+    """Cameras for the test-distribution generator: each one sees a settled object at a real
+    frame's object-in-camera pose; the rest of the scene must be in front of it."""
+    refs: dict[str, list[np.ndarray]] = {}
+    for r in references:
+        if len(r.T_cam_obj) != 16:
+            raise Fatal(f"reference pose of {r.class_name!r} has {len(r.T_cam_obj)} numbers, expected 16")
+        refs.setdefault(r.class_name, []).append(np.asarray(r.T_cam_obj, float).reshape(4, 4))
+    rng = rng_for(cfg.seed, STAGE_REFERENCE_CAMERAS, scene.scene_index)
+    objects = [(o.class_name, o.T_world_obj) for o in scene.objects]
+    return solve_rig(objects, refs, len(cfg.cameras), scene_camera_poses(cfg, scene.scene_index), scene.T_world_surface, rng)

@@ -42,13 +42,23 @@ def choose_objects(cfg: SceneConfig, rng: np.random.Generator) -> list[int]:
     return [int(i) for i in rng.choice(len(cfg.objects), size=n, replace=replace)]
 
 
+def drop_region(cfg: SceneConfig) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Where objects are dropped (surface frame): the support region, or a centred area of it."""
+    xr, yr = support_region(cfg.surface, cfg.scene.margin_m)
+    if cfg.scene.drop_region_m is None:
+        return xr, yr
+    w, d = cfg.scene.drop_region_m
+    cx, cy = (xr[0] + xr[1]) / 2, (yr[0] + yr[1]) / 2
+    return ((max(xr[0], cx - w / 2), min(xr[1], cx + w / 2)), (max(yr[0], cy - d / 2), min(yr[1], cy + d / 2)))
+
+
 def initial_poses(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.Generator) -> list[np.ndarray]:
     """x, y uniform over the surface, rotation uniform on SO(3), z fixed above the surface.
 
     Objects are stacked at increasing heights so no two start interpenetrating; inside a
     bin or tote the stack is capped below the bin's ceiling.
     """
-    xr, yr = support_region(cfg.surface, cfg.scene.margin_m)
+    xr, yr = drop_region(cfg)
     ceiling = inner_height(cfg.surface)
     base_z = cfg.scene.drop_height_m if cfg.scene.placement == "drop" else 0.0
     placed: list[tuple[np.ndarray, float]] = []  # (centre in surface frame, radius)
@@ -102,6 +112,7 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
         bodies = build_world(cfg, assets, poses, client)
         alive = dict(enumerate(bodies))
         fell: set[int] = set()
+        redrops = {k: cfg.scene.redrops for k in alive}
         calm, steps, settled = 0, 0, False
         T_sw = invert(cfg.surface.T)
         while steps < ph.max_steps:
@@ -111,6 +122,11 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
             moving = False
             for k, b in list(alive.items()):
                 pos, _ = pb.getBasePositionAndOrientation(b, physicsClientId=client)
+                if transform_points(T_sw, np.array([pos]))[0, 2] < -0.1 and redrops[k] > 0:
+                    redrops[k] -= 1  # drop it again over the pile, from above everything else
+                    _redrop(cfg, assets[k], b, alive, client, rng)
+                    moving = True
+                    continue
                 if transform_points(T_sw, np.array([pos]))[0, 2] < -0.1:
                     fell.add(k)
                     pb.removeBody(b, physicsClientId=client)
@@ -126,6 +142,23 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
         return _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses)
     finally:
         pb.disconnect(physicsClientId=client)
+
+
+def _redrop(cfg: SceneConfig, asset: PreparedAsset, body: int, alive: dict[int, int], client: int,
+            rng: np.random.Generator) -> None:
+    xr, yr = drop_region(cfg)
+    top = 0.0
+    T_sw = invert(cfg.surface.T)
+    for b in alive.values():
+        if b != body:
+            pos, _ = pb.getBasePositionAndOrientation(b, physicsClientId=client)
+            top = max(top, float(transform_points(T_sw, np.array([pos]))[0, 2]))
+    p = sample_drop_position(rng, xr, yr, top + 2 * asset.radius_m + cfg.scene.drop_height_m)
+    T = cfg.surface.T @ pose_to_matrix(p, sample_rotation(rng))
+    from workers.scene.bodies import set_object_pose
+
+    set_object_pose(body, asset, T, client)
+    pb.resetBaseVelocity(body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=client)
 
 
 def _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses) -> SettledScene:  # type: ignore[no-untyped-def]

@@ -15,20 +15,23 @@ import numpy as np
 import torch
 
 from factory.errors import ConfigError, Fatal
-from factory.evaluation import Detection, GroundTruth, coco_ap, match, success_rate
+from factory.evaluation import Detection, GroundTruth, coco_ap, match, per_image_hits, success_rate
 from factory.store.reader import shards
 from factory.store.writer import ShardWriter
 from schemas import physim_pb2 as pbm
 from workers.train.data import Augment, RunSource, Sample, augment, to_samples, to_tensor
-from workers.train.model import build_detector, device
+from workers.train.model import DEFAULT_ARCH, build_detector, check_arch, device, param_groups
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    arch: str = "mobilenet_v3_large_fpn"
+    arch: str = DEFAULT_ARCH
+    pretrained: str = "imagenet"  # imagenet (weights shipped in a wheel) | none (from scratch)
     steps: int = 200
     batch: int = 4
-    lr: float = 1e-3
+    lr: float = 4e-4  # FPN, RPN and box heads
+    backbone_lr: float = 1e-4  # the pretrained body (ignored from scratch: everything learns at lr)
+    trainable_from_block: int = 5  # stem and blocks before this one stay frozen (pretrained only)
     weight_decay: float = 1e-4
     warmup_steps: int = 20
     clip_norm: float = 10.0
@@ -40,6 +43,8 @@ class TrainConfig:
     augment: bool = True
     min_visib_fract: float = 0.1
     backbone_weights: str | None = None
+    loader_workers: int = -1  # DataLoader worker processes; -1: 0 on CPU, 4 on CUDA
+    amp: bool = True  # mixed precision where it runs (CUDA)
 
 
 Progress = Callable[[int, int, float, dict[str, float], float], None]
@@ -76,22 +81,63 @@ def latest_checkpoint(folder: Path) -> dict[str, Any] | None:
                 continue
     if best is None:
         return None
-    return torch.load(io.BytesIO(best[1]), map_location="cpu", weights_only=False)
+    return load_checkpoint_bytes(best[1], f"{folder}/checkpoint-{best[0]:07d}.pt")
+
+
+def load_checkpoint_bytes(data: bytes, name: str) -> dict[str, Any]:
+    """A checkpoint from bytes: tensors and plain data only, never unpickled objects."""
+    try:
+        ckpt = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises many kinds here
+        raise ConfigError(name, "checkpoint", f"not a loadable weights-only checkpoint: {exc}") from exc
+    if not isinstance(ckpt, dict) or not {"model", "args", "classes"} <= set(ckpt):
+        raise ConfigError(name, "checkpoint", "must be a dict with model, args and classes")
+    return ckpt
 
 
 def load_model(path: Path) -> tuple[torch.nn.Module, list[str], dict[str, Any]]:
     """A model from a training run folder (its latest checkpoint) or a .pt file."""
     path = Path(path)
-    ckpt = latest_checkpoint(path) if path.is_dir() else torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = latest_checkpoint(path) if path.is_dir() else (load_checkpoint_bytes(path.read_bytes(), str(path)) if path.is_file() else None)
     if ckpt is None:
         raise ConfigError(str(path), "--model", "no checkpoint found (a training run folder or a .pt file)")
     args = ckpt["args"]
-    model = build_detector(args["arch"], len(ckpt["classes"]) + 1, min_size=args["min_size"], max_size=args["max_size"])
+    model = build_detector(args["arch"], len(ckpt["classes"]) + 1, min_size=args["min_size"], max_size=args["max_size"],
+                           pretrained="none", trainable_from_block=int(args.get("trainable_from_block", 5)))
     model.load_state_dict(ckpt["model"])
     return model.eval(), list(ckpt["classes"]), ckpt
 
 
+class StepBatches(torch.utils.data.Dataset):
+    """Item k is the whole batch of step k: its images and augmentation come from
+    rng(seed, k), so a resumed or multi-worker run sees exactly the same batches."""
+
+    def __init__(self, samples: list[Sample], cfg: TrainConfig) -> None:
+        self.samples, self.cfg, self.aug = samples, cfg, Augment()
+
+    def __len__(self) -> int:
+        return self.cfg.steps
+
+    def __getitem__(self, step: int) -> tuple[list[torch.Tensor], list[dict[str, torch.Tensor]]]:
+        rng = np.random.default_rng([self.cfg.seed, step])
+        images, targets = [], []
+        for i in rng.integers(0, len(self.samples), self.cfg.batch):
+            s = self.samples[int(i)]
+            img, boxes = augment(s, rng, self.aug) if self.cfg.augment else (s.image, s.boxes)
+            images.append(to_tensor(img))
+            targets.append({"boxes": torch.from_numpy(boxes).float().reshape(-1, 4), "labels": torch.from_numpy(s.labels)})
+        return images, targets
+
+
+def _batches(samples: list[Sample], cfg: TrainConfig, start: int, dev: torch.device) -> torch.utils.data.DataLoader:
+    workers = cfg.loader_workers if cfg.loader_workers >= 0 else (4 if dev.type == "cuda" else 0)
+    return torch.utils.data.DataLoader(StepBatches(samples, cfg), batch_size=None, sampler=range(start, cfg.steps),
+                                       num_workers=workers, pin_memory=dev.type == "cuda",
+                                       persistent_workers=False, prefetch_factor=2 if workers else None)
+
+
 def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Progress | None = None) -> dict[str, Any]:
+    check_arch(cfg.arch, cfg.pretrained)
     classes: list[str] = []
     for s in sources:
         classes += [c for c in s.class_names() if c not in classes]
@@ -101,9 +147,12 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
     dev = device()
     torch.manual_seed(cfg.seed)
     model = build_detector(cfg.arch, len(classes) + 1, min_size=cfg.min_size, max_size=cfg.max_size,
-                           backbone_weights=cfg.backbone_weights).to(dev)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+                           backbone_weights=cfg.backbone_weights, pretrained=cfg.pretrained,
+                           trainable_from_block=cfg.trainable_from_block).to(dev)
+    body_lr = cfg.backbone_lr if cfg.pretrained != "none" else cfg.lr
+    groups = param_groups(model, cfg.lr, body_lr)
+    params = [p for g in groups for p in g["params"]]
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.warmup_steps, cfg.steps))
     start = 0
     resumed = latest_checkpoint(out) if out.exists() else None
@@ -117,21 +166,16 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
         start = int(resumed["step"])
     writer = ShardWriter(out, metadata={"physim.train": {"args": json.dumps(asdict(cfg)), "classes": json.dumps(classes),
                                                           "data": json.dumps([s.name for s in sources]), "device": str(dev)}})
-    aug = Augment()
+    amp = cfg.amp and dev.type == "cuda"
     history: list[dict[str, float]] = []
     model.train()
     t0, last_loss = time.perf_counter(), float("nan")
     try:
-        for step in range(start, cfg.steps):
-            rng = np.random.default_rng([cfg.seed, step])
-            batch = [samples[i] for i in rng.integers(0, len(samples), cfg.batch)]
-            images, targets = [], []
-            for s in batch:
-                img, boxes = augment(s, rng, aug) if cfg.augment else (s.image, s.boxes)
-                images.append(to_tensor(img).to(dev))
-                targets.append({"boxes": torch.from_numpy(boxes).float().reshape(-1, 4).to(dev),
-                                "labels": torch.from_numpy(s.labels).to(dev)})
-            losses = model(images, targets)
+        for step, (images, targets) in zip(range(start, cfg.steps), _batches(samples, cfg, start, dev)):
+            images = [im.to(dev, non_blocking=True) for im in images]
+            targets = [{k: v.to(dev, non_blocking=True) for k, v in t.items()} for t in targets]
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
+                losses = model(images, targets)
             loss = sum(losses.values())
             terms = {k: float(v.detach()) for k, v in losses.items()}
             if not torch.isfinite(loss):
@@ -146,7 +190,7 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
             ips = (done - start) * cfg.batch / (time.perf_counter() - t0)
             eta = (cfg.steps - done) * cfg.batch / ips if ips > 0 else 0.0
             if done % cfg.log_every == 0 or done == cfg.steps:
-                msg = pbm.TrainMetrics(step=done, loss=last_loss, lr=float(sched.get_last_lr()[0]), images_per_s=ips, eta_s=eta)
+                msg = pbm.TrainMetrics(step=done, loss=last_loss, lr=float(sched.get_last_lr()[-1]), images_per_s=ips, eta_s=eta)
                 msg.terms.update(terms)
                 writer.write("/train/metrics", msg, done * 1_000_000)
                 history.append({"step": done, "loss": last_loss})
@@ -160,8 +204,11 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
                 writer.commit()
     finally:
         writer.finish()
+    seconds = time.perf_counter() - t0
+    trained = (cfg.steps - start) * cfg.batch
     return {"classes": classes, "images": len(samples), "start_step": start, "steps": cfg.steps, "final_loss": last_loss,
-            "history": history, "seconds": round(time.perf_counter() - t0, 1), "device": str(dev)}
+            "history": history, "seconds": round(seconds, 1), "device": str(dev),
+            "images_per_s": round(trained / seconds, 3) if seconds > 0 and trained else 0.0}
 
 
 @torch.inference_mode()
@@ -181,7 +228,9 @@ def evaluate(model: torch.nn.Module, classes: list[str], source: RunSource, *, s
     eval_classes = source.class_names()
     common = [c for c in eval_classes if c in classes]
     samples = to_samples(source, common, min_visib_fract=min_visib_fract)
+    t0 = time.perf_counter()
     preds = predict(model, [s.image for s in samples])
+    infer_s = time.perf_counter() - t0
     gts, dets, sizes = [], [], {}
     for i, (s, p) in enumerate(zip(samples, preds)):
         sizes[i] = (s.image.shape[1], s.image.shape[0])
@@ -192,9 +241,13 @@ def evaluate(model: torch.nn.Module, classes: list[str], source: RunSource, *, s
                 dets.append(Detection(i, common.index(name) + 1, tuple(map(float, b)), float(sc)))
     succ = success_rate(gts, dets, score_threshold=score_threshold)
     ap = coco_ap(gts, dets, list(range(1, len(common) + 1)), sizes)
+    per_image = per_image_hits(gts, dets, score_threshold=score_threshold)
     report = {
         "run": source.name, "images": len(samples), "objects": len(gts), "score_threshold": score_threshold,
         "success_rate": succ["success_rate"], "AP": ap["AP"], "AP50": ap["AP50"],
+        "hits": succ["hits"], "false_positives": succ["false_positives"],
+        "ms_per_image": round(1000 * infer_s / max(1, len(samples)), 1), "device": str(next(model.parameters()).device),
+        "per_image": {f"{s.key[1]}/{s.key[2]}": list(per_image.get(i, (0, 0))) for i, s in enumerate(samples)},
         "per_class": {c: {"success_rate": succ["per_class"].get(k + 1, 0.0), **ap["per_class"].get(k + 1, {})}
                       for k, c in enumerate(common)},
     }
