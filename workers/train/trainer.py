@@ -133,7 +133,10 @@ def _batches(samples: list[Sample], cfg: TrainConfig, start: int, dev: torch.dev
     workers = cfg.loader_workers if cfg.loader_workers >= 0 else (4 if dev.type == "cuda" else 0)
     return torch.utils.data.DataLoader(StepBatches(samples, cfg), batch_size=None, sampler=range(start, cfg.steps),
                                        num_workers=workers, pin_memory=dev.type == "cuda",
-                                       persistent_workers=False, prefetch_factor=2 if workers else None)
+                                       persistent_workers=False, prefetch_factor=2 if workers else None,
+                                       # its own generator: making the iterator must not draw from the global
+                                       # RNG, whose state a resumed run restores from the checkpoint
+                                       generator=torch.Generator().manual_seed(cfg.seed + start))
 
 
 def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Progress | None = None) -> dict[str, Any]:
