@@ -366,6 +366,11 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         summary["reference_matches"] = sum(s.reference_matches for s in states)
         summary["objects"] = sum(len(s.objects) for s in states)
         summary["solved_cameras"] = sum(s.solved_cameras for s in states)
+        from factory.store.dataset import summarize
+
+        full = summarize(data / gcfg.name)
+        summary["visib_fract_histogram"] = full["visib_fract_histogram"]
+        summary["mean_visib_fract"] = round(full["mean_visib_fract"], 3)
         return summary
 
     methods = tuple(m for m in args.methods.split(",") if m)

@@ -200,8 +200,10 @@ class Coordinator:
         return self._claim_for(req.worker_id, kind)
 
     def _claim_for(self, worker_id: str, kind: str) -> pbm.ClaimReply:
-        if kind not in self.pipeline.kinds:
-            return pbm.ClaimReply(reason=f"no {kind} jobs in run {self.run}", run=self.run)
+        if kind not in self.pipeline.kinds:  # e.g. simulate for the uniform pipeline: done once the run is
+            with self._stage_lock:
+                done = self.table.unfinished() == 0
+            return pbm.ClaimReply(reason="done" if done else f"no {kind} jobs in run {self.run}", run=self.run)
         if worker_id not in self._alive:
             # a worker gets jobs only once its liveliness token is seen, so its death requeues them at once
             return pbm.ClaimReply(reason="no-liveliness", run=self.run)

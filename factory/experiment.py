@@ -91,9 +91,13 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
         note(f"training: {method}")
         t = time.time()
         tcfg = TrainConfig(arch=arch or DEFAULT_ARCH, pretrained=pretrained, steps=budget.steps, batch=budget.batch,
-                           min_size=budget.min_size, max_size=budget.max_size, checkpoint_every=max(budget.steps, 1),
+                           min_size=budget.min_size, max_size=budget.max_size, checkpoint_every=max(1, min(100, budget.steps)),
                            warmup_steps=max(1, min(50, budget.steps // 10)), seed=cfg.seed)
-        res = train(tcfg, [LocalRun(out / "data" / gcfg.name)], out / f"model-{method}")
+        def shown(step: int, total: int, loss: float, terms: dict, ips: float, method: str = method) -> None:
+            if step % 25 == 0 or step == total:
+                note(f"training {method}: step {step}/{total}, loss {loss:.3f}, {ips:.2f} images/s")
+
+        res = train(tcfg, [LocalRun(out / "data" / gcfg.name)], out / f"model-{method}", progress=shown)
         timing[method]["train_s"] = round(time.time() - t, 1)
         model, classes, _ = load_model(out / f"model-{method}")
         note(f"evaluating: {method}")
@@ -136,6 +140,22 @@ def _write_report(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, r
         text += f"\nBest: **{best['method']}** at {best['success_rate']:.3f} success.\n"
     for k, d in diffs.items():
         text += f"\n{k}: {d['difference']:+.3f} (95% bootstrap over {d['frames']} frames: {d['low']:+.3f} .. {d['high']:+.3f})"
+    for m, run in data_runs.items():
+        if m == "test_distribution" and "reference_matches" in run:
+            text += (f"\n\ntest_distribution: {run['solved_cameras']} of {len(cfg.cameras) * budget.scenes} cameras solved from "
+                     f"reference poses; {run['reference_matches']} of {run['objects']} settled objects seen at a reference pose "
+                     "(15 deg / 5 cm)")
+    real_hist = _real_visibility(real_run)
+    report["real_visib_fract_histogram"] = real_hist
+    hists = [(m, r["visib_fract_histogram"]) for m, r in data_runs.items() if "visib_fract_histogram" in r]
+    if hists:
+        text += "\n\nVisible fraction of the labelled objects (10 bins over 0..1, share of objects):\n\n| run | "
+        text += " | ".join(f"{k / 10:.1f}" for k in range(10)) + " | mean |\n|---|" + "---|" * 11 + "\n"
+        for name, h in [("real " + real_run.name, real_hist["histogram"])] + hists:
+            tot = max(1, sum(h))
+            mean = sum((k + 0.5) / 10 * c for k, c in enumerate(h)) / tot
+            text += f"| {name} | " + " | ".join(f"{c / tot:.2f}" for c in h) + f" | {mean:.2f} |\n"
+    (out / "table1.json").write_text(json.dumps(report, indent=2))
     classes = sorted({c for r in ordered for c in r["per_class"]})
     if classes:
         text += "\n\n| method | " + " | ".join(classes) + " |\n|---|" + "---|" * len(classes) + "\n"
@@ -144,6 +164,13 @@ def _write_report(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, r
     (out / "table1.md").write_text(text)
     bar_chart(ordered, out / "table1.png")
     return report
+
+
+def _real_visibility(real_run: Path) -> dict[str, Any]:
+    from factory.store.dataset import summarize
+
+    s = summarize(real_run)
+    return {"histogram": s["visib_fract_histogram"], "mean": round(s["mean_visib_fract"], 3)}
 
 
 def bar_chart(rows: list[dict[str, Any]], path: Path) -> None:

@@ -57,6 +57,13 @@ def read_view(folder: Path, scene: int, view: int) -> pbm.ViewImages | None:
     return read_views(folder, scene).get((scene, view))
 
 
+def visibility_histogram(visib: list[float], bins: int = 10) -> list[int]:
+    """Counts of visible objects' visible fraction in `bins` equal bins over [0, 1]."""
+    import numpy as np
+
+    return [int(c) for c in np.histogram(np.clip(visib, 0.0, 1.0), bins=bins, range=(0.0, 1.0))[0]]
+
+
 def summarize(folder: Path) -> dict[str, Any]:
     """What `factory inspect` reports."""
     channels: Counter[str] = Counter()
@@ -102,6 +109,7 @@ def summarize(folder: Path) -> dict[str, Any]:
         "images_per_class": dict(sorted(per_class_images.items())),
         "instances_per_class": dict(sorted(per_class_instances.items())),
         "mean_visib_fract": sum(visib) / len(visib) if visib else 0.0,
+        "visib_fract_histogram": visibility_histogram(visib),
         "low_visibility_labels": low_vis,
         "dropped_objects": dict(dropped),
         "failed_jobs": failures,

@@ -33,6 +33,7 @@ def test_table1_smoke(shared_data, tmp_path):
     report = last_json(proc.stdout)
     methods = [r["method"] for r in report["rows"]]
     assert methods == ["uniform", "physics", "physics_light", "test_distribution"]
+    r = report["rows"][0]
     sizes = {r["training_images"] for r in report["rows"]}
     assert len(sizes) == 1 and sizes.pop() > 0  # equal-size training sets
     for r in report["rows"]:
@@ -42,3 +43,12 @@ def test_table1_smoke(shared_data, tmp_path):
     assert (out / "table1.png").stat().st_size > 5000
     for m in methods:
         assert (out / f"eval-{m}" / "report.json").is_file() and (out / f"eval-{m}" / "detections.png").is_file()
+        # every training set is a run of the factory: job table, MCAP shards, its generator in the metadata
+        assert (out / "data" / f"lmo-{m}" / "jobs.sqlite").is_file()
+        assert report["data_runs"][m]["failures"] == 0 and report["data_runs"][m]["images"] == r["training_images"]
+    assert report["data_runs"]["test_distribution"]["reference_matches"] > 0
+    assert report["data_runs"]["test_distribution"]["solved_cameras"] > 0
+    d = report["differences"]["physics - uniform"]
+    assert d["low"] <= d["difference"] <= d["high"] and d["frames"] == 40
+    assert "95% bootstrap" in (out / "table1.md").read_text() and report["best"] in methods
+    assert set(report["timing_s"]["physics"]) == {"generate_s", "train_s", "evaluate_s"}
