@@ -235,3 +235,57 @@ def test_depth_noise_and_jitter_take_effect_when_enabled(cfg, scenes, renderer):
     noisy_v = renderer.render_scene(noisy, 0, scenes[0].objects)[0]
     assert not np.array_equal(clean_v.depth_mm, noisy_v.depth_mm) and not np.array_equal(clean_v.rgb, noisy_v.rgb)
     assert np.array_equal(clean_v.mask, noisy_v.mask)
+
+
+def test_piles_touch_and_nothing_is_lost(shared_data, renderer):
+    """examples/lmo.toml drops its objects over a small region: piles that occlude, re-dropped
+    when something falls off, so no object is lost."""
+    from factory.config import load_config
+
+    cfg = load_config(ROOT / "examples" / "lmo.toml")
+    lost, touching, visib = 0, 0, []
+    for i in range(4):
+        s = settle(cfg, i)
+        lost += len(s.dropped)
+        centres = np.array([o.T_world_obj[:3, 3] for o in s.objects])
+        radii = {o.name: prepare_asset(o).radius_m for o in cfg.objects}
+        r = np.array([radii[o.asset] for o in s.objects])
+        d = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+        touching += int(np.any((d < (r[:, None] + r[None])) & ~np.eye(len(r), dtype=bool)))
+        visib += [lab.visib_fract for v in renderer.render_scene(cfg, i, s.objects)[:2] for lab in v.labels if lab.in_view]
+    assert lost == 0 and touching == 4
+    assert np.mean(visib) < 0.92  # objects occlude each other (a flat layout would be ~1.0)
+
+
+def test_redrops_bring_fallen_objects_back():
+    small = {"kind": "table", "size": [0.16, 0.16, 0.05]}
+    base = table_config(num_scenes=4, surface=small, scene={"objects": [5, 6], "margin_m": 0.0, "drop_height_m": 0.15},
+                        cameras={"look_at": [{"eye": [0.4, 0.0, 0.5], "target": [0, 0, 0]}]})
+    plain = parse_config(base)
+    redrop = parse_config({**base, "scene": {**base["scene"], "redrops": 4, "drop_region_m": [0.08, 0.08]}})
+    lost_plain = sum(len(settle(plain, i).dropped) for i in range(4))
+    lost_redrop = sum(len(settle(redrop, i).dropped) for i in range(4))
+    assert lost_plain >= 2 and lost_redrop < lost_plain
+    with pytest.raises(Exception, match="drop_region_m"):
+        parse_config({**base, "scene": {"drop_region_m": [0.0, 0.1]}})
+
+
+def test_vhacd_collision_of_a_millimetre_model_has_its_real_size(shared_data):
+    """`collision = "vhacd"` on a BOP model in mm (scale 0.001): the decomposition is built from
+    scaled vertices, so it must not be scaled a second time."""
+    from dataclasses import replace as dc_replace
+
+    from factory.config import load_config
+    from workers.scene.bodies import create_object
+
+    cfg = load_config(ROOT / "examples" / "lmo.toml")
+    duck = dc_replace(next(o for o in cfg.objects if o.name == "duck"), collision="vhacd")
+    asset = prepare_asset(duck)
+    client = pb.connect(pb.DIRECT)
+    try:
+        body = create_object(asset, np.eye(4), client, visual=False)
+        lo, hi = (np.array(v) for v in pb.getAABB(body, physicsClientId=client))
+    finally:
+        pb.disconnect(client)
+    extent = asset.vertices.max(axis=0) - asset.vertices.min(axis=0)
+    np.testing.assert_allclose(hi - lo, extent, rtol=0.25, atol=0.01)

@@ -59,7 +59,8 @@ def collision_shape(asset: PreparedAsset, client: int) -> int:
     if mode == "hull":
         return pb.createCollisionShape(pb.GEOM_MESH, vertices=asset.hull_vertices.tolist(), physicsClientId=client)
     path = vhacd_decomposition(asset, client) if mode == "vhacd" else mode
-    scale = [1.0, 1.0, 1.0] if mode != asset.spec.collision else list(asset.spec.scale)
+    # a decomposition is built from the already scaled vertices; a user's collision file is in model units
+    scale = [1.0, 1.0, 1.0] if mode == "vhacd" else list(asset.spec.scale)
     return pb.createCollisionShape(pb.GEOM_MESH, fileName=path, meshScale=scale, physicsClientId=client)
 
 
