@@ -38,7 +38,7 @@ def test_shipped_weights_recognise_a_real_frame_with_the_tf_normalisation(shared
     with torch.no_grad():
         feats = body(tf_norm)
         x_ref = net._swish(net._bn0(net._conv_stem(tf_norm)))
-        for i, block in enumerate(net._blocks[: TAPS[-1] + 1]):
+        for block in net._blocks[: TAPS[-1] + 1]:
             x_ref = block(x_ref)
     np.testing.assert_allclose(feats["2"].numpy(), x_ref.numpy(), rtol=1e-4, atol=1e-4)
 
