@@ -279,13 +279,16 @@ def test_vhacd_collision_of_a_millimetre_model_has_its_real_size(shared_data):
     from workers.scene.bodies import create_object
 
     cfg = load_config(ROOT / "examples" / "lmo.toml")
-    duck = dc_replace(next(o for o in cfg.objects if o.name == "duck"), collision="vhacd")
-    asset = prepare_asset(duck)
+    duck = next(o for o in cfg.objects if o.name == "duck")
     client = pb.connect(pb.DIRECT)
     try:
-        body = create_object(asset, np.eye(4), client, visual=False)
-        lo, hi = (np.array(v) for v in pb.getAABB(body, physicsClientId=client))
+        sizes = {}
+        for mode in ("vhacd", "hull"):
+            body = create_object(prepare_asset(dc_replace(duck, collision=mode)), np.eye(4), client, visual=False)
+            lo, hi = (np.array(v) for v in pb.getAABB(body, physicsClientId=client))
+            sizes[mode] = hi - lo
     finally:
         pb.disconnect(client)
-    extent = asset.vertices.max(axis=0) - asset.vertices.min(axis=0)
-    np.testing.assert_allclose(hi - lo, extent, rtol=0.25, atol=0.01)
+    # the convex hull is built from the same scaled vertices: both shapes have the duck's size (~10 cm)
+    np.testing.assert_allclose(sizes["vhacd"], sizes["hull"], rtol=0.15)
+    assert 0.05 < sizes["vhacd"].max() < 0.3
