@@ -449,12 +449,7 @@ def _objects_from(src: _Fields, base_dir: Path) -> list[ObjectSpec]:
     if "bop" in src.table:
         root = _resolve_path(src.string("bop"), base_dir, src, "bop", directory=True)
         info_path = root / "models_info.json"
-        if not info_path.is_file():
-            raise ConfigError(str(root), "models_info.json", "missing: a BOP models/ folder has one")
-        try:
-            info = json.loads(info_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ConfigError(str(info_path), "<file>", f"not valid JSON: {exc}") from exc
+        info = _read_json(root, "models_info.json", "a BOP models/ folder has one")
         for key in sorted(info, key=int):
             mesh = root / f"obj_{int(key):06d}.ply"
             if not mesh.is_file():
@@ -554,18 +549,23 @@ def shell_poses(shell: CameraShell, seed: int, scene_index: int) -> list[np.ndar
                               samples=shell.samples, target_jitter_m=shell.target_jitter_m)
 
 
+def _read_json(folder: Path, name: str, why: str) -> Any:
+    path = folder / name
+    if not path.is_file():
+        raise ConfigError(str(folder), name, f"missing: {why}")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(str(path), "<file>", f"not valid JSON: {exc}") from exc
+
+
 def bop_camera_samples(scene_dir: Path) -> tuple[tuple[float, float], ...]:
     """(distance m, elevation deg) of the camera over the objects in every frame of a BOP scene.
 
     The objects' centroid is the target; the resting plane's normal is the mean model z axis
     (BOP models of table-top sets stand on their z = 0 plane, so z is up)."""
     path = scene_dir / "scene_gt.json"
-    if not path.is_file():
-        raise ConfigError(str(scene_dir), "scene_gt.json", "missing: a BOP scene folder has one")
-    try:
-        gt = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ConfigError(str(path), "<file>", f"not valid JSON: {exc}") from exc
+    gt = _read_json(scene_dir, "scene_gt.json", "a BOP scene folder has one")
     out = []
     for frame, objs in sorted(gt.items(), key=lambda kv: int(kv[0])):
         try:
