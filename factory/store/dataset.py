@@ -87,7 +87,8 @@ def summarize(folder: Path) -> dict[str, Any]:
                 if o.px_count_visib > 0:
                     per_class_instances[o.class_name] += 1
                     seen.add(o.class_name)
-                    visib.append(o.visib_fract)
+                    if o.px_count_all > 0:  # a known visible fraction
+                        visib.append(o.visib_fract)
                 low_vis += int(o.low_visibility)
             per_class_images.update(seen)
         elif m.topic == "/scene_state":

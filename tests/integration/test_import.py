@@ -114,3 +114,18 @@ def test_malformed_folders_fail_clearly(shared_data, tmp_path):
     with pytest.raises(ConfigError, match=r"frame-000003.segm.png: values: \[7\]"):
         import_apc(apc, tmp_path / "out2")
     assert not list((tmp_path / "out2").glob("*.mcap")) if (tmp_path / "out2").exists() else True
+
+
+def test_imported_segmentation_labels_are_evaluation_targets(apc_run, lmo_run):
+    """APC labels come from a segmentation (no amodal extent, so no visible fraction): the
+    detection samples keep them; LM-O's partly hidden objects are filtered by visibility."""
+    from workers.train.data import LocalRun, to_samples
+
+    classes = ["creativity_chenille_stems", "kleenex_tissue_box", "laugh_out_loud_joke_book"]
+    samples = to_samples(LocalRun(apc_run), classes)
+    per_view = [len(s.boxes) for s in samples]
+    assert len(samples) == 15 and sum(per_view) >= 35 and max(per_view) == 3
+    lmo = LocalRun(lmo_run)
+    kept = sum(len(s.boxes) for s in to_samples(lmo, lmo.class_names(), min_visib_fract=0.1, min_px=0))
+    hidden = sum(1 for v in lmo.views() for o in v.labels.objects if o.visib_fract < 0.1)
+    assert hidden > 0 and kept == sum(len(v.labels.objects) for v in lmo.views()) - hidden

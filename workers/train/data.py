@@ -88,7 +88,8 @@ def to_samples(source: RunSource, classes: list[str], *, min_visib_fract: float 
     for v in source.views():
         boxes, labels = [], []
         for o in v.labels.objects:
-            if o.class_name not in classes or o.px_count_visib < min_px or o.visib_fract < min_visib_fract:
+            known = o.px_count_all > 0  # imported segmentations (APC) have no amodal extent, so no visible fraction
+            if o.class_name not in classes or o.px_count_visib < min_px or (known and o.visib_fract < min_visib_fract):
                 continue
             b = o.visible_box
             if b.x2 - b.x1 < 2 or b.y2 - b.y1 < 2:
