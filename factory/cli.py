@@ -91,6 +91,9 @@ def _summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
         "labels": sum(summ["instances_per_class"].values()), "failures": len(st["failures"]),
         "dropped_objects": summ["dropped_objects"], "elapsed_s": round(elapsed_s, 2),
         "images_per_s": round(summ["images"] / elapsed_s, 2) if elapsed_s > 0 else 0.0, "rejected": st["rejected"],
+        "objects": summ["settled_objects"], "solved_cameras": summ["solved_cameras"],
+        "reference_matches": summ["reference_matches"], "visib_fract_histogram": summ["visib_fract_histogram"],
+        "mean_visib_fract": round(summ["mean_visib_fract"], 3),
     }
     from rich.table import Table
 
@@ -103,7 +106,7 @@ def _summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
     return out
 
 
-def serve_locally(coord, n_workers: int, endpoint: str, *, quiet: bool = False) -> dict:  # type: ignore[no-untyped-def]
+def serve_locally(coord, n_workers: int, endpoint: str) -> dict:  # type: ignore[no-untyped-def]
     """Run a coordinator until its run is done, with `n_workers` local worker processes (0: only
     workers that connect from elsewhere); the run's summary."""
     import subprocess
@@ -360,17 +363,6 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"))
         if summary["failures"]:
             raise FactoryError(f"run {gcfg.name}: {summary['failures']} jobs failed; see `factory inspect {data / gcfg.name}`")
-        from factory.store.reader import iter_messages
-
-        states = [m.message for m in iter_messages(data / gcfg.name, {"/scene_state"})]
-        summary["reference_matches"] = sum(s.reference_matches for s in states)
-        summary["objects"] = sum(len(s.objects) for s in states)
-        summary["solved_cameras"] = sum(s.solved_cameras for s in states)
-        from factory.store.dataset import summarize
-
-        full = summarize(data / gcfg.name)
-        summary["visib_fract_histogram"] = full["visib_fract_histogram"]
-        summary["mean_visib_fract"] = round(full["mean_visib_fract"], 3)
         return summary
 
     methods = tuple(m for m in args.methods.split(",") if m)

@@ -91,7 +91,7 @@ class Coordinator:
             d.pop("source", None)
             return d
 
-        generator = getattr(self.pipeline, "generator", "generate")
+        generator = self.pipeline.generator
         if stored is None:
             self.table.set_meta("config_json", self.pipeline.config_json)
             self.table.set_meta("generator", generator)
@@ -104,7 +104,7 @@ class Coordinator:
             "physim.config": {"config_json": self.pipeline.config_json, "source": self.cfg.source},
             "physim.run": {"run": self.run, "seed": str(self.cfg.seed), "num_scenes": str(self.cfg.num_scenes),
                            "class_names": json.dumps(self.cfg.class_names), "source": "synthetic",
-                           "generator": getattr(self.pipeline, "generator", "generate")},
+                           "generator": self.pipeline.generator},
             "physim.versions": _versions(),
         }
 
@@ -199,19 +199,19 @@ class Coordinator:
             return pbm.ClaimReply(reason="ClaimRequest needs worker_id and the kind of its key")
         return self._claim_for(req.worker_id, kind)
 
+    def _run_done(self) -> bool:
+        with self._stage_lock:
+            return self.table.unfinished() == 0
+
     def _claim_for(self, worker_id: str, kind: str) -> pbm.ClaimReply:
         if kind not in self.pipeline.kinds:  # e.g. simulate for the uniform pipeline: done once the run is
-            with self._stage_lock:
-                done = self.table.unfinished() == 0
-            return pbm.ClaimReply(reason="done" if done else f"no {kind} jobs in run {self.run}", run=self.run)
+            return pbm.ClaimReply(reason="done" if self._run_done() else f"no {kind} jobs in run {self.run}", run=self.run)
         if worker_id not in self._alive:
             # a worker gets jobs only once its liveliness token is seen, so its death requeues them at once
             return pbm.ClaimReply(reason="no-liveliness", run=self.run)
         row = self.table.claim(kind, worker_id, self.lease_s)
         if row is None:
-            with self._stage_lock:
-                done = self.table.unfinished() == 0
-            return pbm.ClaimReply(reason="done" if done else "idle", run=self.run)
+            return pbm.ClaimReply(reason="done" if self._run_done() else "idle", run=self.run)
         self.workers.setdefault(worker_id, set()).add(kind)
         job = pbm.Job(job_id=row.job_id, run=self.run, kind=row.kind, index=row.index, seed=row.seed,
                       attempt=row.attempts, payload=row.payload, lease_s=self.lease_s)

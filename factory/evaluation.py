@@ -124,11 +124,11 @@ def per_image_hits(gts: list[GroundTruth], dets: list[Detection], *, iou: float 
     return {k: (v[0], v[1]) for k, v in sorted(out.items())}
 
 
-def bootstrap_difference(a: dict[int, tuple[int, int]], b: dict[int, tuple[int, int]], *, samples: int = 10_000,
+def bootstrap_difference(a: dict[Any, Any], b: dict[Any, Any], *, samples: int = 10_000,
                          seed: int = 0, level: float = 0.95) -> dict[str, float]:
     """Success rate of `a` minus `b` with a paired percentile bootstrap over frames (the same
     frames resampled for both): the difference and its `level` interval."""
-    frames = sorted(set(a) & set(b))
+    frames = sorted(set(a) & set(b))  # frame ids (ints, or "scene/view" keys of an evaluation report)
     if not frames:
         return {"difference": 0.0, "low": 0.0, "high": 0.0, "frames": 0}
     ha, hb = np.array([a[f][0] for f in frames], float), np.array([b[f][0] for f in frames], float)

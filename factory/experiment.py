@@ -55,11 +55,7 @@ Generate = Callable[[SceneConfig, GeneratePipeline, Path], dict[str, Any]]
 def _paired(rows: dict[str, dict[str, Any]], a: str, b: str) -> dict[str, float] | None:
     if a not in rows or b not in rows:
         return None
-    pa = {k: tuple(v) for k, v in rows[a]["per_image"].items()}
-    pb = {k: tuple(v) for k, v in rows[b]["per_image"].items()}
-    keys = sorted(set(pa) & set(pb))
-    idx = {k: i for i, k in enumerate(keys)}
-    return bootstrap_difference({idx[k]: pa[k] for k in keys}, {idx[k]: pb[k] for k in keys})
+    return bootstrap_difference(rows[a]["per_image"], rows[b]["per_image"])
 
 
 def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, generate: Generate, *,
@@ -81,6 +77,7 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
             progress(msg)
 
     pipes = {m: make_pipeline(base, m, reference_run=real_run) for m in methods}  # bad input fails before any job
+    real_hist = _real_visibility(real_run)
     for method in methods:
         gcfg, pipe = pipes[method]
         note(f"generating: {method}")
@@ -111,12 +108,12 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
                         "per_image": rep["per_image"]}
         if method == "test_distribution":
             rows[method]["reference_matches"] = data_runs[method].get("reference_matches")
-        report = _write_report(cfg, real_run, out, budget, rows, timing, data_runs, score_threshold, arch or DEFAULT_ARCH,
-                               pretrained, time.time() - t0)
+        report = _write_report(cfg, real_run, real_hist, out, budget, rows, timing, data_runs, score_threshold,
+                               arch or DEFAULT_ARCH, pretrained, time.time() - t0)
     return report
 
 
-def _write_report(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, rows: dict[str, dict[str, Any]],
+def _write_report(cfg: SceneConfig, real_run: Path, real_hist: dict[str, Any], out: Path, budget: Budget, rows: dict[str, dict[str, Any]],
                   timing: dict[str, dict[str, float]], data_runs: dict[str, Any], score_threshold: float, arch: str,
                   pretrained: str, seconds: float) -> dict[str, Any]:
     """table1.json / .md / .png from the rows so far (written after every method)."""
@@ -128,8 +125,8 @@ def _write_report(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, r
               "score_threshold": score_threshold, "rows": [{k: v for k, v in r.items() if k != "per_image"} for r in ordered],
               "differences": diffs, "best": best["method"] if best else None, "timing_s": timing,
               "data_runs": data_runs, "seconds": round(seconds, 1),
-              "paper": {"uniform": 0.31, "physics": "0.64-0.70", "physics_light": "0.64-0.79", "self_learning": 0.82}}
-    (out / "table1.json").write_text(json.dumps(report, indent=2))
+              "paper": {"uniform": 0.31, "physics": "0.64-0.70", "physics_light": "0.64-0.79", "self_learning": 0.82},
+              "real_visib_fract_histogram": real_hist}
     lines = ["| method | training images | steps | success rate (IoU > 0.5) | AP | AP50 | worst class |", "|---|---|---|---|---|---|---|"]
     for r in ordered:
         worst = min(r["per_class"].items(), key=lambda kv: kv[1]) if r["per_class"] else ("-", 0.0)
@@ -140,13 +137,11 @@ def _write_report(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, r
         text += f"\nBest: **{best['method']}** at {best['success_rate']:.3f} success.\n"
     for k, d in diffs.items():
         text += f"\n{k}: {d['difference']:+.3f} (95% bootstrap over {d['frames']} frames: {d['low']:+.3f} .. {d['high']:+.3f})"
-    for m, run in data_runs.items():
-        if m == "test_distribution" and "reference_matches" in run:
-            text += (f"\n\ntest_distribution: {run['solved_cameras']} of {len(cfg.cameras) * budget.scenes} cameras solved from "
-                     f"reference poses; {run['reference_matches']} of {run['objects']} settled objects seen at a reference pose "
-                     "(15 deg / 5 cm)")
-    real_hist = _real_visibility(real_run)
-    report["real_visib_fract_histogram"] = real_hist
+    run = data_runs.get("test_distribution")
+    if run is not None and "reference_matches" in run:
+        text += (f"\n\ntest_distribution: {run['solved_cameras']} of {len(cfg.cameras) * budget.scenes} cameras solved from "
+                 f"reference poses; {run['reference_matches']} of {run['objects']} settled objects seen at a reference pose "
+                 "(15 deg / 5 cm)")
     hists = [(m, r["visib_fract_histogram"]) for m, r in data_runs.items() if "visib_fract_histogram" in r]
     if hists:
         text += "\n\nVisible fraction of the labelled objects (10 bins over 0..1, share of objects):\n\n| run | "

@@ -34,8 +34,6 @@ def generator_config(cfg: SceneConfig, generator: str) -> SceneConfig:
     """The configuration a generator runs: lighting fixed or randomised, the run named after it."""
     from dataclasses import replace
 
-    if generator not in GENERATORS:
-        raise ValueError(f"pipeline must be one of {', '.join(GENERATORS)}; got {generator!r}")
     if generator == "generate":
         return cfg
     lit = generator == "physics_light"
@@ -173,6 +171,7 @@ class NoopPipeline:
     """N jobs whose handlers do nothing: measures the queue itself."""
 
     kinds = ("noop",)
+    generator = "noop"
 
     def stage_jobs(self, table: JobTable) -> list[NewJob]:
         return []

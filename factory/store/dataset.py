@@ -75,6 +75,7 @@ def summarize(folder: Path) -> dict[str, Any]:
     low_vis = 0
     visib: list[float] = []
     dropped: Counter[str] = Counter()
+    settled_objects = solved_cameras = reference_matches = 0  # test_distribution: cameras solved from reference poses
     failures = []
     for m in iter_messages(folder):
         channels[m.topic] += 1
@@ -94,6 +95,9 @@ def summarize(folder: Path) -> dict[str, Any]:
         elif m.topic == "/scene_state":
             settled_scenes.add(m.message.scene_index)
             dropped.update(d.reason for d in m.message.dropped)
+            settled_objects += len(m.message.objects)
+            solved_cameras += m.message.solved_cameras
+            reference_matches += m.message.reference_matches
         elif m.topic == "/failures":
             failures.append({"job_id": m.message.job_id, "attempts": m.message.attempts, "error": m.message.error})
     jobs = _job_counts(folder)
@@ -113,6 +117,9 @@ def summarize(folder: Path) -> dict[str, Any]:
         "visib_fract_histogram": visibility_histogram(visib),
         "low_visibility_labels": low_vis,
         "dropped_objects": dict(dropped),
+        "settled_objects": settled_objects,
+        "solved_cameras": solved_cameras,
+        "reference_matches": reference_matches,
         "failed_jobs": failures,
         "jobs": jobs,
         "metadata": sorted(meta),

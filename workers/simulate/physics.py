@@ -12,7 +12,7 @@ from factory.config import SceneConfig
 from factory.domain.sampling import STAGE_SIMULATE, rng_for, sample_drop_position, sample_rotation
 from factory.domain.surface import inner_height, support_region
 from factory.domain.transforms import invert, pose_to_matrix, transform_points
-from workers.scene.bodies import create_object, create_surface, object_pose
+from workers.scene.bodies import create_object, create_surface, object_pose, set_object_pose
 
 
 @dataclass(frozen=True)
@@ -122,12 +122,13 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
             moving = False
             for k, b in list(alive.items()):
                 pos, _ = pb.getBasePositionAndOrientation(b, physicsClientId=client)
-                if transform_points(T_sw, np.array([pos]))[0, 2] < -0.1 and redrops[k] > 0:
+                fallen = transform_points(T_sw, np.array([pos]))[0, 2] < -0.1
+                if fallen and redrops[k] > 0:
                     redrops[k] -= 1  # drop it again over the pile, from above everything else
                     _redrop(cfg, assets[k], b, alive, client, rng)
                     moving = True
                     continue
-                if transform_points(T_sw, np.array([pos]))[0, 2] < -0.1:
+                if fallen:
                     fell.add(k)
                     pb.removeBody(b, physicsClientId=client)
                     del alive[k]
@@ -155,8 +156,6 @@ def _redrop(cfg: SceneConfig, asset: PreparedAsset, body: int, alive: dict[int, 
             top = max(top, float(transform_points(T_sw, np.array([pos]))[0, 2]))
     p = sample_drop_position(rng, xr, yr, top + 2 * asset.radius_m + cfg.scene.drop_height_m)
     T = cfg.surface.T @ pose_to_matrix(p, sample_rotation(rng))
-    from workers.scene.bodies import set_object_pose
-
     set_object_pose(body, asset, T, client)
     pb.resetBaseVelocity(body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=client)
 
