@@ -378,6 +378,8 @@ ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")  # 
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from factory.pipeline import GENERATORS
+
     p = argparse.ArgumentParser(prog="factory", description="physim factory: physics-aware synthetic data for perception")
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command", required=True)
@@ -394,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--lease-s", type=float, default=10.0)
         sp.add_argument("--max-attempts", type=int, default=3)
         sp.add_argument("--train-steps", type=int, default=0, help="then train a detector on the run as a train job")
-        sp.add_argument("--pipeline", default="generate", choices=["generate", "physics", "physics_light", "test_distribution", "uniform"],
+        sp.add_argument("--pipeline", default="generate", choices=list(GENERATORS),
                         help="generator: the config as written, or one of Table I's (the run is named <name>-<pipeline>)")
         sp.add_argument("--reference", help="test_distribution: a real run with 6D poses (e.g. a `factory import bop` run)")
 

@@ -70,6 +70,36 @@ class RenderSettings:
 
 
 @dataclass(frozen=True)
+class RealitySettings:
+    """The domain gap of the `reality` generator's captures: another lighting model, other object
+    colours, colour shifts, blur, sensor noise, depth noise and edge dropouts. Appearance only:
+    poses, boxes and masks stay the exact ground truth. `enabled` is set by the generator, not
+    by the `[reality]` table, which only tunes the gap."""
+
+    enabled: bool = False
+    rgb_renderer: str = "tiny"  # tiny: RGB by TinyRenderer (its own shading); same: the label renderer
+    light_elevation_deg: tuple[float, float] = (15.0, 60.0)
+    light_temperature_k: tuple[float, float] = (2700.0, 10000.0)
+    light_intensity: tuple[float, float] = (0.7, 1.5)
+    light_ambient: tuple[float, float] = (0.15, 0.5)
+    light_diffuse: tuple[float, float] = (0.5, 1.0)
+    light_specular: tuple[float, float] = (0.3, 0.9)
+    hue_shift_deg: float = 15.0  # per class: hue moved by U(-h, h) degrees (the real object's colour)
+    saturation_gain: tuple[float, float] = (0.7, 1.3)  # per class
+    value_gain: tuple[float, float] = (0.75, 1.25)  # per class
+    color_gain: tuple[float, float] = (0.85, 1.15)  # per image and channel (white balance)
+    gamma: tuple[float, float] = (0.8, 1.25)  # per image
+    blur_sigma_px: tuple[float, float] = (0.3, 1.0)  # Gaussian (defocus) per image
+    motion_blur_px: tuple[float, float] = (0.0, 3.0)  # length of a straight motion kernel, random angle
+    noise_std: float = 3.0  # sensor noise, grey levels of 255
+    depth_noise_mm: float = 1.5  # at 0 m, growing with depth squared by depth_noise_per_m2_mm
+    depth_noise_per_m2_mm: float = 2.5
+    edge_jump_mm: float = 20.0  # a depth step between neighbours above this is an edge
+    edge_dropout_px: int = 2  # pixels within this distance of an edge may lose their depth
+    edge_dropout: float = 0.6  # probability that they do
+
+
+@dataclass(frozen=True)
 class CameraShell:
     count: int
     radius_m: tuple[float, float]
@@ -96,6 +126,7 @@ class SceneConfig:
     physics: PhysicsSettings = field(default_factory=PhysicsSettings)
     lighting: LightingRanges = field(default_factory=LightingRanges)
     render: RenderSettings = field(default_factory=RenderSettings)
+    reality: RealitySettings = field(default_factory=RealitySettings)
     shell: CameraShell | None = None
     source: str = "<memory>"
 
@@ -132,6 +163,7 @@ class SceneConfig:
             physics=PhysicsSettings(**d["physics"]),
             lighting=_tuplify(LightingRanges, d["lighting"]),
             render=RenderSettings(**d["render"]),
+            reality=_tuplify(RealitySettings, d["reality"]) if "reality" in d else RealitySettings(),
             shell=_tuplify(CameraShell, d["shell"]) if d.get("shell") else None,
             source=d.get("source", "<json>"),
         )
@@ -295,7 +327,7 @@ def load_config(path: str | Path, *, validate_meshes: bool = True, overrides: di
 def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Path = Path(".")) -> SceneConfig:
     top = _Fields(source, "", data)
     top.unknown({"name", "seed", "num_scenes", "objects", "objects_from", "surface", "camera", "cameras",
-                 "scene", "physics", "lighting", "render"})
+                 "scene", "physics", "lighting", "render", "reality"})
     objects = _parse_objects(top, base_dir)
     surface = _parse_surface(top.sub("surface"))
     cam = top.sub("camera")
@@ -361,6 +393,7 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         color_jitter=re.boolean("color_jitter", False),
         shadows=re.boolean("shadows", True),
     )
+    reality = _parse_reality(top.sub("reality"))
     cfg = SceneConfig(
         name=top.string("name", Path(source).stem),
         seed=seed,
@@ -373,11 +406,41 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         physics=physics,
         lighting=lighting,
         render=render,
+        reality=reality,
         shell=shell,
         source=source,
     )
     check_cameras_see_surface(cfg)
     return cfg
+
+
+def _parse_reality(f: _Fields) -> RealitySettings:
+    """The `[reality]` table: every field optional; gains and gamma positive, probabilities in [0, 1]."""
+    base = RealitySettings()
+    known = set(RealitySettings.__dataclass_fields__) - {"enabled"}  # the generator turns it on
+    f.unknown(known)
+    vals: dict[str, Any] = {"rgb_renderer": f.string("rgb_renderer", base.rgb_renderer, ("tiny", "same")),
+                            "edge_dropout_px": f.integer("edge_dropout_px", base.edge_dropout_px)}
+    for k in sorted(known - set(vals)):
+        default = getattr(base, k)
+        if isinstance(default, tuple):
+            vals[k] = f.range(k, default)
+        else:
+            vals[k] = f.number(k, default, minimum=0.0, positive=k == "edge_jump_mm")
+    for k in ("light_temperature_k", "light_intensity", "saturation_gain", "value_gain", "color_gain", "gamma"):
+        if vals[k][0] <= 0:
+            raise f.error(k, f"must be positive, got {list(vals[k])}")
+    for k in ("light_ambient", "light_diffuse", "light_specular", "blur_sigma_px", "motion_blur_px"):
+        if vals[k][0] < 0:
+            raise f.error(k, f"must be >= 0, got {list(vals[k])}")
+    el = vals["light_elevation_deg"]
+    if el[0] < 0 or el[1] > 90:
+        raise f.error("light_elevation_deg", f"must lie within [0, 90] degrees, got {list(el)}")
+    if vals["hue_shift_deg"] > 180:
+        raise f.error("hue_shift_deg", f"must be within [0, 180] degrees, got {vals['hue_shift_deg']!r}")
+    if vals["edge_dropout"] > 1:
+        raise f.error("edge_dropout", f"must be a probability in [0, 1], got {vals['edge_dropout']!r}")
+    return RealitySettings(**vals)
 
 
 def _resolve_path(value: str, base_dir: Path, f: _Fields, key: str, *, directory: bool = False) -> Path:

@@ -65,14 +65,28 @@ def _read_png(path: Path, flags: int) -> np.ndarray:
     return img
 
 
-def _writer(folder: Path, source_kind: str, class_names: list[str], src: Path) -> ShardWriter:
+def _writer(folder: Path, source_kind: str, class_names: list[str], src: Path, extra: dict[str, str] | None = None) -> ShardWriter:
     run = folder.name
     if any(folder.glob("shard-*.mcap")):
         raise ConfigError(str(folder), "--out", "already holds a run; choose another folder")
     return ShardWriter(folder, metadata={
         "physim.run": {"run": run, "source": "real", "dataset": source_kind, "class_names": json.dumps(class_names),
-                       "imported_from": str(src)},
+                       "imported_from": str(src), **(extra or {})},
     })
+
+
+def apc_bin_to_world(cam_info: Path) -> np.ndarray | None:
+    """The `Bin-to-world transformation matrix` of an APC cam.info.txt (the frame of the
+    pre-scanned empty-bin clouds), or None when the file has none."""
+    lines = cam_info.read_text().splitlines()
+    for i, line in enumerate(lines):
+        if line.strip().lstrip("# ").lower().startswith("bin-to-world"):
+            rows = [[float(x) for x in r.split()] for r in lines[i + 1:i + 5]]
+            T = np.asarray(rows, float)
+            if T.shape != (4, 4) or not np.allclose(T[3], [0, 0, 0, 1]):
+                raise ConfigError(str(cam_info), "bin-to-world", f"not a 4x4 rigid transform: {rows}")
+            return T
+    return None
 
 
 def _view(labels: pbm.ViewLabels, rgb_png: bytes, depth_mm: np.ndarray | None, mask: np.ndarray | None) -> pbm.ViewImages:
@@ -174,7 +188,9 @@ def import_apc(scene_dir: Path, out: Path) -> ImportReport:
         segs.append(seg)
     present = sorted({int(v) // 6 for s in segs for v in np.unique(s) if v})
     class_names = [APC_2016[i - 1] for i in present]
-    writer = _writer(out, "apc", class_names, scene_dir)
+    T_bin = apc_bin_to_world(scene_dir / "cam.info.txt")
+    extra = {"T_world_bin": json.dumps(T_bin.reshape(-1).tolist())} if T_bin is not None else None
+    writer = _writer(out, "apc", class_names, scene_dir, extra)
     n_obj = 0
     try:
         for view_index, (c, seg, T) in enumerate(zip(colors, segs, poses)):

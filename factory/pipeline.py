@@ -9,6 +9,9 @@ Generators (Table I of the paper), all served to workers like any other run:
   object-in-camera poses of real test frames (the upper bound).
 - `uniform`: objects rendered alone in uniform random poses, pasted on empty-surface renders
   (render jobs in `paste` mode; no physics).
+- `reality`: the physics piles as simulated captures for the self-learning loop: rendered with
+  a domain gap (another lighting model and light, other object colours, colour shifts, blur,
+  sensor and depth noise; the `[reality]` settings), labels exact and marked source "reality".
 """
 
 from __future__ import annotations
@@ -27,17 +30,19 @@ from factory.store.channels import scene_log_time_ns, scene_topics, view_topics
 from schemas import physim_pb2 as pbm
 
 SIMULATE, RENDER, TRAIN = "simulate", "render", "train"
-GENERATORS = ("generate", "physics", "physics_light", "test_distribution", "uniform")
+GENERATORS = ("generate", "physics", "physics_light", "test_distribution", "uniform", "reality")
 
 
 def generator_config(cfg: SceneConfig, generator: str) -> SceneConfig:
-    """The configuration a generator runs: lighting fixed or randomised, the run named after it."""
+    """The configuration a generator runs: lighting fixed or randomised, the reality gap on or
+    off, the run named after it."""
     from dataclasses import replace
 
     if generator == "generate":
         return cfg
     lit = generator == "physics_light"
-    return replace(cfg, name=f"{cfg.name}-{generator}", lighting=replace(cfg.lighting, enabled=lit))
+    return replace(cfg, name=f"{cfg.name}-{generator}", lighting=replace(cfg.lighting, enabled=lit),
+                   reality=replace(cfg.reality, enabled=generator == "reality"))
 
 
 def reference_poses_proto(refs: dict[str, list[np.ndarray]]) -> list[pbm.ReferencePose]:

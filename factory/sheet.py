@@ -61,3 +61,16 @@ def write_png(path: str | Path, rgb: np.ndarray) -> Path:
     if not cv2.imwrite(str(path), rgb[..., ::-1]):
         raise OSError(f"could not write {path}")
     return path
+
+
+def label_sheet(rgbs: list[np.ndarray], masks: list[np.ndarray], boxes: list[list[DrawBox]], titles: list[str],
+                columns: int = 4) -> np.ndarray:
+    """Views with their instance masks tinted (by instance id) and boxes drawn."""
+    out = []
+    for rgb, mask, bs in zip(rgbs, masks, boxes):
+        img = rgb.astype(np.float32)
+        for iid in np.unique(mask[mask > 0]):
+            sel = mask == iid
+            img[sel] = 0.55 * img[sel] + 0.45 * np.asarray(color_for(int(iid)), np.float32)
+        out.append(draw_boxes(img.astype(np.uint8), bs))
+    return contact_sheet(out, titles, columns)

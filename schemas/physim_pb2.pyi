@@ -351,3 +351,77 @@ class TrainResult(_message.Message):
     summary_json: str
     metrics: _containers.RepeatedCompositeFieldContainer[TrainMetrics]
     def __init__(self, checkpoint: _Optional[bytes] = ..., summary_json: _Optional[str] = ..., metrics: _Optional[_Iterable[_Union[TrainMetrics, _Mapping]]] = ...) -> None: ...
+
+class RegisterJob(_message.Message):
+    __slots__ = ("capture_run", "scene_index", "view_indices", "boxes", "model_run", "params_json", "config_json")
+    CAPTURE_RUN_FIELD_NUMBER: _ClassVar[int]
+    SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
+    VIEW_INDICES_FIELD_NUMBER: _ClassVar[int]
+    BOXES_FIELD_NUMBER: _ClassVar[int]
+    MODEL_RUN_FIELD_NUMBER: _ClassVar[int]
+    PARAMS_JSON_FIELD_NUMBER: _ClassVar[int]
+    CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
+    capture_run: str
+    scene_index: int
+    view_indices: _containers.RepeatedScalarFieldContainer[int]
+    boxes: str
+    model_run: str
+    params_json: str
+    config_json: str
+    def __init__(self, capture_run: _Optional[str] = ..., scene_index: _Optional[int] = ..., view_indices: _Optional[_Iterable[int]] = ..., boxes: _Optional[str] = ..., model_run: _Optional[str] = ..., params_json: _Optional[str] = ..., config_json: _Optional[str] = ...) -> None: ...
+
+class RegisteredObject(_message.Message):
+    __slots__ = ("class_name", "class_id", "accepted", "reason", "T_world_obj", "lcp", "rmse_m", "box_agreement", "depth_violation", "views_with_box", "cloud_points", "seconds", "cloud_xyz")
+    CLASS_NAME_FIELD_NUMBER: _ClassVar[int]
+    CLASS_ID_FIELD_NUMBER: _ClassVar[int]
+    ACCEPTED_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    T_WORLD_OBJ_FIELD_NUMBER: _ClassVar[int]
+    LCP_FIELD_NUMBER: _ClassVar[int]
+    RMSE_M_FIELD_NUMBER: _ClassVar[int]
+    BOX_AGREEMENT_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_VIOLATION_FIELD_NUMBER: _ClassVar[int]
+    VIEWS_WITH_BOX_FIELD_NUMBER: _ClassVar[int]
+    CLOUD_POINTS_FIELD_NUMBER: _ClassVar[int]
+    SECONDS_FIELD_NUMBER: _ClassVar[int]
+    CLOUD_XYZ_FIELD_NUMBER: _ClassVar[int]
+    class_name: str
+    class_id: int
+    accepted: bool
+    reason: str
+    T_world_obj: _containers.RepeatedScalarFieldContainer[float]
+    lcp: float
+    rmse_m: float
+    box_agreement: float
+    depth_violation: float
+    views_with_box: int
+    cloud_points: int
+    seconds: float
+    cloud_xyz: bytes
+    def __init__(self, class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., T_world_obj: _Optional[_Iterable[float]] = ..., lcp: _Optional[float] = ..., rmse_m: _Optional[float] = ..., box_agreement: _Optional[float] = ..., depth_violation: _Optional[float] = ..., views_with_box: _Optional[int] = ..., cloud_points: _Optional[int] = ..., seconds: _Optional[float] = ..., cloud_xyz: _Optional[bytes] = ...) -> None: ...
+
+class Detection2D(_message.Message):
+    __slots__ = ("view_index", "class_name", "box", "score")
+    VIEW_INDEX_FIELD_NUMBER: _ClassVar[int]
+    CLASS_NAME_FIELD_NUMBER: _ClassVar[int]
+    BOX_FIELD_NUMBER: _ClassVar[int]
+    SCORE_FIELD_NUMBER: _ClassVar[int]
+    view_index: int
+    class_name: str
+    box: Box2D
+    score: float
+    def __init__(self, view_index: _Optional[int] = ..., class_name: _Optional[str] = ..., box: _Optional[_Union[Box2D, _Mapping]] = ..., score: _Optional[float] = ...) -> None: ...
+
+class RegisterOutput(_message.Message):
+    __slots__ = ("scene_index", "method", "objects", "views", "boxes")
+    SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
+    OBJECTS_FIELD_NUMBER: _ClassVar[int]
+    VIEWS_FIELD_NUMBER: _ClassVar[int]
+    BOXES_FIELD_NUMBER: _ClassVar[int]
+    scene_index: int
+    method: str
+    objects: _containers.RepeatedCompositeFieldContainer[RegisteredObject]
+    views: _containers.RepeatedCompositeFieldContainer[ViewImages]
+    boxes: _containers.RepeatedCompositeFieldContainer[Detection2D]
+    def __init__(self, scene_index: _Optional[int] = ..., method: _Optional[str] = ..., objects: _Optional[_Iterable[_Union[RegisteredObject, _Mapping]]] = ..., views: _Optional[_Iterable[_Union[ViewImages, _Mapping]]] = ..., boxes: _Optional[_Iterable[_Union[Detection2D, _Mapping]]] = ...) -> None: ...

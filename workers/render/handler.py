@@ -1,4 +1,5 @@
-"""`render` worker: render every view of a settled scene, return RenderOutput."""
+"""`render` worker: render every view of a settled scene, return RenderOutput; for the `reality`
+generator, as captures with a domain gap (workers/render/reality.py), labelled source "reality"."""
 
 from __future__ import annotations
 
@@ -43,7 +44,17 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
     if cams.size % 16:
         raise Fatal(f"render job {job.job_id}: T_world_cams has {cams.size} numbers, not a multiple of 16")
     poses = list(cams.reshape(-1, 4, 4)) if cams.size else None
-    views = renderer.render_scene(cfg, req.scene.scene_index, objects_from_proto(req.scene), camera_poses=poses)
+    objects = objects_from_proto(req.scene)
+    source = "synthetic"
+    if cfg.reality.enabled:
+        from workers.render.reality import render_reality
+
+        other = cfg.reality.rgb_renderer == "tiny" and renderer.backend != "tiny"
+        views = render_reality(cfg, req.scene.scene_index, objects, renderer, renderer_for(ctx, "tiny") if other else None,
+                               camera_poses=poses)
+        source = "reality"
+    else:
+        views = renderer.render_scene(cfg, req.scene.scene_index, objects, camera_poses=poses)
     out = pbm.RenderOutput(scene_index=req.scene.scene_index)
-    out.views.extend(view_to_proto(v, scene_index=req.scene.scene_index, K=cfg.intrinsics.K) for v in views)
+    out.views.extend(view_to_proto(v, scene_index=req.scene.scene_index, K=cfg.intrinsics.K, source=source) for v in views)
     return out.SerializeToString()

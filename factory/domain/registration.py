@@ -1,0 +1,142 @@
+"""Registration math that needs no point-cloud library: pose errors, PCA frames, depth
+segments inside boxes, and multi-view box consistency of fused points."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from factory.domain.camera import project_points
+from factory.domain.transforms import invert, make_transform, rotation_angle_deg, transform_points
+
+Box = tuple[float, float, float, float]
+
+SUCCESS_ROT_DEG = 15.0
+SUCCESS_TRANS_M = 0.05
+
+
+def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error in metres) between two poses."""
+    return rotation_angle_deg(T_est[:3, :3], T_gt[:3, :3]), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
+
+
+def pose_success(rot_deg: float, trans_m: float) -> bool:
+    """The paper's criterion: under 15 degrees and 5 cm."""
+    return rot_deg < SUCCESS_ROT_DEG and trans_m < SUCCESS_TRANS_M
+
+
+def pca_frame(points: np.ndarray) -> np.ndarray:
+    """T_world_pca: the centroid and principal axes (largest variance first), right-handed."""
+    c = points.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((points - c).T))
+    R = vecs[:, ::-1].copy()
+    if np.linalg.det(R) < 0:
+        R[:, 2] *= -1
+    return make_transform(R, c)
+
+
+def pca_alignments(cloud: np.ndarray, model: np.ndarray) -> list[np.ndarray]:
+    """T_model_cloud candidates that align the principal axes of `cloud` with those of `model`:
+    the four proper sign choices (a PCA axis has no direction)."""
+    T_w_c, T_m_p = pca_frame(cloud), pca_frame(model)
+    out = []
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        flip = np.diag([sx, sy, sx * sy, 1.0])
+        out.append(T_m_p @ flip @ invert(T_w_c))
+    return out
+
+
+def box_depth_points(depth_m: np.ndarray, K: np.ndarray, box: Box, depth_span_m: float,
+                     mask: np.ndarray | None = None) -> np.ndarray:
+    """Camera-frame points inside `box` whose depth lies in the segment nearest the camera that
+    is consistent with an object `depth_span_m` deep: from the front of the box's central
+    region to `depth_span_m` behind it. `mask` (optional) restricts the pixels further."""
+    h, w = depth_m.shape
+    x1, y1 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+    x2, y2 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    if x2 <= x1 or y2 <= y1:
+        return np.zeros((0, 3))
+    d = depth_m[y1:y2, x1:x2]
+    sel = d > 0
+    if mask is not None:
+        sel &= mask[y1:y2, x1:x2]
+    bh, bw = d.shape
+    core = sel[bh // 4: bh - bh // 4, bw // 4: bw - bw // 4]
+    core_d = d[bh // 4: bh - bh // 4, bw // 4: bw - bw // 4][core]
+    if core_d.size < 10:
+        core_d = d[sel]
+    if core_d.size < 10:
+        return np.zeros((0, 3))
+    front = float(np.percentile(core_d, 5))
+    sel &= (d >= front - 0.01) & (d <= front + depth_span_m)
+    v, u = np.nonzero(sel)
+    z = d[v, u]
+    u, v = u + x1, v + y1
+    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+
+
+@dataclass(frozen=True)
+class ViewGeometry:
+    """What a fused point is checked against in one view."""
+
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    depth_m: np.ndarray
+    boxes: tuple[Box, ...]  # this class's kept boxes in this view (may be empty)
+
+
+def box_consistency(points_world: np.ndarray, views: list[ViewGeometry], depth_tol_m: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Per point: (views that see it inside one of its class's boxes, views that see it outside
+    every box). A view sees a point when it projects into the image and the observed depth
+    there matches its depth; views where the class has no box do not vote (a missed detection
+    is not evidence against)."""
+    inside = np.zeros(len(points_world), int)
+    outside = np.zeros(len(points_world), int)
+    for g in views:
+        if not g.boxes:
+            continue
+        p = transform_points(invert(g.T_world_cam), points_world)
+        front = p[:, 2] > 1e-3
+        uv = np.full((len(p), 2), -1.0)
+        uv[front] = project_points(g.K, p[front])
+        h, w = g.depth_m.shape
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        obs = np.zeros(len(p))
+        obs[ok] = g.depth_m[v[ok], u[ok]]
+        seen = ok & (obs > 0) & (np.abs(obs - p[:, 2]) < depth_tol_m)
+        in_box = np.zeros(len(p), bool)
+        for b in g.boxes:
+            in_box |= (uv[:, 0] >= b[0]) & (uv[:, 0] < b[2]) & (uv[:, 1] >= b[1]) & (uv[:, 1] < b[3])
+        inside += seen & in_box
+        outside += seen & ~in_box
+    return inside, outside
+
+
+def depth_violation(model_depth_m: np.ndarray, observed_depth_m: np.ndarray, tol_m: float) -> float:
+    """Share of the model's rendered pixels (with an observed depth) where the model surface lies
+    more than `tol_m` in front of what the sensor saw: free space the model would fill."""
+    both = (model_depth_m > 0) & (observed_depth_m > 0)
+    n = int(both.sum())
+    if n == 0:
+        return 0.0
+    return float(((observed_depth_m[both] - model_depth_m[both]) > tol_m).sum() / n)
+
+
+def free_space_violation(points_world: np.ndarray, views: list[ViewGeometry], tol_m: float) -> float:
+    """Share of (posed model) points that some view saw through: they project into its image
+    where the observed depth lies more than `tol_m` behind them."""
+    seen_through = np.zeros(len(points_world), bool)
+    for g in views:
+        p = transform_points(invert(g.T_world_cam), points_world)
+        front = p[:, 2] > 1e-3
+        uv = np.full((len(p), 2), -1.0)
+        uv[front] = project_points(g.K, p[front])
+        h, w = g.depth_m.shape
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        obs = np.zeros(len(p))
+        obs[ok] = g.depth_m[v[ok], u[ok]]
+        seen_through |= ok & (obs > 0) & (obs > p[:, 2] + tol_m)
+    return float(seen_through.mean()) if len(points_world) else 0.0
