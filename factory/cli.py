@@ -374,6 +374,59 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_label(args: argparse.Namespace) -> int:
+    from factory.config import load_config
+    from factory.coordinator import Coordinator
+    from factory.labeling import LabelPipeline, LabelSpec, label_config, label_report, label_sheet_png
+    from factory.store.reader import read_metadata
+
+    capture = _run_folder(args.on)
+    out = Path(args.out)
+    if out.resolve() == capture.resolve():
+        raise FactoryError(f"--out {out} is the capture itself; choose another folder")
+    boxes, _, model = args.boxes.partition(":")
+    model_run = _run_folder(model) if model else None
+    params: dict = {"method": args.method}
+    for kv in args.param:
+        key, eq, value = kv.partition("=")
+        if not eq:
+            raise FactoryError(f"--param {kv!r}: expected KEY=VALUE")
+        try:
+            params[key] = json.loads(value)
+        except json.JSONDecodeError:
+            params[key] = value
+    if args.background:
+        params["background_cloud"] = str(Path(args.background).resolve())
+        T_bin = read_metadata(capture).get("physim.run", {}).get("T_world_bin")
+        if T_bin and "background_T_world" not in params:
+            params["background_T_world"] = json.loads(T_bin)  # APC bin scans live in the bin's frame
+    cfg = label_config(load_config(args.config), capture, out.name)
+    pipe = LabelPipeline(cfg, LabelSpec(capture, boxes, model_run, params))
+    listen = args.listen or [f"tcp/127.0.0.1:{_free_port()}"]
+    serve = {capture.name: capture, **({model_run.name: model_run} if model_run else {})}
+    coord = Coordinator(cfg, out.parent, listen=listen, pipeline=pipe, serve_runs=serve, lease_s=args.lease_s)
+    summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"))
+    report = label_report(capture, out, cfg.class_names)
+    (out / "label_report.json").write_text(json.dumps(report, indent=2))
+    sheet = label_sheet_png(capture, out, out / "labels.png")
+    from rich.table import Table
+
+    t = Table(title=f"{out.name}: {boxes} boxes, {args.method}")
+    for col in ("scene", "object", "verdict", "lcp", "rmse mm", "box IoU", "depth viol.", "views", "points", "s"):
+        t.add_column(col)
+    for o in report["objects"]:
+        t.add_row(str(o["scene"]), o["class"], "[green]accepted[/]" if o["accepted"] else f"[red]{o['reason']}[/]", f"{o['lcp']:.2f}",
+                  f"{o['rmse_mm']:.1f}", f"{o['box_agreement']:.2f}", f"{o['depth_violation']:.2f}", str(o["views_with_box"]),
+                  str(o["cloud_points"]), f"{o['seconds']:.2f}")
+    console.print(t)
+    if report["pairs"]:
+        console.print(f"projected visible boxes vs the capture's boxes: IoU > 0.5 in {report['iou_over_0.5']}/{report['pairs']} "
+                      f"(object, view) pairs ({report['share']:.0%}); {report['false_labels']} labels of objects the capture does not show")
+    console.print(f"wrote {out} and {sheet}")
+    print(json.dumps({"summary": summary, **{k: v for k, v in report.items() if k != "pair_ious"}}))
+    return 0 if summary["failures"] == 0 else 1
+
+
 ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")  # workers.train.model.ARCHS, without importing torch
 
 
@@ -481,6 +534,18 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--steps", type=int, help="override the budget's training steps")
     xp.add_argument("--out", default="runs/table1")
     xp.set_defaults(func=_cmd_experiment)
+    lb = sub.add_parser("label", help="label a capture run by pose estimation (register jobs through a coordinator)")
+    lb.add_argument("--on", required=True, help="capture run folder (factory import apc|bop, or a reality run)")
+    lb.add_argument("--config", required=True, help="configuration naming the object models and the resting surface")
+    lb.add_argument("--boxes", default="gt", help="gt (the capture's visible boxes) or model:TRAIN_RUN (a trained detector)")
+    lb.add_argument("--method", default="lcp-hypotheses", choices=["pca-icp", "ransac-fpfh-icp", "fgr-icp", "lcp-hypotheses"])
+    lb.add_argument("--out", required=True, help="the labelled run's folder")
+    lb.add_argument("--background", default="", help="scan of the empty surface (PLY), e.g. ../shared/data/apc/bins/binB.ply")
+    lb.add_argument("--param", action="append", default=[], help="register parameter KEY=VALUE (voxel_m, min_lcp, crop, ...)")
+    lb.add_argument("--workers", type=int, default=1, help="local register workers (0: remote workers only, with --listen)")
+    lb.add_argument("--listen", action="append", default=None, help="coordinator endpoint (default: a loopback port)")
+    lb.add_argument("--lease-s", type=float, default=30.0)
+    lb.set_defaults(func=_cmd_label)
     sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
     sh.add_argument("dir")
     sh.add_argument("--scene", type=int, default=0)
@@ -492,7 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    if getattr(args, "listen", "") is None:
+    if getattr(args, "listen", "") is None and args.command not in ("label", "experiment"):  # those pick a free port
         args.listen = ["tcp/127.0.0.1:7447"]
     try:
         return int(args.func(args))

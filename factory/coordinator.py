@@ -56,7 +56,7 @@ class Coordinator:
     def __init__(self, cfg: SceneConfig, out: Path, *, listen: list[str], mode: str = "router", lease_s: float = 10.0,
                  max_attempts: int = 3, backoff_base_s: float = 0.5, shard_bytes: int = 256 * 1024 * 1024,
                  max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Any = None, zenoh_config: str | None = None,
-                 train_args_json: str | None = None) -> None:
+                 train_args_json: str | None = None, serve_runs: dict[str, Path] | None = None) -> None:
         self.cfg = cfg
         self.run = cfg.name
         self.folder = Path(out) / self.run
@@ -66,6 +66,10 @@ class Coordinator:
         self.max_payload_bytes = max_payload_bytes
         self.stats = CoordinatorStats()
         self.pipeline = pipeline or GeneratePipeline(cfg, train_args_json)
+        self.serve_runs = {n: Path(f) for n, f in (serve_runs or {}).items()}  # other runs read through our store API
+        for name, folder in self.serve_runs.items():
+            if name == self.run or not folder.is_dir():
+                raise ConfigError(str(folder), "serve_runs", f"run {name!r} must be another run's existing folder")
         self.zenoh_config = zenoh_config
         self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
         self._check_same_config()
@@ -103,7 +107,7 @@ class Coordinator:
         return {
             "physim.config": {"config_json": self.pipeline.config_json, "source": self.cfg.source},
             "physim.run": {"run": self.run, "seed": str(self.cfg.seed), "num_scenes": str(self.cfg.num_scenes),
-                           "class_names": json.dumps(self.cfg.class_names), "source": "synthetic",
+                           "class_names": json.dumps(self.cfg.class_names), "source": self.pipeline.source,
                            "generator": self.pipeline.generator},
             "physim.versions": _versions(),
         }
@@ -145,6 +149,8 @@ class Coordinator:
         self._decls.append(s.liveliness().declare_subscriber(keys.alive(run, "*", "*"), self._guard("alive", self._on_alive), history=True))
         self._decls.append(s.declare_queryable(keys.status(run), self._guard("status", self._on_status)))
         self._decls.append(s.declare_queryable(keys.store_read(run, "**"), self._guard("store", self._on_store_read)))
+        for name, folder in self.serve_runs.items():
+            self._decls.append(s.declare_queryable(keys.store_read(name, "**"), self._guard("store", self._store_reader(folder))))
         self._events = s.declare_publisher(keys.events(run, "progress"))
         for name, target in (("claims", self._serve_claims), ("results", self._serve_results), ("reaper", self._reap)):
             t = threading.Thread(target=target, name=f"coordinator-{name}", daemon=True)
@@ -395,21 +401,40 @@ class Coordinator:
         query.reply(query.key_expr, json.dumps(self.status()).encode())
 
     def _on_store_read(self, query: zenoh.Query) -> None:
+        self._read_store(query, self.folder, self.cfg.class_names)
+
+    def _store_reader(self, folder: Path) -> Any:
+        def serve(query: zenoh.Query) -> None:
+            from factory.store.reader import read_metadata
+
+            names = json.loads(read_metadata(folder).get("physim.run", {}).get("class_names", "[]"))
+            self._read_store(query, folder, names)
+        return serve
+
+    def _read_store(self, query: zenoh.Query, folder: Path, class_names: list[str]) -> None:
+        """index | sample/<scene>/<view> | checkpoint (the newest, as stored) of one run folder."""
         from factory.store.dataset import read_index, read_view
+        from factory.store.reader import latest_checkpoint_bytes
 
         parts = str(query.key_expr).split("/store/read/", 1)[1].split("/")
         if parts == ["index"]:
-            index = read_index(self.folder)
-            index["class_names"] = self.cfg.class_names
+            index = read_index(folder)
+            index["class_names"] = class_names or index["class_names"]
             query.reply(query.key_expr, json.dumps(index).encode())
+        elif parts == ["checkpoint"]:
+            found = latest_checkpoint_bytes(folder)
+            if found is None:
+                query.reply_err(f"run {folder.name} holds no checkpoint".encode())
+            else:
+                query.reply(query.key_expr, found[1])
         elif len(parts) == 3 and parts[0] == "sample" and parts[1].isdigit() and parts[2].isdigit():
-            view = read_view(self.folder, int(parts[1]), int(parts[2]))
+            view = read_view(folder, int(parts[1]), int(parts[2]))
             if view is None:
                 query.reply_err(f"no sample scene {parts[1]} view {parts[2]}".encode())
             else:
                 query.reply(query.key_expr, view.SerializeToString())
         else:
-            query.reply_err(b"store/read/index or store/read/sample/<scene>/<view>")
+            query.reply_err(b"store/read/index, store/read/sample/<scene>/<view> or store/read/checkpoint")
 
     # ---------------------------------------------------------------- lifecycle
     def is_done(self) -> bool:

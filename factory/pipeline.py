@@ -71,6 +71,7 @@ class GeneratePipeline:
             raise ValueError("the test_distribution pipeline needs reference poses (--reference REAL_RUN with 6D poses)")
         self.cfg = cfg
         self.generator = generator
+        self.source = "reality" if generator == "reality" else "synthetic"
         self.references = list(references or [])
         self.config_json = cfg.to_json()
         self.train_args_json = train_args_json
@@ -177,6 +178,7 @@ class NoopPipeline:
 
     kinds = ("noop",)
     generator = "noop"
+    source = "synthetic"
 
     def stage_jobs(self, table: JobTable) -> list[NewJob]:
         return []

@@ -34,6 +34,7 @@ BUILTIN_HANDLERS = {
     "render": "workers.render.handler:handle",
     "noop": "factory.runner:noop_handler",
     "train": "workers.train.handler:handle",
+    "register": "workers.register.handler:handle",
 }
 
 
@@ -63,8 +64,8 @@ class Worker:
         self._handler_specs = specs
         self._handlers: dict[str, Handler] = {}
         # torch must be loaded before the EGL renderer's libraries (the reverse order crashes
-        # torchvision's import), so the train handler is imported first, up front.
-        for kind in sorted(kinds, key=lambda k: k != "train"):
+        # torchvision's import), so the torch handlers (train, register) are imported first.
+        for kind in sorted(kinds, key=lambda k: k not in ("train", "register")):
             self.handler(kind)
 
         self.idle_max_s = idle_max_s

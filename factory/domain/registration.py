@@ -3,7 +3,8 @@ segments inside boxes, and multi-view box consistency of fused points."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -12,7 +13,61 @@ from factory.domain.transforms import invert, make_transform, rotation_angle_deg
 
 Box = tuple[float, float, float, float]
 
+@dataclass(frozen=True)
+class RegisterParams:
+    method: str = "lcp-hypotheses"
+    voxel_m: float = 0.005
+    score_threshold: float = 0.5  # detections kept at or above this confidence
+    min_points: int = 60  # a cloud smaller than this is not registered
+    min_lcp: float = 0.5  # share of cloud points on the posed model surface
+    max_rmse_m: float = 0.006
+    max_depth_violation: float = 0.25  # share of model pixels in front of the observed surface
+    min_box_agreement: float = 0.5  # mean IoU of projected visible boxes with the boxes used
+    visible_tol_m: float = 0.02  # z-buffer test tolerance
+    min_visible_px: int = 80  # smaller visible parts get no box
+    seed: int = 0
+    background_cloud: str = ""  # a scan of the empty surface, e.g. an APC bin
+    background_T_world: tuple[float, ...] = ()  # its pose in the capture's world frame (16, row-major); () = identity
+    crop: str = "auto"  # surface | plane | none | auto (surface when the capture has camera poses)
+
+    def to_json(self) -> str:
+        return json.dumps({f.name: getattr(self, f.name) for f in fields(self)}, sort_keys=True)
+
+
+METHODS = ("pca-icp", "ransac-fpfh-icp", "fgr-icp", "lcp-hypotheses")
+CROPS = ("auto", "surface", "plane", "none")
+
+
+def params_from_json(text: str) -> RegisterParams:
+    """RegisterParams from JSON; ValueError names the field and value that are wrong."""
+    raw = json.loads(text or "{}")
+    if not isinstance(raw, dict):
+        raise ValueError(f"register params must be a JSON object; got {text!r}")
+    known = {f.name for f in fields(RegisterParams)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ValueError(f"unknown register params {unknown}; known: {sorted(known)}")
+    if "background_T_world" in raw:
+        raw["background_T_world"] = tuple(float(x) for x in raw["background_T_world"])
+        if len(raw["background_T_world"]) not in (0, 16):
+            raise ValueError(f"background_T_world: {len(raw['background_T_world'])} numbers; expected 16 (4x4 row-major)")
+    p = RegisterParams(**raw)
+    if p.method not in METHODS:
+        raise ValueError(f"method: {p.method!r}; known: {', '.join(METHODS)}")
+    if p.crop not in CROPS:
+        raise ValueError(f"crop: {p.crop!r}; known: {', '.join(CROPS)}")
+    for name in ("voxel_m", "max_rmse_m", "visible_tol_m"):
+        if not getattr(p, name) > 0:
+            raise ValueError(f"{name}: {getattr(p, name)} must be > 0")
+    for name in ("score_threshold", "min_lcp", "max_depth_violation", "min_box_agreement"):
+        if not 0.0 <= getattr(p, name) <= 1.0:
+            raise ValueError(f"{name}: {getattr(p, name)} must lie in [0, 1]")
+    return p
+
+
 SUCCESS_ROT_DEG = 15.0
+
+
 SUCCESS_TRANS_M = 0.05
 
 

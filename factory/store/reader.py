@@ -61,6 +61,22 @@ def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool 
                 continue  # truncated tail: everything before it was returned
 
 
+def latest_checkpoint_bytes(folder: Path) -> tuple[str, bytes] | None:
+    """The newest `checkpoint-<step>.pt` attachment of a run (name, bytes), unparsed."""
+    best: tuple[int, str, bytes] | None = None
+    for path in shards(folder):
+        with open(path, "rb") as f:
+            try:
+                for att in NonSeekingReader(f, record_size_limit=None).iter_attachments():
+                    if att.name.startswith("checkpoint-") and att.name.endswith(".pt") and att.name[11:-3].isdigit():
+                        step = int(att.name[11:-3])
+                        if best is None or step >= best[0]:
+                            best = (step, att.name, att.data)
+            except (McapError, EOFError, ValueError):
+                continue  # truncated tail
+    return None if best is None else (best[1], best[2])
+
+
 def read_metadata(folder: Path) -> dict[str, dict[str, str]]:
     for path in shards(folder):
         if is_complete(path):

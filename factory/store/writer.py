@@ -63,6 +63,7 @@ class ShardWriter:
             self._open()
         assert self._writer is not None
         now = time.time_ns()
+        self.dirty = True  # commit() must fsync it
         self._writer.add_attachment(now, now, name, media_type, data)
 
     def commit(self) -> None:

@@ -10,30 +10,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from factory.domain.labels import box_iou
-from factory.domain.registration import Box, ViewGeometry, depth_violation, free_space_violation
+from factory.domain.registration import Box, RegisterParams, ViewGeometry, depth_violation, free_space_violation
 from factory.domain.transforms import invert
 from schemas import physim_pb2 as pbm
 from workers.register.cloud import CloudStats, Environment, exclusive, finish, fuse
 from workers.register.methods import Registration
 from workers.register.projection import Caster, Projection, project
-
-
-@dataclass(frozen=True)
-class RegisterParams:
-    method: str = "lcp-hypotheses"
-    voxel_m: float = 0.005
-    score_threshold: float = 0.5  # detections kept at or above this confidence
-    min_points: int = 60  # a cloud smaller than this is not registered
-    min_lcp: float = 0.5  # share of cloud points on the posed model surface
-    max_rmse_m: float = 0.006
-    max_depth_violation: float = 0.25  # share of model pixels in front of the observed surface
-    min_box_agreement: float = 0.5  # mean IoU of projected visible boxes with the boxes used
-    visible_tol_m: float = 0.02  # z-buffer test tolerance
-    min_visible_px: int = 80  # smaller visible parts get no box
-    seed: int = 0
-    background_cloud: str = ""  # a scan of the empty surface, e.g. an APC bin
-    background_T_world: tuple[float, ...] = ()  # its pose in the capture's world frame (16, row-major); () = identity
-    crop: str = "auto"  # surface | plane | none | auto (surface when the capture has camera poses)
 
 
 @dataclass(frozen=True)

@@ -13,12 +13,11 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from factory.domain.registration import pca_alignments
+from factory.domain.registration import METHODS, pca_alignments
 from factory.domain.transforms import invert, transform_points
 
 reg = o3d.pipelines.registration
 
-METHODS = ("pca-icp", "ransac-fpfh-icp", "fgr-icp", "lcp-hypotheses")
 
 FreeSpace = Callable[[np.ndarray], float]  # posed model points (world) -> share seen through
 

@@ -79,6 +79,8 @@ STEPS_PER_WAYPOINT = 4
 CONVERGE_STEPS = 240
 REACH_TOL_M = 0.01
 PLAN_TOL_M = 0.002
+PLAN_TOL_RAD = 0.01
+REACH_TOL_RAD = 0.05
 YAWS = np.arange(36) * np.pi / 36
 
 
@@ -92,7 +94,8 @@ class Reconfiguration:
     moved_instance_id: int
     place_slot: int  # index into `place_slots(cfg)`
     T_world_cams: list[np.ndarray]  # the next capture's hand-camera poses (forward kinematics)
-    settle_steps: int
+    settle_steps: int  # after the arm is removed
+    arm_steps: int  # simulation steps of the pick and place
     reach_errors_m: tuple[float, ...]  # hand position error at the end of every arm motion
 
 
@@ -149,12 +152,6 @@ def place_slots(cfg: SceneConfig) -> np.ndarray:
     return transform_points(cfg.surface.T, pts)
 
 
-def hand_cameras(T_world_base: np.ndarray, qs: Sequence[Sequence[float]] = VIEW_QS) -> list[np.ndarray]:
-    """T_world_cam of the hand camera at each joint configuration (forward kinematics)."""
-    with _kinematics(T_world_base) as kin:
-        return [kin.fk(q) @ T_HAND_CAM for q in qs]
-
-
 def reconfigure(cfg: SceneConfig, scene: pbm.SceneState, step: int, seed: int, *, n_views: int = 4) -> Reconfiguration:
     """Move one seeded-random object of a settled scene to a free slot, settle, and give the
     next capture's hand-camera poses. Same inputs, same output, byte for byte."""
@@ -192,7 +189,7 @@ def reconfigure(cfg: SceneConfig, scene: pbm.SceneState, step: int, seed: int, *
     out.settle_steps, out.settled = steps, settled
     out.ClearField("T_world_cams")
     out.T_world_cams.extend(np.concatenate([T.reshape(-1) for T in cams]).tolist())
-    return Reconfiguration(out, placed[k].instance_id, slot, cams, steps, tuple(arm.errors))
+    return Reconfiguration(out, placed[k].instance_id, slot, cams, steps, arm.steps, tuple(arm.errors))
 
 
 def settle_in_place(cfg: SceneConfig, bodies: Sequence[int], client: int) -> tuple[int, bool]:
@@ -291,8 +288,8 @@ def _clear(cfg: SceneConfig, boxes: list[tuple[list[float], np.ndarray]], others
 def _reachable(cfg: SceneConfig, kin: _Kinematics, Ts_surface_hand: Sequence[np.ndarray]) -> bool:
     q = HOME_Q
     for T in Ts_surface_hand:
-        q, err = kin.ik(cfg.surface.T @ T, q)
-        if err > PLAN_TOL_M:
+        q, err, rot = kin.ik(cfg.surface.T @ T, q)
+        if err > PLAN_TOL_M or rot > PLAN_TOL_RAD:
             return False
     return True
 
@@ -319,7 +316,7 @@ def _choose_object(cfg: SceneConfig, grasps: Sequence[Grasp], bodies: Sequence[i
         if not _reachable(cfg, kin, poses):
             continue
         (unburdened if touching else isolated).append(k)
-    pool = isolated or unburdened
+    pool = sorted(isolated + unburdened)
     if not pool:
         raise ReconfigureError(f"scene {scene_index}: no object can be picked (graspable, clear of the others, "
                                f"with nothing on it and within the arm's reach)")
@@ -343,8 +340,8 @@ def _choose_slot(cfg: SceneConfig, grasps: Sequence[Grasp], k: int, kin: _Kinema
             continue
         if np.linalg.norm(xy - g.centre_xy) < MIN_MOVE_M:
             continue
-        if any(np.linalg.norm(h_xy - xy, axis=1).min() < g.radius_m + SLOT_CLEARANCE_M
-               for j, h_xy in _footprints(grasps, k)):
+        if any(np.linalg.norm(h.centre_xy - xy) < g.radius_m + h.radius_m + SLOT_CLEARANCE_M
+               for j, h in enumerate(grasps) if j != k):
             continue
         if _reachable(cfg, kin, [_T_surface_hand(g, xy, z, yaw) for z in (carry, place_z)]):
             free.append(i)
@@ -353,15 +350,6 @@ def _choose_slot(cfg: SceneConfig, grasps: Sequence[Grasp], k: int, kin: _Kinema
                                f"(footprint radius {g.radius_m:.3f} m)")
     i = free[int(rng.integers(len(free)))]
     return i, slots_xy[i]
-
-
-def _footprints(grasps: Sequence[Grasp], k: int) -> Iterator[tuple[int, np.ndarray]]:
-    """Points on each other object's footprint circle (a conservative outline)."""
-    t = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-    ring = np.stack([np.cos(t), np.sin(t)], axis=1)
-    for j, h in enumerate(grasps):
-        if j != k:
-            yield j, np.vstack([h.centre_xy[None], h.centre_xy + h.radius_m * ring])
 
 
 def _choose_views(cfg: SceneConfig, kin: _Kinematics, n_views: int, rng: np.random.Generator) -> list[np.ndarray]:
@@ -417,11 +405,11 @@ class _Kinematics:
         self._set(q)
         return _link_pose(self.body, HAND_LINK, self.client)
 
-    def ik(self, T_world_hand: np.ndarray, seed: Sequence[float], rounds: int = 20) -> tuple[tuple[float, ...], float]:
-        """Joint configuration for a hand pose, and its position error (m); seeded, deterministic."""
+    def ik(self, T_world_hand: np.ndarray, seed: Sequence[float], rounds: int = 20) -> tuple[tuple[float, ...], float, float]:
+        """Joint configuration for a hand pose, and its position (m) and rotation (rad) errors."""
         pos, quat = matrix_to_pose(T_world_hand)
         q = tuple(float(v) for v in seed)
-        err = np.inf
+        err = rot = np.inf
         for _ in range(rounds):
             self._set(q)
             sol = pb.calculateInverseKinematics(
@@ -432,10 +420,10 @@ class _Kinematics:
             q = tuple(float(np.clip(v, lo, hi)) for v, lo, hi in zip(sol[:7], self.lower, self.upper))
             T = self.fk(q)
             err = float(np.linalg.norm(T[:3, 3] - pos))
-            rot = float(np.linalg.norm(Rotation.from_matrix(T[:3, :3].T @ T_world_hand[:3, :3]).as_rotvec()))
+            rot = _angle_rad(T, T_world_hand)
             if err < 1e-4 and rot < 1e-3:
                 break
-        return q, err
+        return q, err, rot
 
 
 @contextmanager
@@ -456,6 +444,10 @@ def _load_panda(client: int, T_world_base: np.ndarray) -> int:
     for j in FINGER_JOINTS:
         pb.resetJointState(body, j, FINGER_MAX_M, physicsClientId=client)
     return body
+
+
+def _angle_rad(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    return float(np.linalg.norm(Rotation.from_matrix(T_a[:3, :3].T @ T_b[:3, :3]).as_rotvec()))
 
 
 def _link_pose(body: int, link: int, client: int) -> np.ndarray:
@@ -501,7 +493,7 @@ class _Arm:
         for i in range(1, n + 1):
             t = i / n
             T = make_transform(slerp(t).as_matrix(), (1 - t) * T0[:3, 3] + t * T_world_hand[:3, 3])
-            self.q, _ = self.kin.ik(T, self.q)
+            self.q, _, _ = self.kin.ik(T, self.q)
             self._command()
             self.step(STEPS_PER_WAYPOINT)
         for _ in range(CONVERGE_STEPS // 12):
@@ -509,11 +501,13 @@ class _Arm:
                 break
             self.step(12)
         self.target = T_world_hand
-        err = float(np.linalg.norm(_link_pose(self.body, HAND_LINK, self.client)[:3, 3] - T_world_hand[:3, 3]))
+        T = _link_pose(self.body, HAND_LINK, self.client)
+        err, rot = float(np.linalg.norm(T[:3, 3] - T_world_hand[:3, 3])), _angle_rad(T, T_world_hand)
         self.errors.append(err)
-        if err > REACH_TOL_M:
-            raise ReconfigureError(f"{phase}: the hand stopped {err * 1000:.1f} mm from its target "
-                                   f"{np.round(T_world_hand[:3, 3], 3).tolist()} (tolerance {REACH_TOL_M * 1000:.0f} mm)")
+        if err > REACH_TOL_M or rot > REACH_TOL_RAD:
+            raise ReconfigureError(f"{phase}: the hand stopped {err * 1000:.1f} mm and {np.degrees(rot):.1f} deg from its "
+                                   f"target at {np.round(T_world_hand[:3, 3], 3).tolist()} (tolerance {REACH_TOL_M * 1000:.0f} mm, "
+                                   f"{np.degrees(REACH_TOL_RAD):.0f} deg)")
 
     def grip(self, fingers_m: float) -> None:
         self.fingers_m = fingers_m

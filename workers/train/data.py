@@ -47,6 +47,22 @@ class LocalRun:
     def views(self) -> list[pbm.ViewImages]:
         return [v for _, v in sorted(read_views(self.folder).items())]
 
+    def view(self, scene: int, view: int) -> pbm.ViewImages:
+        from factory.store.dataset import read_view
+
+        v = read_view(self.folder, scene, view)
+        if v is None:
+            raise RuntimeError(f"{self.folder}: no scene {scene} view {view}")
+        return v
+
+    def checkpoint(self) -> bytes:
+        from factory.store.reader import latest_checkpoint_bytes
+
+        found = latest_checkpoint_bytes(self.folder)
+        if found is None:
+            raise RuntimeError(f"{self.folder}: no checkpoint")
+        return found[1]
+
 
 class RemoteRun:
     """A run served by a coordinator over zenoh (store/read/**): no shared filesystem."""
@@ -58,7 +74,7 @@ class RemoteRun:
         from factory.transport import keys
         from factory.transport.session import payload_bytes
 
-        for reply in self.session.get(keys.store_read(self.name, *parts), timeout=30.0):
+        for reply in self.session.get(keys.store_read(self.name, *parts), timeout=60.0):
             if reply.ok is not None:
                 return payload_bytes(reply.ok)
             raise RuntimeError(f"store/read/{'/'.join(parts)}: {reply.err.payload.to_bytes().decode(errors='replace')}")
@@ -73,6 +89,13 @@ class RemoteRun:
     def views(self) -> list[pbm.ViewImages]:
         return [pbm.ViewImages.FromString(self._get("sample", scene, str(v)))
                 for scene, vs in sorted(self.index().items(), key=lambda kv: int(kv[0])) for v in vs]
+
+    def view(self, scene: int, view: int) -> pbm.ViewImages:
+        return pbm.ViewImages.FromString(self._get("sample", str(scene), str(view)))
+
+    def checkpoint(self) -> bytes:
+        """The run's newest detector checkpoint, as stored (loaded weights-only by the caller)."""
+        return self._get("checkpoint")
 
 
 @dataclass(frozen=True)

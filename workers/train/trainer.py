@@ -16,7 +16,7 @@ import torch
 
 from factory.errors import ConfigError, Fatal
 from factory.evaluation import Detection, GroundTruth, coco_ap, match, per_image_hits, success_rate
-from factory.store.reader import shards
+from factory.store.reader import latest_checkpoint_bytes
 from factory.store.writer import ShardWriter
 from schemas import physim_pb2 as pbm
 from workers.train.data import Augment, RunSource, Sample, augment, to_samples, to_tensor
@@ -66,22 +66,8 @@ def _checkpoint_bytes(obj: dict[str, Any]) -> bytes:
 
 def latest_checkpoint(folder: Path) -> dict[str, Any] | None:
     """The newest checkpoint attachment of a training run (None if there is none)."""
-    from mcap.reader import NonSeekingReader
-
-    best: tuple[int, bytes] | None = None
-    for path in shards(folder):
-        with open(path, "rb") as f:
-            try:
-                for att in NonSeekingReader(f, record_size_limit=None).iter_attachments():
-                    if att.name.startswith("checkpoint-") and att.name.endswith(".pt"):
-                        step = int(att.name[len("checkpoint-"):-3])
-                        if best is None or step >= best[0]:
-                            best = (step, att.data)
-            except Exception:  # noqa: BLE001 - truncated tail
-                continue
-    if best is None:
-        return None
-    return load_checkpoint_bytes(best[1], f"{folder}/checkpoint-{best[0]:07d}.pt")
+    found = latest_checkpoint_bytes(folder)
+    return None if found is None else load_checkpoint_bytes(found[1], f"{folder}/{found[0]}")
 
 
 def load_checkpoint_bytes(data: bytes, name: str) -> dict[str, Any]:
@@ -95,17 +81,23 @@ def load_checkpoint_bytes(data: bytes, name: str) -> dict[str, Any]:
     return ckpt
 
 
+def model_from_checkpoint(ckpt: dict[str, Any]) -> tuple[torch.nn.Module, list[str]]:
+    """The detector (eval mode, CPU) and its class names from a loaded checkpoint."""
+    args = ckpt["args"]
+    model = build_detector(args["arch"], len(ckpt["classes"]) + 1, min_size=args["min_size"], max_size=args["max_size"],
+                           pretrained="none", trainable_from_block=int(args.get("trainable_from_block", 5)))
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), list(ckpt["classes"])
+
+
 def load_model(path: Path) -> tuple[torch.nn.Module, list[str], dict[str, Any]]:
     """A model from a training run folder (its latest checkpoint) or a .pt file."""
     path = Path(path)
     ckpt = latest_checkpoint(path) if path.is_dir() else (load_checkpoint_bytes(path.read_bytes(), str(path)) if path.is_file() else None)
     if ckpt is None:
         raise ConfigError(str(path), "--model", "no checkpoint found (a training run folder or a .pt file)")
-    args = ckpt["args"]
-    model = build_detector(args["arch"], len(ckpt["classes"]) + 1, min_size=args["min_size"], max_size=args["max_size"],
-                           pretrained="none", trainable_from_block=int(args.get("trainable_from_block", 5)))
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), list(ckpt["classes"]), ckpt
+    model, classes = model_from_checkpoint(ckpt)
+    return model, classes, ckpt
 
 
 class StepBatches(torch.utils.data.Dataset):
