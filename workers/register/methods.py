@@ -127,7 +127,8 @@ class Registration:
             if best is None or (value, -rmse) > (best[0], -best[2]):
                 best = (value, lcp, rmse, T)
         assert best is not None
-        return Fit(invert(best[3]), best[1], best[2], len(inits))
+        # open3d's parallel reductions differ in the last bits between runs: round them away
+        return Fit(np.round(invert(best[3]), 9), best[1], best[2], len(inits))
 
     def _global(self, src: o3d.geometry.PointCloud, method: str) -> np.ndarray:
         down, fpfh = preprocess(src, self.voxel_m)

@@ -171,9 +171,10 @@ def reconfigure(cfg: SceneConfig, scene: pbm.SceneState, step: int, seed: int, *
         with _kinematics(T_wb) as kin:
             grasps = [plan_grasp(_points_surface(cfg, a, o.T_world_obj)) for a, o in zip(assets, placed)]
             k = _choose_object(cfg, grasps, bodies, surface_ids, client, kin, rng, scene.scene_index)
-            slot, slot_xy = _choose_slot(cfg, grasps, k, kin, rng, scene.scene_index)
-            arm = _Arm(client, kin, T_wb)
-            _pick_and_place(cfg, arm, bodies[k], surface_ids[0], grasps, k, slot_xy)
+            what = f"scene {scene.scene_index} step {step}: instance {placed[k].instance_id} ({placed[k].asset})"
+            slot, slot_xy = _choose_slot(cfg, grasps, k, kin, rng, what)
+            arm = _Arm(client, kin, T_wb, what)
+            _pick_and_place(cfg, arm, bodies[k], surface_ids[0], grasps, k, slot_xy, what)
             cams = _choose_views(cfg, kin, n_views, rng)
         pb.removeBody(arm.body, physicsClientId=client)
         steps, settled = settle_in_place(cfg, bodies, client)
@@ -236,7 +237,8 @@ def _obstacle_top_m(cfg: SceneConfig) -> float:
     return 0.0 if cfg.surface.kind == "table" else float(cfg.surface.size[2])
 
 
-def _T_surface_hand(g: Grasp, centre_xy: np.ndarray, grasp_z_m: float, yaw_rad: float) -> np.ndarray:
+def _T_surface_hand(centre_xy: np.ndarray, grasp_z_m: float, yaw_rad: float) -> np.ndarray:
+    """The hand pointing down with its grasp point at (centre_xy, grasp_z_m), closing along yaw."""
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     R = np.array([[-s, c, 0.0], [c, s, 0.0], [0.0, 0.0, -1.0]])  # columns: x = y cross z, y = closing, z = down
     return make_transform(R, np.array([centre_xy[0], centre_xy[1], grasp_z_m])) @ invert(T_HAND_GRASP)
@@ -263,7 +265,7 @@ def _gripper_boxes(g: Grasp, centre_xy: np.ndarray, yaw_rad: float, carry_z_m: f
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # x: closing direction
     tip = g.grasp_z_m + float(T_HAND_GRASP[2, 3]) - FINGERTIP_M
-    palm = tip + 0.06
+    palm = tip + 0.05
     hz = (palm - tip) / 2
     boxes = []
     for side in (-1.0, 1.0):
@@ -275,6 +277,8 @@ def _gripper_boxes(g: Grasp, centre_xy: np.ndarray, yaw_rad: float, carry_z_m: f
 
 
 def _clear(cfg: SceneConfig, boxes: list[tuple[list[float], np.ndarray]], others: Sequence[int], client: int) -> bool:
+    """Whether no body touches any of the boxes (surface frame). The shapes live as long as the
+    client: pybullet's removeCollisionShape only prints that it does not free them."""
     for half, T_sb in boxes:
         shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=client)
         pos, quat = matrix_to_pose(cfg.surface.T @ T_sb)
@@ -296,10 +300,11 @@ def _reachable(cfg: SceneConfig, kin: _Kinematics, Ts_surface_hand: Sequence[np.
 
 def _choose_object(cfg: SceneConfig, grasps: Sequence[Grasp], bodies: Sequence[int], surface_ids: Sequence[int], client: int,
                    kin: _Kinematics, rng: np.random.Generator, scene_index: int) -> int:
-    """Uniform among graspable, reachable objects the gripper can close on without touching
-    anything else and nothing rests on: those touching nothing first."""
+    """Uniform among the objects narrow enough to grasp that the gripper can reach and close on
+    without touching anything else, and that nothing rests on (no touching neighbour has its
+    centre of mass higher)."""
     com_z = [pb.getBasePositionAndOrientation(b, physicsClientId=client)[0][2] for b in bodies]
-    isolated, unburdened = [], []
+    pool = []
     for k, g in enumerate(grasps):
         if g.width_m > MAX_GRASP_WIDTH_M:
             continue
@@ -312,11 +317,9 @@ def _choose_object(cfg: SceneConfig, grasps: Sequence[Grasp], bodies: Sequence[i
                     pb.getClosestPoints(bodies[k], b, TOUCH_M, physicsClientId=client)]
         if any(com_z[j] > com_z[k] for j in touching):
             continue
-        poses = [_T_surface_hand(g, g.centre_xy, z, yaw) for z in (carry, g.grasp_z_m)]
-        if not _reachable(cfg, kin, poses):
-            continue
-        (unburdened if touching else isolated).append(k)
-    pool = sorted(isolated + unburdened)
+        poses = [_T_surface_hand(g.centre_xy, z, yaw) for z in (carry, g.grasp_z_m)]
+        if _reachable(cfg, kin, poses):
+            pool.append(k)
     if not pool:
         raise ReconfigureError(f"scene {scene_index}: no object can be picked (graspable, clear of the others, "
                                f"with nothing on it and within the arm's reach)")
@@ -324,7 +327,7 @@ def _choose_object(cfg: SceneConfig, grasps: Sequence[Grasp], bodies: Sequence[i
 
 
 def _choose_slot(cfg: SceneConfig, grasps: Sequence[Grasp], k: int, kin: _Kinematics, rng: np.random.Generator,
-                 scene_index: int) -> tuple[int, np.ndarray]:
+                 what: str) -> tuple[int, np.ndarray]:
     """Uniform among the slots where the held object fits clear of the others, on the surface,
     away from where it is, and within reach."""
     g = grasps[k]
@@ -343,11 +346,10 @@ def _choose_slot(cfg: SceneConfig, grasps: Sequence[Grasp], k: int, kin: _Kinema
         if any(np.linalg.norm(h.centre_xy - xy) < g.radius_m + h.radius_m + SLOT_CLEARANCE_M
                for j, h in enumerate(grasps) if j != k):
             continue
-        if _reachable(cfg, kin, [_T_surface_hand(g, xy, z, yaw) for z in (carry, place_z)]):
+        if _reachable(cfg, kin, [_T_surface_hand(xy, z, yaw) for z in (carry, place_z)]):
             free.append(i)
     if not free:
-        raise ReconfigureError(f"scene {scene_index}: no free place slot for instance {k + 1} "
-                               f"(footprint radius {g.radius_m:.3f} m)")
+        raise ReconfigureError(f"{what}: no free place slot among {len(slots_xy)} for a footprint of radius {g.radius_m:.3f} m")
     i = free[int(rng.integers(len(free)))]
     return i, slots_xy[i]
 
@@ -458,8 +460,8 @@ def _link_pose(body: int, link: int, client: int) -> np.ndarray:
 class _Arm:
     """The simulated Panda: joint position control along IK waypoints; every reach is checked."""
 
-    def __init__(self, client: int, kin: _Kinematics, T_world_base: np.ndarray) -> None:
-        self.client, self.kin = client, kin
+    def __init__(self, client: int, kin: _Kinematics, T_world_base: np.ndarray, what: str) -> None:
+        self.client, self.kin, self.what = client, kin, what
         self.body = _load_panda(client, T_world_base)
         self.q: tuple[float, ...] = HOME_Q
         self.fingers_m = FINGER_MAX_M
@@ -505,7 +507,7 @@ class _Arm:
         err, rot = float(np.linalg.norm(T[:3, 3] - T_world_hand[:3, 3])), _angle_rad(T, T_world_hand)
         self.errors.append(err)
         if err > REACH_TOL_M or rot > REACH_TOL_RAD:
-            raise ReconfigureError(f"{phase}: the hand stopped {err * 1000:.1f} mm and {np.degrees(rot):.1f} deg from its "
+            raise ReconfigureError(f"{self.what}: {phase}: the hand stopped {err * 1000:.1f} mm and {np.degrees(rot):.1f} deg from its "
                                    f"target at {np.round(T_world_hand[:3, 3], 3).tolist()} (tolerance {REACH_TOL_M * 1000:.0f} mm, "
                                    f"{np.degrees(REACH_TOL_RAD):.0f} deg)")
 
@@ -524,7 +526,7 @@ class _Arm:
 
 
 def _pick_and_place(cfg: SceneConfig, arm: _Arm, body: int, floor: int, grasps: Sequence[Grasp], k: int,
-                    slot_xy: np.ndarray) -> None:
+                    slot_xy: np.ndarray, what: str) -> None:
     """Pre-grasp above, descend, close, attach, lift, carry, lower (to just above the floor,
     measured while held), release, retract."""
     g = grasps[k]
@@ -532,11 +534,11 @@ def _pick_and_place(cfg: SceneConfig, arm: _Arm, body: int, floor: int, grasps: 
     carry = _carry_z_m(cfg, grasps, k)
     T_ws = cfg.surface.T
     arm.grip(g.opening_m)
-    arm.move(T_ws @ _T_surface_hand(g, g.centre_xy, carry, yaw), "pre-grasp")
-    arm.move(T_ws @ _T_surface_hand(g, g.centre_xy, g.grasp_z_m, yaw), "descend")
+    arm.move(T_ws @ _T_surface_hand(g.centre_xy, carry, yaw), "pre-grasp")
+    arm.move(T_ws @ _T_surface_hand(g.centre_xy, g.grasp_z_m, yaw), "descend")
     arm.grip(0.0)
     if not arm.touches(body):
-        raise ReconfigureError(f"grasp of instance {k + 1}: the fingers closed without touching it")
+        raise ReconfigureError(f"{what}: the fingers closed without touching it")
     hand = pb.getLinkState(arm.body, HAND_LINK, physicsClientId=arm.client)
     obj = pb.getBasePositionAndOrientation(body, physicsClientId=arm.client)
     rel_pos, rel_quat = pb.multiplyTransforms(*pb.invertTransform(hand[0], hand[1]), obj[0], obj[1])
@@ -544,14 +546,14 @@ def _pick_and_place(cfg: SceneConfig, arm: _Arm, body: int, floor: int, grasps: 
                               parentFrameOrientation=rel_quat, physicsClientId=arm.client)
     pb.changeConstraint(cid, maxForce=200.0, physicsClientId=arm.client)
     z0 = obj[0][2]
-    arm.move(T_ws @ _T_surface_hand(g, g.centre_xy, carry, yaw), "lift")
+    arm.move(T_ws @ _T_surface_hand(g.centre_xy, carry, yaw), "lift")
     lifted = pb.getBasePositionAndOrientation(body, physicsClientId=arm.client)[0][2] - z0
     if lifted < 0.5 * (carry - g.grasp_z_m):
-        raise ReconfigureError(f"lift of instance {k + 1}: it rose {lifted * 1000:.0f} mm with the hand")
+        raise ReconfigureError(f"{what}: it rose only {lifted * 1000:.0f} mm with the hand")
     gap = min(c[8] for c in pb.getClosestPoints(body, floor, 1.0, physicsClientId=arm.client))
     hanging = float((invert(T_ws) @ _link_pose(arm.body, HAND_LINK, arm.client) @ T_HAND_GRASP)[2, 3]) - gap
-    arm.move(T_ws @ _T_surface_hand(g, slot_xy, carry, yaw), "carry")
-    arm.move(T_ws @ _T_surface_hand(g, slot_xy, hanging + PLACE_DROP_M, yaw), "lower")
+    arm.move(T_ws @ _T_surface_hand(slot_xy, carry, yaw), "carry")
+    arm.move(T_ws @ _T_surface_hand(slot_xy, hanging + PLACE_DROP_M, yaw), "lower")
     pb.removeConstraint(cid, physicsClientId=arm.client)
     arm.grip(g.opening_m)
-    arm.move(T_ws @ _T_surface_hand(g, slot_xy, carry, yaw), "retract")
+    arm.move(T_ws @ _T_surface_hand(slot_xy, carry, yaw), "retract")
