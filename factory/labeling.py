@@ -13,7 +13,7 @@ import numpy as np
 
 from factory.config import SceneConfig
 from factory.domain.registration import params_from_json
-from factory.domain.sampling import job_seed
+from factory.domain.sampling import STAGE_REGISTER, job_seed
 from factory.errors import ConfigError, DecodeError
 from factory.jobs.table import JobRow, JobTable, NewJob
 from factory.pipeline import Accepted, job_id
@@ -21,7 +21,6 @@ from factory.store.channels import scene_log_time_ns, view_topics
 from schemas import physim_pb2 as pbm
 
 REGISTER = "register"
-STAGE_REGISTER = 21
 BOX_SOURCES = ("gt", "model")
 
 
@@ -35,9 +34,8 @@ class LabelSpec:
 
 def label_config(cfg: SceneConfig, capture: Path, run_name: str) -> SceneConfig:
     """The configuration restricted to the modelled classes the capture shows, named after the run."""
-    from factory.store.reader import read_metadata
-
     from factory.store.dataset import read_index
+    from factory.store.reader import read_metadata
 
     names = json.loads(read_metadata(capture).get("physim.run", {}).get("class_names", "[]"))
     objects = tuple(o for o in cfg.objects if not names or o.class_name in names)

@@ -12,6 +12,12 @@ from factory.domain.transforms import look_at
 STAGE_SIMULATE = 1
 STAGE_RENDER = 2
 STAGE_CAMERAS = 3
+# Stages of the workers' own streams, kept here so that no two share one.
+STAGE_UNIFORM = 11
+STAGE_REFERENCE_CAMERAS = 12
+STAGE_REALITY = 13
+STAGE_RECONFIGURE = 14
+STAGE_REGISTER = 21
 
 
 def rng_for(seed: int, stage: int, *index: int) -> np.random.Generator:

@@ -106,7 +106,7 @@ def test_the_same_job_gives_the_same_poses(apc) -> None:  # type: ignore[no-unty
     b, _ = _label(apc, method="pca-icp")
     for x, y in zip(a, b):
         assert x.accepted == y.accepted
-        np.testing.assert_allclose(x.T_world_obj, y.T_world_obj, rtol=0, atol=2e-9)
+        np.testing.assert_array_equal(x.T_world_obj, y.T_world_obj)
 
 
 def test_register_params_are_validated_with_the_field_named() -> None:

@@ -127,8 +127,21 @@ class Registration:
             if best is None or (value, -rmse) > (best[0], -best[2]):
                 best = (value, lcp, rmse, T)
         assert best is not None
-        # open3d's parallel reductions differ in the last bits between runs: round them away
-        return Fit(np.round(invert(best[3]), 9), best[1], best[2], len(inits))
+        T = self.settle(cloud_world, best[3])
+        lcp, rmse = self.score(cloud_world, T)
+        return Fit(invert(T), lcp, rmse, len(inits))
+
+    def settle(self, cloud: np.ndarray, T_model_world: np.ndarray, iterations: int = 3) -> np.ndarray:
+        """A few point-to-point steps on the inliers: the pose then depends only on the final
+        correspondences, not on the last bits of open3d's parallel sums, so reruns agree exactly."""
+        T = T_model_world
+        for _ in range(iterations):
+            d, idx = self.score.tree.query(transform_points(T, cloud), distance_upper_bound=self.score.inlier_m)
+            ok = np.isfinite(d)
+            if ok.sum() < 3:
+                return T
+            T = _kabsch(cloud[ok], self.model.points[idx[ok]])
+        return T
 
     def _global(self, src: o3d.geometry.PointCloud, method: str) -> np.ndarray:
         down, fpfh = preprocess(src, self.voxel_m)
@@ -171,7 +184,8 @@ class Registration:
 def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """The rigid transform that maps `src` points onto `dst` (least squares)."""
     cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    H = np.einsum("ni,nj->ij", src - cs, dst - cd)  # a fixed summation order (BLAS threads would vary it)
+    U, _, Vt = np.linalg.svd(H)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ D @ U.T
     T = np.eye(4)

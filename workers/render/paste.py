@@ -10,14 +10,12 @@ import numpy as np
 
 from factory.config import SceneConfig, scene_camera_poses
 from factory.domain.labels import mask_box
-from factory.domain.sampling import LightingRanges, rng_for, sample_light, sample_rotation, sample_shell_poses
+from factory.domain.sampling import STAGE_UNIFORM, LightingRanges, rng_for, sample_light, sample_rotation, sample_shell_poses
 from factory.domain.transforms import pose_to_matrix
 from schemas import physim_pb2 as pbm
 from workers.render.renderer import Renderer
 from workers.scene.messages import encode_png, light_to_proto
 from workers.simulate.physics import PlacedObject
-
-STAGE_UNIFORM = 11
 
 
 def _crop_distance(cfg: SceneConfig, rng: np.random.Generator) -> float:

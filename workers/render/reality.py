@@ -17,11 +17,9 @@ import numpy as np
 
 from factory.config import RealitySettings, SceneConfig, scene_camera_poses
 from factory.domain.noise import noisy_depth
-from factory.domain.sampling import LightingRanges, rng_for, sample_light
+from factory.domain.sampling import STAGE_REALITY, LightingRanges, rng_for, sample_light
 from workers.render.renderer import Renderer, ViewRender
 from workers.simulate.physics import PlacedObject
-
-STAGE_REALITY = 13
 
 Look = tuple[float, float, float]  # hue shift deg, saturation gain, value gain
 

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from factory.assets import PreparedAsset, prepare_asset
 from factory.config import SceneConfig, check_cameras_see_surface
-from factory.domain.sampling import rng_for
+from factory.domain.sampling import STAGE_RECONFIGURE, rng_for
 from factory.domain.surface import support_region
 from factory.domain.transforms import invert, make_transform, matrix_to_pose, pose_to_matrix, transform_points
 from factory.errors import ConfigError, FactoryError
@@ -31,8 +31,6 @@ from schemas import physim_pb2 as pbm
 from workers.scene.bodies import object_pose
 from workers.scene.messages import objects_from_proto
 from workers.simulate.physics import PlacedObject, build_world
-
-STAGE_RECONFIGURE = 13
 
 PANDA_URDF = "franka_panda/panda.urdf"
 ARM_JOINTS = tuple(range(7))
@@ -154,7 +152,9 @@ def place_slots(cfg: SceneConfig) -> np.ndarray:
 
 def reconfigure(cfg: SceneConfig, scene: pbm.SceneState, step: int, seed: int, *, n_views: int = 4) -> Reconfiguration:
     """Move one seeded-random object of a settled scene to a free slot, settle, and give the
-    next capture's hand-camera poses. Same inputs, same output, byte for byte."""
+    next capture's hand-camera poses. `step` counts the scene's reconfigurations and `seed`
+    is the run's; with (scene index, step) they seed every choice, so the same inputs give
+    the same output, byte for byte."""
     if not 1 <= n_views <= len(VIEW_QS):
         raise ValueError(f"n_views must be in [1, {len(VIEW_QS)}] (the viewing configurations), got {n_views}")
     T_wb = arm_base(cfg)
@@ -481,7 +481,7 @@ class _Arm:
             pb.stepSimulation(physicsClientId=self.client)
         self.steps += n
 
-    def joints(self, joints: Sequence[int]) -> np.ndarray:
+    def joint_positions(self, joints: Sequence[int]) -> np.ndarray:
         return np.array([s[0] for s in pb.getJointStates(self.body, joints, physicsClientId=self.client)])
 
     def move(self, T_world_hand: np.ndarray, phase: str) -> None:
@@ -499,7 +499,7 @@ class _Arm:
             self._command()
             self.step(STEPS_PER_WAYPOINT)
         for _ in range(CONVERGE_STEPS // 12):
-            if np.abs(self.joints(ARM_JOINTS) - self.q).max() < 1e-3:
+            if np.abs(self.joint_positions(ARM_JOINTS) - self.q).max() < 1e-3:
                 break
             self.step(12)
         self.target = T_world_hand
@@ -516,9 +516,9 @@ class _Arm:
         self._command()
         self.step(24)
         for _ in range(CONVERGE_STEPS // 12):
-            before = self.joints(FINGER_JOINTS)
+            before = self.joint_positions(FINGER_JOINTS)
             self.step(12)
-            if np.abs(self.joints(FINGER_JOINTS) - before).max() < 1e-4:
+            if np.abs(self.joint_positions(FINGER_JOINTS) - before).max() < 1e-4:
                 break
 
     def touches(self, body: int) -> bool:

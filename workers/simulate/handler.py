@@ -8,7 +8,7 @@ import numpy as np
 
 from factory.config import SceneConfig, scene_camera_poses
 from factory.domain.reference import SolvedRig, solve_rig
-from factory.domain.sampling import rng_for
+from factory.domain.sampling import STAGE_REFERENCE_CAMERAS, rng_for
 from factory.errors import Fatal
 from schemas import physim_pb2 as pbm
 from workers.scene.messages import scene_to_proto
@@ -30,7 +30,6 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
     return msg.SerializeToString()
 
 
-STAGE_REFERENCE_CAMERAS = 12
 
 
 def solve_cameras(cfg: SceneConfig, scene: SettledScene, references: Any) -> SolvedRig:
