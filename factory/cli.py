@@ -52,9 +52,40 @@ def _coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type
         train_json = json.dumps(asdict(tc))
     from factory.pipeline import make_pipeline
 
+    if args.pipeline == "self-learn":
+        from dataclasses import asdict, replace
+
+        from factory.selflearn import SelfLearnPipeline, SelfLearnSpec
+        from workers.train.trainer import TrainConfig
+
+        if not (args.captures and args.holdout):
+            raise FactoryError("--pipeline self-learn needs --captures RUN (training captures) and --holdout RUN (held-out split)")
+        tc = TrainConfig(steps=args.train_steps or 200, min_size=min(480, cfg.intrinsics.height),
+                         max_size=max(cfg.intrinsics.width, cfg.intrinsics.height), checkpoint_every=args.train_steps or 200, seed=cfg.seed)
+        cfg = replace(cfg, name=f"{cfg.name}-self-learn", lighting=replace(cfg.lighting, enabled=True))
+        pipe = SelfLearnPipeline(cfg, json.dumps(asdict(tc)), SelfLearnSpec(_run_folder(args.captures), _run_folder(args.holdout),
+                                                                             args.rounds, _register_params(args)))
+        return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
+                                zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe, serve_runs=pipe.serve_runs)
     cfg, pipe = make_pipeline(cfg, args.pipeline, reference_run=args.reference, train_args_json=train_json)
     return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
                             zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe)
+
+
+def _register_params(args: argparse.Namespace) -> dict:
+    """Register parameters from --method, --param KEY=VALUE and --background."""
+    params: dict = {"method": args.method}
+    for kv in args.param:
+        key, eq, value = kv.partition("=")
+        if not eq:
+            raise FactoryError(f"--param {kv!r}: expected KEY=VALUE")
+        try:
+            params[key] = json.loads(value)
+        except json.JSONDecodeError:
+            params[key] = value
+    if args.background:
+        params["background_cloud"] = str(Path(args.background).resolve())
+    return params
 
 
 def _progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
@@ -65,7 +96,7 @@ def _progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
 
     with Progress(TextColumn("{task.description:>9}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[extra]}"),
                   TimeElapsedColumn(), console=console, transient=False) as progress:
-        tasks = {k: progress.add_task(k, total=1 if k == "train" else coord.cfg.num_scenes, extra="") for k in coord.pipeline.kinds}
+        tasks = {k: progress.add_task(k, total=coord.pipeline.total(k), extra="") for k in coord.pipeline.kinds}
         while True:
             st = coord.status()
             for kind, task in tasks.items():
@@ -137,6 +168,13 @@ def _cmd_up(args: argparse.Namespace) -> int:
     endpoint = f"tcp/127.0.0.1:{args.port or _free_port()}"
     cfg, coord = _coordinator_from_args(args, [endpoint])
     out = serve_locally(coord, args.workers, endpoint)
+    if args.pipeline == "self-learn":
+        from factory.selflearn import round_report, write_round_report
+
+        report = round_report(coord.folder, coord.pipeline.spec, coord.cfg.class_names)
+        files = write_round_report(report, coord.folder)
+        console.print((coord.folder / "selflearn.md").read_text())
+        out["self_learn"] = {"rounds": report["rounds"], "files": [str(f) for f in files]}
     print(json.dumps(out))
     return 0 if out["failures"] == 0 else 1
 
@@ -386,17 +424,8 @@ def _cmd_label(args: argparse.Namespace) -> int:
         raise FactoryError(f"--out {out} is the capture itself; choose another folder")
     boxes, _, model = args.boxes.partition(":")
     model_run = _run_folder(model) if model else None
-    params: dict = {"method": args.method}
-    for kv in args.param:
-        key, eq, value = kv.partition("=")
-        if not eq:
-            raise FactoryError(f"--param {kv!r}: expected KEY=VALUE")
-        try:
-            params[key] = json.loads(value)
-        except json.JSONDecodeError:
-            params[key] = value
+    params = _register_params(args)
     if args.background:
-        params["background_cloud"] = str(Path(args.background).resolve())
         T_bin = read_metadata(capture).get("physim.run", {}).get("T_world_bin")
         if T_bin and "background_T_world" not in params:
             params["background_T_world"] = json.loads(T_bin)  # APC bin scans live in the bin's frame
@@ -449,8 +478,15 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--lease-s", type=float, default=10.0)
         sp.add_argument("--max-attempts", type=int, default=3)
         sp.add_argument("--train-steps", type=int, default=0, help="then train a detector on the run as a train job")
-        sp.add_argument("--pipeline", default="generate", choices=list(GENERATORS),
-                        help="generator: the config as written, or one of Table I's (the run is named <name>-<pipeline>)")
+        sp.add_argument("--pipeline", default="generate", choices=[*GENERATORS, "self-learn"],
+                        help="generator: the config as written, or one of Table I's (the run is named <name>-<pipeline>); "
+                             "self-learn: synthetic -> train -> label --captures -> retrain, --rounds times")
+        sp.add_argument("--captures", help="self-learn: the training captures (an imported real or a reality run)")
+        sp.add_argument("--holdout", help="self-learn: the held-out split each round's detector is evaluated on")
+        sp.add_argument("--rounds", type=int, default=1, help="self-learn: label-and-retrain rounds")
+        sp.add_argument("--method", default="lcp-hypotheses", help="self-learn: registration method")
+        sp.add_argument("--param", action="append", default=[], help="self-learn: register parameter KEY=VALUE")
+        sp.add_argument("--background", default="", help="self-learn: scan of the empty surface (PLY)")
         sp.add_argument("--reference", help="test_distribution: a real run with 6D poses (e.g. a `factory import bop` run)")
 
     up = sub.add_parser("up", help="coordinator + N local workers: the embedded default")

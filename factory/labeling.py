@@ -90,6 +90,9 @@ class LabelPipeline:
     def stage_jobs(self, table: JobTable) -> list[NewJob]:
         return []
 
+    def total(self, kind: str) -> int:
+        return len(self.scenes)
+
     def render_job(self, scene: pbm.SceneState) -> NewJob:  # never called: no simulate stage
         raise NotImplementedError
 
@@ -100,26 +103,25 @@ class LabelPipeline:
             out = pbm.RegisterOutput.FromString(payload)
         except Exception as exc:  # protobuf raises its own DecodeError
             raise DecodeError(f"register output of {row.job_id} does not decode: {exc}") from exc
-        return accept_register(row, out, Path(self.spec.capture), self.scenes, self.cfg.class_names)
+        return accept_register(row, out, Path(self.spec.capture), row.index, self.scenes.get(row.index, []), self.cfg.class_names)
 
 
-def accept_register(row: JobRow, out: pbm.RegisterOutput, capture: Path, scenes: dict[int, list[int]],
+def accept_register(row: JobRow, out: pbm.RegisterOutput, capture: Path, capture_scene: int, want: list[int],
                     class_names: list[str]) -> Accepted:
-    """A register result as store messages: each view with the capture's RGB and depth and the
-    auto labels and mask; the poses with their scores; each object's fused cloud."""
+    """A register result as store messages at scene `row.index`: each view with the capture's RGB
+    and depth and the auto labels and mask; the poses with their scores; each object's cloud."""
     from factory.store.dataset import read_views
 
-    want = scenes.get(row.index, [])
-    if out.scene_index != row.index or sorted(v.view_index for v in out.views) != sorted(want):
+    if out.scene_index != capture_scene or sorted(v.view_index for v in out.views) != sorted(want):
         raise DecodeError(f"register output for scene {out.scene_index} views {[v.view_index for v in out.views]}; "
-                          f"expected scene {row.index} views {want}")
-    captured = read_views(capture, row.index)
+                          f"expected scene {capture_scene} views {want}")
+    captured = read_views(capture, capture_scene)
     ns = scene_log_time_ns(row.index)
     topics: list[tuple[str, Any]] = []
     for v in out.views:
-        src = captured.get((row.index, v.view_index))
+        src = captured.get((capture_scene, v.view_index))
         if src is None:
-            raise DecodeError(f"capture {capture.name} has no scene {row.index} view {v.view_index}")
+            raise DecodeError(f"capture {capture.name} has no scene {capture_scene} view {v.view_index}")
         w, h = src.labels.width, src.labels.height
         if len(v.mask) != 2 * w * h or v.labels.width != w or v.labels.height != h:
             raise DecodeError(f"view {v.view_index}: label mask does not match the capture's {w}x{h}")

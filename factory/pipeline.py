@@ -92,6 +92,9 @@ class GeneratePipeline:
         payload = pbm.TrainJob(args_json=self.train_args_json, runs=[self.cfg.name]).SerializeToString()
         return [NewJob(job_id(TRAIN, 0), TRAIN, 0, self.cfg.seed, payload)]
 
+    def total(self, kind: str) -> int:
+        return 1 if kind == TRAIN else self.cfg.num_scenes
+
     def initial_jobs(self) -> list[NewJob]:
         if self.generator == "uniform":
             return [NewJob(job_id(RENDER, i), RENDER, i, job_seed(self.cfg.seed, STAGE_RENDER, i),
@@ -152,8 +155,7 @@ class GeneratePipeline:
             if row.kind == TRAIN:
                 res = pbm.TrainResult.FromString(payload)
                 summary = json.loads(res.summary_json)
-                if not res.checkpoint.startswith(b"PK"):  # torch.save writes a zip archive
-                    raise DecodeError(f"{row.job_id}: checkpoint is not a torch archive")
+                check_checkpoint(row, res.checkpoint)
                 ns = (self.cfg.num_scenes + 1) * 1_000_000_000
                 metrics = [("/train/metrics", m) for m in res.metrics]
                 name = f"checkpoint-{int(summary['steps']):07d}.pt"
@@ -173,6 +175,43 @@ class GeneratePipeline:
                 raise DecodeError(f"{row.job_id}: object {o.asset!r} is not a valid posed object")
 
 
+ALLOWED_GLOBALS = ("torch.", "collections.OrderedDict", "builtins.set", "builtins.frozenset")
+
+
+def check_checkpoint(row: JobRow, data: bytes) -> None:
+    """A checkpoint is a torch zip archive whose pickle names only torch's tensor rebuilders and
+    plain containers (what torch.load(weights_only=True) accepts): anything else a peer sent,
+    e.g. a call into os or subprocess, is refused before it is stored. No torch needed here."""
+    import io
+    import pickletools
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            pkl = [n for n in z.namelist() if n.endswith("/data.pkl") or n == "data.pkl"]
+            if len(pkl) != 1:
+                raise DecodeError(f"{row.job_id}: checkpoint has {len(pkl)} data.pkl entries; expected 1")
+            code = z.read(pkl[0])
+    except zipfile.BadZipFile as exc:
+        raise DecodeError(f"{row.job_id}: checkpoint is not a torch archive: {exc}") from exc
+    strings: list[str] = []
+    try:
+        for op, arg, _ in pickletools.genops(code):
+            if isinstance(arg, str):
+                strings.append(arg)
+            name = None
+            if op.name == "GLOBAL":
+                name = str(arg).replace(" ", ".")
+            elif op.name == "STACK_GLOBAL":
+                name = ".".join(strings[-2:])
+            if name is not None and not name.startswith(ALLOWED_GLOBALS):
+                raise DecodeError(f"{row.job_id}: checkpoint pickle names {name!r}; only tensors and plain data are accepted")
+            if op.name in ("REDUCE", "BUILD", "INST", "OBJ", "NEWOBJ", "NEWOBJ_EX") and name is None and not strings:
+                raise DecodeError(f"{row.job_id}: checkpoint pickle calls something it did not name")
+    except ValueError as exc:
+        raise DecodeError(f"{row.job_id}: checkpoint pickle does not parse: {exc}") from exc
+
+
 class NoopPipeline:
     """N jobs whose handlers do nothing: measures the queue itself."""
 
@@ -189,6 +228,9 @@ class NoopPipeline:
 
     def initial_jobs(self) -> list[NewJob]:
         return [NewJob(job_id("noop", i), "noop", i, i, b"") for i in range(self.n)]
+
+    def total(self, kind: str) -> int:
+        return self.n
 
     def render_job(self, scene: pbm.SceneState) -> NewJob:  # never called: no scenes
         raise NotImplementedError

@@ -335,12 +335,32 @@ class TrainMetrics(_message.Message):
     def __init__(self, step: _Optional[int] = ..., loss: _Optional[float] = ..., terms: _Optional[_Mapping[str, float]] = ..., lr: _Optional[float] = ..., images_per_s: _Optional[float] = ..., eta_s: _Optional[float] = ...) -> None: ...
 
 class TrainJob(_message.Message):
-    __slots__ = ("args_json", "runs")
+    __slots__ = ("args_json", "runs", "selections", "evaluate_run")
     ARGS_JSON_FIELD_NUMBER: _ClassVar[int]
     RUNS_FIELD_NUMBER: _ClassVar[int]
+    SELECTIONS_FIELD_NUMBER: _ClassVar[int]
+    EVALUATE_RUN_FIELD_NUMBER: _ClassVar[int]
     args_json: str
     runs: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, args_json: _Optional[str] = ..., runs: _Optional[_Iterable[str]] = ...) -> None: ...
+    selections: _containers.RepeatedCompositeFieldContainer[RunSelection]
+    evaluate_run: str
+    def __init__(self, args_json: _Optional[str] = ..., runs: _Optional[_Iterable[str]] = ..., selections: _Optional[_Iterable[_Union[RunSelection, _Mapping]]] = ..., evaluate_run: _Optional[str] = ...) -> None: ...
+
+class RunSelection(_message.Message):
+    __slots__ = ("run", "scenes")
+    RUN_FIELD_NUMBER: _ClassVar[int]
+    SCENES_FIELD_NUMBER: _ClassVar[int]
+    run: str
+    scenes: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, run: _Optional[str] = ..., scenes: _Optional[_Iterable[int]] = ...) -> None: ...
+
+class RoundReport(_message.Message):
+    __slots__ = ("round", "summary_json")
+    ROUND_FIELD_NUMBER: _ClassVar[int]
+    SUMMARY_JSON_FIELD_NUMBER: _ClassVar[int]
+    round: int
+    summary_json: str
+    def __init__(self, round: _Optional[int] = ..., summary_json: _Optional[str] = ...) -> None: ...
 
 class TrainResult(_message.Message):
     __slots__ = ("checkpoint", "summary_json", "metrics")

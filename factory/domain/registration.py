@@ -22,7 +22,7 @@ class RegisterParams:
     min_lcp: float = 0.5  # share of cloud points on the posed model surface
     max_rmse_m: float = 0.006
     max_depth_violation: float = 0.25  # share of model pixels in front of the observed surface
-    min_box_agreement: float = 0.5  # mean IoU of projected visible boxes with the boxes used
+    min_box_agreement: float = 0.6  # mean IoU of projected visible boxes with the boxes used
     visible_tol_m: float = 0.02  # z-buffer test tolerance
     min_visible_px: int = 80  # smaller visible parts get no box
     seed: int = 0
@@ -177,6 +177,38 @@ def depth_violation(model_depth_m: np.ndarray, observed_depth_m: np.ndarray, tol
     if n == 0:
         return 0.0
     return float(((observed_depth_m[both] - model_depth_m[both]) > tol_m).sum() / n)
+
+
+def fit_plane(points: np.ndarray, threshold_m: float, rng: np.random.Generator, hypotheses: int = 1000,
+              sample: int = 20000) -> tuple[np.ndarray, float, int]:
+    """The dominant plane (unit normal n, offset d: n.x + d = 0) by seeded RANSAC on a subsample,
+    refined by least squares on its inliers; and how many points lie within `threshold_m`."""
+    pts = points[rng.choice(len(points), size=min(sample, len(points)), replace=False)] if len(points) > sample else points
+    tri = pts[rng.integers(0, len(pts), size=(hypotheses, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n, tri = n[ok] / norm[ok, None], tri[ok]
+    d = -np.einsum("hi,hi->h", n, tri[:, 0])
+    counts = (np.abs(pts @ n.T + d) < threshold_m).sum(axis=0)
+    best = int(np.argmax(counts))
+    normal, offset = n[best], float(d[best])
+    for tol in (threshold_m, threshold_m / 2, threshold_m / 2):  # least squares on ever tighter inliers
+        inl = pts[np.abs(pts @ normal + offset) < tol]
+        c = inl.mean(axis=0)
+        _, vecs = np.linalg.eigh(np.einsum("ni,nj->ij", inl - c, inl - c))
+        normal = vecs[:, 0]
+        offset = -float(normal @ c)
+    return normal, offset, int((np.abs(points @ normal + offset) < threshold_m).sum())
+
+
+def plane_frame(normal: np.ndarray, offset: float, towards: np.ndarray) -> np.ndarray:
+    """T_world_plane: z along the plane normal, pointing to the side of `towards` (the cameras)."""
+    if normal @ towards + offset < 0:
+        normal, offset = -normal, -offset
+    x = np.cross(normal, [1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.cross(normal, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    return make_transform(np.stack([x, np.cross(normal, x), normal], axis=1), -offset * normal)
 
 
 def free_space_violation(points_world: np.ndarray, views: list[ViewGeometry], tol_m: float) -> float:

@@ -45,13 +45,32 @@ def environment(cfg: SceneConfig, views: list[View], params: RegisterParams, bac
     crop = params.crop
     if crop == "auto":
         crop = "plane" if all(np.allclose(v.T_world_cam, np.eye(4)) for v in views) else "surface"
+    if crop == "plane":  # the supporting plane, fitted once on every view's depth: objects lie above it
+        return Environment(T_world_region=support_plane(views, params), region_height_m=0.5, background_world=background,
+                           floor_clearance_m=2.4 * params.voxel_m)  # the plane fit's 2-voxel band, and a margin
     if crop == "surface":
         s = cfg.surface
         height = inner_height(s)
         return Environment(T_world_region=s.T, region_half_xy=(s.size[0] / 2, s.size[1] / 2),
                            region_height_m=height - 0.005 if np.isfinite(height) else 0.5, background_world=background,
                            wall_inset_m=0.005 if s.kind != "table" else 0.0, open_front_m=0.03 if s.kind == "shelf_bin" else 0.0)
-    return Environment(remove_plane=crop == "plane", background_world=background)
+    return Environment(background_world=background)
+
+
+def support_plane(views: list[View], params: RegisterParams, stride: int = 4) -> np.ndarray:
+    """T_world_plane of the dominant plane of all views' depth, z towards the cameras."""
+    from factory.domain.registration import fit_plane, plane_frame
+    from factory.domain.transforms import transform_points
+
+    pts = []
+    for v in views:
+        d = v.depth_m[::stride, ::stride]
+        r, c = np.nonzero(d > 0)
+        z = d[r, c]
+        cam = np.stack([(c * stride - v.K[0, 2]) * z / v.K[0, 0], (r * stride - v.K[1, 2]) * z / v.K[1, 1], z], axis=1)
+        pts.append(transform_points(v.T_world_cam, cam))
+    normal, offset, _ = fit_plane(np.concatenate(pts), 2 * params.voxel_m, np.random.default_rng(params.seed))
+    return plane_frame(normal, offset, np.mean([v.T_world_cam[:3, 3] for v in views], axis=0))
 
 
 class Models:

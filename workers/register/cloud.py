@@ -25,7 +25,6 @@ class Environment:
     floor_clearance_m: float = 0.008  # points this close above the surface are the surface
     background_world: np.ndarray | None = None  # a scan of the empty surface (e.g. an APC bin)
     background_tol_m: float = 0.01
-    remove_plane: bool = False  # no known surface in this frame: drop the dominant plane
 
 
 @dataclass(frozen=True)
@@ -99,23 +98,8 @@ def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
 
 
-def remove_dominant_plane(points: np.ndarray, voxel_m: float, seed: int) -> np.ndarray:
-    """Drop the largest plane (a table) when it holds a large share of the points."""
-    if len(points) < 100:
-        return points
-    o3d.utility.random.seed(seed)
-    _, idx = _pcd(points).segment_plane(distance_threshold=voxel_m, ransac_n=3, num_iterations=500)
-    if len(idx) < 0.2 * len(points):
-        return points
-    keep = np.ones(len(points), bool)
-    keep[idx] = False
-    return points[keep]
-
-
-def clean(points: np.ndarray, voxel_m: float, *, seed: int = 0, remove_plane: bool = False) -> np.ndarray:
+def clean(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """Voxel grid, statistical k-NN outlier removal, and the largest cluster."""
-    if remove_plane:
-        points = remove_dominant_plane(points, voxel_m, seed)
     if len(points) < 10:
         return points
     pcd = _pcd(points).voxel_down_sample(voxel_m)
@@ -139,5 +123,5 @@ def finish(cloud: np.ndarray, env: Environment, *, voxel_m: float, raw: int, see
     n_region = len(cloud)
     cloud = cloud[off_background(cloud, env)]
     n_bg = len(cloud)
-    cloud = clean(cloud, voxel_m, seed=seed, remove_plane=env.remove_plane)
+    cloud = clean(cloud, voxel_m)
     return cloud, CloudStats(raw, n_consistent, n_region, n_bg, len(cloud))

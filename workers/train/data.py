@@ -67,8 +67,9 @@ class LocalRun:
 class RemoteRun:
     """A run served by a coordinator over zenoh (store/read/**): no shared filesystem."""
 
-    def __init__(self, session: Any, run: str) -> None:
+    def __init__(self, session: Any, run: str, scenes: set[int] | None = None) -> None:
         self.session, self.name = session, run
+        self.scenes = scenes  # only these scenes (None: all)
 
     def _get(self, *parts: str) -> bytes:
         from factory.transport import keys
@@ -81,7 +82,8 @@ class RemoteRun:
         raise RuntimeError(f"no coordinator serves run {self.name}")
 
     def index(self) -> dict[str, list[int]]:
-        return dict(json.loads(self._get("index"))["scenes"])
+        scenes = dict(json.loads(self._get("index"))["scenes"])
+        return scenes if self.scenes is None else {k: v for k, v in scenes.items() if int(k) in self.scenes}
 
     def class_names(self) -> list[str]:
         return list(json.loads(self._get("index")).get("class_names", []))
@@ -119,6 +121,8 @@ def to_samples(source: RunSource, classes: list[str], *, min_visib_fract: float 
                 continue
             boxes.append((b.x1, b.y1, b.x2, b.y2))
             labels.append(classes.index(o.class_name) + 1)
+        if not boxes and v.labels.source == "auto":
+            continue  # nothing was registered there: not evidence of an empty image
         out.append(Sample(decode_rgb(v.rgb_png), np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(labels, np.int64),
                           (source.name, v.labels.scene_index, v.view_index)))
     return out

@@ -26,7 +26,9 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
     session = ctx.get("session")
     if session is None:
         raise Fatal("the train handler needs the worker's zenoh session (ctx['session'])")
-    sources = [RemoteRun(session, run) for run in req.runs]
+    sources = [RemoteRun(session, run) for run in req.runs] + [RemoteRun(session, s.run, set(s.scenes)) for s in req.selections]
+    if not sources:
+        raise Fatal(f"train job {job.job_id} names no runs")
     with tempfile.TemporaryDirectory(prefix="physim-train-") as tmp:  # scratch only; the result carries everything
         out = Path(tmp) / "train"
         summary = train(cfg, sources, out)
@@ -35,6 +37,13 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
         slim = {k: ckpt[k] for k in ("model", "args", "classes", "step", "loss")}
         buf = io.BytesIO()
         torch.save(slim, buf)
-        res = pbm.TrainResult(checkpoint=buf.getvalue(), summary_json=json.dumps({k: v for k, v in summary.items() if k != "history"}))
+        summary = {k: v for k, v in summary.items() if k != "history"}
+        if req.evaluate_run:
+            from workers.train.trainer import evaluate, model_from_checkpoint
+
+            model, classes = model_from_checkpoint(slim)
+            report = evaluate(model, classes, RemoteRun(session, req.evaluate_run), score_threshold=0.5)
+            summary["evaluation"] = {k: v for k, v in report.items() if k != "per_image"}
+        res = pbm.TrainResult(checkpoint=buf.getvalue(), summary_json=json.dumps(summary))
         res.metrics.extend(pbm.TrainMetrics.FromString(m.data) for m in iter_messages(out, {"/train/metrics"}, decode=False))
     return res.SerializeToString()

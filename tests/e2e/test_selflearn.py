@@ -1,0 +1,75 @@
+"""The self-learn pipeline end to end at a tiny budget: synthetic scenes -> train -> register jobs
+label reality-simulated captures with that detector -> retrain -> evaluate on a held-out split,
+with two worker processes; and its report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from factory_helpers import factory, last_json, write_config
+
+from factory.store.dataset import read_views
+from factory.store.reader import iter_messages
+
+
+@pytest.fixture(scope="module")
+def captures(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """Reality-simulated training captures and a held-out split (another seed), and the config."""
+    root = tmp_path_factory.mktemp("selflearn")
+    runs = {}
+    for name, seed in (("caps", 31), ("hold", 32)):
+        cfg = write_config(root, name=name, scenes=2, seed=seed, objects=("duck", "mug", "soccerball"), max_objects=3)
+        factory("up", "--config", str(cfg), "--pipeline", "reality", "--workers", "1", "--out", str(root / "runs"))
+        runs[name] = root / "runs" / f"{name}-reality"
+    cfg = write_config(root, name="sl", scenes=4, seed=33, objects=("duck", "mug", "soccerball"), max_objects=3)
+    return runs["caps"], runs["hold"], cfg
+
+
+def test_self_learn_smoke_run(captures: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    caps, hold, cfg = captures
+    proc = factory("up", "--config", str(cfg), "--pipeline", "self-learn", "--captures", str(caps), "--holdout", str(hold),
+                   "--rounds", "1", "--train-steps", "3", "--workers", "2", "--out", str(tmp_path / "runs"), timeout=900)
+    out = last_json(proc.stdout)
+    assert out["failures"] == 0
+    run = tmp_path / "runs" / "sl-self-learn"
+    rounds = out["self_learn"]["rounds"]
+    assert [r["round"] for r in rounds] == [0, 1]
+    assert all(r["holdout_objects"] and r["holdout_success"] is not None for r in rounds)
+    assert rounds[0]["train_images"] == 8  # 4 synthetic scenes x 2 cameras; round 1 adds the labelled views it kept
+    # one register job per capture scene ran with round 0's detector, its verdicts stored
+    registered = [m.message for m in iter_messages(run, {"/register/objects"})]
+    assert len({m.class_name for m in registered}) == 3 and len(registered) == 3 * 2
+    assert rounds[0]["poses_kept"] + rounds[0]["poses_rejected"] == sum(1 for m in registered if m.views_with_box)
+    views = read_views(run)
+    labelled = {k: v for k, v in views.items() if k[0] >= 100_000}
+    assert sorted({k[0] for k in labelled}) == [100_000, 100_001]
+    assert all(v.labels.source == "auto" for v in labelled.values())
+    names = [a for a in _attachments(run)]
+    assert names == ["checkpoint-0000000.pt", "checkpoint-0000001.pt"]
+    for f in ("selflearn.md", "selflearn.json", "selflearn.png"):
+        assert (run / f).stat().st_size > 0
+    assert json.loads((run / "selflearn.json").read_text())["rounds"][1]["round"] == 1
+
+
+def _attachments(run: Path) -> list[str]:
+    from mcap.reader import NonSeekingReader
+
+    from factory.store.reader import shards
+
+    names = []
+    for p in shards(run):
+        with open(p, "rb") as f:
+            names += [a.name for a in NonSeekingReader(f, record_size_limit=None).iter_attachments()]
+    return sorted(names)
+
+
+def test_self_learn_refuses_bad_input_before_any_job(captures: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    caps, hold, cfg = captures
+    for extra, word in ((["--captures", str(caps)], "holdout"), (["--captures", str(caps), "--holdout", str(caps)], "holdout"),
+                        (["--captures", str(caps), "--holdout", str(hold), "--rounds", "0"], "rounds"),
+                        (["--captures", str(caps), "--holdout", str(hold), "--param", "voxel_m=-1"], "voxel_m")):
+        bad = factory("up", "--config", str(cfg), "--pipeline", "self-learn", *extra, "--out", str(tmp_path / "runs"), check=False)
+        assert bad.returncode != 0 and word in bad.stdout + bad.stderr, (extra, bad.stdout[-500:], bad.stderr[-500:])
+    assert not any((tmp_path / "runs").glob("*/shard-*.mcap"))

@@ -1,0 +1,185 @@
+"""Registration on the real LM-O frame (BOP test scene 000002, frame 3: the one with depth; one
+view, 8 modelled objects with ground-truth 6D poses; camera = world), from ground-truth visible
+boxes, with every method; and Table III from it.
+
+Measured here (voxel 5 mm, seed 0): with crop "none" lcp-hypotheses and pca-icp each get 3 of
+the 8 objects within 15 deg and 5 cm (modulo the BOP symmetries of eggbox and glue); with the
+default crop ("auto" = per-object dominant-plane removal on a frame without camera poses) only
+the cat. The ape's visible box lies inside the driller's box with the driller 19 cm in front, so
+its box cloud is driller: it must never be accepted."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import ROOT, SHARED
+
+from factory.config import load_config
+from factory.domain.labels import box_iou
+from factory.domain.registration import METHODS, RegisterParams, pose_success
+from factory.domain.transforms import make_transform
+from factory.importers import import_bop
+from factory.table3 import DETECTOR, GROUND_TRUTH, bop_symmetries, captures_from_run, object_errors, run_table3, scene_poses
+from schemas import physim_pb2 as pbm
+
+LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
+CROPS = ("none", "auto")
+MIN_SUCCESS = {"none": 2, "auto": 3}  # of 8, best method; measured 3 and 4 (the frame's table plane, lcp-hypotheses)
+
+
+@pytest.fixture(scope="module")
+def lmo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    from workers.register.capture import Models, gt_boxes, label_views
+
+    assert SHARED.is_dir(), f"{SHARED} is missing: the LM-O test needs ../shared/data/lmo"
+    run = tmp_path_factory.mktemp("lmo") / "lmo-real"
+    import_bop(SHARED / "lmo" / "test" / "000002", run)
+    cfg = load_config(ROOT / "examples" / "lmo.toml")
+    (cap,) = [c for c in captures_from_run(cfg, run) if np.frombuffer(c.views[0].depth_mm, "<u2").any()]
+    models = Models(cfg, RegisterParams.voxel_m)
+    boxes = gt_boxes(list(cap.views), cfg.class_names)
+    results = {(crop, m): label_views(cfg, models, cap.scene_index, list(cap.views), boxes, RegisterParams(method=m, crop=crop))
+               for crop in CROPS for m in METHODS}
+    sym = bop_symmetries(SHARED / "lmo" / "models" / "models_info.json", LMO_NAMES)
+    return {"run": run, "cfg": cfg, "capture": cap, "models": models, "boxes": boxes, "results": results, "symmetries": sym}
+
+
+def _errors(lmo: dict[str, Any], r: Any) -> tuple[float, float]:
+    return object_errors(r.T_world_obj, lmo["capture"].poses_world[r.class_name], lmo["symmetries"].get(r.class_name, ()))
+
+
+def _successes(lmo: dict[str, Any], crop: str, method: str) -> list[str]:
+    results, _ = lmo["results"][(crop, method)]
+    return [r.class_name for r in results if r.accepted and pose_success(*_errors(lmo, r))]
+
+
+def test_the_depth_frame_carries_eight_world_poses_in_metres(lmo: dict[str, Any]) -> None:
+    cap = lmo["capture"]
+    (view,) = cap.views
+    assert sorted(cap.poses_world) == sorted(LMO_NAMES.values())
+    for o in view.labels.objects:
+        (T,) = cap.poses_world[o.class_name]
+        np.testing.assert_allclose(T[:3, 3], np.asarray(o.t_cam_obj_mm) / 1000.0)  # camera = world
+        assert 0.9 < T[2, 3] < 1.3
+    assert lmo["models"].models["driller"].diameter_m < 0.4  # models scaled mm -> m
+
+
+def test_world_poses_compose_the_camera_pose_and_take_the_best_seen_view() -> None:
+    rng = np.random.default_rng(3)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R = q * np.sign(np.linalg.det(q))
+    T_world_obj = make_transform(R, np.array([0.1, -0.2, 0.05]))
+    views = []
+    for k, px in enumerate((50, 400)):  # two cameras see the object; the second sees more of it
+        T_world_cam = make_transform(np.eye(3), np.array([0.3 * k, 0.0, 1.0]))
+        T_cam_obj = np.linalg.inv(T_world_cam) @ T_world_obj
+        lab = pbm.ViewLabels(view_index=k, T_world_cam=T_world_cam.reshape(-1).tolist())
+        lab.objects.add(instance_id=1, class_name="duck", px_count_visib=px, R_cam_obj=T_cam_obj[:3, :3].reshape(-1).tolist(),
+                        t_cam_obj_mm=(T_cam_obj[:3, 3] * 1000).tolist())
+        lab.objects.add(instance_id=2, class_name="mug", px_count_visib=0)  # no pose, not seen: left out
+        views.append(pbm.ViewImages(view_index=k, labels=lab))
+    poses = scene_poses(views, ["duck", "mug"])
+    assert list(poses) == ["duck"] and len(poses["duck"]) == 1
+    np.testing.assert_allclose(poses["duck"][0], T_world_obj, atol=1e-9)
+
+
+def test_errors_are_taken_modulo_the_bop_symmetries(lmo: dict[str, Any]) -> None:
+    sym = lmo["symmetries"]
+    assert sorted(sym) == ["eggbox", "glue"] and all(len(s) == 1 for s in sym.values())
+    (T,) = lmo["capture"].poses_world["glue"]
+    flipped = T @ sym["glue"][0]  # the glue turned 180 deg about its axis: the same shape
+    assert object_errors(flipped, (T,))[0] > 170.0
+    rot, trans = object_errors(flipped, (T,), sym["glue"])
+    assert rot < 1e-6 and trans < 1e-9
+
+
+@pytest.mark.parametrize("crop", CROPS)
+def test_ground_truth_boxes_give_correct_poses(lmo: dict[str, Any], crop: str) -> None:
+    per_method = {m: _successes(lmo, crop, m) for m in METHODS}
+    best = max(per_method.values(), key=len)
+    assert len(best) >= MIN_SUCCESS[crop], per_method
+    if crop == "auto":  # above the frame's table plane, the unoccluded can is found to within 5 deg and 1 cm
+        results, _ = lmo["results"][(crop, "lcp-hypotheses")]
+        can = next(r for r in results if r.class_name == "can")
+        rot, trans = _errors(lmo, can)
+        assert can.accepted and rot < 5.0 and trans < 0.01, (rot, trans)
+
+
+@pytest.mark.parametrize("crop", CROPS)
+def test_every_accepted_pose_projects_onto_its_ground_truth_box(lmo: dict[str, Any], crop: str) -> None:
+    (view,) = lmo["capture"].views
+    gt = {o.class_name: (o.visible_box.x1, o.visible_box.y1, o.visible_box.x2, o.visible_box.y2) for o in view.labels.objects}
+    for m in METHODS:
+        results, out = lmo["results"][(crop, m)]
+        (labels,) = out.views
+        auto = {o.class_name: o for o in labels.labels.objects}
+        assert sorted(auto) == sorted(r.class_name for r in results if r.accepted)
+        for c, o in auto.items():
+            b = o.visible_box
+            assert o.px_count_visib > 0 and box_iou((b.x1, b.y1, b.x2, b.y2), gt[c]) > 0.5, (m, c)
+        ape = next(r for r in results if r.class_name == "ape")
+        assert not ape.accepted and ape.reason != "accepted", (m, ape.reason)
+
+
+def _swapped(models: Any, box_class: str, model_class: str) -> Any:
+    from workers.register.capture import Models
+
+    wrong = Models.__new__(Models)
+    wrong.models = {box_class: models.models[model_class]}
+    wrong.reg = {box_class: models.reg[model_class]}
+    wrong.casters = {box_class: models.casters[model_class]}
+    return wrong
+
+
+@pytest.mark.parametrize("box_class, model_class", [("ape", "driller"), ("duck", "driller"), ("cat", "eggbox")])
+def test_a_wrong_model_is_rejected_with_a_reason(lmo: dict[str, Any], box_class: str, model_class: str) -> None:
+    from workers.register.capture import label_views
+
+    cap = lmo["capture"]
+    wrong = _swapped(lmo["models"], box_class, model_class)
+    for crop in CROPS:
+        for m in METHODS:
+            (r,), out = label_views(lmo["cfg"], wrong, cap.scene_index, list(cap.views), lmo["boxes"], RegisterParams(method=m, crop=crop))
+            assert not r.accepted and r.reason and r.reason != "accepted", (crop, m)
+            assert not out.views[0].labels.objects and not out.objects[0].accepted
+
+
+def test_an_empty_cloud_is_rejected_without_a_pose(lmo: dict[str, Any]) -> None:
+    from workers.register.capture import label_views
+
+    cap = lmo["capture"]
+    boxes = dict(lmo["boxes"])
+    boxes["duck"] = {cap.views[0].view_index: [(0.0, 0.0, 3.0, 3.0)]}  # nine pixels of the image corner
+    results, out = label_views(lmo["cfg"], lmo["models"], cap.scene_index, list(cap.views), boxes, RegisterParams())
+    r = next(r for r in results if r.class_name == "duck")
+    assert not r.accepted and "cloud of" in r.reason and r.T_world_obj is None
+    assert "duck" not in {o.class_name for o in out.views[0].labels.objects}
+
+
+@pytest.mark.slow  # 8 registrations of the frame (~15 s)
+def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path: Path) -> None:
+    def shifted_boxes(cap: Any) -> dict[str, dict[int, list[tuple[float, float, float, float]]]]:
+        """A stand-in detector: the ground-truth boxes 2 px to the right."""
+        from workers.register.capture import gt_boxes
+
+        return {c: {v: [(b[0] + 2, b[1], b[2] + 2, b[3]) for b in bs] for v, bs in per.items()}
+                for c, per in gt_boxes(list(cap.views), list(cap.poses_world)).items()}
+
+    params = RegisterParams(crop="none")
+    res = run_table3([lmo["capture"]], METHODS, params, tmp_path, detector_boxes=shifted_boxes, symmetries=lmo["symmetries"])
+    assert [(r["source"], r["method"]) for r in res["rows"]] == [(s, m) for s in (GROUND_TRUTH, DETECTOR) for m in METHODS]
+    assert all(r["objects"] == 8 for r in res["rows"])
+    written = json.loads((tmp_path / "table3.json").read_text())
+    assert written["rows"] == json.loads(json.dumps(res["rows"]))
+    md = (tmp_path / "table3.md").read_text().splitlines()
+    assert sum(line.startswith(f"| {GROUND_TRUTH} |") or line.startswith(f"| {DETECTOR} |") for line in md) == 8
+    for m in ("pca-icp", "fgr-icp", "lcp-hypotheses"):  # the ground-truth rows are the module's own registrations
+        # (open3d's RANSAC is not reproducible run to run, so ransac-fpfh-icp is left out of this comparison)
+        row = next(r for r in res["rows"] if r["source"] == GROUND_TRUTH and r["method"] == m)
+        assert row["success_rate"] == len(_successes(lmo, "none", m)) / 8
+        results, _ = lmo["results"][("none", m)]
+        assert row["acceptance_rate"] == sum(r.accepted for r in results) / 8
