@@ -378,6 +378,41 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_table3(args: argparse.Namespace, cfg, real: Path) -> int:  # type: ignore[no-untyped-def]
+    import numpy as np
+
+    from factory.domain.registration import METHODS, params_from_json
+    from factory.table3 import bop_symmetries, captures_from_run, detector_source, run_table3
+
+    captures = [c for c in captures_from_run(cfg, real) if any(np.frombuffer(v.depth_mm, "<u2").any() for v in c.views)]
+    if not captures:
+        raise FactoryError(f"{real}: no scene with depth and 6D ground-truth poses of {cfg.name}'s classes")
+    methods = tuple(m for m in args.methods.split(",") if m) if args.methods != DEFAULT_TABLE1_METHODS else METHODS
+    try:
+        params = params_from_json(json.dumps(_register_params(argparse.Namespace(method=methods[0], param=args.param,
+                                                                                 background=args.background))))
+    except ValueError as exc:
+        raise FactoryError(f"register params: {exc}") from exc
+    detector = None
+    if args.model:
+        from workers.train.trainer import load_model
+
+        model, classes, _ = load_model(_run_folder(args.model))
+        detector = detector_source(model, classes, params.score_threshold)
+    sym = None
+    if args.symmetries:
+        from factory.importers import LM_NAMES
+
+        sym = bop_symmetries(Path(args.symmetries), LM_NAMES)
+    report = run_table3(captures, methods, params, Path(args.out), detector_boxes=detector, symmetries=sym)
+    console.print((Path(args.out) / "table3.md").read_text())
+    print(json.dumps(report["rows"]))
+    return 0
+
+
+DEFAULT_TABLE1_METHODS = "physics,uniform,physics_light,test_distribution"
+
+
 def _cmd_experiment(args: argparse.Namespace) -> int:
     from factory.config import load_config
     from factory.coordinator import Coordinator
@@ -387,6 +422,8 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     real = Path(args.real)
     if not (real.is_dir() and any(real.glob("shard-*.mcap"))):
         raise FactoryError(f"{real}: not an imported run; create one with `factory import bop ... --out {real}`")
+    if args.name == "table3":
+        return _cmd_table3(args, cfg, real)
     from dataclasses import replace
 
     budget = BUDGETS[args.budget]
@@ -554,21 +591,26 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("run")
     ex.add_argument("out")
     ex.set_defaults(func=_cmd_export)
-    xp = sub.add_parser("experiment", help="the paper's Table I comparison")
-    xp.add_argument("name", choices=["table1"])
+    xp = sub.add_parser("experiment", help="the paper's Table I (generators) or Table III (pose labelling) comparison")
+    xp.add_argument("name", choices=["table1", "table3"])
     xp.add_argument("--config", required=True, help="scene configuration whose classes match the real run (examples/lmo.toml)")
     xp.add_argument("--real", required=True, help="imported real run to evaluate on")
     xp.add_argument("--budget", default="smoke", choices=["smoke", "small", "cpu", "full"])
     xp.add_argument("--workers", type=int, default=2, help="local worker processes per training set (0: remote workers only)")
     xp.add_argument("--listen", action="append", default=None,
                     help="coordinator endpoint for workers on other machines (default: a loopback port)")
-    xp.add_argument("--methods", default="physics,uniform,physics_light,test_distribution")
+    xp.add_argument("--methods", default=DEFAULT_TABLE1_METHODS,
+                    help="table1: generators; table3: registration methods (default: all four)")
+    xp.add_argument("--model", help="table3: a training run whose detector gives the second segmentation source")
+    xp.add_argument("--symmetries", help="table3: BOP models_info.json (errors modulo the objects' symmetries)")
+    xp.add_argument("--param", action="append", default=[], help="table3: register parameter KEY=VALUE")
+    xp.add_argument("--background", default="", help="table3: scan of the empty surface (PLY)")
     xp.add_argument("--arch", default=None, choices=list(ARCHS))
     xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"])
     xp.add_argument("--score-threshold", type=float, default=0.5)
     xp.add_argument("--scenes", type=int, help="override the budget's scenes per training set")
     xp.add_argument("--steps", type=int, help="override the budget's training steps")
-    xp.add_argument("--out", default="runs/table1")
+    xp.add_argument("--out", default="runs/experiment")
     xp.set_defaults(func=_cmd_experiment)
     lb = sub.add_parser("label", help="label a capture run by pose estimation (register jobs through a coordinator)")
     lb.add_argument("--on", required=True, help="capture run folder (factory import apc|bop, or a reality run)")

@@ -130,7 +130,7 @@ class Coordinator:
             row = self.table.get(jid)
             if row is None or row.state == DONE:
                 continue
-            followups = [self.pipeline.render_job(stored[jid])] if row.kind == SIMULATE and jid in stored else []
+            followups = self.pipeline.scene_followups(stored[jid]) if row.kind == SIMULATE and jid in stored else []
             self.table.complete(jid, followups)
             self.stats.reconciled_jobs += 1
         released = self.table.release_all_leases()

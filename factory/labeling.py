@@ -93,6 +93,9 @@ class LabelPipeline:
     def total(self, kind: str) -> int:
         return len(self.scenes)
 
+    def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:  # never called: no simulate stage
+        raise NotImplementedError
+
     def render_job(self, scene: pbm.SceneState) -> NewJob:  # never called: no simulate stage
         raise NotImplementedError
 

@@ -30,7 +30,7 @@ from factory.store.channels import scene_log_time_ns, scene_topics, view_topics
 from schemas import physim_pb2 as pbm
 
 SIMULATE, RENDER, TRAIN = "simulate", "render", "train"
-GENERATORS = ("generate", "physics", "physics_light", "test_distribution", "uniform", "reality")
+GENERATORS = ("generate", "physics", "physics_light", "test_distribution", "uniform", "reality", "reconfigure")
 
 
 def generator_config(cfg: SceneConfig, generator: str) -> SceneConfig:
@@ -42,7 +42,7 @@ def generator_config(cfg: SceneConfig, generator: str) -> SceneConfig:
         return cfg
     lit = generator == "physics_light"
     return replace(cfg, name=f"{cfg.name}-{generator}", lighting=replace(cfg.lighting, enabled=lit),
-                   reality=replace(cfg.reality, enabled=generator == "reality"))
+                   reality=replace(cfg.reality, enabled=generator in ("reality", "reconfigure")))
 
 
 def reference_poses_proto(refs: dict[str, list[np.ndarray]]) -> list[pbm.ReferencePose]:
@@ -71,7 +71,7 @@ class GeneratePipeline:
             raise ValueError("the test_distribution pipeline needs reference poses (--reference REAL_RUN with 6D poses)")
         self.cfg = cfg
         self.generator = generator
-        self.source = "reality" if generator == "reality" else "synthetic"
+        self.source = "reality" if generator in ("reality", "reconfigure") else "synthetic"
         self.references = list(references or [])
         self.config_json = cfg.to_json()
         self.train_args_json = train_args_json
@@ -101,11 +101,21 @@ class GeneratePipeline:
                            pbm.RenderJob(config_json=self.config_json, scene=pbm.SceneState(scene_index=i, seed=self.cfg.seed),
                                          mode="paste").SerializeToString())
                     for i in range(self.cfg.num_scenes)]
+        first = 1 if self.generator == "reconfigure" else self.cfg.num_scenes  # the arm's scenes follow one another
         return [
             NewJob(job_id(SIMULATE, i), SIMULATE, i, job_seed(self.cfg.seed, STAGE_SIMULATE, i),
                    pbm.SimulateJob(config_json=self.config_json, scene_index=i, references=self.references).SerializeToString())
-            for i in range(self.cfg.num_scenes)
+            for i in range(first)
         ]
+
+    def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:
+        """A settled scene is rendered; under `reconfigure` the arm then makes the next one from it."""
+        out = [self.render_job(scene)]
+        i = scene.scene_index + 1
+        if self.generator == "reconfigure" and i < self.cfg.num_scenes:
+            out.append(NewJob(job_id(SIMULATE, i), SIMULATE, i, job_seed(self.cfg.seed, STAGE_SIMULATE, i),
+                              pbm.SimulateJob(config_json=self.config_json, scene_index=i, previous=scene).SerializeToString()))
+        return out
 
     def hulls(self) -> dict[str, np.ndarray]:
         """Convex hull triangles of each asset (model frame), for the /scene channel."""
@@ -134,7 +144,7 @@ class GeneratePipeline:
                 if self.generator == "test_distribution" and len(scene.T_world_cams) != 16 * len(self.cfg.cameras):
                     raise DecodeError(f"{row.job_id}: {len(scene.T_world_cams)} camera numbers; expected "
                                       f"{16 * len(self.cfg.cameras)} (solved cameras)")
-                return Accepted([("/scene_state", scene)], scene_log_time_ns(row.index), [self.render_job(scene)])
+                return Accepted([("/scene_state", scene)], scene_log_time_ns(row.index), self.scene_followups(scene))
             if row.kind == RENDER:
                 out = pbm.RenderOutput.FromString(payload)
                 job = pbm.RenderJob.FromString(row.payload)
@@ -231,6 +241,9 @@ class NoopPipeline:
 
     def total(self, kind: str) -> int:
         return self.n
+
+    def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:  # never called: no scenes
+        raise NotImplementedError
 
     def render_job(self, scene: pbm.SceneState) -> NewJob:  # never called: no scenes
         raise NotImplementedError

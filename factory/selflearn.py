@@ -85,8 +85,8 @@ class SelfLearnPipeline:
     def initial_jobs(self) -> list[NewJob]:
         return self.synthetic.initial_jobs()
 
-    def render_job(self, scene: pbm.SceneState) -> NewJob:
-        return self.synthetic.render_job(scene)
+    def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:
+        return self.synthetic.scene_followups(scene)
 
     def _train_job(self, r: int) -> NewJob:
         sel = [pbm.RunSelection(run=self.cfg.name, scenes=list(range(self.cfg.num_scenes))

@@ -102,14 +102,16 @@ class ResultAck(_message.Message):
     def __init__(self, accepted: _Optional[bool] = ..., duplicate: _Optional[bool] = ..., reason: _Optional[str] = ..., next: _Optional[_Union[ClaimReply, _Mapping]] = ...) -> None: ...
 
 class SimulateJob(_message.Message):
-    __slots__ = ("config_json", "scene_index", "references")
+    __slots__ = ("config_json", "scene_index", "references", "previous")
     CONFIG_JSON_FIELD_NUMBER: _ClassVar[int]
     SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
     REFERENCES_FIELD_NUMBER: _ClassVar[int]
+    PREVIOUS_FIELD_NUMBER: _ClassVar[int]
     config_json: str
     scene_index: int
     references: _containers.RepeatedCompositeFieldContainer[ReferencePose]
-    def __init__(self, config_json: _Optional[str] = ..., scene_index: _Optional[int] = ..., references: _Optional[_Iterable[_Union[ReferencePose, _Mapping]]] = ...) -> None: ...
+    previous: SceneState
+    def __init__(self, config_json: _Optional[str] = ..., scene_index: _Optional[int] = ..., references: _Optional[_Iterable[_Union[ReferencePose, _Mapping]]] = ..., previous: _Optional[_Union[SceneState, _Mapping]] = ...) -> None: ...
 
 class ReferencePose(_message.Message):
     __slots__ = ("class_name", "T_cam_obj")
@@ -142,7 +144,7 @@ class DroppedObject(_message.Message):
     def __init__(self, asset: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class SceneState(_message.Message):
-    __slots__ = ("scene_index", "objects", "dropped", "settle_steps", "settled", "T_world_surface", "seed", "T_world_cams", "reference_matches", "solved_cameras")
+    __slots__ = ("scene_index", "objects", "dropped", "settle_steps", "settled", "T_world_surface", "seed", "T_world_cams", "reference_matches", "solved_cameras", "moved_instance_id")
     SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
     OBJECTS_FIELD_NUMBER: _ClassVar[int]
     DROPPED_FIELD_NUMBER: _ClassVar[int]
@@ -153,6 +155,7 @@ class SceneState(_message.Message):
     T_WORLD_CAMS_FIELD_NUMBER: _ClassVar[int]
     REFERENCE_MATCHES_FIELD_NUMBER: _ClassVar[int]
     SOLVED_CAMERAS_FIELD_NUMBER: _ClassVar[int]
+    MOVED_INSTANCE_ID_FIELD_NUMBER: _ClassVar[int]
     scene_index: int
     objects: _containers.RepeatedCompositeFieldContainer[ObjectPose]
     dropped: _containers.RepeatedCompositeFieldContainer[DroppedObject]
@@ -163,7 +166,8 @@ class SceneState(_message.Message):
     T_world_cams: _containers.RepeatedScalarFieldContainer[float]
     reference_matches: int
     solved_cameras: int
-    def __init__(self, scene_index: _Optional[int] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., dropped: _Optional[_Iterable[_Union[DroppedObject, _Mapping]]] = ..., settle_steps: _Optional[int] = ..., settled: _Optional[bool] = ..., T_world_surface: _Optional[_Iterable[float]] = ..., seed: _Optional[int] = ..., T_world_cams: _Optional[_Iterable[float]] = ..., reference_matches: _Optional[int] = ..., solved_cameras: _Optional[int] = ...) -> None: ...
+    moved_instance_id: int
+    def __init__(self, scene_index: _Optional[int] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., dropped: _Optional[_Iterable[_Union[DroppedObject, _Mapping]]] = ..., settle_steps: _Optional[int] = ..., settled: _Optional[bool] = ..., T_world_surface: _Optional[_Iterable[float]] = ..., seed: _Optional[int] = ..., T_world_cams: _Optional[_Iterable[float]] = ..., reference_matches: _Optional[int] = ..., solved_cameras: _Optional[int] = ..., moved_instance_id: _Optional[int] = ...) -> None: ...
 
 class RenderJob(_message.Message):
     __slots__ = ("config_json", "scene", "mode")

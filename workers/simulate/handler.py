@@ -21,6 +21,8 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
         cfg = SceneConfig.from_json(req.config_json)
     except (KeyError, TypeError, ValueError) as exc:
         raise Fatal(f"simulate job {job.job_id}: bad config_json: {exc}") from exc
+    if req.HasField("previous"):
+        return rearranged(cfg, req).SerializeToString()
     scene = settle(cfg, req.scene_index)
     msg = scene_to_proto(scene, seed=cfg.seed)
     if req.references:
@@ -30,6 +32,24 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
     return msg.SerializeToString()
 
 
+
+
+def rearranged(cfg: SceneConfig, req: pbm.SimulateJob) -> pbm.SceneState:
+    """The next capture of a reconfigured scene: the arm moves one object of the previous one,
+    the scene settles, and the cameras come from the arm's forward kinematics."""
+    from workers.scene.reconfigure import ReconfigureError, reconfigure
+
+    try:
+        r = reconfigure(cfg, req.previous, req.scene_index, cfg.seed, n_views=len(cfg.cameras))
+    except (ReconfigureError, ValueError) as exc:
+        raise Fatal(f"reconfigure scene {req.scene_index}: {exc}") from exc
+    msg = pbm.SceneState()
+    msg.CopyFrom(r.scene)
+    msg.scene_index = req.scene_index
+    msg.moved_instance_id = r.moved_instance_id
+    del msg.T_world_cams[:]
+    msg.T_world_cams.extend(np.concatenate([T.reshape(-1) for T in r.T_world_cams]).tolist())
+    return msg
 
 
 def solve_cameras(cfg: SceneConfig, scene: SettledScene, references: Any) -> SolvedRig:
