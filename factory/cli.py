@@ -468,10 +468,16 @@ def _cmd_label(args: argparse.Namespace) -> int:
             params["background_T_world"] = json.loads(T_bin)  # APC bin scans live in the bin's frame
     cfg = label_config(load_config(args.config), capture, out.name)
     pipe = LabelPipeline(cfg, LabelSpec(capture, boxes, model_run, params))
-    listen = args.listen or [f"tcp/127.0.0.1:{_free_port()}"]
     serve = {capture.name: capture, **({model_run.name: model_run} if model_run else {})}
-    coord = Coordinator(cfg, out.parent, listen=listen, pipeline=pipe, serve_runs=serve, lease_s=args.lease_s)
-    summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"))
+    if args.connect:  # a peer of an existing router: its workers (on any host) serve the jobs
+        coord = Coordinator(cfg, out.parent, listen=args.listen or [], mode="peer", connect=[args.connect], pipeline=pipe,
+                            serve_runs=serve, lease_s=args.lease_s, zenoh_config=args.zenoh_config)
+        summary = serve_locally(coord, args.workers, args.connect)
+    else:
+        listen = args.listen or [f"tcp/127.0.0.1:{_free_port()}"]
+        coord = Coordinator(cfg, out.parent, listen=listen, pipeline=pipe, serve_runs=serve, lease_s=args.lease_s,
+                            zenoh_config=args.zenoh_config)
+        summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"))
     report = label_report(capture, out, cfg.class_names)
     (out / "label_report.json").write_text(json.dumps(report, indent=2))
     sheet = label_sheet_png(capture, out, out / "labels.png")
@@ -623,6 +629,8 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--workers", type=int, default=1, help="local register workers (0: remote workers only, with --listen)")
     lb.add_argument("--listen", action="append", default=None, help="coordinator endpoint (default: a loopback port)")
     lb.add_argument("--lease-s", type=float, default=30.0)
+    lb.add_argument("--connect", help="join the zenoh router at this endpoint (workers connected to it do the jobs)")
+    lb.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, credentials)")
     lb.set_defaults(func=_cmd_label)
     sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
     sh.add_argument("dir")

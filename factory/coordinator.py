@@ -56,12 +56,14 @@ class Coordinator:
     def __init__(self, cfg: SceneConfig, out: Path, *, listen: list[str], mode: str = "router", lease_s: float = 10.0,
                  max_attempts: int = 3, backoff_base_s: float = 0.5, shard_bytes: int = 256 * 1024 * 1024,
                  max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Any = None, zenoh_config: str | None = None,
-                 train_args_json: str | None = None, serve_runs: dict[str, Path] | None = None) -> None:
+                 train_args_json: str | None = None, serve_runs: dict[str, Path] | None = None,
+                 connect: list[str] | None = None) -> None:
         self.cfg = cfg
         self.run = cfg.name
         self.folder = Path(out) / self.run
         self.folder.mkdir(parents=True, exist_ok=True)
         self.listen, self.mode = listen, mode
+        self.connect = list(connect or [])  # join an existing zenoh router (its workers reach us through it)
         self.lease_s = lease_s
         self.max_payload_bytes = max_payload_bytes
         self.stats = CoordinatorStats()
@@ -139,7 +141,7 @@ class Coordinator:
 
     # ---------------------------------------------------------------- zenoh
     def start(self) -> Coordinator:
-        self.session = zenoh.open(make_config(mode=self.mode, listen=self.listen, config_file=self.zenoh_config))
+        self.session = zenoh.open(make_config(mode=self.mode, listen=self.listen, connect=self.connect, config_file=self.zenoh_config))
         s, run = self.session, self.run
         # Served by our own threads from zenoh's FIFO channels (blocking recv is the fastest path).
         self._claims = s.declare_queryable(keys.claim(run, "*"))

@@ -104,3 +104,34 @@ def test_label_refuses_bad_input_before_any_job(capture: Path, tmp_path: Path) -
                   check=False)
     assert bad.returncode != 0 and "model" in bad.stdout + bad.stderr
     assert not (tmp_path / "y").exists() or not any((tmp_path / "y").glob("shard-*.mcap"))
+
+
+def test_label_through_an_existing_router_with_a_remote_worker(capture: Path, labelled: tuple[Path, dict], shared_data: Path,
+                                                              tmp_path: Path) -> None:
+    """`--connect`: the label coordinator joins a router; a worker that knows only the router does the job."""
+    import subprocess
+    import sys
+
+    import zenoh
+    from factory_helpers import env
+
+    from factory.transport.session import make_config
+
+    reference, _ = labelled
+    endpoint = free_endpoint()
+    with zenoh.open(make_config(mode="router", listen=[endpoint])):
+        out = tmp_path / "apc-auto"
+        label = subprocess.Popen([sys.executable, "-m", "factory.cli", "label", "--on", str(capture), "--config", str(CONFIG),
+                                  "--out", str(out), "--background", str(shared_data / "apc" / "bins" / "binB.ply"),
+                                  "--connect", endpoint, "--workers", "0"], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True)
+        worker = spawn_worker(endpoint, "remote", "--kinds", "register", "--run", "apc-auto")
+        try:
+            stdout, stderr = label.communicate(timeout=300)
+        finally:
+            worker.kill()
+    assert label.returncode == 0, stderr[-3000:]
+    assert last_json(stdout)["share"] >= 0.9
+    got, want = read_views(out), read_views(reference)
+    assert sorted(got) == sorted(want)
+    assert all(got[k].labels.SerializeToString() == want[k].labels.SerializeToString() for k in want)
