@@ -85,12 +85,17 @@ class Scorer:
         return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2)))
 
 
-def icp(cloud: o3d.geometry.PointCloud, model: o3d.geometry.PointCloud, T_init: np.ndarray, voxel_m: float) -> np.ndarray:
+COARSE = ((6.0, 3.0, 20), (3.0, 2.0, 20))  # (max distance, Tukey k) in voxels, iterations
+FINE = ((1.5, 1.0, 40),)
+
+
+def icp(cloud: o3d.geometry.PointCloud, model: o3d.geometry.PointCloud, T_init: np.ndarray, voxel_m: float,
+        stages: tuple[tuple[float, float, int], ...] = COARSE + FINE) -> np.ndarray:
     """Point-to-plane ICP with a Tukey kernel, from coarse (6 voxels) to fine (1.5 voxels)."""
     T = T_init
-    for dist, k in ((6.0 * voxel_m, 3.0 * voxel_m), (3.0 * voxel_m, 2.0 * voxel_m), (1.5 * voxel_m, voxel_m)):
-        res = reg.registration_icp(cloud, model, dist, T, reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=k)),
-                                   reg.ICPConvergenceCriteria(max_iteration=40))
+    for dist, k, iterations in stages:
+        res = reg.registration_icp(cloud, model, dist * voxel_m, T, reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=k * voxel_m)),
+                                   reg.ICPConvergenceCriteria(max_iteration=iterations))
         T = res.transformation
     return np.asarray(T)
 
@@ -118,16 +123,19 @@ class Registration:
             inits = self._hypotheses(src, cloud_world, seed)
         else:
             inits = [self._global(src, method)]
-        best: tuple[float, float, float, np.ndarray] | None = None
         probe = self.model.points[:: max(1, len(self.model.points) // 600)]
-        for T0 in inits:
-            T = icp(src, self.model_pcd, T0, self.voxel_m)
-            lcp, rmse = self.score(cloud_world, T)
-            value = lcp - (free_space(transform_points(invert(T), probe)) if free_space else 0.0)
-            if best is None or (value, -rmse) > (best[0], -best[2]):
-                best = (value, lcp, rmse, T)
-        assert best is not None
-        T = self.settle(cloud_world, best[3])
+
+        def ranked(Ts: list[np.ndarray], sub: np.ndarray) -> list[tuple[float, float, int]]:
+            out = []
+            for i, T in enumerate(Ts):
+                lcp, rmse = self.score(sub, T)
+                out.append((lcp - (free_space(transform_points(invert(T), probe)) if free_space else 0.0), -rmse, -i))
+            return sorted(out, reverse=True)
+
+        coarse = [icp(src, self.model_pcd, T0, self.voxel_m, COARSE) for T0 in inits]  # the best three go on to the fine stage
+        fine = [icp(src, self.model_pcd, coarse[-i], self.voxel_m, FINE) for _, _, i in ranked(coarse, cloud_world)[:3]]
+        _, _, i = ranked(fine, cloud_world)[0]
+        T = self.settle(cloud_world, fine[-i])
         lcp, rmse = self.score(cloud_world, T)
         return Fit(invert(T), lcp, rmse, len(inits))
 
