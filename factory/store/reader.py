@@ -97,7 +97,7 @@ def recover_shard(path: Path) -> int:
         writer.start(profile="", library="physim-factory (recovered)")
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
-        from mcap.records import Channel, Message, Metadata, Schema
+        from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
         try:
             for record in StreamReader(src, skip_magic=False, record_size_limit=None).records:
@@ -110,6 +110,8 @@ def recover_shard(path: Path) -> int:
                     kept += 1
                 elif isinstance(record, Metadata):
                     writer.add_metadata(record.name, record.metadata)
+                elif isinstance(record, Attachment):  # checkpoints: a train job's only artifact
+                    writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
         except (McapError, EOFError, ValueError):
             pass
         writer.finish()

@@ -78,3 +78,21 @@ def test_schema_ids_are_per_shard(tmp_path):
     b.finish()
     got = [(m.topic, type(m.message).__name__) for m in iter_messages(tmp_path)]
     assert got == [("/provenance", "Provenance"), ("/scene_state", "SceneState")]
+
+
+def test_recovery_keeps_attachments_and_commit_fsyncs_them(tmp_path):
+    from factory.store.reader import latest_checkpoint_bytes
+
+    w = _write(tmp_path, 2)
+    w.attach("checkpoint-0000007.pt", "application/x-pytorch", b"PK weights")
+    assert w.dirty  # an attachment alone makes commit() flush and fsync
+    w.commit()
+    (path,) = shards(tmp_path)
+    crashed = path.read_bytes()  # the process dies here: no footer
+    w.finish()
+    path.write_bytes(crashed)
+    assert not is_complete(path)
+    recover_shard(path)
+    assert is_complete(path)
+    assert latest_checkpoint_bytes(tmp_path) == ("checkpoint-0000007.pt", b"PK weights")
+    assert sum(1 for _ in iter_messages(tmp_path, {"/provenance"})) == 2
