@@ -167,6 +167,7 @@ def serve_locally(coord, n_workers: int, endpoint: str) -> dict:  # type: ignore
 def _cmd_up(args: argparse.Namespace) -> int:
     endpoint = f"tcp/127.0.0.1:{args.port or _free_port()}"
     cfg, coord = _coordinator_from_args(args, [endpoint])
+    console.print(f"coordinator for run [bold]{coord.run}[/] on {endpoint} (factory status --connect {endpoint}); data in {coord.folder}")
     out = serve_locally(coord, args.workers, endpoint)
     if args.pipeline == "self-learn":
         from factory.selflearn import round_report, write_round_report
@@ -224,7 +225,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
     from factory.transport import keys
     from factory.transport.session import make_config, payload_bytes
 
-    with zenoh.open(make_config(mode="client", connect=[args.connect])) as s:
+    with zenoh.open(make_config(mode="client", connect=[args.connect], config_file=args.zenoh_config)) as s:
         replies = [json.loads(payload_bytes(r.ok)) for r in s.get(keys.status(args.run), timeout=5.0) if r.ok is not None]
     if not replies:
         console.print(f"[red]no coordinator answered at {args.connect}[/]")
@@ -275,7 +276,8 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     console.print(f"images per class: {summ['images_per_class']}")
     for f in summ["failed_jobs"]:
         console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {(f['error'] or '').strip()}")
-    print(json.dumps(summ))
+    if args.json:
+        print(json.dumps(summ))
     return 0
 
 
@@ -322,7 +324,7 @@ def _progress_bar(total: int, label: str):  # type: ignore[no-untyped-def]
                     TimeElapsedColumn(), TimeRemainingColumn(), console=console)
 
 
-def _sources(paths: list[str], connect: str | None):  # type: ignore[no-untyped-def]
+def _sources(paths: list[str], connect: str | None, zenoh_config: str | None = None):  # type: ignore[no-untyped-def]
     """Runs by folder, or by name from a coordinator's store API (--connect)."""
     from workers.train.data import LocalRun, RemoteRun
 
@@ -331,7 +333,7 @@ def _sources(paths: list[str], connect: str | None):  # type: ignore[no-untyped-
 
         from factory.transport.session import make_config
 
-        session = zenoh.open(make_config(mode="client", connect=[connect]))
+        session = zenoh.open(make_config(mode="client", connect=[connect], config_file=zenoh_config))
         return [RemoteRun(session, p) for p in paths]
     return [LocalRun(_run_folder(p)) for p in paths]
 
@@ -349,7 +351,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         def show(step: int, total: int, loss: float, terms: dict, ips: float) -> None:
             bar.update(task, completed=step, extra=f"loss {loss:.3f}  {ips:.1f} img/s")
 
-        res = train(cfg, _sources(args.data, args.connect), Path(args.out), progress=show)
+        res = train(cfg, _sources(args.data, args.connect, args.zenoh_config), Path(args.out), progress=show)
     console.print(f"[green]trained[/] {res['steps']} steps on {res['images']} images ({res['device']}, "
                   f"{res['images_per_s']:.2f} images/s); final loss {res['final_loss']:.3f}")
     print(json.dumps(res))
@@ -360,7 +362,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from workers.train.trainer import evaluate, load_model
 
     model, classes, _ = load_model(Path(args.model))
-    (source,) = _sources([args.on], args.connect)
+    (source,) = _sources([args.on], args.connect, args.zenoh_config)
     report = evaluate(model, classes, source, score_threshold=args.score_threshold, out_dir=Path(args.out))
     console.print(f"success rate {report['success_rate']:.3f} (IoU > 0.5, score >= {args.score_threshold}), "
                   f"AP {report['AP']:.3f}, AP50 {report['AP50']:.3f} on {report['objects']} objects; "
@@ -557,9 +559,11 @@ def build_parser() -> argparse.ArgumentParser:
     stp.add_argument("--connect", default="tcp/127.0.0.1:7447")
     stp.add_argument("--run", default="*")
     stp.add_argument("--json", action="store_true")
+    stp.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, credentials)")
     stp.set_defaults(func=_cmd_status)
     ins = sub.add_parser("inspect", help="channels, counts, classes, label statistics, failures of a run")
     ins.add_argument("dir")
+    ins.add_argument("--json", action="store_true", help="then the summary as one JSON line")
     ins.set_defaults(func=_cmd_inspect)
     im = sub.add_parser("import", help="real data into the MCAP layout (source=real)")
     im.add_argument("format", choices=["bop", "apc"])
@@ -570,6 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train a Faster R-CNN on one or more runs")
     tr.add_argument("--data", action="append", required=True, help="run folder (or run name with --connect)")
     tr.add_argument("--connect", help="read the runs from a coordinator's store API instead")
+    tr.add_argument("--zenoh-config", help="zenoh JSON5 config for --connect (TLS, credentials)")
     tr.add_argument("--out", required=True, help="training run folder (checkpoints are its MCAP attachments); resumes if it exists")
     tr.add_argument("--arch", default="efficientnet_lite0_fpn", choices=list(ARCHS))
     tr.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"],
@@ -589,6 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--model", required=True, help="training run folder or checkpoint .pt")
     ev.add_argument("--on", required=True, help="run folder (or name with --connect)")
     ev.add_argument("--connect")
+    ev.add_argument("--zenoh-config", help="zenoh JSON5 config for --connect (TLS, credentials)")
     ev.add_argument("--score-threshold", type=float, default=0.5)
     ev.add_argument("--out", default="eval", help="folder for report.json and detections.png")
     ev.set_defaults(func=_cmd_evaluate)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -41,6 +42,7 @@ def test_up_with_two_workers_end_to_end(tmp_path, reference):
     proc = factory("up", "--config", str(cfg), "--workers", "2", "--out", str(tmp_path / "runs"))
     summary = last_json(proc.stdout)
     assert summary["scenes"] == 4 and summary["images"] == 8 and summary["failures"] == 0
+    assert re.search(r"factory status --connect\s+tcp/127\.0\.0\.1:\d+", proc.stderr)  # it says where it listens
     folder = tmp_path / "runs" / "small"
     topics_needed = {f"/cam{v}/{c}" for v in range(2) for c in ("rgb", "depth", "mask", "labels", "calibration", "annotations")}
     seen: dict[str, set[int]] = {t: set() for t in topics_needed}
@@ -56,8 +58,10 @@ def test_up_with_two_workers_end_to_end(tmp_path, reference):
             meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert all(s == {0, 1, 2, 3} for s in seen.values()), seen
     assert json.loads(meta["physim.config"]["config_json"])["seed"] == 21
-    report = last_json(factory("inspect", str(tmp_path / "runs")).stdout)
+    report = last_json(factory("inspect", str(tmp_path / "runs"), "--json").stdout)
     assert report["scenes_rendered"] == 4 and report["images"] == 8
+    plain = factory("inspect", str(tmp_path / "runs"))
+    assert "images per class" in plain.stderr and not plain.stdout.strip()  # the table only; JSON with --json
     assert report["channels"]["/cam0/rgb"]["schema"] == "foxglove.CompressedImage"
     assert sum(report["images_per_class"].values()) > 0
     sheet = tmp_path / "sheet.png"
@@ -192,7 +196,7 @@ def test_failing_handler_is_retried_then_failed_and_reported(tmp_path):
     assert status["counts"]["simulate"]["failed"] == 2
     assert {f["job_id"] for f in status["failures"]} == {"simulate-000000", "simulate-000001"}
     assert all(f["attempts"] == 3 and "deliberate failure" in f["error"] for f in status["failures"])
-    report = last_json(factory("inspect", str(tmp_path / "runs" / "small")).stdout)
+    report = last_json(factory("inspect", str(tmp_path / "runs" / "small"), "--json").stdout)
     assert len(report["failed_jobs"]) == 2 and "deliberate failure" in report["failed_jobs"][0]["error"]
     assert "render" not in report["jobs"]
 
@@ -225,7 +229,7 @@ def test_train_job_through_the_factory(tmp_path):
     out = tmp_path / "runs"
     summary = last_json(factory("up", "--config", str(cfg), "--workers", "2", "--out", str(out), "--train-steps", "3").stdout)
     assert summary["failures"] == 0
-    report = last_json(factory("inspect", str(out / "small")).stdout)
+    report = last_json(factory("inspect", str(out / "small"), "--json").stdout)
     assert report["jobs"]["train"] == {"done": 1}
     assert report["channels"]["/train/metrics"]["messages"] >= 1
     ev = last_json(factory("evaluate", "--model", str(out / "small"), "--on", str(out / "small"),
