@@ -347,6 +347,19 @@ class Coordinator:
             log.error("job %s failed after %d attempts: %s", row.job_id, row.attempts, error.splitlines()[-1] if error else "")
         return pbm.ResultAck(accepted=True, reason=state)
 
+    def _record_failed(self, job_ids: list[str]) -> None:
+        """A /failures record for each of these jobs that has now failed for good (a lapsed lease or
+        a lost worker on its last attempt), as for a handler's error: `inspect` shows them all."""
+        for jid in job_ids:
+            row = self.table.get(jid)
+            if row is not None and row.state == FAILED:
+                failure = pbm.JobFailure(job_id=row.job_id, kind=row.kind, index=row.index, attempts=row.attempts,
+                                         error=row.error or "")
+                with self._store_lock:
+                    self.writer.write("/failures", failure, int(time.time_ns()))
+                    self.writer.commit()
+                log.error("job %s failed after %d attempts: %s", row.job_id, row.attempts, row.error)
+
     def _on_lease(self, sample: zenoh.Sample) -> None:
         data = payload_bytes(sample)
         try:
@@ -368,6 +381,7 @@ class Coordinator:
             requeued = self.table.requeue_worker(worker)
             if requeued:
                 log.warning("worker %s left; requeued %s", worker, ", ".join(requeued))
+                self._record_failed(requeued)
         else:
             self._alive.add(worker)
             self.workers.setdefault(worker, set()).add(kind)
@@ -377,6 +391,7 @@ class Coordinator:
             expired = self.table.requeue_expired()
             if expired:
                 log.warning("leases lapsed: %s", ", ".join(expired))
+                self._record_failed(expired)
             try:
                 self._events.put(json.dumps(self.status()))
             except Exception:  # noqa: BLE001 - session closing

@@ -101,8 +101,8 @@ def summarize(folder: Path) -> dict[str, Any]:
         elif m.topic == "/failures":
             failures.append({"job_id": m.message.job_id, "attempts": m.message.attempts, "error": m.message.error})
     jobs = _job_counts(folder)
-    if not failures:
-        failures = _failed_jobs(folder)
+    recorded = {f["job_id"] for f in failures}
+    failures += [f for f in _failed_jobs(folder) if f["job_id"] not in recorded]  # the job table knows every failed job
     meta = read_metadata(folder)
     return {
         "folder": str(folder),

@@ -1,7 +1,13 @@
 """Handlers for end-to-end tests (loaded by workers through --handler KIND=module:function)."""
 
+import time
 from typing import Any
 
 
 def always_fails(job: Any, ctx: dict[str, Any]) -> bytes:
     raise RuntimeError(f"deliberate failure in {job.job_id} attempt {job.attempt}")
+
+
+def sleeps(job: Any, ctx: dict[str, Any]) -> bytes:
+    time.sleep(120)
+    return b""

@@ -236,3 +236,21 @@ def test_train_job_through_the_factory(tmp_path):
                            "--out", str(tmp_path / "eval"), "--score-threshold", "0.01").stdout)
     assert ev["images"] == 4 and 0.0 <= ev["success_rate"] <= 1.0
     assert (tmp_path / "eval" / "detections.png").is_file()
+
+
+def test_a_job_failed_by_a_lost_worker_is_recorded_and_inspected(tmp_path):
+    cfg = load_config(write_config(tmp_path, scenes=1))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=1, lease_s=30.0) as coord:
+        victim = spawn_worker(endpoint, "victim", "--handler", "simulate=e2e_handlers:sleeps")
+        wait_for(lambda: coord.table.get("simulate-000000").state == "leased", 60, "the job leased", poll_s=0.01)
+        victim.send_signal(signal.SIGKILL)
+        victim.wait()
+        assert coord.wait(timeout_s=20)  # its last attempt: failed at once, not after the lease
+    from factory.store.reader import iter_messages
+
+    recorded = [m.message for m in iter_messages(tmp_path / "runs" / "small", {"/failures"})]
+    assert [(f.job_id, f.attempts) for f in recorded] == [("simulate-000000", 1)] and "victim disappeared" in recorded[0].error
+    report = last_json(factory("inspect", str(tmp_path / "runs" / "small"), "--json").stdout)
+    assert [f["job_id"] for f in report["failed_jobs"]] == ["simulate-000000"]
+    assert "victim disappeared" in report["failed_jobs"][0]["error"]

@@ -96,3 +96,19 @@ def test_recovery_keeps_attachments_and_commit_fsyncs_them(tmp_path):
     assert is_complete(path)
     assert latest_checkpoint_bytes(tmp_path) == ("checkpoint-0000007.pt", b"PK weights")
     assert sum(1 for _ in iter_messages(tmp_path, {"/provenance"})) == 2
+
+
+def test_summary_lists_failed_jobs_with_and_without_a_failure_record(tmp_path):
+    from factory.jobs.table import JobTable, NewJob
+    from factory.store.dataset import summarize
+
+    table = JobTable(tmp_path / "jobs.sqlite", max_attempts=1)
+    table.add([NewJob("simulate-000000", "simulate", 0, 0, b""), NewJob("simulate-000001", "simulate", 1, 0, b"")])
+    for j in ("simulate-000000", "simulate-000001"):
+        table.fail_attempt(j, f"{j} went wrong", fatal=True)
+    table.close()
+    w = _write(tmp_path, 1)
+    w.write("/failures", pbm.JobFailure(job_id="simulate-000000", kind="simulate", attempts=1, error="recorded"), 5 * 10**9)
+    w.finish()
+    failed = {f["job_id"]: f["error"] for f in summarize(tmp_path)["failed_jobs"]}
+    assert failed == {"simulate-000000": "recorded", "simulate-000001": "simulate-000001 went wrong"}
