@@ -39,6 +39,16 @@ def _coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type
     from factory.config import load_config
     from factory.coordinator import Coordinator
 
+    if getattr(args, "resume", None):  # the configuration and pipeline stored with the run
+        from factory.resume import stored_pipeline
+
+        folder = Path(args.resume).resolve()
+        cfg, pipe, serve = stored_pipeline(folder)
+        return cfg, Coordinator(cfg, folder.parent, listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
+                                zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe, serve_runs=serve)
+    if not args.config:
+        raise FactoryError("--config is required (or --resume RUN_FOLDER to continue a run as it was started)")
+
     overrides = {"num_scenes": args.scenes} if getattr(args, "scenes", None) else None
     cfg = load_config(args.config, overrides=overrides)  # validates meshes before any job exists
     train_json = None
@@ -241,6 +251,9 @@ def _cmd_status(args: argparse.Namespace) -> int:
             console.print(f"[red]failed[/] {f['job_id']} ({f['attempts']} attempts): {f['error'].strip().splitlines()[0] if f['error'] else ''}")
         if st["rejected"]:
             console.print(f"rejected messages: {st['rejected']}")
+        for kind in st.get("unserved_kinds", []):
+            console.print(f"[yellow]waiting:[/] {kind} jobs are queued and no live worker serves {kind} "
+                          f"(start one: factory worker --connect ... --kinds {kind})")
     if args.json:
         print(json.dumps(replies))
     return 0
@@ -517,7 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
     pv.set_defaults(func=_cmd_preview)
 
     def run_opts(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--config", required=True, help="scene configuration (TOML)")
+        sp.add_argument("--config", help="scene configuration (TOML)")
         sp.add_argument("--out", default="runs", help="data folder; the run goes to OUT/<name>")
         sp.add_argument("--scenes", type=int, help="override num_scenes")
         sp.add_argument("--lease-s", type=float, default=10.0)
@@ -543,6 +556,7 @@ def build_parser() -> argparse.ArgumentParser:
     run_opts(co)
     co.add_argument("--listen", action="append", default=None, help="zenoh endpoint, e.g. tcp/0.0.0.0:7447")
     co.add_argument("--keep-serving", action="store_true")
+    co.add_argument("--resume", help="continue this run folder with the configuration and pipeline stored in it")
     co.add_argument("--zenoh-config", help="zenoh JSON5 file (see deploy/coordinator.json5)")
     co.set_defaults(func=_cmd_coordinator)
     wk = sub.add_parser("worker", help="a stateless worker")

@@ -98,6 +98,14 @@ class Coordinator:
             return d
 
         generator = self.pipeline.generator
+        spec = json.dumps(self.pipeline.restart_spec(), sort_keys=True)
+        stored_spec = self.table.get_meta("pipeline_json")
+        if stored is not None and stored_spec is not None and stored_spec != spec:
+            raise ConfigError(str(self.folder / "jobs.sqlite"), "pipeline",
+                              f"this run was started as {stored_spec}, not {spec}; continue it with "
+                              f"`factory coordinator --resume {self.folder} --listen ...`")
+        if stored_spec is None:
+            self.table.set_meta("pipeline_json", spec)
         if stored is None:
             self.table.set_meta("config_json", self.pipeline.config_json)
             self.table.set_meta("generator", generator)
@@ -411,8 +419,14 @@ class Coordinator:
             "images_per_s_steady": (st.images / span) if span > 0 else 0.0,
             "rejected": dict(st.rejected),
             "failures": [{"job_id": r.job_id, "attempts": r.attempts, "error": (r.error or "")[-2000:]} for r in self.table.failures()],
+            "unserved_kinds": self.unserved_kinds(),
             "done": self.is_done(),
         }
+
+    def unserved_kinds(self) -> list[str]:
+        """Kinds with queued jobs that no live worker serves: the run waits for a worker of that kind."""
+        served = {k for w, kinds in self.workers.items() if w in self._alive for k in kinds}
+        return sorted(k for k, c in self.table.counts().items() if c.get("queued", 0) and k not in served)
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()).encode())

@@ -93,6 +93,12 @@ class LabelPipeline:
     def total(self, kind: str) -> int:
         return len(self.scenes)
 
+    def restart_spec(self) -> dict[str, Any]:
+        """What, besides the configuration, rebuilds this pipeline on a restart (stored with the run)."""
+        return {"pipeline": "label", "capture": str(Path(self.spec.capture).resolve()), "boxes": self.spec.boxes,
+                "model_run": str(Path(self.spec.model_run).resolve()) if self.spec.model_run else None,
+                "params": json.loads(self.params_json)}
+
     def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:  # never called: no simulate stage
         raise NotImplementedError
 

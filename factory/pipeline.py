@@ -95,6 +95,11 @@ class GeneratePipeline:
     def total(self, kind: str) -> int:
         return 1 if kind == TRAIN else self.cfg.num_scenes
 
+    def restart_spec(self) -> dict[str, Any]:
+        """What, besides the configuration, rebuilds this pipeline on a restart (stored with the run)."""
+        return {"pipeline": "generate", "generator": self.generator, "train_args_json": self.train_args_json,
+                "references": [[r.class_name, list(r.T_cam_obj)] for r in self.references]}
+
     def initial_jobs(self) -> list[NewJob]:
         if self.generator == "uniform":
             return [NewJob(job_id(RENDER, i), RENDER, i, job_seed(self.cfg.seed, STAGE_RENDER, i),
@@ -241,6 +246,9 @@ class NoopPipeline:
 
     def total(self, kind: str) -> int:
         return self.n
+
+    def restart_spec(self) -> dict[str, Any]:
+        return {"pipeline": "noop", "n": self.n}
 
     def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:  # never called: no scenes
         raise NotImplementedError

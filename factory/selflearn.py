@@ -75,6 +75,12 @@ class SelfLearnPipeline:
     def serve_runs(self) -> dict[str, Path]:
         return {self.capture_name: Path(self.spec.captures), self.holdout_name: Path(self.spec.holdout)}
 
+    def restart_spec(self) -> dict[str, Any]:
+        """What, besides the configuration, rebuilds this pipeline on a restart (stored with the run)."""
+        return {"pipeline": "self-learn", "captures": str(Path(self.spec.captures).resolve()),
+                "holdout": str(Path(self.spec.holdout).resolve()), "rounds": self.spec.rounds,
+                "params": json.loads(self.params_json), "train_args_json": self.train_args_json}
+
     def total(self, kind: str) -> int:
         if kind == TRAIN:
             return self.spec.rounds + 1

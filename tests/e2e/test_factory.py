@@ -254,3 +254,36 @@ def test_a_job_failed_by_a_lost_worker_is_recorded_and_inspected(tmp_path):
     report = last_json(factory("inspect", str(tmp_path / "runs" / "small"), "--json").stdout)
     assert [f["job_id"] for f in report["failed_jobs"]] == ["simulate-000000"]
     assert "victim disappeared" in report["failed_jobs"][0]["error"]
+
+
+def test_a_run_continues_from_its_folder_alone(tmp_path):
+    from dataclasses import asdict
+
+    from factory.pipeline import GeneratePipeline
+    from factory.store.reader import latest_checkpoint_bytes
+    from workers.train.trainer import TrainConfig
+
+    cfg_path = write_config(tmp_path, scenes=2)
+    cfg = load_config(cfg_path)
+    train_json = json.dumps(asdict(TrainConfig(steps=2, batch=2, min_size=240, max_size=320, checkpoint_every=2)))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], pipeline=GeneratePipeline(cfg, train_json)) as coord:
+        assert coord.status()["unserved_kinds"] == ["simulate"]  # queued, and nobody to do it
+        shown = factory("status", "--connect", endpoint)
+        assert "no live worker serves simulate" in " ".join(shown.stderr.split())
+    folder = tmp_path / "runs" / "small"
+    # started with a train stage: a restart that forgets --train-steps is refused and told how to continue
+    bad = factory("coordinator", "--config", str(cfg_path), "--out", str(tmp_path / "runs"), "--listen", free_endpoint(), check=False)
+    assert bad.returncode == 2 and "--resume" in bad.stderr
+    ep = free_endpoint()
+    resumed = subprocess.Popen([sys.executable, "-m", "factory.cli", "coordinator", "--resume", str(folder), "--listen", ep],
+                               cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    worker = spawn_worker(ep, "w", "--kinds", "simulate,render,train")
+    try:
+        out, err = resumed.communicate(timeout=300)
+    finally:
+        worker.kill()
+    assert resumed.returncode == 0, err[-3000:]
+    assert last_json(out)["scenes"] == 2
+    found = latest_checkpoint_bytes(folder)
+    assert found is not None and found[0] == "checkpoint-0000002.pt"
