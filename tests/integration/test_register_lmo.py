@@ -35,7 +35,8 @@ MIN_SUCCESS = {"none": 2, "auto": 3}  # of 8, best method; measured 3 and 4 (the
 def lmo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     from workers.register.capture import Models, gt_boxes, label_views
 
-    assert SHARED.is_dir(), f"{SHARED} is missing: the LM-O test needs ../shared/data/lmo"
+    if not SHARED.is_dir():  # like every test of the shared data (conftest.shared_data)
+        pytest.skip("../shared/data not present")
     run = tmp_path_factory.mktemp("lmo") / "lmo-real"
     import_bop(SHARED / "lmo" / "test" / "000002", run)
     cfg = load_config(ROOT / "examples" / "lmo.toml")
