@@ -14,6 +14,7 @@ from conftest import ROOT
 
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages
+from schemas import physim_pb2 as pbm
 
 SMALL_CONFIG = """
 name = "{name}"
@@ -87,8 +88,14 @@ def free_endpoint() -> str:
 def dataset(folder: Path) -> dict:
     """Per scene and view: label message bytes and image bytes; plus settled scene states."""
     out: dict = {}
+    copies: dict = {}
+    for m in iter_messages(folder, decode=False):  # an independent count: a second copy of a view would show here
+        if m.topic.startswith("/cam") or m.topic == "/provenance":
+            key = (m.topic, m.log_time_ns) if m.topic != "/provenance" else (m.topic, pbm.Provenance.FromString(m.data).job_id)
+            copies[key] = copies.get(key, 0) + 1
+    twice = {k: n for k, n in copies.items() if n > 1}
+    assert not twice, f"stored more than once: {sorted(twice)[:5]}"
     for (scene, view), v in read_views(folder).items():
-        assert (scene, view) not in out
         out[(scene, view)] = (v.labels.SerializeToString(), v.rgb_png, v.depth_mm, v.mask)
     states = {}
     for m in iter_messages(folder, {"/scene_state"}):
