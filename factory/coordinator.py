@@ -16,7 +16,7 @@ import zenoh
 from factory import __version__
 from factory.config import SceneConfig
 from factory.errors import ConfigError, DecodeError
-from factory.jobs.table import DONE, FAILED, JobTable
+from factory.jobs.table import DONE, FAILED, LEASED, JobTable
 from factory.pipeline import SIMULATE, GeneratePipeline
 from factory.store.reader import is_complete, iter_messages, recover_shard, shards
 from factory.store.writer import ShardWriter
@@ -308,8 +308,16 @@ class Coordinator:
             return pbm.ResultAck(accepted=True, duplicate=True, reason="already done")
         if row.state == FAILED:
             return pbm.ResultAck(accepted=False, reason="job already failed")
+        holder = row.state == LEASED and row.worker == res.worker_id and row.attempts == res.attempt
         if res.status != pbm.Result.OK:
+            if not holder:  # a stale or foreign error must not fail or requeue the job under its holder
+                self._reject("result_not_holder", f"{res.job_id}: {pbm.Result.Status.Name(res.status)} from {res.worker_id!r} "
+                             f"attempt {res.attempt}; the lease is {row.worker!r}'s attempt {row.attempts} ({row.state})")
+                return pbm.ResultAck(reason="only the current lease holder may report a failure")
             return self._record_failure(row, res)
+        if not holder and not self.table.granted(row.job_id, res.worker_id, res.attempt):
+            self._reject("result_not_holder", f"{res.job_id}: OK from {res.worker_id!r} attempt {res.attempt}, never granted")
+            return pbm.ResultAck(reason="this worker was never granted this attempt")
         try:
             accepted = self.pipeline.accept(row, res.payload)
         except DecodeError as exc:

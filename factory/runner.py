@@ -229,7 +229,7 @@ class Worker:
         return None
 
     def _ship(self, session: zenoh.Session, job: pbm.Job, data: bytes) -> pbm.ResultAck | None:
-        """Retry until the coordinator acknowledges (it does so only after storing)."""
+        """Retry until the coordinator answers: an ack (only after storing) or a refusal."""
         delay = 0.1
         key = keys.result(job.run, job.job_id)
         attempts = 0
@@ -240,11 +240,9 @@ class Worker:
                     if reply.ok is None:
                         continue
                     ack = pbm.ResultAck.FromString(payload_bytes(reply.ok))
-                    if ack.accepted or ack.reason in ("unknown job", "job already failed"):
-                        return ack
-                    log.warning("result of %s not accepted: %s", job.job_id, ack.reason)
-                    if ack.reason.startswith("malformed"):
-                        return ack
+                    if not ack.accepted:  # a refusal is an answer: shipping it again would change nothing
+                        log.warning("result of %s not accepted: %s", job.job_id, ack.reason)
+                    return ack
             except Exception as exc:  # noqa: BLE001
                 log.warning("shipping %s failed: %s", job.job_id, exc)
             if self.stop.is_set() and attempts >= 5:

@@ -21,6 +21,8 @@ CREATE TABLE IF NOT EXISTS jobs (
 );
 CREATE INDEX IF NOT EXISTS jobs_claim ON jobs(kind, state, not_before, idx);
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS grants (job_id TEXT NOT NULL, attempt INTEGER NOT NULL, worker TEXT NOT NULL,
+  PRIMARY KEY (job_id, attempt));
 """
 
 
@@ -95,7 +97,16 @@ class JobTable:
                 "UPDATE jobs SET state=?, worker=?, attempts=attempts+1, lease_deadline=? WHERE job_id=?",
                 (LEASED, worker, now + lease_s, row[0]),
             )
-            return self._get(row[0])
+            got = self._get(row[0])
+            assert got is not None
+            self._db.execute("INSERT OR REPLACE INTO grants(job_id, attempt, worker) VALUES (?, ?, ?)", (got.job_id, got.attempts, worker))
+            return got
+
+    def granted(self, job_id: str, worker: str, attempt: int) -> bool:
+        """Whether `worker` was handed attempt `attempt` of the job (now or before its lease lapsed)."""
+        with self._lock:
+            return self._db.execute("SELECT 1 FROM grants WHERE job_id=? AND attempt=? AND worker=?",
+                                    (job_id, attempt, worker)).fetchone() is not None
 
     def renew(self, job_id: str, worker: str, lease_s: float, now: float | None = None) -> bool:
         now = time.time() if now is None else now

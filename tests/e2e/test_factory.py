@@ -287,3 +287,58 @@ def test_a_run_continues_from_its_folder_alone(tmp_path):
     assert last_json(out)["scenes"] == 2
     found = latest_checkpoint_bytes(folder)
     assert found is not None and found[0] == "checkpoint-0000002.pt"
+
+
+def test_results_only_from_the_lease_holder(tmp_path):
+    """A forged OK result and a stale error are refused and counted; a late OK result of a lapsed
+    lease is the first completed one; the holder's own failure still counts."""
+    cfg = load_config(write_config(tmp_path, scenes=2))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=0.5) as coord, \
+            zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
+        run = coord.run
+
+        def ask(key: str, msg) -> bytes:  # type: ignore[no-untyped-def]
+            replies = [r for r in s.get(key, payload=msg.SerializeToString(), timeout=10.0) if r.ok is not None]
+            assert replies, f"no reply on {key}"
+            return payload_bytes(replies[0].ok)
+
+        def claim(worker: str) -> pbm.Job:
+            reply = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), pbm.ClaimRequest(worker_id=worker, kind="simulate")))
+            assert reply.has_job, reply.reason
+            return reply.job
+
+        def result(job_id: str, worker: str, attempt: int, status=pbm.Result.OK, payload: bytes = b"") -> pbm.ResultAck:  # type: ignore[no-untyped-def]
+            return pbm.ResultAck.FromString(ask(keys.result(run, job_id), pbm.Result(job_id=job_id, worker_id=worker, attempt=attempt,
+                                                                                     status=status, error="boom", payload=payload)))
+
+        tokens = [s.liveliness().declare_token(keys.alive(run, "simulate", w)) for w in ("a", "b")]
+        wait_for(lambda: {"a", "b"} <= set(coord.workers), 5, "liveliness tokens seen")
+        job = claim("a")
+        # a peer that never held the lease: its OK result is not stored
+        forged = result(job.job_id, "mallory", job.attempt, payload=b"\xff")
+        assert not forged.accepted and coord.table.get(job.job_id).state == "leased"
+        # a lapse (no renewals): b gets attempt 2; a's late FATAL must not fail it under b
+        wait_for(lambda: coord.table.get(job.job_id).state == "queued", 10, "the lease lapsed")
+        again = claim("b")
+        assert again.job_id == job.job_id and again.attempt == 2
+        assert not result(job.job_id, "a", 1, pbm.Result.FATAL).accepted
+        assert coord.table.get(job.job_id).state == "leased" and coord.table.get(job.job_id).worker == "b"
+        assert coord.stats.rejected["result_not_holder"] == 2
+        # the holder's own error counts: attempt 2 is requeued with backoff
+        assert result(job.job_id, "b", 2, pbm.Result.ERROR).accepted
+        assert coord.table.get(job.job_id).state == "queued"
+        # a's late OK result of its lapsed attempt 1 is the first completed one: stored, the job done
+        from workers.scene.messages import scene_to_proto
+        from workers.simulate.physics import settle
+
+        settled = scene_to_proto(settle(cfg, 0), seed=cfg.seed).SerializeToString()  # what a's attempt computed
+        late = result(job.job_id, "a", 1, payload=settled)
+        assert late.accepted and coord.table.get(job.job_id).state == "done"
+        for t in tokens:
+            t.undeclare()
+        worker = spawn_worker(endpoint, "real")
+        assert coord.wait(timeout_s=120)
+        worker.wait(timeout=30)
+        report = coord.status()
+    assert report["counts"]["render"]["done"] == 2 and not report["failures"], report["counts"]
