@@ -11,6 +11,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 SHARD_GLOB = "shard-*.mcap"
+CHUNK_ONLY_AT_COMMIT = 1 << 40
 
 
 class ShardWriter:
@@ -38,7 +39,9 @@ class ShardWriter:
         path = self.folder / f"shard-{self._next:05d}.mcap"
         self._next += 1
         self._file = open(path, "wb")  # noqa: SIM115 - owned until finish()
-        self._writer = Writer(self._file, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
+        # One chunk per commit, never a flush by size inside a result: a crash before commit() leaves
+        # nothing of the uncommitted results in the file, so a result is stored wholly or not at all.
+        self._writer = Writer(self._file, chunk_size=CHUNK_ONLY_AT_COMMIT, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="physim-factory")
         for name, data in self.metadata.items():
             self._writer.add_metadata(name, data)

@@ -112,3 +112,24 @@ def test_summary_lists_failed_jobs_with_and_without_a_failure_record(tmp_path):
     w.finish()
     failed = {f["job_id"]: f["error"] for f in summarize(tmp_path)["failed_jobs"]}
     assert failed == {"simulate-000000": "recorded", "simulate-000001": "simulate-000001 went wrong"}
+
+
+def test_a_result_is_stored_wholly_or_not_at_all(tmp_path):
+    """A crash while a large result (several chunks' worth of views) is being written, before its
+    commit: nothing of it is in the file, so no view is there without its provenance."""
+    import numpy as np
+
+    w = _write(tmp_path, 1)  # result 0, committed
+    rng = np.random.default_rng(0)
+    for view in range(3):  # result 1: 3 x 2 MiB of incompressible views, then its provenance
+        w.write(f"/cam{view}/rgb", CompressedImage(format="png", data=rng.bytes(2 * 1024 * 1024)), 2 * 10**9)
+    w.write("/provenance", pbm.Provenance(job_id="j1", index=1), 2 * 10**9)
+    (path,) = shards(tmp_path)
+    crashed = path.read_bytes()  # kill -9 here: before commit()
+    w.commit()
+    w.finish()
+    path.write_bytes(crashed)
+    recover_shard(path)
+    topics = [(m.topic, m.log_time_ns) for m in iter_messages(tmp_path)]
+    assert [t for t in topics if t[1] == 2 * 10**9] == []  # neither views nor provenance of result 1
+    assert ("/provenance", 10**9) in topics and ("/cam0/rgb", 10**9) in topics  # result 0 intact
