@@ -21,12 +21,14 @@ from factory.pipeline import SIMULATE, GeneratePipeline
 from factory.store.reader import is_complete, iter_messages, recover_shard, shards
 from factory.store.writer import ShardWriter
 from factory.transport import keys
-from factory.transport.session import make_config, payload_bytes
+from factory.transport.session import make_config, payload_bytes, payload_len
 from schemas import physim_pb2 as pbm
 
 log = logging.getLogger(__name__)
 
 MAX_PAYLOAD_BYTES = 256 * 1024 * 1024
+MAX_CLAIM_BYTES = 4096
+MAX_LEASE_BYTES = 1024
 
 
 @dataclass
@@ -201,10 +203,11 @@ class Coordinator:
 
     def _claim(self, query: zenoh.Query) -> pbm.ClaimReply:
         kind = keys.last_segment(str(query.key_expr))
-        data = payload_bytes(query)
-        if len(data) > 4096:
-            self._reject("claim_oversized", f"{len(data)} bytes")
+        size = payload_len(query)  # every payload is bounded before it is copied or parsed
+        if size > MAX_CLAIM_BYTES:
+            self._reject("claim_oversized", f"{size} bytes")
             return pbm.ClaimReply(reason="claim payload too large")
+        data = payload_bytes(query)
         try:
             req = pbm.ClaimRequest.FromString(data)
         except Exception as exc:  # noqa: BLE001
@@ -258,7 +261,13 @@ class Coordinator:
         for query in batch:
             askers: list[tuple[str, str]] = []
             try:
-                p = self._prepare_result(keys.last_segment(str(query.key_expr)), payload_bytes(query), in_batch, askers)
+                job_key = keys.last_segment(str(query.key_expr))
+                size = payload_len(query)
+                if size > self.max_payload_bytes:
+                    self._reject("result_oversized", f"{size} bytes for {job_key}")
+                    p: Any = pbm.ResultAck(reason=f"result larger than {self.max_payload_bytes} bytes")
+                else:
+                    p = self._prepare_result(job_key, payload_bytes(query), in_batch, askers)
                 wrote |= callable(p) and self.writer.dirty
                 prepared.append((query, p, askers[0] if askers else None))
             except Exception as exc:  # noqa: BLE001
@@ -377,6 +386,10 @@ class Coordinator:
                 log.error("job %s failed after %d attempts: %s", row.job_id, row.attempts, row.error)
 
     def _on_lease(self, sample: zenoh.Sample) -> None:
+        size = payload_len(sample)
+        if size > MAX_LEASE_BYTES:
+            self._reject("lease_oversized", f"{size} bytes on {sample.key_expr}")
+            return
         data = payload_bytes(sample)
         try:
             lease = pbm.Lease.FromString(data)

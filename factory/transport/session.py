@@ -20,6 +20,12 @@ def make_config(*, mode: str = "peer", connect: Sequence[str] = (), listen: Sequ
     return conf
 
 
+def payload_len(obj: object) -> int:
+    """Size of a query's or sample's payload, read without copying it."""
+    p = getattr(obj, "payload", None)
+    return 0 if p is None else len(p)
+
+
 def payload_bytes(obj: object) -> bytes:
     """Bytes of a query's or sample's payload (b"" when absent)."""
     p = getattr(obj, "payload", None)

@@ -172,6 +172,9 @@ def test_malformed_payloads_are_rejected_and_counted(tmp_path):
         token.undeclare()
         s.put(keys.lease(run, "simulate-000000"), b"\xff\xff")
         wait_for(lambda: coord.stats.rejected.get("lease_malformed"), 5, "malformed lease counted")
+        s.put(keys.lease(run, "simulate-000000"), b"\x0a" * 100_000)  # bounded before it is copied or parsed
+        wait_for(lambda: coord.stats.rejected.get("lease_oversized"), 5, "oversized lease counted")
+        assert coord.stats.rejected["lease_malformed"] == 1
         rejected = coord.stats.rejected
         assert rejected["claim_malformed"] == 2 and rejected["claim_oversized"] == 1
         assert rejected["result_malformed"] == 3 and rejected["result_unknown_job"] == 1 and rejected["result_oversized"] == 1
