@@ -109,6 +109,8 @@ def _progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
         tasks = {k: progress.add_task(k, total=coord.pipeline.total(k), extra="") for k in coord.pipeline.kinds}
         while True:
             st = coord.status()
+            if st["stopped"]:
+                raise FactoryError(f"coordinator of run {coord.run} stopped: {st['stopped']}")
             for kind, task in tasks.items():
                 c = st["counts"].get(kind, {})
                 extra = f"leased {c.get('leased', 0)} failed {c.get('failed', 0)}"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sqlite3
 import threading
 import time
 from collections import Counter
@@ -82,6 +83,7 @@ class Coordinator:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._store_lock = threading.Lock()
+        self.stopped: str | None = None  # why this coordinator stopped serving (the store failed)
         self._stage_lock = threading.Lock()
         self._recover_store()
         self.writer = ShardWriter(self.folder, metadata=self._metadata(), max_bytes=shard_bytes)
@@ -198,6 +200,7 @@ class Coordinator:
                 query.reply(query.key_expr, reply.SerializeToString())
             except Exception as exc:  # noqa: BLE001
                 self._reject("claim_error", repr(exc))
+                self._halt_on_storage(exc)
             finally:
                 query.drop()
 
@@ -223,6 +226,8 @@ class Coordinator:
             return self.table.unfinished() == 0
 
     def _claim_for(self, worker_id: str, kind: str) -> pbm.ClaimReply:
+        if self.stopped is not None:
+            return pbm.ClaimReply(reason=f"stopped: {self.stopped}", run=self.run)
         if kind not in self.pipeline.kinds:  # e.g. simulate for the uniform pipeline: done once the run is
             return pbm.ClaimReply(reason="done" if self._run_done() else f"no {kind} jobs in run {self.run}", run=self.run)
         if worker_id not in self._alive:
@@ -254,7 +259,25 @@ class Coordinator:
                 return
             self._answer_results(batch)
 
+    def _halt(self, why: str) -> None:
+        """The store cannot take results (disk full, I/O error): stop handing out jobs and
+        accepting results, say why in status; a restart recovers what is durable."""
+        if self.stopped is None:
+            self.stopped = why
+            log.error("coordinator stopped: %s", why)
+
+    def _halt_on_storage(self, exc: BaseException) -> None:
+        if isinstance(exc, (OSError, sqlite3.OperationalError)):
+            self._halt(f"the store failed: {exc}")
+
     def _answer_results(self, batch: list[Any]) -> None:
+        if self.stopped is not None:
+            for query in batch:
+                try:
+                    query.reply(query.key_expr, pbm.ResultAck(reason=f"coordinator stopped: {self.stopped}").SerializeToString())
+                finally:
+                    query.drop()
+            return
         prepared: list[tuple[Any, Any, tuple[str, str] | None]] = []
         in_batch: set[str] = set()
         wrote = False
@@ -272,18 +295,29 @@ class Coordinator:
                 prepared.append((query, p, askers[0] if askers else None))
             except Exception as exc:  # noqa: BLE001
                 self._reject("result_error", repr(exc))
+                self._halt_on_storage(exc)
                 log.exception("result handling failed")
                 prepared.append((query, pbm.ResultAck(reason=f"coordinator error: {exc}"), None))
         if wrote:
-            with self._store_lock:
-                self.writer.commit()  # fsynced before the table says done and before any ack
+            try:
+                with self._store_lock:
+                    self.writer.commit()  # fsynced before the table says done and before any ack
+            except OSError as exc:
+                self._halt(f"the store failed: {exc}")
         for query, p, asker in prepared:
             try:
-                ack = p() if callable(p) else p
+                if self.stopped is not None:  # nothing of this batch is known durable: no ack, no done
+                    p = pbm.ResultAck(reason=f"coordinator stopped: {self.stopped}")
+                try:
+                    ack = p() if callable(p) else p
+                except (OSError, sqlite3.OperationalError) as exc:
+                    self._halt(f"the job table failed: {exc}")
+                    ack = pbm.ResultAck(reason=f"coordinator stopped: {self.stopped}")
                 self._piggyback_claim(asker, ack)
                 query.reply(query.key_expr, ack.SerializeToString())
             except Exception as exc:  # noqa: BLE001
                 self._reject("result_error", repr(exc))
+                self._halt_on_storage(exc)
             finally:
                 query.drop()
 
@@ -441,6 +475,7 @@ class Coordinator:
             "rejected": dict(st.rejected),
             "failures": [{"job_id": r.job_id, "attempts": r.attempts, "error": (r.error or "")[-2000:]} for r in self.table.failures()],
             "unserved_kinds": self.unserved_kinds(),
+            "stopped": self.stopped,
             "done": self.is_done(),
         }
 
@@ -495,7 +530,7 @@ class Coordinator:
     def wait(self, timeout_s: float | None = None, poll_s: float = 0.1) -> bool:
         deadline = None if timeout_s is None else time.time() + timeout_s
         while not self.is_done():
-            if deadline is not None and time.time() > deadline:
+            if self.stopped is not None or (deadline is not None and time.time() > deadline):
                 return False
             time.sleep(poll_s)
         return True
@@ -520,7 +555,10 @@ class Coordinator:
             self.session.close()
             self.session = None
         with self._store_lock:
-            self.writer.finish()
+            try:
+                self.writer.finish()
+            except OSError as exc:  # e.g. the disk is full: the shard stays open-ended, recovered on restart
+                log.error("could not finish the current shard: %s", exc)
         self.table.close()
 
     def __enter__(self) -> Coordinator:

@@ -345,3 +345,31 @@ def test_results_only_from_the_lease_holder(tmp_path):
         worker.wait(timeout=30)
         report = coord.status()
     assert report["counts"]["render"]["done"] == 2 and not report["failures"], report["counts"]
+
+
+def test_a_full_disk_stops_the_coordinator_with_a_clear_error(tmp_path):
+    """The store's filesystem fills up mid-run: the coordinator stops handing out jobs and
+    acknowledging results and says why; nothing hangs, nothing unacknowledged is marked done."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("mounting a small tmpfs needs root")
+    try:
+        cfg = load_config(write_config(tmp_path, scenes=12))
+        endpoint = free_endpoint()
+        with Coordinator(cfg, disk, listen=[endpoint]) as coord:
+            worker = spawn_worker(endpoint, "w")
+            try:
+                wait_for(lambda: coord.stopped, 120, "the coordinator to stop")
+                assert not coord.wait(timeout_s=1)
+                st = coord.status()
+                assert ("No space left on device" in st["stopped"] or "disk is full" in st["stopped"]) and not st["done"]
+                reply = coord._claim_for("w", "render")
+                assert not reply.has_job and reply.reason.startswith("stopped: ")
+            finally:
+                worker.kill()
+                worker.wait()
+            done_renders = coord.table.counts()["render"]["done"]
+        assert done_renders < 12
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)
