@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import sqlite3
@@ -221,8 +220,13 @@ def test_sigterm_lets_a_worker_finish_cleanly(tmp_path):
         wait_for(lambda: coord.table.counts().get("simulate", {}).get("done", 0) >= 1, 60, "a job done")
         w.send_signal(signal.SIGTERM)
         assert w.wait(timeout=30) == 0
-        assert not any(r.state == "leased" for r in (coord.table.get(f"simulate-{i:06d}") for i in range(2)))
-    assert os.path.exists(tmp_path / "runs" / "small" / "jobs.sqlite")
+        rows = [coord.table.get(f"{k}-{i:06d}") for k in ("simulate", "render") for i in range(2)]
+        assert not any(r is not None and r.state == "leased" for r in rows)
+        done = {r.job_id for r in rows if r is not None and r.state == "done"}
+    from factory.store.reader import iter_messages
+
+    stored = {m.message.job_id for m in iter_messages(tmp_path / "runs" / "small", {"/provenance"})}
+    assert done and done == stored  # the job it was doing at SIGTERM was finished and stored, nothing half-done
 
 
 def test_train_job_through_the_factory(tmp_path):

@@ -154,14 +154,27 @@ def test_lighting_changes_images_with_the_renderer_used(cfg, scenes, renderer):
     assert np.abs(a.astype(int) - b).mean() > 2.0
 
 
-def test_tiny_renderer_fallback_labels_agree(cfg, scenes):
+def test_tiny_renderer_fallback_labels_agree(cfg, scenes, renderer):
+    """The fallback labels the same objects with the same boxes as the EGL renderer (within a
+    few pixels: the two rasterise silhouettes differently)."""
     from workers.render.renderer import Renderer
 
     with Renderer("tiny") as tiny:
         assert tiny.backend == "tiny"
         views = tiny.render_scene(cfg, 0, scenes[0].objects)
+    egl = renderer.render_scene(cfg, 0, scenes[0].objects)
     assert views[0].renderer == "tiny" and views[0].rgb.std() > 5
-    assert any(lab.px_count_visib > 100 for lab in views[0].labels)
+    compared = 0
+    for t, e in zip(views, egl):
+        seen_t = {lab.instance_id: lab for lab in t.labels if lab.px_count_visib > 100}
+        seen_e = {lab.instance_id: lab for lab in e.labels if lab.px_count_visib > 100}
+        assert seen_t.keys() == seen_e.keys()
+        for i, lab in seen_t.items():
+            assert lab.amodal_box == seen_e[i].amodal_box  # from the projected mesh: renderer-independent
+            assert max(abs(a - b) for a, b in zip(lab.visible_box, seen_e[i].visible_box)) <= 2.0  # pixels
+            assert abs(lab.visib_fract - seen_e[i].visib_fract) < 0.1
+            compared += 1
+    assert compared >= 3
 
 
 DETERMINISM_SCRIPT = """
