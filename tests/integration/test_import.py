@@ -113,7 +113,7 @@ def test_malformed_folders_fail_clearly(shared_data, tmp_path):
     cv2.imwrite(str(apc / "segm" / "frame-000003.segm.png"), seg)
     with pytest.raises(ConfigError, match=r"frame-000003.segm.png: values: \[7\]"):
         import_apc(apc, tmp_path / "out2")
-    assert not list((tmp_path / "out2").glob("*.mcap")) if (tmp_path / "out2").exists() else True
+    assert not (tmp_path / "out1").exists() and not (tmp_path / "out2").exists()  # refused before anything is written
 
 
 def test_imported_segmentation_labels_are_evaluation_targets(apc_run, lmo_run):
