@@ -141,6 +141,21 @@ class ViewGeometry:
     boxes: tuple[Box, ...]  # this class's kept boxes in this view (may be empty)
 
 
+def observed_depth(points_world: np.ndarray, g: ViewGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Points in the camera frame, their pixels, whether they land in the image in front of the
+    camera, and the depth the view observed there (0 where not)."""
+    p = transform_points(invert(g.T_world_cam), points_world)
+    front = p[:, 2] > 1e-3
+    uv = np.full((len(p), 2), -1.0)
+    uv[front] = project_points(g.K, p[front])
+    h, w = g.depth_m.shape
+    u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    obs = np.zeros(len(p))
+    obs[ok] = g.depth_m[v[ok], u[ok]]
+    return p, uv, ok, obs
+
+
 def box_consistency(points_world: np.ndarray, views: list[ViewGeometry], depth_tol_m: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
     """Per point: (views that see it inside one of its class's boxes, views that see it outside
     every box). A view sees a point when it projects into the image and the observed depth
@@ -151,15 +166,7 @@ def box_consistency(points_world: np.ndarray, views: list[ViewGeometry], depth_t
     for g in views:
         if not g.boxes:
             continue
-        p = transform_points(invert(g.T_world_cam), points_world)
-        front = p[:, 2] > 1e-3
-        uv = np.full((len(p), 2), -1.0)
-        uv[front] = project_points(g.K, p[front])
-        h, w = g.depth_m.shape
-        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
-        ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        obs = np.zeros(len(p))
-        obs[ok] = g.depth_m[v[ok], u[ok]]
+        p, uv, ok, obs = observed_depth(points_world, g)
         seen = ok & (obs > 0) & (np.abs(obs - p[:, 2]) < depth_tol_m)
         in_box = np.zeros(len(p), bool)
         for b in g.boxes:
@@ -216,14 +223,6 @@ def free_space_violation(points_world: np.ndarray, views: list[ViewGeometry], to
     where the observed depth lies more than `tol_m` behind them."""
     seen_through = np.zeros(len(points_world), bool)
     for g in views:
-        p = transform_points(invert(g.T_world_cam), points_world)
-        front = p[:, 2] > 1e-3
-        uv = np.full((len(p), 2), -1.0)
-        uv[front] = project_points(g.K, p[front])
-        h, w = g.depth_m.shape
-        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
-        ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        obs = np.zeros(len(p))
-        obs[ok] = g.depth_m[v[ok], u[ok]]
+        p, _, ok, obs = observed_depth(points_world, g)
         seen_through |= ok & (obs > 0) & (obs > p[:, 2] + tol_m)
     return float(seen_through.mean()) if len(points_world) else 0.0
