@@ -205,6 +205,8 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
             for c, a in got.items():
                 g = gt.get(c)
                 tp += g is not None and box_iou(_box(a.visible_box), _box(g.visible_box)) > 0.5
+        if kept + rejected == 0 and not any(label_scene(r, s) in {k[0] for k in labelled} for s in {k[0] for k in truth}):
+            continue  # the last round's detector labels nothing: it is only evaluated
         row.update({"poses_kept": kept, "poses_rejected": rejected, "auto_labels": n_auto,
                     "label_precision": tp / n_auto if n_auto else None, "label_recall": tp / n_gt if n_gt else None,
                     "pose_success": pose_ok / pose_n if pose_n else None, "poses_with_truth": pose_n})
