@@ -163,14 +163,14 @@ def test_bad_reality_settings_name_file_field_and_value(table, field, needle):
     assert "bad.toml" in str(err.value) and needle in str(err.value)
 
 
-def test_only_the_reality_generator_turns_the_gap_on():
+def test_only_the_reality_generators_turn_the_gap_on():
     cfg = parse_config(table_config())
     assert "reality" in GENERATORS
     real = generator_config(cfg, "reality")
     assert real.reality.enabled and real.name == "test-table-reality" and not real.lighting.enabled
     assert replace(real, name=cfg.name, reality=cfg.reality) == replace(cfg, lighting=real.lighting)
     for g in GENERATORS:
-        assert generator_config(cfg, g).reality.enabled == (g == "reality")
+        assert generator_config(cfg, g).reality.enabled == (g in ("reality", "reconfigure"))  # the arm's captures too
 
 
 def test_make_pipeline_refuses_unknown_generators_and_takes_reality():
