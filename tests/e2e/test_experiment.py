@@ -36,8 +36,10 @@ def test_table1_smoke(shared_data, tmp_path):
     r = report["rows"][0]
     sizes = {r["training_images"] for r in report["rows"]}
     assert len(sizes) == 1 and sizes.pop() > 0  # equal-size training sets
-    for r in report["rows"]:
-        assert 0.0 <= r["success_rate"] <= 1.0 and 0.0 <= r["AP50"] <= 1.0 and np.isfinite(r["final_loss"])
+    for r in report["rows"]:  # the table says what each detector's own evaluation measured
+        ev = json.loads((out / f"eval-{r['method']}" / "report.json").read_text())
+        assert ev["objects"] == 293 and r["success_rate"] == pytest.approx(ev["hits"] / ev["objects"])
+        assert r["AP50"] == pytest.approx(ev["AP50"]) and np.isfinite(r["final_loss"])
     assert json.loads((out / "table1.json").read_text())["rows"] == report["rows"]
     assert "| physics_light |" in (out / "table1.md").read_text()
     assert (out / "table1.png").stat().st_size > 5000
