@@ -327,6 +327,7 @@ def test_results_only_from_the_lease_holder(tmp_path):
         assert not forged.accepted and coord.table.get(job.job_id).state == "leased"
         # a lapse (no renewals): b gets attempt 2; a's late FATAL must not fail it under b
         wait_for(lambda: coord.table.get(job.job_id).state == "queued", 10, "the lease lapsed")
+        coord.lease_s = 60.0  # b's lease must not lapse too while the test speaks for a
         again = claim("b")
         assert again.job_id == job.job_id and again.attempt == 2
         assert not result(job.job_id, "a", 1, pbm.Result.FATAL).accepted
