@@ -79,7 +79,7 @@ class Coordinator:
         self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
         self._check_same_config()
         self.workers: dict[str, set[str]] = {}  # worker id -> kinds
-        self._alive: set[str] = set()  # workers whose liveliness token is up
+        self._alive: set[tuple[str, str]] = set()  # (worker, kind) whose liveliness token is up
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._store_lock = threading.Lock()
@@ -230,7 +230,7 @@ class Coordinator:
             return pbm.ClaimReply(reason=f"stopped: {self.stopped}", run=self.run)
         if kind not in self.pipeline.kinds:  # e.g. simulate for the uniform pipeline: done once the run is
             return pbm.ClaimReply(reason="done" if self._run_done() else f"no {kind} jobs in run {self.run}", run=self.run)
-        if worker_id not in self._alive:
+        if (worker_id, kind) not in self._alive:
             # a worker gets jobs only once its liveliness token is seen, so its death requeues them at once
             return pbm.ClaimReply(reason="no-liveliness", run=self.run)
         row = self.table.claim(kind, worker_id, self.lease_s)
@@ -436,17 +436,24 @@ class Coordinator:
         self.table.renew(lease.job_id, lease.worker_id, self.lease_s)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
+        """Liveliness per (worker, kind): a DELETE requeues only that worker's jobs of that kind.
+        zenoh sends the DELETE only when the last token under the key is gone, so a peer that
+        declares and drops a live worker's own key cannot release its jobs, and one that drops
+        a key of another kind touches none of them."""
         parts = str(sample.key_expr).split("/")
         kind, worker = parts[-2], parts[-1]
         if sample.kind == zenoh.SampleKind.DELETE:
-            self.workers.pop(worker, None)
-            self._alive.discard(worker)
-            requeued = self.table.requeue_worker(worker)
+            self._alive.discard((worker, kind))
+            kinds = self.workers.get(worker, set())
+            kinds.discard(kind)
+            if not kinds:
+                self.workers.pop(worker, None)
+            requeued = self.table.requeue_worker(worker, kind)
             if requeued:
-                log.warning("worker %s left; requeued %s", worker, ", ".join(requeued))
+                log.warning("worker %s left (%s); requeued %s", worker, kind, ", ".join(requeued))
                 self._record_failed(requeued)
         else:
-            self._alive.add(worker)
+            self._alive.add((worker, kind))
             self.workers.setdefault(worker, set()).add(kind)
 
     def _reap(self) -> None:
@@ -481,7 +488,7 @@ class Coordinator:
 
     def unserved_kinds(self) -> list[str]:
         """Kinds with queued jobs that no live worker serves: the run waits for a worker of that kind."""
-        served = {k for w, kinds in self.workers.items() if w in self._alive for k in kinds}
+        served = {k for _, k in self._alive}
         return sorted(k for k, c in self.table.counts().items() if c.get("queued", 0) and k not in served)
 
     def _on_status(self, query: zenoh.Query) -> None:

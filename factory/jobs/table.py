@@ -172,9 +172,11 @@ class JobTable:
             self.fail_attempt(j, "lease lapsed", delay_s=0.0, now=now)
         return ids
 
-    def requeue_worker(self, worker: str) -> list[str]:
+    def requeue_worker(self, worker: str, kind: str | None = None) -> list[str]:
+        """Requeue the worker's leased jobs (of one kind, when given)."""
         with self._lock:
-            ids = [r[0] for r in self._db.execute("SELECT job_id FROM jobs WHERE state=? AND worker=?", (LEASED, worker))]
+            ids = [r[0] for r in self._db.execute("SELECT job_id FROM jobs WHERE state=? AND worker=? AND kind=COALESCE(?, kind)",
+                                                  (LEASED, worker, kind))]
         for j in ids:
             self.fail_attempt(j, f"worker {worker} disappeared", delay_s=0.0)
         return ids

@@ -378,3 +378,24 @@ def test_a_full_disk_stops_the_coordinator_with_a_clear_error(tmp_path):
         assert done_renders < 12
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
+
+
+def test_a_spoofed_liveliness_token_releases_nothing(tmp_path):
+    """A peer that declares and drops tokens under a live worker's id (its own kind, or another)
+    requeues none of its jobs; the worker's own death still does, at once."""
+    cfg = load_config(write_config(tmp_path, scenes=1))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0) as coord, \
+            zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
+        victim = spawn_worker(endpoint, "victim", "--handler", "simulate=e2e_handlers:sleeps")
+        wait_for(lambda: coord.table.get("simulate-000000").state == "leased", 60, "the job leased", poll_s=0.01)
+        for kind in ("render", "simulate"):
+            token = s.liveliness().declare_token(keys.alive(coord.run, kind, "victim"))
+            time.sleep(0.3)
+            token.undeclare()
+        time.sleep(1.0)
+        row = coord.table.get("simulate-000000")
+        assert row.state == "leased" and row.worker == "victim" and row.attempts == 1
+        victim.send_signal(signal.SIGKILL)
+        victim.wait()
+        wait_for(lambda: coord.table.get("simulate-000000").state == "queued", 10, "requeued when the worker really died")

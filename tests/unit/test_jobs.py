@@ -44,6 +44,7 @@ def test_worker_loss_requeues_its_jobs(tmp_path):
     t = _table(tmp_path)
     t.claim("simulate", "w1", 60, now=0)
     t.claim("simulate", "w2", 60, now=0)
+    assert t.requeue_worker("w1", "render") == []  # only its jobs of the kind whose token went
     assert t.requeue_worker("w1") == ["sim-0"]
     assert t.get("sim-0").state == QUEUED and t.get("sim-1").state == LEASED
 
