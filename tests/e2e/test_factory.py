@@ -19,7 +19,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from factory.config import load_config
 from factory.coordinator import Coordinator
-from factory.store.reader import is_complete, shards
+from factory.store.reader import is_complete, iter_messages, shards
 from factory.transport import keys
 from factory.transport.session import make_config, payload_bytes
 from schemas import physim_pb2 as pbm
@@ -223,7 +223,6 @@ def test_sigterm_lets_a_worker_finish_cleanly(tmp_path):
         rows = [coord.table.get(f"{k}-{i:06d}") for k in ("simulate", "render") for i in range(2)]
         assert not any(r is not None and r.state == "leased" for r in rows)
         done = {r.job_id for r in rows if r is not None and r.state == "done"}
-    from factory.store.reader import iter_messages
 
     stored = {m.message.job_id for m in iter_messages(tmp_path / "runs" / "small", {"/provenance"})}
     assert done and done == stored  # the job it was doing at SIGTERM was finished and stored, nothing half-done
@@ -254,8 +253,6 @@ def test_a_job_failed_by_a_lost_worker_is_recorded_and_inspected(tmp_path):
         victim.send_signal(signal.SIGKILL)
         victim.wait()
         assert coord.wait(timeout_s=20)  # its last attempt: failed at once, not after the lease
-    from factory.store.reader import iter_messages
-
     recorded = [m.message for m in iter_messages(tmp_path / "runs" / "small", {"/failures"})]
     assert [(f.job_id, f.attempts) for f in recorded] == [("simulate-000000", 1)] and "victim disappeared" in recorded[0].error
     report = last_json(factory("inspect", str(tmp_path / "runs" / "small"), "--json").stdout)
@@ -399,3 +396,33 @@ def test_a_spoofed_liveliness_token_releases_nothing(tmp_path):
         victim.send_signal(signal.SIGKILL)
         victim.wait()
         wait_for(lambda: coord.table.get("simulate-000000").state == "queued", 10, "requeued when the worker really died")
+
+
+def test_kill_9_coordinator_at_640x480_on_lmo_where_every_result_crosses_a_chunk(shared_data, tmp_path):
+    """Render results of several MiB (four 640x480 views each), the coordinator killed mid-run:
+    after the restart the dataset equals the undisturbed one, every view and job stored once."""
+    cfg = str(ROOT / "examples" / "lmo.toml")
+    factory("up", "--config", cfg, "--scenes", "3", "--workers", "1", "--out", str(tmp_path / "ref"), timeout=300)
+    reference = dataset(tmp_path / "ref" / "lmo")
+    per_scene = sum(len(m.data) for m in iter_messages(tmp_path / "ref" / "lmo", decode=False) if m.log_time_ns == 10**9)
+    assert per_scene > 4 * 1024 * 1024  # one render result is more than the old 4 MiB chunk
+    endpoint = free_endpoint()
+    args = [sys.executable, "-m", "factory.cli", "coordinator", "--config", cfg, "--scenes", "3", "--out", str(tmp_path / "runs"),
+            "--listen", endpoint]
+    coord = subprocess.Popen(args, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+    worker = spawn_worker(endpoint, "w0")
+    db = tmp_path / "runs" / "lmo" / "jobs.sqlite"
+    try:
+        wait_for(lambda: db.exists() and _done_count(db) >= 4, 180, "a render result stored")
+        coord.send_signal(signal.SIGKILL)
+        coord.wait()
+        coord = subprocess.Popen(args, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+        out, err = coord.communicate(timeout=300)
+        assert coord.returncode == 0, err.decode()[-3000:]
+    finally:
+        for p in (coord, worker):
+            if p.poll() is None:
+                p.kill()
+    folder = tmp_path / "runs" / "lmo"
+    assert all(is_complete(p) for p in shards(folder))
+    assert dataset(folder) == reference
