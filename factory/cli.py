@@ -535,7 +535,8 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--config", help="scene configuration (TOML)")
         sp.add_argument("--out", default="runs", help="data folder; the run goes to OUT/<name>")
         sp.add_argument("--scenes", type=int, help="override num_scenes")
-        sp.add_argument("--lease-s", type=float, default=10.0)
+        sp.add_argument("--lease-s", type=float, default=30.0,
+                        help="a job whose lease is not renewed for this long is requeued (a dead worker's jobs are requeued at once by liveliness)")
         sp.add_argument("--max-attempts", type=int, default=3)
         sp.add_argument("--train-steps", type=int, default=0, help="then train a detector on the run as a train job")
         sp.add_argument("--pipeline", default="generate", choices=[*GENERATORS, "self-learn"],
