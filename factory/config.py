@@ -47,6 +47,10 @@ class SceneSampling:
     min_visible_px: int = 100
     drop_region_m: tuple[float, float] | None = None  # x, y size of a centred drop area (piles); None: whole surface
     redrops: int = 0  # times an object that fell off the surface is dropped again onto the pile
+    # share of objects dropped standing on their model base (model z up, any yaw, tilted by at
+    # most upright_tilt_deg), as objects stand on a desk; the rest get uniform SO(3) rotations
+    upright_fraction: float = 0.0
+    upright_tilt_deg: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +71,10 @@ class RenderSettings:
     depth_noise: bool = False
     color_jitter: bool = False
     shadows: bool = True
+    # appearance randomisation: a procedural texture on the surface per scene and behind the
+    # scene per view, drawn from a pool of texture_pool textures made from the run's seed
+    textures: bool = False
+    texture_pool: int = 32
 
 
 @dataclass(frozen=True)
@@ -100,6 +108,20 @@ class RealitySettings:
 
 
 @dataclass(frozen=True)
+class Distractors:
+    """Unlabelled clutter dropped with the objects: pybullet_data's random shapes, each with a
+    seeded size and colour. They take part in the physics and occlude, but get no labels (their
+    pixels are background in the masks)."""
+
+    count: tuple[int, int] = (0, 0)  # per scene
+    specs: tuple[ObjectSpec, ...] = ()
+
+    @property
+    def enabled(self) -> bool:
+        return self.count[1] > 0 and bool(self.specs)
+
+
+@dataclass(frozen=True)
 class CameraShell:
     count: int
     radius_m: tuple[float, float]
@@ -129,6 +151,18 @@ class SceneConfig:
     reality: RealitySettings = field(default_factory=RealitySettings)
     shell: CameraShell | None = None
     source: str = "<memory>"
+    distractors: Distractors = field(default_factory=Distractors)
+
+    def spec(self, asset: str) -> ObjectSpec | None:
+        """The object or distractor spec of an asset name."""
+        for o in self.objects:
+            if o.name == asset:
+                return o
+        return next((o for o in self.distractors.specs if o.name == asset), None)
+
+    @property
+    def asset_names(self) -> set[str]:
+        return {o.name for o in self.objects} | {o.name for o in self.distractors.specs}
 
     @property
     def class_names(self) -> list[str]:
@@ -166,6 +200,9 @@ class SceneConfig:
             reality=_tuplify(RealitySettings, d["reality"]) if "reality" in d else RealitySettings(),
             shell=_tuplify(CameraShell, d["shell"]) if d.get("shell") else None,
             source=d.get("source", "<json>"),
+            distractors=Distractors(count=tuple(d["distractors"]["count"]),
+                                    specs=tuple(_tuplify(ObjectSpec, o) for o in d["distractors"]["specs"]))
+            if "distractors" in d else Distractors(),
         )
 
 
@@ -327,7 +364,7 @@ def load_config(path: str | Path, *, validate_meshes: bool = True, overrides: di
 def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Path = Path(".")) -> SceneConfig:
     top = _Fields(source, "", data)
     top.unknown({"name", "seed", "num_scenes", "objects", "objects_from", "surface", "camera", "cameras",
-                 "scene", "physics", "lighting", "render", "reality"})
+                 "scene", "physics", "lighting", "render", "reality", "distractors"})
     objects = _parse_objects(top, base_dir)
     surface = _parse_surface(top.sub("surface"))
     cam = top.sub("camera")
@@ -354,7 +391,7 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
     cameras, shell = _parse_cameras(top.sub("cameras"), seed, base_dir)
     sc = top.sub("scene")
     sc.unknown({"objects", "drop_height_m", "placement", "margin_m", "min_visible_fraction", "min_visible_px",
-                "drop_region_m", "redrops"})
+                "drop_region_m", "redrops", "upright_fraction", "upright_tilt_deg"})
     lo, hi = sc.vector("objects", 2, (3, 6))
     if not (1 <= lo <= hi) or lo != int(lo) or hi != int(hi):
         raise sc.error("objects", f"must be [min, max] whole numbers with 1 <= min <= max, got {[lo, hi]}")
@@ -368,7 +405,13 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         min_visible_px=sc.integer("min_visible_px", 100),
         drop_region_m=sc.vector("drop_region_m", 2) if "drop_region_m" in sc.table else None,
         redrops=sc.integer("redrops", 0),
+        upright_fraction=sc.number("upright_fraction", 0.0, minimum=0.0),
+        upright_tilt_deg=sc.number("upright_tilt_deg", 10.0, minimum=0.0),
     )
+    if scene.upright_fraction > 1.0:
+        raise sc.error("upright_fraction", f"must be a share between 0 and 1, got {scene.upright_fraction}")
+    if scene.upright_tilt_deg > 90.0:
+        raise sc.error("upright_tilt_deg", f"must be at most 90 degrees, got {scene.upright_tilt_deg}")
     if scene.drop_region_m is not None and min(scene.drop_region_m) <= 0:
         raise sc.error("drop_region_m", f"must be two positive sizes in metres, got {list(scene.drop_region_m)}")
     ph = top.sub("physics")
@@ -386,14 +429,17 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         **{k: li.range(k, getattr(lbase, k)) for k in LightingRanges.__dataclass_fields__ if k != "enabled"},
     )
     re = top.sub("render")
-    re.unknown({"backend", "depth_noise", "color_jitter", "shadows"})
+    re.unknown({"backend", "depth_noise", "color_jitter", "shadows", "textures", "texture_pool"})
     render = RenderSettings(
         backend=re.string("backend", "auto", ("auto", "egl", "tiny")),
         depth_noise=re.boolean("depth_noise", False),
         color_jitter=re.boolean("color_jitter", False),
         shadows=re.boolean("shadows", True),
+        textures=re.boolean("textures", False),
+        texture_pool=re.integer("texture_pool", 32, minimum=1),
     )
     reality = _parse_reality(top.sub("reality"))
+    distractors = _parse_distractors(top.sub("distractors"), seed)
     cfg = SceneConfig(
         name=top.string("name", Path(source).stem),
         seed=seed,
@@ -409,9 +455,49 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         reality=reality,
         shell=shell,
         source=source,
+        distractors=distractors,
     )
     check_cameras_see_surface(cfg)
     return cfg
+
+
+RANDOM_SHAPES = 1000  # pybullet_data/random_urdfs/000 .. 999
+
+
+def _parse_distractors(f: _Fields, seed: int) -> Distractors:
+    """`[distractors]`: count = [min, max] per scene, shapes = how many distinct random shapes,
+    size_m = [min, max] longest side, density_kg_m3. Shapes, sizes and colours are drawn from
+    the run's seed, so they are part of the configuration, not of a job."""
+    if not f.table:
+        return Distractors()
+    import colorsys
+
+    import pybullet_data
+    import trimesh
+
+    f.unknown({"count", "shapes", "size_m", "density_kg_m3"})
+    lo, hi = f.vector("count", 2, (2, 5))
+    if not (0 <= lo <= hi) or lo != int(lo) or hi != int(hi):
+        raise f.error("count", f"must be [min, max] whole numbers with 0 <= min <= max, got {[lo, hi]}")
+    n = f.integer("shapes", 24, minimum=1)
+    if n > RANDOM_SHAPES:
+        raise f.error("shapes", f"at most {RANDOM_SHAPES} random shapes exist, got {n}")
+    size = f.vector("size_m", 2, (0.06, 0.2))
+    if not (0 < size[0] <= size[1] <= 1.0):
+        raise f.error("size_m", f"must be [min, max] sizes in metres, 0 < min <= max <= 1, got {list(size)}")
+    density = f.number("density_kg_m3", 400.0, positive=True)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 31]))
+    root = Path(pybullet_data.getDataPath()) / "random_urdfs"
+    specs = []
+    for i in sorted(int(k) for k in rng.choice(RANDOM_SHAPES, size=n, replace=False)):
+        path = root / f"{i:03d}" / f"{i:03d}.obj"
+        extent = float(np.max(trimesh.load(path, force="mesh", process=False).extents))
+        hue, sat, val = rng.uniform(0, 1), rng.uniform(0.3, 1.0), rng.uniform(0.25, 1.0)
+        specs.append(ObjectSpec(
+            name=f"distractor-{i:03d}", path=str(path), class_name="", scale=(rng.uniform(*size) / extent,) * 3,
+            density_kg_m3=density, collision="hull", color=(*colorsys.hsv_to_rgb(hue, sat, val), 1.0),
+        ))
+    return Distractors(count=(int(lo), int(hi)), specs=tuple(specs))
 
 
 def _parse_reality(f: _Fields) -> RealitySettings:

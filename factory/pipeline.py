@@ -184,7 +184,7 @@ class GeneratePipeline:
     def _check_scene(self, row: JobRow, scene: pbm.SceneState) -> None:
         if scene.scene_index != row.index:
             raise DecodeError(f"scene_index {scene.scene_index} in the result of {row.job_id}")
-        names = {o.name for o in self.cfg.objects}
+        names = self.cfg.asset_names
         for o in scene.objects:
             if o.asset not in names or len(o.T_world_obj) != 16 or not np.all(np.isfinite(o.T_world_obj)):
                 raise DecodeError(f"{row.job_id}: object {o.asset!r} is not a valid posed object")

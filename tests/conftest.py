@@ -31,8 +31,10 @@ def table_config(**over: Any) -> dict[str, Any]:
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
+    """The real data beside the checkout (always there, CI included): a missing folder is a
+    failure, not a skip."""
     if not SHARED.is_dir():
-        pytest.skip("../shared/data not present")
+        pytest.fail(f"{SHARED} is missing: the real-data tests need ../shared/data beside the checkout")
     return SHARED
 
 

@@ -17,6 +17,8 @@ STAGE_UNIFORM = 11
 STAGE_REFERENCE_CAMERAS = 12
 STAGE_REALITY = 13
 STAGE_RECONFIGURE = 14
+STAGE_TEXTURES = 15
+STAGE_TEXTURE_POOL = 16
 STAGE_REGISTER = 21
 
 
@@ -33,6 +35,24 @@ def job_seed(seed: int, stage: int, index: int) -> int:
 def sample_rotation(rng: np.random.Generator) -> np.ndarray:
     """Uniform on SO(3), as a quaternion (x, y, z, w)."""
     return Rotation.random(random_state=rng).as_quat()
+
+
+def sample_upright_rotation(rng: np.random.Generator, tilt_deg: float) -> np.ndarray:
+    """Model z up in the surface frame, any yaw, tilted about a random horizontal axis by at most
+    tilt_deg; a quaternion (x, y, z, w)."""
+    yaw = Rotation.from_euler("z", rng.uniform(0.0, 2 * np.pi))
+    axis_angle = rng.uniform(0.0, 2 * np.pi)
+    tilt = np.radians(rng.uniform(0.0, tilt_deg))
+    tilt_rot = Rotation.from_rotvec(tilt * np.array([np.cos(axis_angle), np.sin(axis_angle), 0.0]))
+    return (tilt_rot * yaw).as_quat()
+
+
+def sample_object_rotation(rng: np.random.Generator, upright_fraction: float, tilt_deg: float) -> np.ndarray:
+    """Uniform on SO(3), or upright with probability upright_fraction (no extra draw at 0, so
+    configurations without the prior keep their streams)."""
+    if upright_fraction > 0.0 and rng.random() < upright_fraction:
+        return sample_upright_rotation(rng, tilt_deg)
+    return sample_rotation(rng)
 
 
 def sample_drop_position(

@@ -95,7 +95,7 @@ def summarize(folder: Path) -> dict[str, Any]:
         elif m.topic == "/scene_state":
             settled_scenes.add(m.message.scene_index)
             dropped.update(d.reason for d in m.message.dropped)
-            settled_objects += len(m.message.objects)
+            settled_objects += sum(1 for o in m.message.objects if o.class_id != 0)  # not distractors
             solved_cameras += m.message.solved_cameras
             reference_matches += m.message.reference_matches
         elif m.topic == "/failures":

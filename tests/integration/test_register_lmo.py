@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import ROOT, SHARED
+from conftest import ROOT
 
 from factory.config import load_config
 from factory.domain.labels import box_iou
@@ -32,20 +32,18 @@ MIN_SUCCESS = {"none": 2, "auto": 3}  # of 8, best method; measured 3 and 4 (the
 
 
 @pytest.fixture(scope="module")
-def lmo(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def lmo(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> dict[str, Any]:
     from workers.register.capture import Models, gt_boxes, label_views
 
-    if not SHARED.is_dir():  # like every test of the shared data (conftest.shared_data)
-        pytest.skip("../shared/data not present")
     run = tmp_path_factory.mktemp("lmo") / "lmo-real"
-    import_bop(SHARED / "lmo" / "test" / "000002", run)
+    import_bop(shared_data / "lmo" / "test" / "000002", run)
     cfg = load_config(ROOT / "examples" / "lmo.toml")
     (cap,) = [c for c in captures_from_run(cfg, run) if np.frombuffer(c.views[0].depth_mm, "<u2").any()]
     models = Models(cfg, RegisterParams.voxel_m)
     boxes = gt_boxes(list(cap.views), cfg.class_names)
     results = {(crop, m): label_views(cfg, models, cap.scene_index, list(cap.views), boxes, RegisterParams(method=m, crop=crop))
                for crop in CROPS for m in METHODS}
-    sym = bop_symmetries(SHARED / "lmo" / "models" / "models_info.json", LMO_NAMES)
+    sym = bop_symmetries(shared_data / "lmo" / "models" / "models_info.json", LMO_NAMES)
     return {"run": run, "cfg": cfg, "capture": cap, "models": models, "boxes": boxes, "results": results, "symmetries": sym}
 
 

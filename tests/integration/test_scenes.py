@@ -305,3 +305,40 @@ def test_vhacd_collision_of_a_millimetre_model_has_its_real_size(shared_data):
     # the convex hull is built from the same scaled vertices: both shapes have the duck's size (~10 cm)
     np.testing.assert_allclose(sizes["vhacd"], sizes["hull"], rtol=0.15)
     assert 0.05 < sizes["vhacd"].max() < 0.3
+
+
+def test_distractors_and_textures_render_unlabelled_clutter(renderer):
+    from workers.render.renderer import Renderer
+
+    data = table_config(num_scenes=2, scene={"objects": [3, 4], "upright_fraction": 1.0},
+                        distractors={"count": [3, 3], "shapes": 4, "size_m": [0.05, 0.08]},
+                        render={"textures": True, "texture_pool": 4})
+    cfg = parse_config(data)
+    scene = settle(cfg, 0)
+    clutter = [o for o in scene.objects if o.class_id == 0]
+    labelled = [o for o in scene.objects if o.class_id > 0]
+    assert len(clutter) + sum(1 for _, r in scene.dropped) >= 3 and clutter, "no distractor was simulated"
+    assert all(o.asset.startswith("distractor-") and o.class_name == "" for o in clutter)
+    views = renderer.render_scene(cfg, 0, scene.objects)
+    plain = renderer.render_scene(cfg, 0, tuple(labelled))
+    for v, p in zip(views, plain):
+        assert {lab.instance_id for lab in v.labels} == {o.instance_id for o in labelled}
+        assert not set(np.unique(v.mask)) & {o.instance_id for o in clutter}, "distractor pixels carry an instance id"
+        changed = np.any(v.rgb != p.rgb, axis=2) & (p.mask == 0)
+        assert changed.sum() > 50, f"view {v.view_index}: the distractors are not seen"
+        far = v.depth_mm >= int(cfg.intrinsics.far * 1000) - 1
+        if far.sum() > 1000:  # the textured background where nothing is hit
+            assert v.rgb[far].std() > 3.0
+    # the same bytes from a fresh renderer (texture cache files reused, pool made anew); and,
+    # textures off, the pooled renderer's surface is plain again, as on a renderer never textured
+    off = parse_config({**data, "render": {"textures": False}})
+    untextured = renderer.render_scene(off, 0, tuple(labelled))
+    with Renderer("auto") as other:
+        again = other.render_scene(cfg, 0, scene.objects)
+    with Renderer("auto") as never:
+        fresh = never.render_scene(off, 0, tuple(labelled))
+    for v, w in zip(views, again):
+        assert np.array_equal(v.rgb, w.rgb) and np.array_equal(v.mask, w.mask)
+    for u, f, p in zip(untextured, fresh, plain):
+        assert np.array_equal(u.rgb, f.rgb), f"view {u.view_index}: the surface kept its texture"
+        assert not np.array_equal(u.rgb, p.rgb)

@@ -3,20 +3,23 @@ TinyRenderer where EGL is unavailable. RGB, metric depth, instance masks and lab
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 import pkgutil
 from dataclasses import dataclass
 
 import numpy as np
 import pybullet as pb
 
-from factory.assets import prepare_asset
+from factory.assets import cache_dir, prepare_asset
 from factory.config import SceneConfig, scene_camera_poses
 from factory.domain.camera import gl_projection, gl_view, linearize_depth, to_gl_list
 from factory.domain.labels import ObjectViewLabel, label_object
 from factory.domain.noise import jitter_color, noisy_depth
-from factory.domain.sampling import STAGE_RENDER, Light, rng_for, sample_light
+from factory.domain.sampling import STAGE_RENDER, STAGE_TEXTURE_POOL, STAGE_TEXTURES, Light, rng_for, sample_light
 from factory.domain.surface import SurfaceSpec
+from factory.domain.textures import background_fill, procedural_texture
 from workers.scene.bodies import create_object, create_surface, quiet_native_stdout, set_object_pose
 from workers.simulate.physics import PlacedObject
 
@@ -38,6 +41,10 @@ class ViewRender:
 PARKED = [0.0, 0.0, -1000.0]  # far outside every view frustum
 
 
+def _surface_key(spec: SurfaceSpec, *, textured: bool) -> str:
+    return repr(spec) + (" textured" if textured else "")
+
+
 class Renderer:
     """One pybullet client kept for many scenes: loading the EGL plugin costs about a second,
     so it is loaded once. Bodies are pooled per asset and moved between scenes rather than
@@ -50,6 +57,7 @@ class Renderer:
         self._plugin = -1
         self._pool: dict[str, list[int]] = {}  # asset digest -> bodies
         self._surfaces: dict[str, list[tuple[int, list[float], list[float]]]] = {}  # spec -> (body, pos, quat)
+        self._textures: dict[tuple[int, int], tuple[int, np.ndarray]] = {}  # (seed, k) -> (pybullet id, rgb)
         if backend in ("auto", "egl"):
             self._plugin = self._load_egl()
             if self._plugin >= 0:
@@ -80,17 +88,45 @@ class Renderer:
                 pb.getCameraImage(*size, view, proj, renderer=self._renderer_flag, physicsClientId=self.client)
         pb.resetBasePositionAndOrientation(probe, PARKED, [0, 0, 0, 1], physicsClientId=self.client)
 
-    def _place_surface(self, spec: SurfaceSpec | None) -> None:
-        key = repr(spec) if spec is not None else None
-        if key is not None and key not in self._surfaces:
+    def _place_surface(self, spec: SurfaceSpec | None, *, textured: bool = False) -> None:
+        """Textured surfaces get bodies of their own: pybullet cannot take a texture off again."""
+        key = _surface_key(spec, textured=textured) if spec is not None else None
+        if spec is not None and key not in self._surfaces:
             created = []
             for b in create_surface(spec, self.client):
                 pos, quat = pb.getBasePositionAndOrientation(b, physicsClientId=self.client)
                 created.append((b, list(pos), list(quat)))
-            self._surfaces[key] = created
+            self._surfaces[key] = created  # type: ignore[index]
         for k, boxes in self._surfaces.items():
             for b, pos, quat in boxes:
                 pb.resetBasePositionAndOrientation(b, pos if k == key else PARKED, quat, physicsClientId=self.client)
+
+    def _texture(self, seed: int, k: int) -> tuple[int, np.ndarray]:
+        """Texture k of a run's pool: made from (seed, k), written once (tiled, for the surface)
+        to a cache file, since pybullet loads textures from files only, and loaded once per
+        client. Returns the pybullet texture and the untiled RGB (for backgrounds)."""
+        if (seed, k) not in self._textures:
+            rgb = procedural_texture(rng_for(seed, STAGE_TEXTURE_POOL, k))
+            tiled = np.tile(rgb, (3 + k % 4, 3 + k % 4, 1))  # the surface repeats it 3-6 times
+            folder = cache_dir() / "textures"
+            folder.mkdir(exist_ok=True)
+            path = str(folder / f"{hashlib.sha256(tiled.tobytes()).hexdigest()[:24]}.png")
+            if not os.path.exists(path):
+                import cv2
+
+                tmp = f"{path}.{os.getpid()}.png"
+                cv2.imwrite(tmp, tiled[..., ::-1])
+                os.replace(tmp, path)
+            tex = int(pb.loadTexture(path, physicsClientId=self.client))
+            self._textures[(seed, k)] = (tex, rgb)
+        return self._textures[(seed, k)]
+
+    def _texture_surface(self, cfg: SceneConfig, scene_index: int) -> None:
+        """This scene's texture on the surface's own textured bodies (see `_place_surface`)."""
+        rng = rng_for(cfg.seed, STAGE_TEXTURES, scene_index)
+        tex, _ = self._texture(cfg.seed, int(rng.integers(cfg.render.texture_pool)))
+        for b, _, _ in self._surfaces[_surface_key(cfg.surface, textured=True)]:
+            pb.changeVisualShape(b, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=self.client)
 
     @property
     def _renderer_flag(self) -> int:
@@ -115,12 +151,16 @@ class Renderer:
                      with_surface: bool = True) -> list[ViewRender]:
         """Render every camera view of a settled scene, with labels per object."""
         c = self.client
-        self._place_surface(cfg.surface if with_surface else None)
-        by_name = {o.name: o for o in cfg.objects}
+        self._place_surface(cfg.surface if with_surface else None, textured=cfg.render.textures)
+        if with_surface and cfg.render.textures:
+            self._texture_surface(cfg, scene_index)
         bodies = []
         taken: dict[str, int] = {}
         for obj in objects:
-            asset = prepare_asset(by_name[obj.asset])
+            spec = cfg.spec(obj.asset)
+            if spec is None:
+                raise ValueError(f"the scene holds {obj.asset!r}, which the configuration does not list")
+            asset = prepare_asset(spec)
             pool = self._pool.setdefault(asset.digest, [])
             k = taken.get(asset.digest, 0)
             taken[asset.digest] = k + 1
@@ -149,9 +189,16 @@ class Renderer:
             depth_m = linearize_depth(np.asarray(zbuf, np.float64).reshape(intr.height, intr.width), intr.near, intr.far)
             seg = np.asarray(seg, np.int64).reshape(intr.height, intr.width)
             depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+            if cfg.render.textures and with_surface:  # nothing hit: a textured far background
+                trng = rng_for(cfg.seed, STAGE_TEXTURES, scene_index, v)
+                _, tex_rgb = self._texture(cfg.seed, int(trng.integers(cfg.render.texture_pool)))
+                empty = seg < 0
+                rgb[empty] = background_fill(trng, tex_rgb, intr.height, intr.width)[empty]
             mask = np.zeros((intr.height, intr.width), np.uint16)
             labels = []
             for obj, asset, body in bodies:
+                if obj.class_id == 0:
+                    continue  # a distractor: rendered, never labelled
                 mask[seg == body] = obj.instance_id
                 labels.append(label_object(
                     instance_id=obj.instance_id, class_name=obj.class_name, class_id=obj.class_id,

@@ -223,7 +223,7 @@ def _check_surface(cfg: SceneConfig) -> None:
 
 
 def _asset(cfg: SceneConfig, name: str) -> PreparedAsset:
-    spec = next((o for o in cfg.objects if o.name == name), None)
+    spec = cfg.spec(name)
     if spec is None:
         raise ConfigError(cfg.source, "objects", f"the scene holds {name!r}, which the configuration does not list")
     return prepare_asset(spec)

@@ -8,8 +8,8 @@ import numpy as np
 import pybullet as pb
 
 from factory.assets import PreparedAsset, prepare_asset
-from factory.config import SceneConfig
-from factory.domain.sampling import STAGE_SIMULATE, rng_for, sample_drop_position, sample_rotation
+from factory.config import ObjectSpec, SceneConfig
+from factory.domain.sampling import STAGE_SIMULATE, rng_for, sample_drop_position, sample_object_rotation
 from factory.domain.surface import inner_height, support_region
 from factory.domain.transforms import invert, pose_to_matrix, transform_points
 from workers.scene.bodies import create_object, create_surface, object_pose, set_object_pose
@@ -42,6 +42,15 @@ def choose_objects(cfg: SceneConfig, rng: np.random.Generator) -> list[int]:
     return [int(i) for i in rng.choice(len(cfg.objects), size=n, replace=replace)]
 
 
+def choose_distractors(cfg: SceneConfig, rng: np.random.Generator) -> list[ObjectSpec]:
+    """Unlabelled clutter for this scene (none, and no draw, when `[distractors]` is absent)."""
+    d = cfg.distractors
+    if not d.enabled:
+        return []
+    n = int(rng.integers(d.count[0], d.count[1] + 1))
+    return [d.specs[int(i)] for i in rng.choice(len(d.specs), size=n, replace=n > len(d.specs))]
+
+
 def drop_region(cfg: SceneConfig) -> tuple[tuple[float, float], tuple[float, float]]:
     """Where objects are dropped (surface frame): the support region, or a centred area of it."""
     xr, yr = support_region(cfg.surface, cfg.scene.margin_m)
@@ -53,7 +62,8 @@ def drop_region(cfg: SceneConfig) -> tuple[tuple[float, float], tuple[float, flo
 
 
 def initial_poses(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.Generator) -> list[np.ndarray]:
-    """x, y uniform over the surface, rotation uniform on SO(3), z fixed above the surface.
+    """x, y uniform over the surface, rotation uniform on SO(3) (or upright, see
+    `upright_fraction`), z fixed above the surface.
 
     Objects are stacked at increasing heights so no two start interpenetrating; inside a
     bin or tote the stack is capped below the bin's ceiling.
@@ -65,7 +75,7 @@ def initial_poses(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.
     poses = []
     for asset in assets:
         r = asset.radius_m
-        q = sample_rotation(rng)
+        q = sample_object_rotation(rng, cfg.scene.upright_fraction, cfg.scene.upright_tilt_deg)
         z = base_z + r
         if np.isfinite(ceiling):
             z = min(z, max(r, ceiling - r))
@@ -103,7 +113,7 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
     """Simulate one scene in its own pybullet client (DIRECT) until everything rests."""
     rng = rng_for(cfg.seed, STAGE_SIMULATE, scene_index)
     chosen = choose_objects(cfg, rng)
-    specs = [cfg.objects[i] for i in chosen]
+    specs = [cfg.objects[i] for i in chosen] + choose_distractors(cfg, rng)
     assets = [prepare_asset(s) for s in specs]
     poses = initial_poses(cfg, assets, rng)
     ph = cfg.physics
@@ -155,7 +165,7 @@ def _redrop(cfg: SceneConfig, asset: PreparedAsset, body: int, alive: dict[int, 
             pos, _ = pb.getBasePositionAndOrientation(b, physicsClientId=client)
             top = max(top, float(transform_points(T_sw, np.array([pos]))[0, 2]))
     p = sample_drop_position(rng, xr, yr, top + 2 * asset.radius_m + cfg.scene.drop_height_m)
-    T = cfg.surface.T @ pose_to_matrix(p, sample_rotation(rng))
+    T = cfg.surface.T @ pose_to_matrix(p, sample_object_rotation(rng, cfg.scene.upright_fraction, cfg.scene.upright_tilt_deg))
     set_object_pose(body, asset, T, client)
     pb.resetBaseVelocity(body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=client)
 
@@ -179,5 +189,6 @@ def _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled
         if np.linalg.norm(lin) >= cfg.physics.linear_tol_m_s * 4 or np.linalg.norm(ang) >= cfg.physics.angular_tol_rad_s * 4:
             dropped.append((spec.name, "not_settled"))
             continue
-        objects.append(PlacedObject(len(objects) + 1, spec.name, spec.class_name, cfg.class_id(spec.class_name), T))
+        class_id = cfg.class_id(spec.class_name) if spec.class_name else 0  # 0: a distractor
+        objects.append(PlacedObject(len(objects) + 1, spec.name, spec.class_name, class_id, T))
     return SettledScene(scene_index, tuple(objects), tuple(dropped), steps, settled, cfg.surface.T.copy(), tuple(poses))
