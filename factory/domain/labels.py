@@ -54,11 +54,14 @@ def amodal_box(uv: np.ndarray, width: int, height: int) -> tuple[float, float, f
     return (float(x1), float(y1), float(x2), float(y2))
 
 
-def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Silhouette of a projected triangle mesh (faces whose vertices all project)."""
+def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """Silhouette of a projected triangle mesh (faces whose vertices all project), as a
+    height x width mask whose top-left pixel is `origin` (x, y) of the image."""
     mask = np.zeros((height, width), np.uint8)
     if len(faces):
         tris = np.round(uv[faces] * 16).astype(np.int32)  # 4 fractional bits
+        if origin != (0, 0):  # an integer shift of fixed-point vertices rasterises the same pixels
+            tris -= np.array(origin, np.int32) * 16
         # Every silhouette pixel of a closed surface is covered by faces of both orientations:
         # filling one orientation (the larger set, robust to flipped windings) is enough.
         e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
@@ -66,6 +69,20 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int) -> np.
         front, back = tris[area2 > 0], tris[area2 < 0]
         cv2.fillPoly(mask, list(front if len(front) >= len(back) else back), 1, lineType=cv2.LINE_8, shift=4)
     return mask.astype(bool)
+
+
+def raster_window(uv: np.ndarray, faces: np.ndarray, width: int, height: int, pad: int) -> tuple[int, int, int, int] | None:
+    """The pixels (x0, y0, x1, y1) that can hold the silhouette of these faces, grown by pad and
+    clipped to the image: rasterising and eroding there gives the same pixels as the whole
+    image (outside it the silhouette is empty, and the image border stays the border)."""
+    if not len(faces):
+        return None
+    pts = uv[np.unique(faces)]
+    lo = np.floor(pts.min(axis=0)).astype(int) - pad - 1
+    hi = np.ceil(pts.max(axis=0)).astype(int) + pad + 2
+    x0, y0 = max(0, int(lo[0])), max(0, int(lo[1]))
+    x1, y1 = min(width, int(hi[0])), min(height, int(hi[1]))
+    return None if x1 <= x0 or y1 <= y0 else (x0, y0, x1, y1)
 
 
 def project_mesh(vertices: np.ndarray, faces: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -103,11 +120,14 @@ def label_object(
     visible = seg == body
     n_vis = int(visible.sum())
     occluded = 0
-    if box_a is not None and len(ok_faces):
-        raster = rasterize(uv_all, ok_faces, width, height)
+    window = raster_window(uv_all, ok_faces, width, height, OCCLUSION_ERODE_PX) if box_a is not None else None
+    if window is not None:
+        x0, y0, x1, y1 = window
+        raster = rasterize(uv_all, ok_faces, x1 - x0, y1 - y0, (x0, y0))
         kernel = np.ones((2 * OCCLUSION_ERODE_PX + 1,) * 2, np.uint8)
         core = cv2.erode(raster.astype(np.uint8), kernel).astype(bool)
-        occluded = int((core & (seg >= 0) & ~visible).sum())
+        s = seg[y0:y1, x0:x1]
+        occluded = int((core & (s >= 0) & (s != body)).sum())
     total = n_vis + occluded
     fract = n_vis / total if total else 0.0
     return ObjectViewLabel(

@@ -7,7 +7,7 @@ import hashlib
 import logging
 import os
 import pkgutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as pb
@@ -36,6 +36,10 @@ class ViewRender:
     light: Light
     T_world_cam: np.ndarray
     renderer: str
+    # the renderer's segmentation (pybullet body per pixel, -1 = nothing) and the body of each
+    # object of the scene in order: for checks of the labels, not part of the output
+    seg: np.ndarray | None = field(default=None, compare=False, repr=False)
+    bodies: tuple[int, ...] = field(default=(), compare=False, repr=False)
 
 
 PARKED = [0.0, 0.0, -1000.0]  # far outside every view frustum
@@ -211,5 +215,6 @@ class Renderer:
                 depth_mm = noisy_depth(depth_mm, rng)
             if cfg.render.color_jitter:
                 rgb = jitter_color(rgb, rng)
-            views.append(ViewRender(v, rgb, depth_mm, mask, tuple(labels), light, T_world_cam, self.backend))
+            views.append(ViewRender(v, rgb, depth_mm, mask, tuple(labels), light, T_world_cam, self.backend,
+                                    seg=seg, bodies=tuple(b for _, _, b in bodies)))
         return views

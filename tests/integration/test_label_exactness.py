@@ -1,0 +1,70 @@
+"""The labelling fast paths give the labels of the whole-image reference: every object of the
+example configurations, rendered by the real renderer, compared with a per-object silhouette
+rasterised over the whole image (the implementation before the fast paths)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from factory.assets import prepare_asset
+from factory.config import load_config
+from factory.domain.labels import OCCLUSION_ERODE_PX, amodal_box, mask_box, project_mesh
+from factory.domain.transforms import invert
+from workers.simulate.physics import settle
+
+
+def _reference_rasterize(uv, faces, width, height):
+    mask = np.zeros((height, width), np.uint8)
+    if len(faces):
+        tris = np.round(uv[faces] * 16).astype(np.int32)
+        e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+        area2 = e1[:, 0].astype(np.int64) * e2[:, 1] - e1[:, 1].astype(np.int64) * e2[:, 0]
+        front, back = tris[area2 > 0], tris[area2 < 0]
+        cv2.fillPoly(mask, list(front if len(front) >= len(back) else back), 1, lineType=cv2.LINE_8, shift=4)
+    return mask.astype(bool)
+
+
+def _reference_label(vertices, faces, T_world_obj, T_world_cam, K, width, height, near, seg, body):
+    """Amodal box, visible box and visible fraction, the whole image at a time."""
+    T_cam_obj = invert(T_world_cam) @ T_world_obj
+    uv_front, ok_faces, uv_all = project_mesh(vertices, faces, T_cam_obj, K, near)
+    box_a = amodal_box(uv_front, width, height)
+    visible = seg == body
+    n_vis = int(visible.sum())
+    occluded = 0
+    if box_a is not None and len(ok_faces):
+        raster = _reference_rasterize(uv_all, ok_faces, width, height)
+        kernel = np.ones((2 * OCCLUSION_ERODE_PX + 1,) * 2, np.uint8)
+        core = cv2.erode(raster.astype(np.uint8), kernel).astype(bool)
+        occluded = int((core & (seg >= 0) & ~visible).sum())
+    total = n_vis + occluded
+    return box_a, mask_box(visible), (n_vis / total if total else 0.0), total
+
+
+CONFIGS = ["tabletop.toml", "lmo.toml"]
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_labels_equal_the_whole_image_reference(name, renderer, shared_data):
+    cfg = load_config(ROOT / "examples" / name)
+    checked = 0
+    for scene_index in range(2):
+        scene = settle(cfg, scene_index)
+        views = renderer.render_scene(cfg, scene_index, scene.objects)
+        for v in views:
+            seg, bodies = v.seg, dict(zip((o.instance_id for o in scene.objects), v.bodies))
+            assert seg is not None and len(bodies) == len(scene.objects) == len(v.labels)
+            for lab, obj in zip(v.labels, scene.objects):
+                asset = prepare_asset(cfg.spec(obj.asset))
+                box_a, box_v, fract, total = _reference_label(
+                    asset.vertices, asset.faces, obj.T_world_obj, v.T_world_cam, cfg.intrinsics.K,
+                    cfg.intrinsics.width, cfg.intrinsics.height, cfg.intrinsics.near, seg, bodies[obj.instance_id])
+                where = f"{name} scene {scene_index} view {v.view_index} object {obj.instance_id} ({obj.class_name})"
+                assert lab.amodal_box == box_a, where
+                assert lab.visible_box == box_v, where
+                assert lab.px_count_all == total and lab.visib_fract == fract, where
+                checked += 1
+    assert checked >= 16
