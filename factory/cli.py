@@ -136,7 +136,7 @@ def _summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
         "images_per_s": round(summ["images"] / elapsed_s, 2) if elapsed_s > 0 else 0.0, "rejected": st["rejected"],
         "objects": summ["settled_objects"], "solved_cameras": summ["solved_cameras"],
         "reference_matches": summ["reference_matches"], "visib_fract_histogram": summ["visib_fract_histogram"],
-        "mean_visib_fract": round(summ["mean_visib_fract"], 3),
+        "mean_visib_fract": round(summ["mean_visib_fract"], 3), "settle_steps": summ["settle_steps"],
     }
     from rich.table import Table
 
@@ -289,6 +289,11 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     console.print(f"scenes settled {summ['scenes_settled']}, rendered {summ['scenes_rendered']}, images {summ['images']}, "
                   f"mean visible fraction {summ['mean_visib_fract']:.2f}, low-visibility labels {summ['low_visibility_labels']}")
     console.print(f"images per class: {summ['images_per_class']}")
+    st = summ["settle_steps"]
+    if st["scenes"]:
+        console.print(f"physics steps per scene: median {st['median']:.0f}, p90 {st['p90']:.0f}, max {st['max']}; "
+                      f"{st['at_bound_unsettled']} of {st['scenes']} piles ended at the step bound unsettled; "
+                      f"dropped objects {summ['dropped_objects'] or 'none'}")
     for f in summ["failed_jobs"]:
         console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {(f['error'] or '').strip()}")
     if args.json:

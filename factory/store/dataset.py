@@ -64,6 +64,18 @@ def visibility_histogram(visib: list[float], bins: int = 10) -> list[int]:
     return [int(c) for c in np.histogram(np.clip(visib, 0.0, 1.0), bins=bins, range=(0.0, 1.0))[0]]
 
 
+def steps_distribution(steps: list[int], unsettled: int) -> dict[str, Any]:
+    """Physics steps per simulated scene: median, 90th percentile, max, and the piles that ended
+    at the step bound without coming to rest."""
+    import numpy as np
+
+    if not steps:
+        return {"scenes": 0}
+    a = np.asarray(steps)
+    return {"scenes": len(steps), "median": float(np.median(a)), "p90": float(np.percentile(a, 90)),
+            "max": int(a.max()), "mean": float(a.mean()), "at_bound_unsettled": unsettled}
+
+
 def summarize(folder: Path) -> dict[str, Any]:
     """What `factory inspect` reports."""
     channels: Counter[str] = Counter()
@@ -76,6 +88,8 @@ def summarize(folder: Path) -> dict[str, Any]:
     visib: list[float] = []
     dropped: Counter[str] = Counter()
     settled_objects = solved_cameras = reference_matches = 0  # test_distribution: cameras solved from reference poses
+    settle_steps: list[int] = []
+    unsettled = 0
     failures = []
     for m in iter_messages(folder):
         channels[m.topic] += 1
@@ -96,6 +110,9 @@ def summarize(folder: Path) -> dict[str, Any]:
             settled_scenes.add(m.message.scene_index)
             dropped.update(d.reason for d in m.message.dropped)
             settled_objects += sum(1 for o in m.message.objects if o.class_id != 0)  # not distractors
+            if m.message.settle_steps:  # 0: a scene that was not simulated here (imports, reconfigured)
+                settle_steps.append(m.message.settle_steps)
+                unsettled += int(not m.message.settled)
             solved_cameras += m.message.solved_cameras
             reference_matches += m.message.reference_matches
         elif m.topic == "/failures":
@@ -118,6 +135,7 @@ def summarize(folder: Path) -> dict[str, Any]:
         "low_visibility_labels": low_vis,
         "dropped_objects": dict(dropped),
         "settled_objects": settled_objects,
+        "settle_steps": steps_distribution(settle_steps, unsettled),
         "solved_cameras": solved_cameras,
         "reference_matches": reference_matches,
         "failed_jobs": failures,

@@ -133,3 +133,11 @@ def test_a_result_is_stored_wholly_or_not_at_all(tmp_path):
     topics = [(m.topic, m.log_time_ns) for m in iter_messages(tmp_path)]
     assert [t for t in topics if t[1] == 2 * 10**9] == []  # neither views nor provenance of result 1
     assert ("/provenance", 10**9) in topics and ("/cam0/rgb", 10**9) in topics  # result 0 intact
+
+
+def test_settle_steps_distribution():
+    from factory.store.dataset import steps_distribution
+
+    d = steps_distribution([300, 348, 2400, 480, 2400], unsettled=2)
+    assert d == {"scenes": 5, "median": 480.0, "p90": 2400.0, "max": 2400, "mean": 1185.6, "at_bound_unsettled": 2}
+    assert steps_distribution([], 0) == {"scenes": 0}
