@@ -19,7 +19,14 @@ CREATE TABLE IF NOT EXISTS jobs (
   payload BLOB NOT NULL, state TEXT NOT NULL, attempts INTEGER NOT NULL DEFAULT 0,
   worker TEXT, lease_deadline REAL, not_before REAL NOT NULL DEFAULT 0, error TEXT, done_at REAL
 );
-CREATE INDEX IF NOT EXISTS jobs_claim ON jobs(kind, state, not_before, idx);
+-- claims walk the queued jobs of a kind in idx order and stop at the first one due, so a
+-- claim costs the same with 10 or 100,000 jobs queued (an index on not_before first made
+-- SQLite sort every queued job per claim); lapsed leases and a lost worker's jobs are found
+-- by index too
+DROP INDEX IF EXISTS jobs_claim;
+CREATE INDEX IF NOT EXISTS jobs_claim_order ON jobs(kind, state, idx);
+CREATE INDEX IF NOT EXISTS jobs_lease ON jobs(state, lease_deadline);
+CREATE INDEX IF NOT EXISTS jobs_worker ON jobs(state, worker);
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS grants (job_id TEXT NOT NULL, attempt INTEGER NOT NULL, worker TEXT NOT NULL,
   PRIMARY KEY (job_id, attempt));

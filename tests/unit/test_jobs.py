@@ -88,3 +88,34 @@ def test_unfinished(tmp_path, n):
     t = JobTable(tmp_path / "j.sqlite")
     t.add([NewJob(f"j{i}", "noop", i, 0, b"") for i in range(n)])
     assert t.unfinished() == n
+
+
+def test_claims_and_reaping_use_indexes_not_scans(tmp_path):
+    """With many jobs queued a claim must not sort them all (it did, by an index on not_before
+    first): the plans of the claim, the lapsed-lease and the lost-worker queries are index
+    searches with no temporary sort."""
+    t = _table(tmp_path)
+    db = t._db
+    plans = {
+        "claim": ("SELECT job_id FROM jobs WHERE kind=? AND state=? AND not_before<=? ORDER BY idx LIMIT 1", ("simulate", QUEUED, 1.0)),
+        "lapsed": ("SELECT job_id FROM jobs WHERE state=? AND lease_deadline<?", (LEASED, 1.0)),
+        "worker": ("SELECT job_id FROM jobs WHERE state=? AND worker=? AND kind=COALESCE(?, kind)", (LEASED, "w", None)),
+    }
+    for name, (sql, args) in plans.items():
+        plan = " ".join(str(r[-1]) for r in db.execute("EXPLAIN QUERY PLAN " + sql, args))
+        assert "USING INDEX" in plan and "TEMP B-TREE" not in plan and not plan.startswith("SCAN"), f"{name}: {plan}"
+
+
+def test_old_tables_get_the_new_indexes(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "jobs.sqlite"
+    JobTable(path).close()
+    db = sqlite3.connect(path)  # a run made before: the index that sorted per claim
+    db.execute("DROP INDEX jobs_claim_order")
+    db.execute("CREATE INDEX jobs_claim ON jobs(kind, state, not_before, idx)")
+    db.commit()
+    db.close()
+    t = JobTable(path)
+    names = {r[0] for r in t._db.execute("SELECT name FROM sqlite_master WHERE type='index'")}
+    assert "jobs_claim" not in names and {"jobs_claim_order", "jobs_lease", "jobs_worker"} <= names
