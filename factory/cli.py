@@ -364,7 +364,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(arch=args.arch, pretrained=args.pretrained, steps=args.steps, batch=args.batch, lr=args.lr,
                       backbone_lr=args.backbone_lr, min_size=args.min_size, max_size=args.max_size, seed=args.seed,
                       checkpoint_every=args.checkpoint_every, backbone_weights=args.backbone_weights,
-                      loader_workers=args.loader_workers)
+                      loader_workers=args.loader_workers, white_balance=args.white_balance)
     with _progress_bar(args.steps, "train") as bar:
         task = bar.add_task("train", total=args.steps, extra="")
 
@@ -611,6 +611,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--checkpoint-every", type=int, default=200)
     tr.add_argument("--backbone-weights", help="local file of backbone weights (nothing is downloaded)")
+    tr.add_argument("--white-balance", type=float, default=0.0,
+                    help="probability of a per-channel colour gain (0.8-1.2) in augmentation")
     tr.set_defaults(func=_cmd_train)
     ev = sub.add_parser("evaluate", help="success rate and COCO AP of a detector on a run")
     ev.add_argument("--model", required=True, help="training run folder or checkpoint .pt")

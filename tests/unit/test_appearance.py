@@ -105,3 +105,21 @@ def test_background_fill_covers_the_image():
     tex = procedural_texture(np.random.default_rng(1), 256, "patches")
     img = background_fill(np.random.default_rng(2), tex, 480, 640)
     assert img.shape == (480, 640, 3) and img.dtype == np.uint8 and img.std() > 3.0
+
+
+def test_white_balance_augmentation_shifts_channels_and_is_off_by_default():
+    from workers.train.data import Augment, Sample, augment
+
+    img = np.full((40, 60, 3), 128, np.uint8)
+    s = Sample(img, np.array([[5, 5, 20, 20]], np.float32), np.array([1]), ("r", 0, 0))
+    plain = dict(hflip=0.0, color=0.0, blur=0.0, noise=0.0, scale=(1.0, 1.0))
+    a, _ = augment(s, np.random.default_rng(1), Augment(**plain))
+    assert np.array_equal(a, img)
+    b, _ = augment(s, np.random.default_rng(1), Augment(**plain, white_balance=1.0))
+    means = b.reshape(-1, 3).mean(axis=0)
+    assert np.ptp(means) > 2.0 and np.all(np.abs(means - 128) <= 0.2 * 128 + 1)  # one gain per channel
+    # off (the default) draws nothing: the rest of the augmentation stream is unchanged
+    full = dict(hflip=0.5, color=0.3, blur=0.2, noise=0.2)
+    c, _ = augment(s, np.random.default_rng(2), Augment(**full))
+    d, _ = augment(s, np.random.default_rng(2), Augment(**full, white_balance=0.0))
+    assert np.array_equal(c, d)

@@ -135,6 +135,10 @@ class Augment:
     blur: float = 0.2
     noise: float = 0.2
     scale: tuple[float, float] = (0.8, 1.2)
+    # probability of a white-balance shift: a gain per channel (real frames have colour casts
+    # that rendered light does not give); 0 draws nothing, so older trainings stay identical
+    white_balance: float = 0.0
+    white_balance_gain: tuple[float, float] = (0.8, 1.2)
 
 
 def augment(sample: Sample, rng: np.random.Generator, a: Augment) -> tuple[np.ndarray, np.ndarray]:
@@ -148,6 +152,8 @@ def augment(sample: Sample, rng: np.random.Generator, a: Augment) -> tuple[np.nd
         img = img * rng.uniform(0.7, 1.3) + rng.uniform(-20, 20)
         gray = img.mean(axis=2, keepdims=True)
         img = (img - gray) * rng.uniform(0.7, 1.3) + gray
+    if a.white_balance > 0 and rng.random() < a.white_balance:
+        img = img * rng.uniform(*a.white_balance_gain, size=3)
     if rng.random() < a.blur:
         k = int(rng.choice([3, 5]))
         img = cv2.GaussianBlur(img, (k, k), 0)

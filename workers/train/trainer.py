@@ -41,6 +41,7 @@ class TrainConfig:
     checkpoint_every: int = 100
     log_every: int = 10
     augment: bool = True
+    white_balance: float = 0.0  # probability of a per-channel gain in augmentation (see Augment)
     min_visib_fract: float = 0.1
     backbone_weights: str | None = None
     loader_workers: int = -1  # DataLoader worker processes; -1: 0 on CPU, 4 on CUDA
@@ -105,7 +106,7 @@ class StepBatches(torch.utils.data.Dataset):
     rng(seed, k), so a resumed or multi-worker run sees exactly the same batches."""
 
     def __init__(self, samples: list[Sample], cfg: TrainConfig) -> None:
-        self.samples, self.cfg, self.aug = samples, cfg, Augment()
+        self.samples, self.cfg, self.aug = samples, cfg, Augment(white_balance=cfg.white_balance)
 
     def __len__(self) -> int:
         return self.cfg.steps
