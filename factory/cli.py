@@ -464,7 +464,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
     methods = tuple(m for m in args.methods.split(",") if m)
     report = run_table1(cfg, real, Path(args.out), budget, generate, score_threshold=args.score_threshold,
-                        arch=args.arch, pretrained=args.pretrained, methods=methods,
+                        arch=args.arch, pretrained=args.pretrained, methods=methods, white_balance=args.white_balance,
                         progress=lambda m: console.print(f"[bold]table1[/]: {m}"))
     console.print((Path(args.out) / "table1.md").read_text())
     print(json.dumps(report))
@@ -644,6 +644,7 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--arch", default=None, choices=list(ARCHS))
     xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"])
     xp.add_argument("--score-threshold", type=float, default=0.5)
+    xp.add_argument("--white-balance", type=float, default=0.0, help="table1: white-balance augmentation probability")
     xp.add_argument("--scenes", type=int, help="override the budget's scenes per training set")
     xp.add_argument("--steps", type=int, help="override the budget's training steps")
     xp.add_argument("--out", default="runs/experiment")

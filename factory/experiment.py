@@ -60,7 +60,7 @@ def _paired(rows: dict[str, dict[str, Any]], a: str, b: str) -> dict[str, float]
 
 def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, generate: Generate, *,
                score_threshold: float = 0.5, arch: str | None = None, pretrained: str = "imagenet",
-               methods: tuple[str, ...] = METHODS, progress: Any = None) -> dict[str, Any]:
+               methods: tuple[str, ...] = METHODS, progress: Any = None, white_balance: float = 0.0) -> dict[str, Any]:
     from workers.train.data import LocalRun
     from workers.train.model import DEFAULT_ARCH
     from workers.train.trainer import TrainConfig, evaluate, load_model, train
@@ -89,7 +89,7 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
         t = time.time()
         tcfg = TrainConfig(arch=arch or DEFAULT_ARCH, pretrained=pretrained, steps=budget.steps, batch=budget.batch,
                            min_size=budget.min_size, max_size=budget.max_size, checkpoint_every=max(1, min(100, budget.steps)),
-                           warmup_steps=max(1, min(50, budget.steps // 10)), seed=cfg.seed)
+                           warmup_steps=max(1, min(50, budget.steps // 10)), seed=cfg.seed, white_balance=white_balance)
         def shown(step: int, total: int, loss: float, terms: dict, ips: float, method: str = method) -> None:
             if step % 25 == 0 or step == total:
                 note(f"training {method}: step {step}/{total}, loss {loss:.3f}, {ips:.2f} images/s")
