@@ -162,15 +162,34 @@ class Coordinator:
         self._decls.append(s.declare_subscriber(keys.lease(run, "*"), self._guard("lease", self._on_lease)))
         self._decls.append(s.liveliness().declare_subscriber(keys.alive(run, "*", "*"), self._guard("alive", self._on_alive), history=True))
         self._decls.append(s.declare_queryable(keys.status(run), self._guard("status", self._on_status)))
-        self._decls.append(s.declare_queryable(keys.store_read(run, "**"), self._guard("store", self._on_store_read)))
-        for name, folder in self.serve_runs.items():
-            self._decls.append(s.declare_queryable(keys.store_read(name, "**"), self._guard("store", self._store_reader(folder))))
+        # Store reads (a whole scene's images per request) run on threads of their own, one per
+        # served run, so a slow read never holds a zenoh thread that claims and leases need.
+        readers = [(run, self._on_store_read)] + [(name, self._store_reader(folder)) for name, folder in self.serve_runs.items()]
+        self._store_queues = []
+        for name, serve in readers:
+            q = s.declare_queryable(keys.store_read(name, "**"))
+            self._decls.append(q)
+            self._store_queues.append((name, q, self._guard("store", serve)))
         self._events = s.declare_publisher(keys.events(run, "progress"))
-        for name, target in (("claims", self._serve_claims), ("results", self._serve_results), ("reaper", self._reap)):
-            t = threading.Thread(target=target, name=f"coordinator-{name}", daemon=True)
+        targets = [("claims", self._serve_claims, ()), ("results", self._serve_results, ()), ("reaper", self._reap, ())]
+        targets += [(f"store-{name}", self._serve_store, (q, serve)) for name, q, serve in self._store_queues]
+        for name, target, args in targets:
+            t = threading.Thread(target=target, args=args, name=f"coordinator-{name}", daemon=True)
             t.start()
             self._threads.append(t)
         return self
+
+    def _serve_store(self, queryable: Any, serve: Any) -> None:
+        while not self._stop.is_set():
+            try:
+                query = queryable.recv()
+            except Exception:  # noqa: BLE001 - closed
+                return
+            try:
+                if not self._stop.is_set():
+                    serve(query)
+            finally:
+                query.drop()
 
     def _guard(self, what: str, fn: Any) -> Any:
         """zenoh swallows exceptions raised in callbacks: log and count them instead."""
@@ -506,8 +525,9 @@ class Coordinator:
         return serve
 
     def _read_store(self, query: zenoh.Query, folder: Path, class_names: list[str]) -> None:
-        """index | sample/<scene>/<view> | checkpoint (the newest, as stored) of one run folder."""
-        from factory.store.dataset import read_index, read_view
+        """index | scene/<scene> (every view, one RenderOutput) | sample/<scene>/<view> |
+        checkpoint (the newest, as stored) of one run folder."""
+        from factory.store.dataset import read_index, read_view, read_views
         from factory.store.reader import latest_checkpoint_bytes
 
         parts = str(query.key_expr).split("/store/read/", 1)[1].split("/")
@@ -521,6 +541,14 @@ class Coordinator:
                 query.reply_err(f"run {folder.name} holds no checkpoint".encode())
             else:
                 query.reply(query.key_expr, found[1])
+        elif len(parts) == 2 and parts[0] == "scene" and parts[1].isdigit():
+            scene = int(parts[1])
+            out = pbm.RenderOutput(scene_index=scene)
+            out.views.extend(v for _, v in sorted(read_views(folder, scene).items()))
+            if not out.views:
+                query.reply_err(f"no views of scene {scene}".encode())
+            else:
+                query.reply(query.key_expr, out.SerializeToString())
         elif len(parts) == 3 and parts[0] == "sample" and parts[1].isdigit() and parts[2].isdigit():
             view = read_view(folder, int(parts[1]), int(parts[2]))
             if view is None:
@@ -528,7 +556,7 @@ class Coordinator:
             else:
                 query.reply(query.key_expr, view.SerializeToString())
         else:
-            query.reply_err(b"store/read/index, store/read/sample/<scene>/<view> or store/read/checkpoint")
+            query.reply_err(b"store/read/index, store/read/scene/<scene>, store/read/sample/<scene>/<view> or store/read/checkpoint")
 
     # ---------------------------------------------------------------- lifecycle
     def is_done(self) -> bool:
@@ -545,7 +573,9 @@ class Coordinator:
     def close(self) -> None:
         self._stop.set()
         if self.session is not None:  # wake the threads blocked in recv()
-            for key in (keys.claim(self.run, "_wake"), keys.result(self.run, "_wake")):
+            wake = [keys.claim(self.run, "_wake"), keys.result(self.run, "_wake")]
+            wake += [keys.store_read(name, "_wake") for name, _, _ in getattr(self, "_store_queues", [])]
+            for key in wake:
                 try:
                     for _ in self.session.get(key, timeout=1.0):
                         pass

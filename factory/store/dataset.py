@@ -32,7 +32,8 @@ def read_views(folder: Path, scene: int | None = None) -> dict[tuple[int, int], 
 
     want_ns = None if scene is None else scene_log_time_ns(scene)
     parts: dict[tuple[int, int], dict[str, Any]] = defaultdict(dict)
-    for m in iter_messages(folder, decode=False):
+    ranged = {} if want_ns is None else {"start_ns": want_ns, "end_ns": want_ns + 1}
+    for m in iter_messages(folder, decode=False, **ranged):
         hit = VIEW_TOPIC.match(m.topic)
         if not hit or (want_ns is not None and m.log_time_ns != want_ns):
             continue

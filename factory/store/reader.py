@@ -40,16 +40,30 @@ def is_complete(path: Path) -> bool:
         return False
 
 
-def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool = True) -> Iterator[StoredMessage]:
-    """Messages of every shard in file order, up to the last complete chunk of each."""
+def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool = True,
+                  start_ns: int | None = None, end_ns: int | None = None) -> Iterator[StoredMessage]:
+    """Messages of every shard in file order, up to the last complete chunk of each; with a
+    time range [start_ns, end_ns), only those logged in it. A finished shard is then read
+    through its summary's chunk index, so only the chunks that hold the range are read (a
+    scene's views cost the same in a run of 10 or 100,000 scenes); a shard still being written
+    or cut short is scanned."""
+    ranged = start_ns is not None or end_ns is not None
     for path in shards(folder):
         factory = DecoderFactory()  # schema ids are per file, and the factory caches by id
         decoders: dict[int, Any] = {}
         with open(path, "rb") as f:
-            reader = NonSeekingReader(f, record_size_limit=None)
+            seeking = ranged and is_complete(path)
+            reader: Any = make_reader(f) if seeking else NonSeekingReader(f, record_size_limit=None)
             try:
-                for schema, channel, msg in reader.iter_messages(log_time_order=False):
+                if seeking:
+                    found = reader.iter_messages(topics=sorted(topics) if topics else None, starting_at=start_ns,
+                                                 ending_before=end_ns, log_time_order=False)
+                else:
+                    found = reader.iter_messages(log_time_order=False)
+                for schema, channel, msg in found:
                     if topics is not None and channel.topic not in topics:
+                        continue
+                    if ranged and not ((start_ns is None or msg.log_time >= start_ns) and (end_ns is None or msg.log_time < end_ns)):
                         continue
                     decoded = None
                     if decode and schema is not None:

@@ -109,8 +109,12 @@ def test_train_worker_reads_through_the_store_api(runs, tmp_path):
             remote = RemoteRun(s, "heldout")
             assert remote.class_names() == ["duck", "lego", "soccerball"]
             got = [(v.labels.SerializeToString(), v.rgb_png) for v in remote.views()]
+            one = {k: v.SerializeToString() for k, v in remote.scene_views(3).items()}  # a scene in one read
+            with pytest.raises(RuntimeError, match="no views of scene 99"):
+                remote.scene_views(99)
     local = [(v.labels.SerializeToString(), v.rgb_png) for v in LocalRun(runs / "heldout").views()]
     assert got == local and len(got) == 16
+    assert one == {k: v.SerializeToString() for k, v in LocalRun(runs / "heldout").scene_views(3).items()} and len(one) == 2
 
 
 def test_write_config_is_valid(tmp_path):

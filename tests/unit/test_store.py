@@ -141,3 +141,50 @@ def test_settle_steps_distribution():
     d = steps_distribution([300, 348, 2400, 480, 2400], unsettled=2)
     assert d == {"scenes": 5, "median": 480.0, "p90": 2400.0, "max": 2400, "mean": 1185.6, "at_bound_unsettled": 2}
     assert steps_distribution([], 0) == {"scenes": 0}
+
+
+def test_a_time_range_reads_only_its_chunks(tmp_path, monkeypatch):
+    """A finished shard is read through its chunk index: one scene of 200 costs a small share
+    of the file (a full scan per view made training through the store quadratic), and a shard
+    still being written is scanned and gives the same messages."""
+    import builtins
+    import random
+
+    rnd = random.Random(1)
+    w = ShardWriter(tmp_path, metadata={"physim.run": {"run": "t"}})
+    for i in range(200):  # incompressible images, as real ones are
+        w.write("/provenance", pbm.Provenance(job_id=f"j{i}", index=i), (i + 1) * 10**9)
+        w.write("/cam0/rgb", CompressedImage(format="png", data=rnd.randbytes(20_000)), (i + 1) * 10**9)
+        w.commit()
+    open_ranged = [m.message.job_id for m in iter_messages(tmp_path, {"/provenance"}, start_ns=57 * 10**9, end_ns=57 * 10**9 + 1)]
+    assert open_ranged == ["j56"]  # still open: scanned
+    w.finish()
+    (path,) = shards(tmp_path)
+    size = path.stat().st_size
+    read = [0]
+    real_open = builtins.open
+
+    class Counting(io.FileIO):
+        def read(self, n=-1):
+            data = super().read(n)
+            read[0] += len(data)
+            return data
+
+        def readinto(self, b):
+            n = super().readinto(b)
+            read[0] += n or 0
+            return n
+
+    def counting_open(file, mode="r", *a, **kw):
+        if str(file) == str(path) and mode == "rb":
+            return io.BufferedReader(Counting(file, "rb"))
+        return real_open(file, mode, *a, **kw)
+
+    monkeypatch.setattr(builtins, "open", counting_open)
+    got = [(m.topic, m.message.job_id if m.topic == "/provenance" else None)
+           for m in iter_messages(tmp_path, start_ns=57 * 10**9, end_ns=57 * 10**9 + 1)]
+    assert got == [("/provenance", "j56"), ("/cam0/rgb", None)]
+    assert 0 < read[0] < size * 0.05, f"read {read[0]} of {size} bytes for one scene of 200"
+    read[0] = 0
+    assert sum(1 for _ in iter_messages(tmp_path, {"/provenance"})) == 200  # unranged: everything
+    assert read[0] >= size * 0.9

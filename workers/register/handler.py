@@ -42,7 +42,11 @@ def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source:
     models = _cached(ctx, f"models:{digest}:{params.voxel_m}:{params.seed}", lambda: Models(cfg, params.voxel_m, params.seed))
     background = _cached(ctx, f"background:{params.background_cloud}:{params.background_T_world}",
                          lambda: load_background(params.background_cloud, params.background_T_world))
-    images = [capture.view(req.scene_index, v) for v in req.view_indices]
+    got = capture.scene_views(req.scene_index)  # the whole scene in one store read
+    missing = [v for v in req.view_indices if v not in got]
+    if missing:
+        raise Fatal(f"capture {capture.name} has no views {missing} of scene {req.scene_index}")
+    images = [got[v] for v in req.view_indices]
     classes = list(models.models)
     detections = None
     if req.boxes == "gt":

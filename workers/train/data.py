@@ -55,6 +55,9 @@ class LocalRun:
             raise RuntimeError(f"{self.folder}: no scene {scene} view {view}")
         return v
 
+    def scene_views(self, scene: int) -> dict[int, pbm.ViewImages]:
+        return {v: img for (_, v), img in read_views(self.folder, scene).items()}
+
     def checkpoint(self) -> bytes:
         from factory.store.reader import latest_checkpoint_bytes
 
@@ -81,19 +84,32 @@ class RemoteRun:
             raise RuntimeError(f"store/read/{'/'.join(parts)}: {reply.err.payload.to_bytes().decode(errors='replace')}")
         raise RuntimeError(f"no coordinator serves run {self.name}")
 
+    def _index(self) -> dict[str, Any]:
+        if getattr(self, "_cached_index", None) is None:
+            self._cached_index = json.loads(self._get("index"))
+        return self._cached_index
+
     def index(self) -> dict[str, list[int]]:
-        scenes = dict(json.loads(self._get("index"))["scenes"])
+        scenes = dict(self._index()["scenes"])
         return scenes if self.scenes is None else {k: v for k, v in scenes.items() if int(k) in self.scenes}
 
     def class_names(self) -> list[str]:
-        return list(json.loads(self._get("index")).get("class_names", []))
+        return list(self._index().get("class_names", []))
 
     def views(self) -> list[pbm.ViewImages]:
-        return [pbm.ViewImages.FromString(self._get("sample", scene, str(v)))
-                for scene, vs in sorted(self.index().items(), key=lambda kv: int(kv[0])) for v in vs]
+        """Every view, one request per scene (the coordinator reads only that scene's chunks)."""
+        out = []
+        for scene, vs in sorted(self.index().items(), key=lambda kv: int(kv[0])):
+            got = self.scene_views(int(scene))
+            out += [got[v] for v in vs if v in got]
+        return out
 
     def view(self, scene: int, view: int) -> pbm.ViewImages:
         return pbm.ViewImages.FromString(self._get("sample", str(scene), str(view)))
+
+    def scene_views(self, scene: int) -> dict[int, pbm.ViewImages]:
+        """Every view of one scene in one request."""
+        return {v.view_index: v for v in pbm.RenderOutput.FromString(self._get("scene", str(scene))).views}
 
     def checkpoint(self) -> bytes:
         """The run's newest detector checkpoint, as stored (loaded weights-only by the caller)."""
