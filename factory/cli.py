@@ -225,7 +225,7 @@ def _cmd_worker(args: argparse.Namespace) -> int:
             p.join()
         return 0
     w = Worker(args.connect, kinds, run=args.run, worker_id=args.id, handlers=handlers, exit_when_done=args.exit_when_done,
-               zenoh_config=args.zenoh_config)
+               zenoh_config=args.zenoh_config, batch_max=args.batch_max)
     w.install_signal_handlers()
     return w.serve()
 
@@ -576,6 +576,8 @@ def build_parser() -> argparse.ArgumentParser:
     wk.add_argument("--handler", action="append", default=[], help="KIND=module:function")
     wk.add_argument("--exit-when-done", action="store_true")
     wk.add_argument("--zenoh-config", help="zenoh JSON5 file (see deploy/worker.json5)")
+    wk.add_argument("--batch-max", type=int, default=32,
+                    help="most jobs claimed and acknowledged at once (jobs under 50 ms are batched; 1: never)")
     wk.set_defaults(func=_cmd_worker)
     stp = sub.add_parser("status", help="per kind: queued, leased, done, failed; workers; images/s")
     stp.add_argument("--connect", default="tcp/127.0.0.1:7447")

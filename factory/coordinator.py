@@ -30,6 +30,7 @@ log = logging.getLogger(__name__)
 MAX_PAYLOAD_BYTES = 256 * 1024 * 1024
 MAX_CLAIM_BYTES = 4096
 MAX_LEASE_BYTES = 1024
+MAX_JOBS_PER_CLAIM = 64  # jobs one claim (or one ResultBatch) may carry
 
 
 @dataclass
@@ -238,13 +239,13 @@ class Coordinator:
         if not req.worker_id or not req.worker_id.isprintable() or req.kind != kind:
             self._reject("claim_malformed", f"worker_id={req.worker_id!r} kind={req.kind!r} key kind={kind!r}")
             return pbm.ClaimReply(reason="ClaimRequest needs worker_id and the kind of its key")
-        return self._claim_for(req.worker_id, kind)
+        return self._claim_for(req.worker_id, kind, req.max_jobs)
 
     def _run_done(self) -> bool:
         with self._stage_lock:
             return self.table.unfinished() == 0
 
-    def _claim_for(self, worker_id: str, kind: str) -> pbm.ClaimReply:
+    def _claim_for(self, worker_id: str, kind: str, max_jobs: int = 1) -> pbm.ClaimReply:
         if self.stopped is not None:
             return pbm.ClaimReply(reason=f"stopped: {self.stopped}", run=self.run)
         if kind not in self.pipeline.kinds:  # e.g. simulate for the uniform pipeline: done once the run is
@@ -252,13 +253,13 @@ class Coordinator:
         if (worker_id, kind) not in self._alive:
             # a worker gets jobs only once its liveliness token is seen, so its death requeues them at once
             return pbm.ClaimReply(reason="no-liveliness", run=self.run)
-        row = self.table.claim(kind, worker_id, self.lease_s)
-        if row is None:
+        rows = self.table.claim_many(kind, worker_id, self.lease_s, min(max(1, max_jobs), MAX_JOBS_PER_CLAIM))
+        if not rows:
             return pbm.ClaimReply(reason="done" if self._run_done() else "idle", run=self.run)
         self.workers.setdefault(worker_id, set()).add(kind)
-        job = pbm.Job(job_id=row.job_id, run=self.run, kind=row.kind, index=row.index, seed=row.seed,
-                      attempt=row.attempts, payload=row.payload, lease_s=self.lease_s)
-        return pbm.ClaimReply(has_job=True, job=job, run=self.run)
+        jobs = [pbm.Job(job_id=row.job_id, run=self.run, kind=row.kind, index=row.index, seed=row.seed,
+                        attempt=row.attempts, payload=row.payload, lease_s=self.lease_s) for row in rows]
+        return pbm.ClaimReply(has_job=True, job=jobs[0], more=jobs[1:], run=self.run)
 
     def _serve_results(self) -> None:
         """Results in batches: one fsync covers every result that arrived meanwhile (group commit)."""
@@ -301,17 +302,19 @@ class Coordinator:
         in_batch: set[str] = set()
         wrote = False
         for query in batch:
-            askers: list[tuple[str, str]] = []
+            askers: list[tuple[str, str, int]] = []
             try:
                 job_key = keys.last_segment(str(query.key_expr))
                 size = payload_len(query)
                 if size > self.max_payload_bytes:
                     self._reject("result_oversized", f"{size} bytes for {job_key}")
                     p: Any = pbm.ResultAck(reason=f"result larger than {self.max_payload_bytes} bytes")
+                elif job_key == keys.RESULT_BATCH:
+                    p = self._prepare_batch(payload_bytes(query), in_batch, askers)
                 else:
                     p = self._prepare_result(job_key, payload_bytes(query), in_batch, askers)
-                wrote |= callable(p) and self.writer.dirty
-                prepared.append((query, p, askers[0] if askers else None))
+                wrote |= (callable(p) or isinstance(p, list)) and self.writer.dirty
+                prepared.append((query, p, askers[-1] if askers else None))
             except Exception as exc:  # noqa: BLE001
                 self._reject("result_error", repr(exc))
                 self._halt_on_storage(exc)
@@ -325,13 +328,15 @@ class Coordinator:
                 self._halt(f"the store failed: {exc}")
         for query, p, asker in prepared:
             try:
-                if self.stopped is not None:  # nothing of this batch is known durable: no ack, no done
+                if self.stopped is not None and not isinstance(p, list):  # nothing of this batch is known durable
                     p = pbm.ResultAck(reason=f"coordinator stopped: {self.stopped}")
-                try:
-                    ack = p() if callable(p) else p
-                except (OSError, sqlite3.OperationalError) as exc:
-                    self._halt(f"the job table failed: {exc}")
-                    ack = pbm.ResultAck(reason=f"coordinator stopped: {self.stopped}")
+                if isinstance(p, list):  # a ResultBatch: one ack per result, the next jobs once
+                    back = pbm.ResultBatchAck(acks=[self._finish(q) for q in p])
+                    if asker is not None and back.acks and back.acks[-1].accepted and asker[1]:
+                        back.next.CopyFrom(self._claim_for(*asker))
+                    query.reply(query.key_expr, back.SerializeToString())
+                    continue
+                ack = self._finish(p)
                 self._piggyback_claim(asker, ack)
                 query.reply(query.key_expr, ack.SerializeToString())
             except Exception as exc:  # noqa: BLE001
@@ -340,10 +345,32 @@ class Coordinator:
             finally:
                 query.drop()
 
-    def _piggyback_claim(self, asker: tuple[str, str] | None, ack: pbm.ResultAck) -> None:
-        """Hand the next job in the same round trip when the worker asked for one."""
+    def _finish(self, p: Any) -> pbm.ResultAck:
+        """The ack of a prepared result, once its batch is durable (marks the job done)."""
+        if self.stopped is not None:
+            return pbm.ResultAck(reason=f"coordinator stopped: {self.stopped}")
+        try:
+            return p() if callable(p) else p  # type: ignore[no-any-return]
+        except (OSError, sqlite3.OperationalError) as exc:
+            self._halt(f"the job table failed: {exc}")
+            return pbm.ResultAck(reason=f"coordinator stopped: {self.stopped}")
+
+    def _piggyback_claim(self, asker: tuple[str, str, int] | None, ack: pbm.ResultAck) -> None:
+        """Hand the next job(s) in the same round trip when the worker asked for them."""
         if ack.accepted and asker is not None and asker[1]:
             ack.next.CopyFrom(self._claim_for(*asker))
+
+    def _prepare_batch(self, data: bytes, in_batch: set[str], askers: list[tuple[str, str, int]]) -> Any:
+        """Each result of a ResultBatch prepared as if it came alone (same checks, same store)."""
+        try:
+            batch = pbm.ResultBatch.FromString(data)
+        except Exception as exc:  # noqa: BLE001
+            self._reject("result_malformed", f"batch: {exc!r}")
+            return pbm.ResultAck(reason="payload is not a ResultBatch")
+        if not batch.results or len(batch.results) > MAX_JOBS_PER_CLAIM:
+            self._reject("result_malformed", f"batch of {len(batch.results)} results")
+            return pbm.ResultAck(reason=f"a ResultBatch holds 1 to {MAX_JOBS_PER_CLAIM} results")
+        return [self._prepare_result(r.job_id, r.SerializeToString(), in_batch, askers) for r in batch.results]
 
     def _prepare_result(self, key_job_id: str, data: bytes, in_batch: set[str],
                         askers: list[tuple[str, str]] | None = None) -> Any:
@@ -361,7 +388,7 @@ class Coordinator:
             self._reject("result_malformed", f"job_id {res.job_id!r} on key {key_job_id!r}, worker {res.worker_id!r}")
             return pbm.ResultAck(reason="Result.job_id must match the key and name its worker")
         if askers is not None:
-            askers.append((res.worker_id, res.next_kind))
+            askers.append((res.worker_id, res.next_kind, res.next_max_jobs))
         row = self.table.get(res.job_id)
         if row is None:
             self._reject("result_unknown_job", res.job_id)

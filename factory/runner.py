@@ -51,7 +51,8 @@ def load_handler(spec: str) -> Handler:
 class Worker:
     def __init__(self, connect: list[str], kinds: list[str], *, run: str = "*", worker_id: str | None = None,
                  handlers: dict[str, str] | None = None, idle_max_s: float = 0.5, exit_when_done: bool = False,
-                 max_jobs: int | None = None, zenoh_config: str | None = None) -> None:
+                 max_jobs: int | None = None, zenoh_config: str | None = None, batch_max: int = 32,
+                 batch_target_s: float = 0.05) -> None:
         self.zenoh_config = zenoh_config
         self.connect = connect
         self.kinds = kinds
@@ -75,8 +76,15 @@ class Worker:
         self.stop = threading.Event()
         self.jobs_done = 0
         self._tokens: dict[tuple[str, str], Any] = {}
-        self._current: tuple[str, bytes, float, float] | None = None  # lease key, lease, lease_s, last put
+        # every job this worker holds (running, queued or with its result unacknowledged):
+        # job_id -> (lease key, lease, lease_s, last put); one thread renews them all
+        self._held: dict[str, tuple[str, bytes, float, float]] = {}
         self._current_lock = threading.Lock()
+        # Batching: jobs shorter than batch_target_s are claimed and acknowledged several at a
+        # time (up to batch_max), so short jobs cost one round trip per batch, not per job.
+        self.batch_max = max(1, batch_max)
+        self.batch_target_s = batch_target_s
+        self._durations: list[float] = []
         self._halt_renewer = threading.Event()
 
     def warm_up(self) -> None:
@@ -124,16 +132,16 @@ class Worker:
             done_seen: set[str] = set()
             turn = 0
             while not self.stop.is_set():
-                job = None
+                jobs: list[pbm.Job] = []
                 for k in range(len(self.kinds)):
                     kind = self.kinds[(turn + k) % len(self.kinds)]
-                    job, reason = self._claim(session, kind)
-                    if job is not None:
+                    jobs, reason = self._claim(session, kind)
+                    if jobs:
                         break
                     if reason == "done":
                         done_seen.add(kind)
                 turn += 1
-                if job is None:
+                if not jobs:
                     if self.exit_when_done and len(done_seen) == len(self.kinds):
                         break
                     self.stop.wait(idle)
@@ -141,13 +149,7 @@ class Worker:
                     continue
                 idle = 0.01
                 done_seen.clear()
-                while job is not None:  # the ack of each result may carry the next job
-                    job = self._work(session, job)
-                    self.jobs_done += 1
-                    if self.max_jobs is not None and self.jobs_done >= self.max_jobs:
-                        self.stop.set()
-                    if self.stop.is_set():
-                        break
+                self._run_jobs(session, jobs)  # the acks may carry the next jobs
             self._halt_renewer.set()
             renewer.join()
             for token in self._tokens.values():
@@ -158,23 +160,31 @@ class Worker:
         """One thread renews the lease of whatever job is running."""
         while not self._halt_renewer.is_set():
             with self._current_lock:
-                current = self._current
-            period = 0.05
-            if current is not None:
-                key, lease, lease_s, since = current
-                period = max(0.05, lease_s / 3)
-                if time.monotonic() - since >= period:
+                held = list(self._held.items())
+            for job_id, entry in held:
+                key, lease, lease_s, since = entry
+                if time.monotonic() - since >= max(0.05, lease_s / 3):
                     try:
                         session.put(key, lease)
                     except Exception:  # noqa: BLE001
                         pass
                     with self._current_lock:
-                        if self._current is current:
-                            self._current = (key, lease, lease_s, time.monotonic())
-            self._halt_renewer.wait(min(period, 0.05))
+                        if self._held.get(job_id) is entry:
+                            self._held[job_id] = (key, lease, lease_s, time.monotonic())
+            self._halt_renewer.wait(0.05)
 
-    def _claim(self, session: zenoh.Session, kind: str) -> tuple[pbm.Job | None, str]:
-        req = pbm.ClaimRequest(worker_id=self.worker_id, kind=kind).SerializeToString()
+    def _batch_size(self) -> int:
+        """How many jobs to claim at once: about batch_target_s of work, by recent durations."""
+        if not self._durations:
+            return 1
+        mean = sum(self._durations) / len(self._durations)
+        k = self.batch_max if mean <= 0 else int(self.batch_target_s / mean)
+        if self.max_jobs is not None:
+            k = min(k, self.max_jobs - self.jobs_done)
+        return max(1, min(self.batch_max, k))
+
+    def _claim(self, session: zenoh.Session, kind: str) -> tuple[list[pbm.Job], str]:
+        req = pbm.ClaimRequest(worker_id=self.worker_id, kind=kind, max_jobs=self._batch_size()).SerializeToString()
         try:
             replies = session.get(keys.claim(self.run, kind), payload=req, timeout=5.0)
             for reply in replies:
@@ -182,7 +192,10 @@ class Worker:
                     continue
                 msg = pbm.ClaimReply.FromString(payload_bytes(reply.ok))
                 if msg.has_job:
-                    return msg.job, ""
+                    jobs = [msg.job, *msg.more]
+                    for job in jobs:
+                        self._hold(job)
+                    return jobs, ""
                 if msg.reason == "no-liveliness" and msg.run:
                     stale = self._tokens.pop((msg.run, kind), None)
                     if stale is not None:  # a restarted coordinator never saw it: declare again
@@ -193,17 +206,47 @@ class Worker:
                 return None, msg.reason
         except Exception as exc:  # noqa: BLE001 - no coordinator reachable right now
             log.debug("claim failed: %s", exc)
-        return None, "unreachable"
+        return [], "unreachable"
 
     def _token(self, session: zenoh.Session, run: str, kind: str) -> None:
         if (run, kind) not in self._tokens:
             self._tokens[(run, kind)] = session.liveliness().declare_token(keys.alive(run, kind, self.worker_id))
 
-    def _work(self, session: zenoh.Session, job: pbm.Job) -> pbm.Job | None:
-        """Run one job, ship its result; returns the next job if the ack carried one."""
+    def _hold(self, job: pbm.Job) -> None:
         lease = pbm.Lease(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt).SerializeToString()
         with self._current_lock:
-            self._current = (keys.lease(job.run, job.job_id), lease, job.lease_s or 10.0, time.monotonic())
+            self._held[job.job_id] = (keys.lease(job.run, job.job_id), lease, job.lease_s or 10.0, time.monotonic())
+
+    def _release(self, *job_ids: str) -> None:
+        with self._current_lock:
+            for j in job_ids:
+                self._held.pop(j, None)
+
+    def _wants_more(self) -> bool:
+        return not self.stop.is_set() and (self.max_jobs is None or self.jobs_done < self.max_jobs)
+
+    def _run_jobs(self, session: zenoh.Session, jobs: list[pbm.Job]) -> None:
+        """Run held jobs in order; results of short jobs go back several to a query. Every ack
+        may carry the next jobs, which join the queue."""
+        queue = list(jobs)
+        pending: list[tuple[pbm.Job, pbm.Result]] = []
+        while True:
+            if queue and not self.stop.is_set():
+                pending.append((queue[0], self._execute(queue.pop(0))))
+                self.jobs_done += 1
+                if self.max_jobs is not None and self.jobs_done >= self.max_jobs:
+                    self.stop.set()
+                if queue and len(pending) < self._batch_size() and not self.stop.is_set():
+                    continue  # the batch is not full yet
+            if pending:
+                more = not queue and self._wants_more()
+                queue += self._ship_pending(session, pending, ask=more)
+                pending = []
+            if self.stop.is_set() or not queue:
+                self._release(*(j.job_id for j in queue))  # unstarted: requeued when our token goes
+                return
+
+    def _execute(self, job: pbm.Job) -> pbm.Result:
         t0 = time.perf_counter()
         res = pbm.Result(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt)
         try:
@@ -217,16 +260,56 @@ class Worker:
             res.status = pbm.Result.ERROR
             res.error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=8)}"
         res.duration_s = time.perf_counter() - t0
-        if not self.stop.is_set() and (self.max_jobs is None or self.jobs_done + 1 < self.max_jobs):
-            res.next_kind = job.kind
+        self._durations = (self._durations + [res.duration_s])[-16:]
+        return res
+
+    def _ship_pending(self, session: zenoh.Session, pending: list[tuple[pbm.Job, pbm.Result]], *, ask: bool) -> list[pbm.Job]:
+        """Ship results (one alone, or a ResultBatch); returns the next jobs the ack carried."""
+        job, last = pending[-1]
+        if ask:
+            last.next_kind, last.next_max_jobs = job.kind, self._batch_size()
         try:
-            ack = self._ship(session, job, res.SerializeToString())
+            if len(pending) == 1:
+                ack = self._ship(session, job, last.SerializeToString())
+                nxt = ack.next if ack is not None else None
+            else:
+                batch = pbm.ResultBatch(results=[r for _, r in pending])
+                back = self._ship_batch(session, job.run, batch.SerializeToString(), len(pending))
+                nxt = back.next if back is not None else None
         finally:
-            with self._current_lock:
-                self._current = None
-        if ack is not None and ack.next.has_job and not self.stop.is_set():
-            return ack.next.job
-        return None
+            self._release(*(j.job_id for j, _ in pending))
+        if nxt is None or not nxt.has_job or self.stop.is_set():
+            return []  # (jobs handed to us as we stop are not held: their leases go)
+        jobs = [nxt.job, *nxt.more]
+        for j in jobs:
+            self._hold(j)
+        return jobs
+
+    def _ship_batch(self, session: zenoh.Session, run: str, data: bytes, n: int) -> pbm.ResultBatchAck | None:
+        """Like _ship, for a ResultBatch: an answer with one ack per result, or a refusal."""
+        delay = 0.1
+        key = keys.result(run, keys.RESULT_BATCH)
+        attempts = 0
+        while True:
+            attempts += 1
+            try:
+                for reply in session.get(key, payload=data, timeout=60.0):
+                    if reply.ok is None:
+                        continue
+                    back = pbm.ResultBatchAck.FromString(payload_bytes(reply.ok))
+                    if len(back.acks) != n:  # refused as a whole (e.g. a stopped coordinator)
+                        log.warning("batch of %d results not accepted", n)
+                    for ack in back.acks:
+                        if not ack.accepted:
+                            log.warning("a result of the batch was not accepted: %s", ack.reason)
+                    return back
+            except Exception as exc:  # noqa: BLE001
+                log.warning("shipping a batch of %d results failed: %s", n, exc)
+            if self.stop.is_set() and attempts >= 5:
+                log.error("giving up shipping %d results at shutdown; their leases will lapse", n)
+                return None
+            time.sleep(delay)
+            delay = min(5.0, delay * 2)
 
     def _ship(self, session: zenoh.Session, job: pbm.Job, data: bytes) -> pbm.ResultAck | None:
         """Retry until the coordinator answers: an ack (only after storing) or a refusal."""

@@ -28,24 +28,28 @@ class Job(_message.Message):
     def __init__(self, job_id: _Optional[str] = ..., run: _Optional[str] = ..., kind: _Optional[str] = ..., index: _Optional[int] = ..., seed: _Optional[int] = ..., attempt: _Optional[int] = ..., payload: _Optional[bytes] = ..., lease_s: _Optional[float] = ...) -> None: ...
 
 class ClaimRequest(_message.Message):
-    __slots__ = ("worker_id", "kind")
+    __slots__ = ("worker_id", "kind", "max_jobs")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
+    MAX_JOBS_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     kind: str
-    def __init__(self, worker_id: _Optional[str] = ..., kind: _Optional[str] = ...) -> None: ...
+    max_jobs: int
+    def __init__(self, worker_id: _Optional[str] = ..., kind: _Optional[str] = ..., max_jobs: _Optional[int] = ...) -> None: ...
 
 class ClaimReply(_message.Message):
-    __slots__ = ("has_job", "job", "reason", "run")
+    __slots__ = ("has_job", "job", "reason", "run", "more")
     HAS_JOB_FIELD_NUMBER: _ClassVar[int]
     JOB_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
     RUN_FIELD_NUMBER: _ClassVar[int]
+    MORE_FIELD_NUMBER: _ClassVar[int]
     has_job: bool
     job: Job
     reason: str
     run: str
-    def __init__(self, has_job: _Optional[bool] = ..., job: _Optional[_Union[Job, _Mapping]] = ..., reason: _Optional[str] = ..., run: _Optional[str] = ...) -> None: ...
+    more: _containers.RepeatedCompositeFieldContainer[Job]
+    def __init__(self, has_job: _Optional[bool] = ..., job: _Optional[_Union[Job, _Mapping]] = ..., reason: _Optional[str] = ..., run: _Optional[str] = ..., more: _Optional[_Iterable[_Union[Job, _Mapping]]] = ...) -> None: ...
 
 class Lease(_message.Message):
     __slots__ = ("job_id", "worker_id", "attempt")
@@ -58,7 +62,7 @@ class Lease(_message.Message):
     def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ...) -> None: ...
 
 class Result(_message.Message):
-    __slots__ = ("job_id", "worker_id", "attempt", "status", "error", "retry_delay_s", "payload", "duration_s", "next_kind")
+    __slots__ = ("job_id", "worker_id", "attempt", "status", "error", "retry_delay_s", "payload", "duration_s", "next_kind", "next_max_jobs")
     class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         OK: _ClassVar[Result.Status]
@@ -78,6 +82,7 @@ class Result(_message.Message):
     PAYLOAD_FIELD_NUMBER: _ClassVar[int]
     DURATION_S_FIELD_NUMBER: _ClassVar[int]
     NEXT_KIND_FIELD_NUMBER: _ClassVar[int]
+    NEXT_MAX_JOBS_FIELD_NUMBER: _ClassVar[int]
     job_id: str
     worker_id: str
     attempt: int
@@ -87,7 +92,8 @@ class Result(_message.Message):
     payload: bytes
     duration_s: float
     next_kind: str
-    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ..., status: _Optional[_Union[Result.Status, str]] = ..., error: _Optional[str] = ..., retry_delay_s: _Optional[float] = ..., payload: _Optional[bytes] = ..., duration_s: _Optional[float] = ..., next_kind: _Optional[str] = ...) -> None: ...
+    next_max_jobs: int
+    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ..., status: _Optional[_Union[Result.Status, str]] = ..., error: _Optional[str] = ..., retry_delay_s: _Optional[float] = ..., payload: _Optional[bytes] = ..., duration_s: _Optional[float] = ..., next_kind: _Optional[str] = ..., next_max_jobs: _Optional[int] = ...) -> None: ...
 
 class ResultAck(_message.Message):
     __slots__ = ("accepted", "duplicate", "reason", "next")
@@ -100,6 +106,20 @@ class ResultAck(_message.Message):
     reason: str
     next: ClaimReply
     def __init__(self, accepted: _Optional[bool] = ..., duplicate: _Optional[bool] = ..., reason: _Optional[str] = ..., next: _Optional[_Union[ClaimReply, _Mapping]] = ...) -> None: ...
+
+class ResultBatch(_message.Message):
+    __slots__ = ("results",)
+    RESULTS_FIELD_NUMBER: _ClassVar[int]
+    results: _containers.RepeatedCompositeFieldContainer[Result]
+    def __init__(self, results: _Optional[_Iterable[_Union[Result, _Mapping]]] = ...) -> None: ...
+
+class ResultBatchAck(_message.Message):
+    __slots__ = ("acks", "next")
+    ACKS_FIELD_NUMBER: _ClassVar[int]
+    NEXT_FIELD_NUMBER: _ClassVar[int]
+    acks: _containers.RepeatedCompositeFieldContainer[ResultAck]
+    next: ClaimReply
+    def __init__(self, acks: _Optional[_Iterable[_Union[ResultAck, _Mapping]]] = ..., next: _Optional[_Union[ClaimReply, _Mapping]] = ...) -> None: ...
 
 class SimulateJob(_message.Message):
     __slots__ = ("config_json", "scene_index", "references", "previous")

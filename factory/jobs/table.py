@@ -91,23 +91,47 @@ class JobTable:
             [(j.job_id, j.kind, j.index, j.seed, j.payload, QUEUED) for j in jobs],
         )
 
-    def claim(self, kind: str, worker: str, lease_s: float, now: float | None = None) -> JobRow | None:
-        now = time.time() if now is None else now
+    def claim_many(self, kind: str, worker: str, lease_s: float, n: int, now: float | None = None) -> list[JobRow]:
+        """Up to n jobs for one worker in one transaction (the same jobs, in the same order, as
+        n claims one after another)."""
+        if n <= 1:
+            row = self.claim(kind, worker, lease_s, now)
+            return [] if row is None else [row]
+        out = []
         with self._lock:
-            row = self._db.execute(
-                "SELECT job_id FROM jobs WHERE kind=? AND state=? AND not_before<=? ORDER BY idx LIMIT 1",
-                (kind, QUEUED, now),
-            ).fetchone()
-            if row is None:
-                return None
-            self._db.execute(
-                "UPDATE jobs SET state=?, worker=?, attempts=attempts+1, lease_deadline=? WHERE job_id=?",
-                (LEASED, worker, now + lease_s, row[0]),
-            )
-            got = self._get(row[0])
-            assert got is not None
-            self._db.execute("INSERT OR REPLACE INTO grants(job_id, attempt, worker) VALUES (?, ?, ?)", (got.job_id, got.attempts, worker))
-            return got
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                for _ in range(n):
+                    row = self._claim_locked(kind, worker, lease_s, time.time() if now is None else now)
+                    if row is None:
+                        break
+                    out.append(row)
+                self._db.execute("COMMIT")
+            except BaseException:
+                if self._db.in_transaction:  # SQLite may have rolled back itself (a full disk)
+                    self._db.execute("ROLLBACK")
+                raise
+        return out
+
+    def claim(self, kind: str, worker: str, lease_s: float, now: float | None = None) -> JobRow | None:
+        with self._lock:
+            return self._claim_locked(kind, worker, lease_s, time.time() if now is None else now)
+
+    def _claim_locked(self, kind: str, worker: str, lease_s: float, now: float) -> JobRow | None:
+        row = self._db.execute(
+            "SELECT job_id FROM jobs WHERE kind=? AND state=? AND not_before<=? ORDER BY idx LIMIT 1",
+            (kind, QUEUED, now),
+        ).fetchone()
+        if row is None:
+            return None
+        self._db.execute(
+            "UPDATE jobs SET state=?, worker=?, attempts=attempts+1, lease_deadline=? WHERE job_id=?",
+            (LEASED, worker, now + lease_s, row[0]),
+        )
+        got = self._get(row[0])
+        assert got is not None
+        self._db.execute("INSERT OR REPLACE INTO grants(job_id, attempt, worker) VALUES (?, ?, ?)", (got.job_id, got.attempts, worker))
+        return got
 
     def granted(self, job_id: str, worker: str, attempt: int) -> bool:
         """Whether `worker` was handed attempt `attempt` of the job (now or before its lease lapsed)."""
@@ -147,7 +171,8 @@ class JobTable:
                 self._add(list(followups))
                 self._db.execute("COMMIT")
             except BaseException:
-                self._db.execute("ROLLBACK")
+                if self._db.in_transaction:  # SQLite may have rolled back itself (a full disk)
+                    self._db.execute("ROLLBACK")
                 raise
             return "ok"
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 PREFIX = "factory/v1"
+RESULT_BATCH = "_batch"  # result/_batch: a ResultBatch of several jobs (job ids never start with "_")
 
 
 def claim(run: str, kind: str) -> str:

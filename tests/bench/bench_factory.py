@@ -42,24 +42,25 @@ def endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def workers(ep: str, n: int, kinds: str) -> list[subprocess.Popen]:
+def workers(ep: str, n: int, kinds: str, batch_max: int = 32) -> list[subprocess.Popen]:
     return [subprocess.Popen([sys.executable, "-m", "factory.cli", "worker", "--connect", ep, "--kinds", kinds,
-                              "--exit-when-done", "--id", f"bench-{i}"], cwd=ROOT, stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL) for i in range(n)]
+                              "--exit-when-done", "--id", f"bench-{i}", "--batch-max", str(batch_max)], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in range(n)]
 
 
-def bench_dispatch(n_jobs: int, n_workers: int) -> dict:
+def bench_dispatch(n_jobs: int, n_workers: int, batch_max: int = 32) -> dict:
     cfg = parse_config(dict(BENCH_SCENE, name="bench-noop"))
-    dt = timed_run(cfg, n_workers, "noop", NoopPipeline(n_jobs))
-    return {"jobs": n_jobs, "workers": n_workers, "seconds": round(dt, 3), "jobs_per_s": round(n_jobs / dt, 1)}
+    dt = timed_run(cfg, n_workers, "noop", NoopPipeline(n_jobs), batch_max=batch_max)
+    return {"jobs": n_jobs, "workers": n_workers, "batch_max": batch_max, "seconds": round(dt, 3),
+            "jobs_per_s": round(n_jobs / dt, 1)}
 
 
-def timed_run(cfg, n_workers: int, kinds: str, pipeline=None) -> float:  # type: ignore[no-untyped-def]
+def timed_run(cfg, n_workers: int, kinds: str, pipeline=None, batch_max: int = 32) -> float:  # type: ignore[no-untyped-def]
     """Seconds from the first claim to the end of the run (worker start-up is not counted)."""
     with tempfile.TemporaryDirectory() as tmp:
         ep = endpoint()
         with Coordinator(cfg, Path(tmp), listen=[ep], pipeline=pipeline) as coord:
-            procs = workers(ep, n_workers, kinds)
+            procs = workers(ep, n_workers, kinds, batch_max)
             while not any(c.get("leased") or c.get("done") for c in coord.table.counts().values()):
                 time.sleep(0.001)
             t0 = time.perf_counter()
@@ -137,6 +138,7 @@ def main() -> None:
     out: dict = {"machine": f"{psutil.cpu_count()} cpus"}
     if args.only in (None, "dispatch"):
         out["dispatch"] = bench_dispatch(args.jobs, 2)
+        out["dispatch_unbatched"] = bench_dispatch(args.jobs, 2, batch_max=1)
     if args.only in (None, "up"):
         cfg = dict(BENCH_SCENE, num_scenes=args.scenes)
         loop = in_process_loop(cfg)

@@ -426,3 +426,48 @@ def test_kill_9_coordinator_at_640x480_on_lmo_where_every_result_crosses_a_chunk
     folder = tmp_path / "runs" / "lmo"
     assert all(is_complete(p) for p in shards(folder))
     assert dataset(folder) == reference
+
+
+def test_batched_claims_and_results(tmp_path):
+    """A claim of several jobs gets them in index order, all leased to the asker; a ResultBatch
+    is checked result by result (a forged one inside is refused and counted, the others are
+    stored), and its ack carries the next jobs."""
+    from workers.scene.messages import scene_to_proto
+    from workers.simulate.physics import settle
+
+    cfg = load_config(write_config(tmp_path, scenes=5))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0) as coord, \
+            zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
+        run = coord.run
+
+        def ask(key: str, msg) -> bytes:  # type: ignore[no-untyped-def]
+            replies = [r for r in s.get(key, payload=msg.SerializeToString(), timeout=10.0) if r.ok is not None]
+            assert replies, f"no reply on {key}"
+            return payload_bytes(replies[0].ok)
+
+        token = s.liveliness().declare_token(keys.alive(run, "simulate", "a"))
+        wait_for(lambda: "a" in coord.workers, 5, "liveliness token seen")
+        reply = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), pbm.ClaimRequest(worker_id="a", kind="simulate", max_jobs=3)))
+        jobs = [reply.job, *reply.more]
+        assert [j.index for j in jobs] == [0, 1, 2]
+        assert all(coord.table.get(j.job_id).state == "leased" and coord.table.get(j.job_id).worker == "a" for j in jobs)
+        results = [pbm.Result(job_id=j.job_id, worker_id="a", attempt=j.attempt,
+                              payload=scene_to_proto(settle(cfg, j.index), seed=cfg.seed).SerializeToString()) for j in jobs[:2]]
+        results.append(pbm.Result(job_id=jobs[2].job_id, worker_id="mallory", attempt=jobs[2].attempt, payload=b"\xff"))
+        results[-1].next_kind, results[-1].next_max_jobs = "simulate", 4
+        back = pbm.ResultBatchAck.FromString(ask(keys.result(run, keys.RESULT_BATCH), pbm.ResultBatch(results=results)))
+        assert [a.accepted for a in back.acks] == [True, True, False]
+        assert coord.stats.rejected["result_not_holder"] == 1
+        assert [coord.table.get(j.job_id).state for j in jobs] == ["done", "done", "leased"]
+        # the forged last result was refused, so no next jobs ride on its ack
+        assert not back.next.has_job
+        # a malformed batch is refused as a whole and counted
+        bad = pbm.ResultBatchAck.FromString(ask(keys.result(run, keys.RESULT_BATCH), pbm.Job(job_id="x")))
+        assert not bad.acks and coord.stats.rejected["result_malformed"] >= 1
+        token.undeclare()
+        worker = spawn_worker(endpoint, "real")
+        assert coord.wait(timeout_s=120)
+        worker.wait(timeout=30)
+        report = coord.status()
+    assert report["counts"]["simulate"]["done"] == 5 and report["counts"]["render"]["done"] == 5 and not report["failures"]

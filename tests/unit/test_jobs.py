@@ -119,3 +119,15 @@ def test_old_tables_get_the_new_indexes(tmp_path):
     t = JobTable(path)
     names = {r[0] for r in t._db.execute("SELECT name FROM sqlite_master WHERE type='index'")}
     assert "jobs_claim" not in names and {"jobs_claim_order", "jobs_lease", "jobs_worker"} <= names
+
+
+def test_claim_many_equals_claims_one_by_one(tmp_path):
+    a, b = JobTable(tmp_path / "a.sqlite"), JobTable(tmp_path / "b.sqlite")
+    for t in (a, b):
+        t.add([NewJob(f"r-{i}", "render", i, i, b"") for i in (4, 0, 3, 1, 2)])
+    many = a.claim_many("render", "w", 30.0, 3, now=100.0)
+    ones = [b.claim("render", "w", 30.0, now=100.0) for _ in range(3)]
+    assert [r.job_id for r in many] == [r.job_id for r in ones] == ["r-0", "r-1", "r-2"]
+    assert all(a.granted(r.job_id, "w", 1) and a.get(r.job_id).state == LEASED for r in many)
+    assert [r.job_id for r in a.claim_many("render", "w", 30.0, 10, now=100.0)] == ["r-3", "r-4"]
+    assert a.claim_many("render", "w", 30.0, 10, now=100.0) == []
