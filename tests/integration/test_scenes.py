@@ -315,6 +315,10 @@ def test_distractors_and_textures_render_unlabelled_clutter(renderer):
                         render={"textures": True, "texture_pool": 4})
     cfg = parse_config(data)
     scene = settle(cfg, 0)
+    # a renderer with a history (other objects and their textures loaded first) must render
+    # the textured surface as a fresh one does
+    plain_cfg = parse_config(table_config(num_scenes=1, scene={"objects": [5, 6]}))
+    renderer.render_scene(plain_cfg, 0, settle(plain_cfg, 0).objects)
     clutter = [o for o in scene.objects if o.class_id == 0]
     labelled = [o for o in scene.objects if o.class_id > 0]
     assert len(clutter) + sum(1 for _, r in scene.dropped) >= 3 and clutter, "no distractor was simulated"

@@ -8,6 +8,7 @@ import logging
 import os
 import pkgutil
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pybullet as pb
@@ -18,8 +19,9 @@ from factory.domain.camera import gl_projection, gl_view, linearize_depth, to_gl
 from factory.domain.labels import ObjectViewLabel, label_object
 from factory.domain.noise import jitter_color, noisy_depth
 from factory.domain.sampling import STAGE_RENDER, STAGE_TEXTURE_POOL, STAGE_TEXTURES, Light, rng_for, sample_light
-from factory.domain.surface import SurfaceSpec
+from factory.domain.surface import SurfaceSpec, surface_boxes
 from factory.domain.textures import background_fill, procedural_texture
+from factory.domain.transforms import make_transform, matrix_to_pose
 from workers.scene.bodies import create_object, create_surface, quiet_native_stdout, set_object_pose
 from workers.simulate.physics import PlacedObject
 
@@ -49,6 +51,42 @@ def _surface_key(spec: SurfaceSpec, *, textured: bool) -> str:
     return repr(spec) + (" textured" if textured else "")
 
 
+def _write_textured_boxes(folder: Path, texture: np.ndarray, spec: SurfaceSpec) -> None:
+    """One OBJ per surface box (centred, in the box frame) with UVs over each face and a
+    material that maps the texture; written to a temporary folder, then moved in place."""
+    import cv2
+
+    tmp = folder.with_name(f".{folder.name}-{os.getpid()}")
+    tmp.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(tmp / "texture.png"), texture[..., ::-1])
+    (tmp / "surface.mtl").write_text("newmtl surface\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nmap_Kd texture.png\n")
+    signs = [(-1, -1), (1, -1), (1, 1), (-1, 1)]
+    for i, box in enumerate(surface_boxes(spec)):
+        h = np.array(box.half_extents)
+        lines, vt, faces = ["mtllib surface.mtl", "usemtl surface"], [], []
+        n = 0
+        for axis in range(3):
+            u, w = [a for a in range(3) if a != axis]
+            for side in (-1, 1):
+                for su, sw in signs:
+                    p = np.zeros(3)
+                    p[axis], p[u], p[w] = side * h[axis], su * h[u], sw * h[w]
+                    lines.append(f"v {p[0]:.6f} {p[1]:.6f} {p[2]:.6f}")
+                    vt.append(f"vt {(su + 1) / 2:.3f} {(sw + 1) / 2:.3f}")
+                a, b, c, d = n + 1, n + 2, n + 3, n + 4
+                faces += [f"f {a}/{a} {b}/{b} {c}/{c}", f"f {a}/{a} {c}/{c} {d}/{d}"]
+                faces += [f"f {a}/{a} {c}/{c} {b}/{b}", f"f {a}/{a} {d}/{d} {c}/{c}"]  # both windings
+                n += 4
+        (tmp / f"box-{i:02d}.obj").write_text("\n".join(lines + vt + faces) + "\n")
+    (tmp / "surface.obj").write_text("# complete\n")  # written last: its presence means complete
+    try:
+        os.replace(tmp, folder)
+    except OSError:  # another process made it first: same content
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 class Renderer:
     """One pybullet client kept for many scenes: loading the EGL plugin costs about a second,
     so it is loaded once. Bodies are pooled per asset and moved between scenes rather than
@@ -61,7 +99,7 @@ class Renderer:
         self._plugin = -1
         self._pool: dict[str, list[int]] = {}  # asset digest -> bodies
         self._surfaces: dict[str, list[tuple[int, list[float], list[float]]]] = {}  # spec -> (body, pos, quat)
-        self._textures: dict[tuple[int, int], tuple[int, np.ndarray]] = {}  # (seed, k) -> (pybullet id, rgb)
+        self._textures: dict[tuple[int, int], np.ndarray] = {}  # (seed, k) -> RGB
         if backend in ("auto", "egl"):
             self._plugin = self._load_egl()
             if self._plugin >= 0:
@@ -92,45 +130,52 @@ class Renderer:
                 pb.getCameraImage(*size, view, proj, renderer=self._renderer_flag, physicsClientId=self.client)
         pb.resetBasePositionAndOrientation(probe, PARKED, [0, 0, 0, 1], physicsClientId=self.client)
 
-    def _place_surface(self, spec: SurfaceSpec | None, *, textured: bool = False) -> None:
-        """Textured surfaces get bodies of their own: pybullet cannot take a texture off again."""
-        key = _surface_key(spec, textured=textured) if spec is not None else None
+    def _place_surface(self, spec: SurfaceSpec | None) -> None:
+        key = _surface_key(spec, textured=False) if spec is not None else None
         if spec is not None and key not in self._surfaces:
             created = []
             for b in create_surface(spec, self.client):
                 pos, quat = pb.getBasePositionAndOrientation(b, physicsClientId=self.client)
                 created.append((b, list(pos), list(quat)))
             self._surfaces[key] = created  # type: ignore[index]
-        for k, boxes in self._surfaces.items():
+        self._park_surfaces(keep=id(self._surfaces[key]) if key is not None else None)  # type: ignore[index]
+
+    def _park_surfaces(self, keep: int | None) -> None:
+        """Every surface's bodies out of sight but the one kept (by the id of its body list)."""
+        for boxes in self._surfaces.values():
             for b, pos, quat in boxes:
-                pb.resetBasePositionAndOrientation(b, pos if k == key else PARKED, quat, physicsClientId=self.client)
+                pb.resetBasePositionAndOrientation(b, pos if id(boxes) == keep else PARKED, quat, physicsClientId=self.client)
 
-    def _texture(self, seed: int, k: int) -> tuple[int, np.ndarray]:
-        """Texture k of a run's pool: made from (seed, k), written once (tiled, for the surface)
-        to a cache file, since pybullet loads textures from files only, and loaded once per
-        client. Returns the pybullet texture and the untiled RGB (for backgrounds)."""
+    def _texture(self, seed: int, k: int) -> np.ndarray:
+        """Texture k of a run's pool (RGB, made from (seed, k); kept for backgrounds)."""
         if (seed, k) not in self._textures:
-            rgb = procedural_texture(rng_for(seed, STAGE_TEXTURE_POOL, k))
-            tiled = np.tile(rgb, (3 + k % 4, 3 + k % 4, 1))  # the surface repeats it 3-6 times
-            folder = cache_dir() / "textures"
-            folder.mkdir(exist_ok=True)
-            path = str(folder / f"{hashlib.sha256(tiled.tobytes()).hexdigest()[:24]}.png")
-            if not os.path.exists(path):
-                import cv2
-
-                tmp = f"{path}.{os.getpid()}.png"
-                cv2.imwrite(tmp, tiled[..., ::-1])
-                os.replace(tmp, path)
-            tex = int(pb.loadTexture(path, physicsClientId=self.client))
-            self._textures[(seed, k)] = (tex, rgb)
+            self._textures[(seed, k)] = procedural_texture(rng_for(seed, STAGE_TEXTURE_POOL, k))
         return self._textures[(seed, k)]
 
-    def _texture_surface(self, cfg: SceneConfig, scene_index: int) -> None:
-        """This scene's texture on the surface's own textured bodies (see `_place_surface`)."""
-        rng = rng_for(cfg.seed, STAGE_TEXTURES, scene_index)
-        tex, _ = self._texture(cfg.seed, int(rng.integers(cfg.render.texture_pool)))
-        for b, _, _ in self._surfaces[_surface_key(cfg.surface, textured=True)]:
-            pb.changeVisualShape(b, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=self.client)
+    def _textured_surface(self, cfg: SceneConfig, k: int) -> list[tuple[int, list[float], list[float]]]:
+        """The surface's boxes as OBJ meshes whose material is texture k (tiled 3-6 times),
+        created once per texture. A texture given by changeVisualShape would be looked up by
+        an index the EGL plugin numbers its own way (it depends on what was loaded before), so
+        it is loaded as every object's texture is: through the mesh's material file."""
+        key = _surface_key(cfg.surface, textured=True) + f" {cfg.seed} {k}"
+        if key not in self._surfaces:
+            rgb = self._texture(cfg.seed, k)
+            tiled = np.tile(rgb, (3 + k % 4, 3 + k % 4, 1))
+            name = hashlib.sha256(tiled.tobytes() + repr(cfg.surface).encode()).hexdigest()[:24]
+            folder = cache_dir() / "textures" / name
+            if not (folder / "surface.obj").is_file():
+                _write_textured_boxes(folder, tiled, cfg.surface)
+            c = self.client
+            created = []
+            for box, obj in zip(surface_boxes(cfg.surface), sorted(folder.glob("box-*.obj"))):
+                T = cfg.surface.T @ make_transform(np.eye(3), np.array(box.center))
+                pos, quat = matrix_to_pose(T)
+                with quiet_native_stdout():
+                    vis = pb.createVisualShape(pb.GEOM_MESH, fileName=str(obj), physicsClientId=c)
+                b = pb.createMultiBody(0.0, -1, vis, pos.tolist(), quat.tolist(), physicsClientId=c)
+                created.append((b, pos.tolist(), quat.tolist()))
+            self._surfaces[key] = created
+        return self._surfaces[key]
 
     @property
     def _renderer_flag(self) -> int:
@@ -155,9 +200,11 @@ class Renderer:
                      with_surface: bool = True) -> list[ViewRender]:
         """Render every camera view of a settled scene, with labels per object."""
         c = self.client
-        self._place_surface(cfg.surface if with_surface else None, textured=cfg.render.textures)
         if with_surface and cfg.render.textures:
-            self._texture_surface(cfg, scene_index)
+            k = int(rng_for(cfg.seed, STAGE_TEXTURES, scene_index).integers(cfg.render.texture_pool))
+            self._park_surfaces(keep=id(self._textured_surface(cfg, k)))
+        else:
+            self._place_surface(cfg.surface if with_surface else None)
         bodies = []
         taken: dict[str, int] = {}
         for obj in objects:
@@ -195,7 +242,7 @@ class Renderer:
             depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
             if cfg.render.textures and with_surface:  # nothing hit: a textured far background
                 trng = rng_for(cfg.seed, STAGE_TEXTURES, scene_index, v)
-                _, tex_rgb = self._texture(cfg.seed, int(trng.integers(cfg.render.texture_pool)))
+                tex_rgb = self._texture(cfg.seed, int(trng.integers(cfg.render.texture_pool)))
                 empty = seg < 0
                 rgb[empty] = background_fill(trng, tex_rgb, intr.height, intr.width)[empty]
             mask = np.zeros((intr.height, intr.width), np.uint16)
