@@ -287,49 +287,36 @@ class Worker:
 
     def _ship_batch(self, session: zenoh.Session, run: str, data: bytes, n: int) -> pbm.ResultBatchAck | None:
         """Like _ship, for a ResultBatch: an answer with one ack per result, or a refusal."""
-        delay = 0.1
-        key = keys.result(run, keys.RESULT_BATCH)
-        attempts = 0
-        while True:
-            attempts += 1
-            try:
-                for reply in session.get(key, payload=data, timeout=60.0):
-                    if reply.ok is None:
-                        continue
-                    back = pbm.ResultBatchAck.FromString(payload_bytes(reply.ok))
-                    if len(back.acks) != n:  # refused as a whole (e.g. a stopped coordinator)
-                        log.warning("batch of %d results not accepted", n)
-                    for ack in back.acks:
-                        if not ack.accepted:
-                            log.warning("a result of the batch was not accepted: %s", ack.reason)
-                    return back
-            except Exception as exc:  # noqa: BLE001
-                log.warning("shipping a batch of %d results failed: %s", n, exc)
-            if self.stop.is_set() and attempts >= 5:
-                log.error("giving up shipping %d results at shutdown; their leases will lapse", n)
-                return None
-            time.sleep(delay)
-            delay = min(5.0, delay * 2)
+        back = self._ask(session, keys.result(run, keys.RESULT_BATCH), data, f"a batch of {n} results",
+                         pbm.ResultBatchAck.FromString)
+        if back is not None and len(back.acks) != n:  # refused as a whole (e.g. a stopped coordinator)
+            log.warning("batch of %d results not accepted", n)
+        for ack in back.acks if back is not None else ():
+            if not ack.accepted:
+                log.warning("a result of the batch was not accepted: %s", ack.reason)
+        return back
 
     def _ship(self, session: zenoh.Session, job: pbm.Job, data: bytes) -> pbm.ResultAck | None:
         """Retry until the coordinator answers: an ack (only after storing) or a refusal."""
+        ack = self._ask(session, keys.result(job.run, job.job_id), data, job.job_id, pbm.ResultAck.FromString)
+        if ack is not None and not ack.accepted:  # a refusal is an answer: shipping it again would change nothing
+            log.warning("result of %s not accepted: %s", job.job_id, ack.reason)
+        return ack
+
+    def _ask(self, session: zenoh.Session, key: str, data: bytes, what: str, parse: Callable[[bytes], Any]) -> Any:
+        """Query until the coordinator answers; None only when giving up at shutdown."""
         delay = 0.1
-        key = keys.result(job.run, job.job_id)
         attempts = 0
         while True:
             attempts += 1
             try:
                 for reply in session.get(key, payload=data, timeout=60.0):
-                    if reply.ok is None:
-                        continue
-                    ack = pbm.ResultAck.FromString(payload_bytes(reply.ok))
-                    if not ack.accepted:  # a refusal is an answer: shipping it again would change nothing
-                        log.warning("result of %s not accepted: %s", job.job_id, ack.reason)
-                    return ack
+                    if reply.ok is not None:
+                        return parse(payload_bytes(reply.ok))
             except Exception as exc:  # noqa: BLE001
-                log.warning("shipping %s failed: %s", job.job_id, exc)
+                log.warning("shipping %s failed: %s", what, exc)
             if self.stop.is_set() and attempts >= 5:
-                log.error("giving up shipping %s at shutdown; its lease will lapse", job.job_id)
+                log.error("giving up shipping %s at shutdown; its lease will lapse", what)
                 return None
             time.sleep(delay)
             delay = min(5.0, delay * 2)

@@ -293,6 +293,13 @@ def test_a_run_continues_from_its_folder_alone(tmp_path):
     assert found is not None and found[0] == "checkpoint-0000002.pt"
 
 
+def _ask(session, key: str, msg) -> bytes:  # type: ignore[no-untyped-def]
+    """One query of the coordinator, as a peer would send it; the first reply's bytes."""
+    replies = [r for r in session.get(key, payload=msg.SerializeToString(), timeout=10.0) if r.ok is not None]
+    assert replies, f"no reply on {key}"
+    return payload_bytes(replies[0].ok)
+
+
 def test_results_only_from_the_lease_holder(tmp_path):
     """A forged OK result and a stale error are refused and counted; a late OK result of a lapsed
     lease is the first completed one; the holder's own failure still counts."""
@@ -303,9 +310,7 @@ def test_results_only_from_the_lease_holder(tmp_path):
         run = coord.run
 
         def ask(key: str, msg) -> bytes:  # type: ignore[no-untyped-def]
-            replies = [r for r in s.get(key, payload=msg.SerializeToString(), timeout=10.0) if r.ok is not None]
-            assert replies, f"no reply on {key}"
-            return payload_bytes(replies[0].ok)
+            return _ask(s, key, msg)
 
         def claim(worker: str) -> pbm.Job:
             reply = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), pbm.ClaimRequest(worker_id=worker, kind="simulate")))
@@ -442,9 +447,7 @@ def test_batched_claims_and_results(tmp_path):
         run = coord.run
 
         def ask(key: str, msg) -> bytes:  # type: ignore[no-untyped-def]
-            replies = [r for r in s.get(key, payload=msg.SerializeToString(), timeout=10.0) if r.ok is not None]
-            assert replies, f"no reply on {key}"
-            return payload_bytes(replies[0].ok)
+            return _ask(s, key, msg)
 
         token = s.liveliness().declare_token(keys.alive(run, "simulate", "a"))
         wait_for(lambda: "a" in coord.workers, 5, "liveliness token seen")

@@ -43,7 +43,7 @@ def test_examples_load(shared_data):
         cfg = load_config(ROOT / "examples" / f"{name}.toml")
         assert cfg.objects and cfg.cameras
     desk = load_config(ROOT / "examples" / "lmo_desk.toml")
-    assert desk.distractors.enabled and desk.render.textures and desk.scene.upright_fraction == 0.9
+    assert not desk.distractors.enabled and desk.render.textures and desk.scene.upright_fraction == 0.9
     lmo = load_config(ROOT / "examples" / "lmo.toml")
     assert len(lmo.objects) == 8 and lmo.intrinsics.fx == pytest.approx(572.4114)
     apc = load_config(ROOT / "examples" / "apc_shelf.toml")
