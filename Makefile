@@ -29,6 +29,7 @@ test: setup check-schemas
 bench: setup
 	$(PY) tests/bench/bench_scenes.py
 	$(PY) tests/bench/bench_factory.py
+	$(PY) tests/bench/bench_jobs.py
 	$(PY) tests/bench/bench_train.py
 
 schemas: setup
