@@ -83,6 +83,7 @@ class Coordinator:
         self._alive: set[tuple[str, str]] = set()  # (worker, kind) whose liveliness token is up
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._store_queues: list[tuple[str, Any, Any]] = []  # (run, queryable, serve) of store reads
         self._store_lock = threading.Lock()
         self.stopped: str | None = None  # why this coordinator stopped serving (the store failed)
         self._stage_lock = threading.Lock()
@@ -166,7 +167,6 @@ class Coordinator:
         # Store reads (a whole scene's images per request) run on threads of their own, one per
         # served run, so a slow read never holds a zenoh thread that claims and leases need.
         readers = [(run, self._on_store_read)] + [(name, self._store_reader(folder)) for name, folder in self.serve_runs.items()]
-        self._store_queues = []
         for name, serve in readers:
             q = s.declare_queryable(keys.store_read(name, "**"))
             self._decls.append(q)
@@ -332,12 +332,15 @@ class Coordinator:
                     p = pbm.ResultAck(reason=f"coordinator stopped: {self.stopped}")
                 if isinstance(p, list):  # a ResultBatch: one ack per result, the next jobs once
                     back = pbm.ResultBatchAck(acks=[self._finish(q) for q in p])
-                    if asker is not None and back.acks and back.acks[-1].accepted and asker[1]:
-                        back.next.CopyFrom(self._claim_for(*asker))
+                    nxt = self._next_claim(asker, back.acks[-1]) if back.acks else None
+                    if nxt is not None:
+                        back.next.CopyFrom(nxt)
                     query.reply(query.key_expr, back.SerializeToString())
                     continue
                 ack = self._finish(p)
-                self._piggyback_claim(asker, ack)
+                nxt = self._next_claim(asker, ack)
+                if nxt is not None:
+                    ack.next.CopyFrom(nxt)
                 query.reply(query.key_expr, ack.SerializeToString())
             except Exception as exc:  # noqa: BLE001
                 self._reject("result_error", repr(exc))
@@ -355,10 +358,11 @@ class Coordinator:
             self._halt(f"the job table failed: {exc}")
             return pbm.ResultAck(reason=f"coordinator stopped: {self.stopped}")
 
-    def _piggyback_claim(self, asker: tuple[str, str, int] | None, ack: pbm.ResultAck) -> None:
-        """Hand the next job(s) in the same round trip when the worker asked for them."""
+    def _next_claim(self, asker: tuple[str, str, int] | None, ack: pbm.ResultAck) -> pbm.ClaimReply | None:
+        """The next job(s), handed in the same round trip, when the worker asked for them."""
         if ack.accepted and asker is not None and asker[1]:
-            ack.next.CopyFrom(self._claim_for(*asker))
+            return self._claim_for(*asker)
+        return None
 
     def _prepare_batch(self, data: bytes, in_batch: set[str], askers: list[tuple[str, str, int]]) -> Any:
         """Each result of a ResultBatch prepared as if it came alone (same checks, same store)."""
@@ -601,7 +605,7 @@ class Coordinator:
         self._stop.set()
         if self.session is not None:  # wake the threads blocked in recv()
             wake = [keys.claim(self.run, "_wake"), keys.result(self.run, "_wake")]
-            wake += [keys.store_read(name, "_wake") for name, _, _ in getattr(self, "_store_queues", [])]
+            wake += [keys.store_read(name, "_wake") for name, _, _ in self._store_queues]
             for key in wake:
                 try:
                     for _ in self.session.get(key, timeout=1.0):

@@ -203,7 +203,7 @@ class Worker:
                     self._token(session, msg.run, kind)
                     time.sleep(0.02)  # let the token reach the coordinator
                     return self._claim(session, kind)
-                return None, msg.reason
+                return [], msg.reason
         except Exception as exc:  # noqa: BLE001 - no coordinator reachable right now
             log.debug("claim failed: %s", exc)
         return [], "unreachable"

@@ -35,7 +35,7 @@ def read_views(folder: Path, scene: int | None = None) -> dict[tuple[int, int], 
     ranged = {} if want_ns is None else {"start_ns": want_ns, "end_ns": want_ns + 1}
     for m in iter_messages(folder, decode=False, **ranged):
         hit = VIEW_TOPIC.match(m.topic)
-        if not hit or (want_ns is not None and m.log_time_ns != want_ns):
+        if not hit:
             continue
         scene_index = m.log_time_ns // 1_000_000_000 - 1
         parts[(scene_index, int(hit.group(1)))][hit.group(2)] = m.data

@@ -21,7 +21,6 @@ from factory.domain.noise import jitter_color, noisy_depth
 from factory.domain.sampling import STAGE_RENDER, STAGE_TEXTURE_POOL, STAGE_TEXTURES, Light, rng_for, sample_light
 from factory.domain.surface import SurfaceSpec, surface_boxes
 from factory.domain.textures import background_fill, procedural_texture
-from factory.domain.transforms import make_transform, matrix_to_pose
 from workers.scene.bodies import create_object, create_surface, quiet_native_stdout, set_object_pose
 from workers.simulate.physics import PlacedObject
 
@@ -45,10 +44,6 @@ class ViewRender:
 
 
 PARKED = [0.0, 0.0, -1000.0]  # far outside every view frustum
-
-
-def _surface_key(spec: SurfaceSpec, *, textured: bool) -> str:
-    return repr(spec) + (" textured" if textured else "")
 
 
 def _write_textured_boxes(folder: Path, texture: np.ndarray, spec: SurfaceSpec) -> None:
@@ -130,21 +125,19 @@ class Renderer:
                 pb.getCameraImage(*size, view, proj, renderer=self._renderer_flag, physicsClientId=self.client)
         pb.resetBasePositionAndOrientation(probe, PARKED, [0, 0, 0, 1], physicsClientId=self.client)
 
-    def _place_surface(self, spec: SurfaceSpec | None) -> None:
-        key = _surface_key(spec, textured=False) if spec is not None else None
-        if spec is not None and key not in self._surfaces:
-            created = []
-            for b in create_surface(spec, self.client):
-                pos, quat = pb.getBasePositionAndOrientation(b, physicsClientId=self.client)
-                created.append((b, list(pos), list(quat)))
-            self._surfaces[key] = created  # type: ignore[index]
-        self._park_surfaces(keep=id(self._surfaces[key]) if key is not None else None)  # type: ignore[index]
-
-    def _park_surfaces(self, keep: int | None) -> None:
-        """Every surface's bodies out of sight but the one kept (by the id of its body list)."""
-        for boxes in self._surfaces.values():
+    def _place_surface(self, spec: SurfaceSpec | None, visual_meshes: list[str] | None = None, key: str | None = None) -> None:
+        """The surface (its bodies made once per key) in place, every other surface parked."""
+        if spec is not None:
+            key = key or repr(spec)
+            if key not in self._surfaces:
+                created = []
+                for b in create_surface(spec, self.client, visual_meshes=visual_meshes):
+                    pos, quat = pb.getBasePositionAndOrientation(b, physicsClientId=self.client)
+                    created.append((b, list(pos), list(quat)))
+                self._surfaces[key] = created
+        for k, boxes in self._surfaces.items():
             for b, pos, quat in boxes:
-                pb.resetBasePositionAndOrientation(b, pos if id(boxes) == keep else PARKED, quat, physicsClientId=self.client)
+                pb.resetBasePositionAndOrientation(b, pos if k == key else PARKED, quat, physicsClientId=self.client)
 
     def _texture(self, seed: int, k: int) -> np.ndarray:
         """Texture k of a run's pool (RGB, made from (seed, k); kept for backgrounds)."""
@@ -152,30 +145,21 @@ class Renderer:
             self._textures[(seed, k)] = procedural_texture(rng_for(seed, STAGE_TEXTURE_POOL, k))
         return self._textures[(seed, k)]
 
-    def _textured_surface(self, cfg: SceneConfig, k: int) -> list[tuple[int, list[float], list[float]]]:
-        """The surface's boxes as OBJ meshes whose material is texture k (tiled 3-6 times),
-        created once per texture. A texture given by changeVisualShape would be looked up by
-        an index the EGL plugin numbers its own way (it depends on what was loaded before), so
-        it is loaded as every object's texture is: through the mesh's material file."""
-        key = _surface_key(cfg.surface, textured=True) + f" {cfg.seed} {k}"
+    def _place_textured_surface(self, cfg: SceneConfig, k: int) -> None:
+        """The surface drawn by OBJ meshes whose material is texture k (tiled 3-6 times), made
+        once per texture. A texture given by changeVisualShape would be looked up by an index
+        the EGL plugin numbers its own way (it depends on what was loaded before), so it is
+        loaded as every object's texture is: through the mesh's material file."""
+        key = f"{cfg.surface!r} textured {cfg.seed} {k}"
+        meshes = None
         if key not in self._surfaces:
-            rgb = self._texture(cfg.seed, k)
-            tiled = np.tile(rgb, (3 + k % 4, 3 + k % 4, 1))
+            tiled = np.tile(self._texture(cfg.seed, k), (3 + k % 4, 3 + k % 4, 1))
             name = hashlib.sha256(tiled.tobytes() + repr(cfg.surface).encode()).hexdigest()[:24]
             folder = cache_dir() / "textures" / name
             if not (folder / "surface.obj").is_file():
                 _write_textured_boxes(folder, tiled, cfg.surface)
-            c = self.client
-            created = []
-            for box, obj in zip(surface_boxes(cfg.surface), sorted(folder.glob("box-*.obj"))):
-                T = cfg.surface.T @ make_transform(np.eye(3), np.array(box.center))
-                pos, quat = matrix_to_pose(T)
-                with quiet_native_stdout():
-                    vis = pb.createVisualShape(pb.GEOM_MESH, fileName=str(obj), physicsClientId=c)
-                b = pb.createMultiBody(0.0, -1, vis, pos.tolist(), quat.tolist(), physicsClientId=c)
-                created.append((b, pos.tolist(), quat.tolist()))
-            self._surfaces[key] = created
-        return self._surfaces[key]
+            meshes = [str(p) for p in sorted(folder.glob("box-*.obj"))]
+        self._place_surface(cfg.surface, meshes, key)
 
     @property
     def _renderer_flag(self) -> int:
@@ -201,8 +185,7 @@ class Renderer:
         """Render every camera view of a settled scene, with labels per object."""
         c = self.client
         if with_surface and cfg.render.textures:
-            k = int(rng_for(cfg.seed, STAGE_TEXTURES, scene_index).integers(cfg.render.texture_pool))
-            self._park_surfaces(keep=id(self._textured_surface(cfg, k)))
+            self._place_textured_surface(cfg, int(rng_for(cfg.seed, STAGE_TEXTURES, scene_index).integers(cfg.render.texture_pool)))
         else:
             self._place_surface(cfg.surface if with_surface else None)
         bodies = []

@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import pybullet as pb
@@ -111,16 +111,19 @@ def object_pose(body: int, asset: PreparedAsset, client: int) -> np.ndarray:
     return T_wi @ np.linalg.inv(_inertial_frame(asset))
 
 
-def create_surface(spec: SurfaceSpec, client: int, *, texture: int | None = None) -> list[int]:
-    """Static boxes of the resting surface; returns their body ids."""
+def create_surface(spec: SurfaceSpec, client: int, *, visual_meshes: Sequence[str] | None = None) -> list[int]:
+    """Static boxes of the resting surface; returns their body ids. With `visual_meshes` (one
+    OBJ per box, in the box's frame) they are drawn by those meshes and their materials, so a
+    texture reaches the renderer as every object's does (see workers/render/renderer.py)."""
     bodies = []
-    for box in surface_boxes(spec):
+    for i, box in enumerate(surface_boxes(spec)):
         T = spec.T @ make_transform(np.eye(3), np.array(box.center))
         pos, quat = matrix_to_pose(T)
         col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=list(box.half_extents), physicsClientId=client)
-        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=list(box.half_extents), rgbaColor=list(spec.color), physicsClientId=client)
-        b = pb.createMultiBody(0.0, col, vis, pos.tolist(), quat.tolist(), physicsClientId=client)
-        if texture is not None:
-            pb.changeVisualShape(b, -1, textureUniqueId=texture, physicsClientId=client)
-        bodies.append(b)
+        if visual_meshes is None:
+            vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=list(box.half_extents), rgbaColor=list(spec.color), physicsClientId=client)
+        else:
+            with quiet_native_stdout():
+                vis = pb.createVisualShape(pb.GEOM_MESH, fileName=visual_meshes[i], physicsClientId=client)
+        bodies.append(pb.createMultiBody(0.0, col, vis, pos.tolist(), quat.tolist(), physicsClientId=client))
     return bodies
