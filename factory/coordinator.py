@@ -253,7 +253,12 @@ class Coordinator:
         if (worker_id, kind) not in self._alive:
             # a worker gets jobs only once its liveliness token is seen, so its death requeues them at once
             return pbm.ClaimReply(reason="no-liveliness", run=self.run)
-        rows = self.table.claim_many(kind, worker_id, self.lease_s, min(max(1, max_jobs), MAX_JOBS_PER_CLAIM))
+        n = min(max(1, max_jobs), MAX_JOBS_PER_CLAIM)
+        rows = self.table.redeliver(kind, worker_id, self.lease_s, n)  # granted before, never received
+        if rows:
+            log.info("worker %s claims again while holding %s: handed again", worker_id, ", ".join(r.job_id for r in rows))
+        else:
+            rows = self.table.claim_many(kind, worker_id, self.lease_s, n)
         if not rows:
             return pbm.ClaimReply(reason="done" if self._run_done() else "idle", run=self.run)
         self.workers.setdefault(worker_id, set()).add(kind)

@@ -26,6 +26,7 @@ from factory.transport.session import make_config, payload_bytes
 from schemas import physim_pb2 as pbm
 
 log = logging.getLogger(__name__)
+CLAIM_TIMEOUT_S = 30.0
 
 Handler = Callable[[pbm.Job, dict[str, Any]], bytes]
 
@@ -163,7 +164,10 @@ class Worker:
                 held = list(self._held.items())
             for job_id, entry in held:
                 key, lease, lease_s, since = entry
-                if time.monotonic() - since >= max(0.05, lease_s / 3):
+                late = time.monotonic() - since
+                if late >= lease_s * 0.8:  # this thread was starved (e.g. native code holding the GIL)
+                    log.warning("lease of %s renewed %.1f s after the last (lease %.0f s)", job_id, late, lease_s)
+                if late >= max(0.05, lease_s / 3):
                     try:
                         session.put(key, lease)
                     except Exception:  # noqa: BLE001
@@ -186,7 +190,8 @@ class Worker:
     def _claim(self, session: zenoh.Session, kind: str) -> tuple[list[pbm.Job], str]:
         req = pbm.ClaimRequest(worker_id=self.worker_id, kind=kind, max_jobs=self._batch_size()).SerializeToString()
         try:
-            replies = session.get(keys.claim(self.run, kind), payload=req, timeout=5.0)
+            # a claim answered after we stop waiting is not lost: the next claim gets it again
+            replies = session.get(keys.claim(self.run, kind), payload=req, timeout=CLAIM_TIMEOUT_S)
             for reply in replies:
                 if reply.ok is None:
                     continue

@@ -113,6 +113,20 @@ class JobTable:
                 raise
         return out
 
+    def redeliver(self, kind: str, worker: str, lease_s: float, n: int, now: float | None = None) -> list[JobRow]:
+        """Up to n jobs of this kind already leased to this worker, their leases renewed, the
+        attempt unchanged. A worker claims only when it holds no job of the kind, so such jobs
+        were granted in a reply it never received (a claim answered after it gave up waiting,
+        an ack lost in transit): handing them again keeps them from lapsing unworked."""
+        now = time.time() if now is None else now
+        with self._lock:
+            ids = [r[0] for r in self._db.execute(
+                "SELECT job_id FROM jobs WHERE kind=? AND state=? AND worker=? ORDER BY idx LIMIT ?",
+                (kind, LEASED, worker, max(1, n)))]
+            for j in ids:
+                self._db.execute("UPDATE jobs SET lease_deadline=? WHERE job_id=?", (now + lease_s, j))
+            return [row for row in (self._get(j) for j in ids) if row is not None]
+
     def claim(self, kind: str, worker: str, lease_s: float, now: float | None = None) -> JobRow | None:
         with self._lock:
             return self._claim_locked(kind, worker, lease_s, time.time() if now is None else now)

@@ -433,6 +433,43 @@ def test_kill_9_coordinator_at_640x480_on_lmo_where_every_result_crosses_a_chunk
     assert dataset(folder) == reference
 
 
+def test_a_claim_whose_reply_was_lost_is_handed_again(tmp_path):
+    """A worker claims only when it holds no job of the kind, so jobs still leased to it when it
+    claims were granted in a reply it never got (answered after it stopped waiting, or lost):
+    they are handed again, same attempt, instead of lapsing unworked and costing an attempt."""
+    from workers.scene.messages import scene_to_proto
+    from workers.simulate.physics import settle
+
+    cfg = load_config(write_config(tmp_path, scenes=4))
+    endpoint = free_endpoint()
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0) as coord, \
+            zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
+        run = coord.run
+        tokens = [s.liveliness().declare_token(keys.alive(run, "simulate", w)) for w in ("a", "b")]
+        wait_for(lambda: {"a", "b"} <= set(coord.workers), 5, "liveliness tokens seen")
+
+        def claim(worker: str, n: int) -> list:  # type: ignore[type-arg]
+            reply = pbm.ClaimReply.FromString(_ask(s, keys.claim(run, "simulate"),
+                                                   pbm.ClaimRequest(worker_id=worker, kind="simulate", max_jobs=n)))
+            return [reply.job, *reply.more] if reply.has_job else []
+
+        lost = claim("a", 2)  # its reply "never arrived"
+        assert [j.index for j in lost] == [0, 1]
+        again = claim("a", 1)
+        assert [(j.job_id, j.attempt) for j in again] == [(lost[0].job_id, lost[0].attempt)]
+        assert [(j.job_id, j.attempt) for j in claim("a", 4)] == [(j.job_id, j.attempt) for j in lost]
+        assert [j.index for j in claim("b", 1)] == [2]  # another worker gets fresh jobs
+        # a result's ack that asks for more hands the still-leased one first
+        res = pbm.Result(job_id=lost[0].job_id, worker_id="a", attempt=lost[0].attempt, next_kind="simulate", next_max_jobs=1,
+                         payload=scene_to_proto(settle(cfg, 0), seed=cfg.seed).SerializeToString())
+        ack = pbm.ResultAck.FromString(_ask(s, keys.result(run, lost[0].job_id), res))
+        assert ack.accepted and ack.next.has_job and ack.next.job.job_id == lost[1].job_id
+        assert ack.next.job.attempt == lost[1].attempt == 1
+        assert coord.table.get(lost[1].job_id).attempts == 1
+        for t in tokens:
+            t.undeclare()
+
+
 def test_batched_claims_and_results(tmp_path):
     """A claim of several jobs gets them in index order, all leased to the asker; a ResultBatch
     is checked result by result (a forged one inside is refused and counted, the others are
