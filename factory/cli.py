@@ -45,7 +45,8 @@ def _coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type
         folder = Path(args.resume).resolve()
         cfg, pipe, serve = stored_pipeline(folder)
         return cfg, Coordinator(cfg, folder.parent, listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
-                                zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe, serve_runs=serve)
+                                zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe, serve_runs=serve,
+                                refusals_file=getattr(args, "refusals_file", None))
     if not args.config:
         raise FactoryError("--config is required (or --resume RUN_FOLDER to continue a run as it was started)")
 
@@ -76,10 +77,12 @@ def _coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type
         pipe = SelfLearnPipeline(cfg, json.dumps(asdict(tc)), SelfLearnSpec(_run_folder(args.captures), _run_folder(args.holdout),
                                                                              args.rounds, _register_params(args)))
         return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
-                                zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe, serve_runs=pipe.serve_runs)
+                                zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe, serve_runs=pipe.serve_runs,
+                                refusals_file=getattr(args, "refusals_file", None))
     cfg, pipe = make_pipeline(cfg, args.pipeline, reference_run=args.reference, train_args_json=train_json)
     return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
-                            zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe)
+                            zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe,
+                            refusals_file=getattr(args, "refusals_file", None))
 
 
 def _register_params(args: argparse.Namespace) -> dict:
@@ -192,9 +195,51 @@ def _cmd_up(args: argparse.Namespace) -> int:
     return 0 if out["failures"] == 0 else 1
 
 
+def _secure_coordinator(args: argparse.Namespace) -> None:
+    """--secure DIR: the zenoh config (TLS, credentials, ACL) from DIR, refusals counted; any
+    coordinator: no endpoint reachable from other hosts without them unless --insecure."""
+    import tempfile
+
+    import zenoh
+
+    from factory.transport.security import check_exposure, config_getter, router_config
+
+    if not args.listen:
+        raise FactoryError("--listen ENDPOINT is required (e.g. tls/0.0.0.0:7447 with --secure DIR)")
+    if args.secure:
+        if args.zenoh_config:
+            raise FactoryError("--secure DIR makes the zenoh config; do not also give --zenoh-config")
+        private = Path(tempfile.mkdtemp(prefix="physim-secure-"))
+        conf = router_config(Path(args.secure), mtls=args.mtls)
+        (private / "coordinator.json5").write_text(json.dumps(conf))
+        args.zenoh_config = str(private / "coordinator.json5")
+        args.refusals_file = private / "refusals.json"
+    zconf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else None
+    check_exposure(args.listen, config_getter(zconf), insecure=args.insecure)
+    if args.secure:
+        from factory.transport.refusals import start_counting
+
+        start_counting(args.refusals_file)
+
+
+def _cmd_certs(args: argparse.Namespace) -> int:
+    from factory.transport.security import make_certs, parse_users
+
+    users = parse_users(args.user) if args.user else None
+    info = make_certs(Path(args.folder), args.host, users, days=args.days, mtls=args.mtls)
+    console.print(f"[green]wrote[/] {args.folder}: CA, coordinator certificate for {', '.join(info['hosts'])}, "
+                  f"users {', '.join(f'{u} ({chr(43).join(r)})' for u, r in info['users'].items())}")
+    console.print(f"  coordinator: factory coordinator --secure {args.folder} --listen tls/0.0.0.0:7447 ...")
+    console.print(f"  worker:      factory worker --connect tls/HOST:7447 --zenoh-config {args.folder}/clients/worker.json5")
+    console.print(f"  keep {args.folder}/ca.key off every host; give each host only its clients/<user>.json5 and ca.crt")
+    print(json.dumps(info))
+    return 0
+
+
 def _cmd_coordinator(args: argparse.Namespace) -> int:
     import time
 
+    _secure_coordinator(args)
     cfg, coord = _coordinator_from_args(args, args.listen)
     t0 = time.time()
     with coord:
@@ -253,6 +298,8 @@ def _cmd_status(args: argparse.Namespace) -> int:
             console.print(f"[red]failed[/] {f['job_id']} ({f['attempts']} attempts): {f['error'].strip().splitlines()[0] if f['error'] else ''}")
         if st["rejected"]:
             console.print(f"rejected messages: {st['rejected']}")
+        if st.get("refused"):
+            console.print(f"[yellow]refused by the transport[/] (authentication, TLS, access control): {st['refused']}")
         for kind in st.get("unserved_kinds", []):
             console.print(f"[yellow]waiting:[/] {kind} jobs are queued and no live worker serves {kind} "
                           f"(start one: factory worker --connect ... --kinds {kind})")
@@ -566,7 +613,18 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--keep-serving", action="store_true")
     co.add_argument("--resume", help="continue this run folder with the configuration and pipeline stored in it")
     co.add_argument("--zenoh-config", help="zenoh JSON5 file (see deploy/coordinator.json5)")
+    co.add_argument("--secure", metavar="DIR", help="TLS, credentials and access control by role from DIR (made by `factory certs DIR`)")
+    co.add_argument("--mtls", action="store_true", help="with --secure: clients must also present a certificate of the CA")
+    co.add_argument("--insecure", action="store_true", help="serve a non-loopback endpoint without TLS, credentials and access control")
     co.set_defaults(func=_cmd_coordinator)
+    ce = sub.add_parser("certs", help="a CA, the coordinator's certificate, users with roles and zenoh configs, for --secure")
+    ce.add_argument("folder")
+    ce.add_argument("--host", action="append", default=[], help="a name or address workers use to reach the coordinator (repeatable)")
+    ce.add_argument("--user", action="append", default=[], metavar="NAME:ROLE[+ROLE]",
+                    help="a user and its roles (worker, reader, admin); default: worker, trainer (worker+reader), reader, admin")
+    ce.add_argument("--days", type=int, default=365)
+    ce.add_argument("--mtls", action="store_true", help="also a client certificate per user (for --mtls coordinators)")
+    ce.set_defaults(func=_cmd_certs)
     wk = sub.add_parser("worker", help="a stateless worker")
     wk.add_argument("--connect", action="append", required=True, help="coordinator or router endpoint")
     wk.add_argument("--kinds", default="simulate,render")

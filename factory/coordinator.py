@@ -22,6 +22,7 @@ from factory.pipeline import SIMULATE, GeneratePipeline
 from factory.store.reader import is_complete, iter_messages, recover_shard, shards
 from factory.store.writer import ShardWriter
 from factory.transport import keys
+from factory.transport.refusals import read_counts
 from factory.transport.session import make_config, payload_bytes, payload_len
 from schemas import physim_pb2 as pbm
 
@@ -61,8 +62,9 @@ class Coordinator:
                  max_attempts: int = 3, backoff_base_s: float = 0.5, shard_bytes: int = 256 * 1024 * 1024,
                  max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Any = None, zenoh_config: str | None = None,
                  train_args_json: str | None = None, serve_runs: dict[str, Path] | None = None,
-                 connect: list[str] | None = None) -> None:
+                 connect: list[str] | None = None, refusals_file: Path | None = None) -> None:
         self.cfg = cfg
+        self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.transport.refusals)
         self.run = cfg.name
         self.folder = Path(out) / self.run
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -535,6 +537,7 @@ class Coordinator:
             "images_per_s": st.images / elapsed if elapsed > 0 else 0.0,
             "images_per_s_steady": (st.images / span) if span > 0 else 0.0,
             "rejected": dict(st.rejected),
+            "refused": read_counts(self.refusals_file),
             "failures": [{"job_id": r.job_id, "attempts": r.attempts, "error": (r.error or "")[-2000:]} for r in self.table.failures()],
             "unserved_kinds": self.unserved_kinds(),
             "stopped": self.stopped,

@@ -1,0 +1,143 @@
+"""Transport security end to end: a `factory coordinator --secure` on a TLS endpoint with
+credentials and access control by role; clients without credentials, with wrong ones, without
+TLS and with another role get nothing, each refusal is counted in `factory status`; a worker
+with the worker role completes the run."""
+
+from __future__ import annotations
+
+import json
+import stat
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+from conftest import ROOT
+from factory_helpers import env, factory, free_endpoint, last_json, wait_for, write_config
+
+from factory.transport import keys
+from schemas import physim_pb2 as pbm
+
+
+def _client(folder, endpoint: str, user: str | None = None, password: str | None = None, *, tls: bool = True):  # type: ignore[no-untyped-def]
+    conf = {"mode": "client", "connect": {"endpoints": [endpoint if tls else endpoint.replace("tls/", "tcp/")]},
+            "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}},
+            "transport": {"link": {"tls": {"root_ca_certificate": str(folder / "ca.crt")}}}}
+    if user is not None:
+        conf["transport"]["auth"] = {"usrpwd": {"user": user, "password": password}}
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
+
+
+def _answers(session, key: str, payload: bytes = b"") -> list[bytes]:  # type: ignore[no-untyped-def]
+    return [r.ok.payload.to_bytes() for r in session.get(key, payload=payload, timeout=1.5) if r.ok is not None]
+
+
+def test_certs_folder(tmp_path):
+    from cryptography import x509
+
+    out = factory("certs", str(tmp_path / "sec"), "--host", "coordinator.example", "--host", "10.0.0.1",
+                  "--user", "w1:worker", "--user", "ops:reader+admin")
+    info = last_json(out.stdout)
+    folder = tmp_path / "sec"
+    assert info["users"] == {"w1": ["worker"], "ops": ["reader", "admin"]}
+    for secret in ("ca.key", "router.key", "users.txt", "coordinator-credentials.json", "clients/w1.json5"):
+        assert stat.S_IMODE((folder / secret).stat().st_mode) == 0o600, secret
+    ca = x509.load_pem_x509_certificate((folder / "ca.crt").read_bytes())
+    cert = x509.load_pem_x509_certificate((folder / "router.crt").read_bytes())
+    cert.verify_directly_issued_by(ca)
+    sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "coordinator.example" in sans.get_values_for_type(x509.DNSName)
+    assert {str(a) for a in sans.get_values_for_type(x509.IPAddress)} >= {"10.0.0.1", "127.0.0.1"}
+    users = dict(line.split(":") for line in (folder / "users.txt").read_text().split())
+    assert set(users) == {"w1", "ops"} and len(set(users.values())) == 2
+    w1 = json.loads((folder / "clients" / "w1.json5").read_text())
+    assert w1["transport"]["auth"]["usrpwd"] == {"user": "w1", "password": users["w1"]}
+    bad = factory("certs", str(tmp_path / "x"), "--user", "w1:root", check=False)
+    assert bad.returncode == 2 and "--user" in bad.stderr and "root" in bad.stderr
+
+
+def test_exposed_endpoints_need_tls_credentials_and_acl(tmp_path):
+    cfg = str(write_config(tmp_path, scenes=1))
+    for listen in ("tcp/0.0.0.0:7999", "tls/0.0.0.0:7999"):
+        bad = factory("coordinator", "--config", cfg, "--out", str(tmp_path / "runs"), "--listen", listen, check=False)
+        assert bad.returncode == 2, bad.stderr
+        assert "--listen" in bad.stderr and "--secure" in bad.stderr and "--insecure" in bad.stderr
+        assert not (tmp_path / "runs" / "small" / "jobs.sqlite").exists()  # refused before any job exists
+    from factory.transport.security import check_exposure, config_getter, is_loopback
+
+    assert is_loopback("tcp/127.0.0.1:7447") and is_loopback("tls/localhost:1") and is_loopback("tcp/[::1]:7447")
+    assert not is_loopback("tcp/0.0.0.0:7447") and not is_loopback("tls/10.0.0.1:7447")
+    check_exposure(["tcp/0.0.0.0:7447"], config_getter(None), insecure=True)  # said --insecure
+
+
+@pytest.mark.slow
+def test_secure_coordinator_refuses_and_counts(tmp_path):
+    folder = tmp_path / "sec"
+    factory("certs", str(folder))
+    users = dict(line.split(":") for line in (folder / "users.txt").read_text().split())
+    endpoint = free_endpoint().replace("tcp/", "tls/")
+    cfg = write_config(tmp_path, scenes=2)
+    coord = subprocess.Popen([sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg), "--out", str(tmp_path / "runs"),
+                              "--listen", endpoint, "--secure", str(folder), "--keep-serving"],
+                             cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        def status(user: str = "admin") -> dict:
+            try:
+                with _client(folder, endpoint, user, users[user]) as s:
+                    got = _answers(s, keys.status("small"))
+            except zenoh.ZError:  # not listening yet
+                return {}
+            return json.loads(got[0]) if got else {}
+
+        wait_for(lambda: coord.poll() is not None or status(), 30, "the secure coordinator answering status")
+        assert coord.poll() is None
+        # no credentials, an unknown user, a wrong password, no TLS: no session at all
+        for args, kw in ((((None, None)), {}), (("mallory", "x"), {}), (("worker", "wrong"), {}),
+                         (("worker", users["worker"]), {"tls": False})):
+            with pytest.raises(zenoh.ZError):
+                _client(folder, endpoint, *args, **kw)
+        # the reader role: status yes; claims, results, leases, assets, liveliness no
+        with _client(folder, endpoint, "reader", users["reader"]) as r:
+            assert json.loads(_answers(r, keys.status("small"))[0])["run"] == "small"
+            claim = pbm.ClaimRequest(worker_id="r", kind="simulate").SerializeToString()
+            assert _answers(r, keys.claim("small", "simulate"), claim) == []
+            forged = pbm.Result(job_id="simulate-000000", worker_id="r", payload=b"x").SerializeToString()
+            assert _answers(r, keys.result("small", "simulate-000000"), forged) == []
+            assert _answers(r, f"{keys.PREFIX}/small/asset/{'0' * 64}") == []
+            r.put(keys.lease("small", "simulate-000000"), pbm.Lease(job_id="simulate-000000", worker_id="r").SerializeToString())
+            token = r.liveliness().declare_token(keys.alive("small", "simulate", "r"))
+            time.sleep(0.5)
+            token.undeclare()
+        # the worker role reads neither status nor the store
+        with _client(folder, endpoint, "worker", users["worker"]) as w:
+            assert _answers(w, keys.status("small")) == []
+            assert _answers(w, keys.store_read("small", "index")) == []
+
+        def refused() -> dict:
+            return status().get("refused", {})
+
+        want = {"auth_missing_credentials", "auth_unknown_user", "auth_wrong_password", "tls_handshake",
+                "acl_denied_query_claim", "acl_denied_query_result", "acl_denied_query_asset", "acl_denied_put_lease",
+                "acl_denied_query_status", "acl_denied_query_store"}
+        wait_for(lambda: want <= set(refused()), 10, f"refusals counted: {want}")
+        st = status()
+        assert "r" not in st["workers"] and st["counts"]["simulate"].get("leased", 0) == 0
+        before = refused()
+        # a worker with the worker role makes the run; it triggers no refusal
+        worker = subprocess.run([sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--exit-when-done",
+                                 "--zenoh-config", str(folder / "clients" / "worker.json5")],
+                                cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
+        assert worker.returncode == 0, worker.stderr[-3000:]
+        st = status()
+        assert st["done"] and st["images"] == 4 and not st["failures"] and st["rejected"] == {}
+        assert refused() == before
+        # `factory status` with the reader's config shows the counts
+        shown = factory("status", "--connect", endpoint, "--run", "small", "--json", "--zenoh-config",
+                        str(folder / "clients" / "reader.json5"))
+        assert last_json(shown.stdout)[0]["refused"]["auth_wrong_password"] >= 1
+        assert "refused by the transport" in shown.stdout + shown.stderr
+    finally:
+        coord.terminate()
+        out, err = coord.communicate(timeout=30)
+    assert "factory.security: refused (auth_wrong_password)" in out + err
