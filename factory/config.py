@@ -34,6 +34,9 @@ class ObjectSpec:
     mass_kg: float | None = None
     collision: str = "auto"  # auto | hull | vhacd | a path to a convex decomposition OBJ
     color: tuple[float, float, float, float] | None = None
+    # (name relative to the mesh's folder, sha256) of the mesh first, then what it references:
+    # how jobs name the files (factory.transport.assets); filled when the config is loaded
+    files: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -189,7 +192,7 @@ class SceneConfig:
             name=d["name"],
             seed=d["seed"],
             num_scenes=d["num_scenes"],
-            objects=tuple(_tuplify(ObjectSpec, o) for o in d["objects"]),
+            objects=tuple(_object_spec(o) for o in d["objects"]),
             surface=_tuplify(SurfaceSpec, d["surface"]),
             intrinsics=Intrinsics(**d["intrinsics"]),
             cameras=tuple(tuple(c) for c in d["cameras"]),
@@ -201,9 +204,14 @@ class SceneConfig:
             shell=_tuplify(CameraShell, d["shell"]) if d.get("shell") else None,
             source=d.get("source", "<json>"),
             distractors=Distractors(count=tuple(d["distractors"]["count"]),
-                                    specs=tuple(_tuplify(ObjectSpec, o) for o in d["distractors"]["specs"]))
+                                    specs=tuple(_object_spec(o) for o in d["distractors"]["specs"]))
             if "distractors" in d else Distractors(),
         )
+
+
+def _object_spec(d: dict[str, Any]) -> ObjectSpec:
+    spec = _tuplify(ObjectSpec, d)
+    return replace(spec, files=tuple(tuple(f) for f in spec.files))
 
 
 def _tuplify(cls: Any, d: dict[str, Any]) -> Any:
@@ -458,7 +466,9 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         distractors=distractors,
     )
     check_cameras_see_surface(cfg)
-    return cfg
+    from factory.transport.assets import with_asset_files
+
+    return with_asset_files(cfg)  # jobs name every file by content
 
 
 RANDOM_SHAPES = 1000  # pybullet_data/random_urdfs/000 .. 999

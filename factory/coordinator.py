@@ -22,6 +22,7 @@ from factory.pipeline import SIMULATE, GeneratePipeline
 from factory.store.reader import is_complete, iter_messages, recover_shard, shards
 from factory.store.writer import ShardWriter
 from factory.transport import keys
+from factory.transport.assets import AssetService, asset_key
 from factory.transport.refusals import read_counts
 from factory.transport.session import make_config, payload_bytes, payload_len
 from schemas import physim_pb2 as pbm
@@ -43,6 +44,8 @@ class CoordinatorStats:
     last_image_s: float | None = None
     recovered_messages: int = 0
     reconciled_jobs: int = 0
+    assets_served: int = 0
+    asset_bytes: int = 0
 
 
 def _versions() -> dict[str, str]:
@@ -79,6 +82,8 @@ class Coordinator:
             if name == self.run or not folder.is_dir():
                 raise ConfigError(str(folder), "serve_runs", f"run {name!r} must be another run's existing folder")
         self.zenoh_config = zenoh_config
+        pipe_cfg = getattr(self.pipeline, "cfg", None)
+        self.assets = AssetService(cfg, *([pipe_cfg] if pipe_cfg is not None and pipe_cfg is not cfg else []))
         self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
         self._check_same_config()
         self.workers: dict[str, set[str]] = {}  # worker id -> kinds
@@ -173,6 +178,10 @@ class Coordinator:
             q = s.declare_queryable(keys.store_read(name, "**"))
             self._decls.append(q)
             self._store_queues.append((name, q, self._guard("store", serve)))
+        # assets (meshes, textures, collision files) by sha256, on a thread of their own
+        self._assets_q = s.declare_queryable(asset_key(run, "*"))
+        self._decls.append(self._assets_q)
+        self._store_queues.append((f"{run}-assets", self._assets_q, self._guard("asset", self._on_asset)))
         self._events = s.declare_publisher(keys.events(run, "progress"))
         targets = [("claims", self._serve_claims, ()), ("results", self._serve_results, ()), ("reaper", self._reap, ())]
         targets += [(f"store-{name}", self._serve_store, (q, serve)) for name, q, serve in self._store_queues]
@@ -538,6 +547,7 @@ class Coordinator:
             "images_per_s_steady": (st.images / span) if span > 0 else 0.0,
             "rejected": dict(st.rejected),
             "refused": read_counts(self.refusals_file),
+            "assets": {"files": len(self.assets.paths), "served": st.assets_served, "bytes": st.asset_bytes},
             "failures": [{"job_id": r.job_id, "attempts": r.attempts, "error": (r.error or "")[-2000:]} for r in self.table.failures()],
             "unserved_kinds": self.unserved_kinds(),
             "stopped": self.stopped,
@@ -551,6 +561,23 @@ class Coordinator:
 
     def _on_status(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()).encode())
+
+    def _on_asset(self, query: zenoh.Query) -> None:
+        sha = keys.last_segment(str(query.key_expr))
+        try:
+            data = self.assets.read(sha)
+        except KeyError:
+            self._reject("asset_unknown", sha[:80])
+            query.reply_err(b"no such asset in this run")
+            return
+        except (OSError, ValueError) as exc:
+            self._reject("asset_unreadable", f"{sha[:12]}: {exc}")
+            log.error("asset %s cannot be served: %s", sha[:12], exc)
+            query.reply_err(str(exc).encode())
+            return
+        self.stats.assets_served += 1
+        self.stats.asset_bytes += len(data)
+        query.reply(query.key_expr, data)
 
     def _on_store_read(self, query: zenoh.Query) -> None:
         self._read_store(query, self.folder, self.cfg.class_names)

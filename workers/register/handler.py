@@ -34,9 +34,11 @@ def _detector(ctx: dict[str, Any], source: Any) -> tuple[Any, list[str]]:
     return _cached(ctx, key, lambda: model_from_checkpoint(load_checkpoint_bytes(data, f"{source.name}/checkpoint")))
 
 
-def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source: Any = None) -> pbm.RegisterOutput:
+def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source: Any = None, run: str = "") -> pbm.RegisterOutput:
     """The register job on views read from `capture` (and a detector from `model_source`)."""
-    cfg = SceneConfig.from_json(req.config_json)
+    from factory.transport.assets import resolve
+
+    cfg = resolve(SceneConfig.from_json(req.config_json), ctx, run)  # the models fetched by content
     params = _params(req.params_json)
     digest = hashlib.sha256(req.config_json.encode()).hexdigest()
     models = _cached(ctx, f"models:{digest}:{params.voxel_m}:{params.seed}", lambda: Models(cfg, params.voxel_m, params.seed))
@@ -70,4 +72,4 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
     if session is None:
         raise Fatal("the register handler needs the worker's zenoh session (ctx['session'])")
     model_source = RemoteRun(session, req.model_run) if req.model_run else None
-    return label(req, ctx, RemoteRun(session, req.capture_run), model_source).SerializeToString()
+    return label(req, ctx, RemoteRun(session, req.capture_run), model_source, run=job.run).SerializeToString()

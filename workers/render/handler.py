@@ -9,6 +9,7 @@ import numpy as np
 
 from factory.config import SceneConfig
 from factory.errors import Fatal
+from factory.transport.assets import resolve as resolve_assets
 from schemas import physim_pb2 as pbm
 from workers.render.renderer import Renderer
 from workers.scene.messages import objects_from_proto, view_to_proto
@@ -33,6 +34,7 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
         cfg = SceneConfig.from_json(req.config_json)
     except (KeyError, TypeError, ValueError) as exc:
         raise Fatal(f"render job {job.job_id}: bad config_json: {exc}") from exc
+    cfg = resolve_assets(cfg, ctx, job.run)  # every mesh a verified copy, fetched by content
     renderer = renderer_for(ctx, cfg.render.backend)
     if req.mode == "paste":
         from workers.render.paste import render_pasted

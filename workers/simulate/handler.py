@@ -10,6 +10,7 @@ from factory.config import SceneConfig, scene_camera_poses
 from factory.domain.reference import SolvedRig, solve_rig
 from factory.domain.sampling import STAGE_REFERENCE_CAMERAS, rng_for
 from factory.errors import Fatal
+from factory.transport.assets import resolve as resolve_assets
 from schemas import physim_pb2 as pbm
 from workers.scene.messages import scene_to_proto
 from workers.simulate.physics import SettledScene, settle
@@ -21,6 +22,7 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
         cfg = SceneConfig.from_json(req.config_json)
     except (KeyError, TypeError, ValueError) as exc:
         raise Fatal(f"simulate job {job.job_id}: bad config_json: {exc}") from exc
+    cfg = resolve_assets(cfg, ctx, job.run)  # every mesh a verified copy, fetched by content
     if req.HasField("previous"):
         return rearranged(cfg, req).SerializeToString()
     scene = settle(cfg, req.scene_index)
