@@ -137,6 +137,7 @@ def _summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
         "labels": sum(summ["instances_per_class"].values()), "failures": len(st["failures"]),
         "dropped_objects": summ["dropped_objects"], "elapsed_s": round(elapsed_s, 2),
         "images_per_s": round(summ["images"] / elapsed_s, 2) if elapsed_s > 0 else 0.0, "rejected": st["rejected"],
+        "refused": st["refused"], "assets": st["assets"],
         "objects": summ["settled_objects"], "solved_cameras": summ["solved_cameras"],
         "reference_matches": summ["reference_matches"], "visib_fract_histogram": summ["visib_fract_histogram"],
         "mean_visib_fract": round(summ["mean_visib_fract"], 3), "settle_steps": summ["settle_steps"],

@@ -9,8 +9,8 @@ of its clients.
   addresses as subject alternative names);
 - `users.txt`: `user:password` lines (zenoh's dictionary file), `roles.json`: user -> roles;
 - `coordinator.json5`: the coordinator's zenoh config (TLS listener, authentication, the ACL);
-- `clients/<user>.json5`: each user's client config (the CA to trust, its credentials; with
-  `--mtls`, its own certificate too).
+- `clients/<user>.json5`: each user's client config, self-contained (the CA to trust and its
+  credentials inline; with `--mtls`, its own certificate and key too).
 
 Roles (the ACL is default-deny; a user may hold several roles):
 
@@ -114,11 +114,17 @@ def router_config(folder: Path, *, mtls: bool = False) -> dict:
 
 
 def client_config(folder: Path, user: str, password: str, *, mtls: bool = False) -> dict:
-    folder = folder.resolve()
-    tls: dict = {"root_ca_certificate": str(folder / "ca.crt")}
+    """A client's zenoh config, self-contained (the CA and, with mTLS, the client's certificate
+    and key inline, base64): copy the one file to a worker host."""
+    import base64
+
+    def b64(name: str) -> str:
+        return base64.b64encode((folder / name).read_bytes()).decode()
+
+    tls: dict = {"root_ca_certificate_base64": b64("ca.crt")}
     if mtls:
-        tls.update({"enable_mtls": True, "connect_certificate": str(folder / "clients" / f"{user}.crt"),
-                    "connect_private_key": str(folder / "clients" / f"{user}.key")})
+        tls.update({"enable_mtls": True, "connect_certificate_base64": b64(f"clients/{user}.crt"),
+                    "connect_private_key_base64": b64(f"clients/{user}.key")})
     return {"mode": "client", "scouting": {"multicast": {"enabled": False}},
             "transport": {"link": {"tls": tls}, "auth": {"usrpwd": {"user": user, "password": password}}}}
 
