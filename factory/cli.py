@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -261,15 +262,31 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     handlers = dict(h.split("=", 1) for h in args.handler)
     kinds = [k for k in args.kinds.split(",") if k]
     if args.n > 1:
+        import signal
+
         procs = []
         for i in range(args.n):
             a = argparse.Namespace(**{**vars(args), "n": 1, "id": f"{args.id}-{i}" if args.id else None})
             p = mp.get_context("spawn").Process(target=_cmd_worker, args=(a,))
             p.start()
             procs.append(p)
+
+        forwarded: set[int] = set()
+
+        def forward(signum: int, frame: object) -> None:  # each worker finishes its current job, then exits
+            forwarded.add(signum)
+            for p in procs:
+                if p.is_alive() and p.pid is not None:
+                    os.kill(p.pid, signum)
+        signal.signal(signal.SIGTERM, forward)
+        signal.signal(signal.SIGINT, forward)
         for p in procs:
             p.join()
-        return 0
+        # (one still starting up when the signal came ends by it: that is the stop asked for)
+        failed = [p.exitcode for p in procs if p.exitcode and -p.exitcode not in forwarded]
+        if failed:
+            console.print(f"[red]{len(failed)} of {len(procs)} worker processes failed[/] (exit codes {failed})")
+        return 1 if failed else 0
     w = Worker(args.connect, kinds, run=args.run, worker_id=args.id, handlers=handlers, exit_when_done=args.exit_when_done,
                zenoh_config=args.zenoh_config, batch_max=args.batch_max)
     w.install_signal_handlers()

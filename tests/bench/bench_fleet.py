@@ -1,0 +1,209 @@
+"""Fleet benchmarks (run on demand; prints JSON). Targets, not assertions:
+- security cost: no-op dispatch with 2 workers over TLS + username/password + the ACL (and the
+  refusal counting that reads zenoh's log) vs plain TCP: <= 10% slower;
+- load: 100,000 queued no-op jobs, 16 worker processes: coordinator RSS at 10k, 50k and 100k
+  jobs done (bounded), the dispatch rate per window (steady) and `status` query latency
+  (< 200 ms) throughout;
+- asset fetch: MB/s of a mesh fetched from the coordinator over zenoh.
+
+Each measurement runs in a process of its own (`--child MODE`): zenoh's log set-up and the
+refusal counter are per process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import psutil
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from factory.config import parse_config  # noqa: E402
+from factory.coordinator import Coordinator  # noqa: E402
+from factory.pipeline import NoopPipeline  # noqa: E402
+
+CFG = {"name": "fleet", "seed": 1, "num_scenes": 1, "objects": [{"builtin": "duck"}],
+       "surface": {"kind": "table", "size": [0.4, 0.4, 0.05]},
+       "camera": {"fx": 150.0, "fy": 150.0, "cx": 79.5, "cy": 59.5, "width": 160, "height": 120},
+       "cameras": {"look_at": [{"eye": [0.5, 0.0, 0.5], "target": [0, 0, 0]}]}, "scene": {"objects": [1, 1]}}
+
+
+def port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def spawn_workers(ep: str, n: int, zenoh_config: str | None, prefix: str) -> list[subprocess.Popen]:
+    extra = ["--zenoh-config", zenoh_config] if zenoh_config else []
+    return [subprocess.Popen([sys.executable, "-m", "factory.cli", "worker", "--connect", ep, "--kinds", "noop", "--exit-when-done",
+                              "--id", f"{prefix}-{i}", *extra], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for i in range(n)]
+
+
+def status_ms(session, run: str) -> float:  # type: ignore[no-untyped-def]
+    from factory.transport import keys
+
+    t0 = time.perf_counter()
+    got = [r for r in session.get(keys.status(run), timeout=5.0) if r.ok is not None]
+    dt = (time.perf_counter() - t0) * 1000
+    return dt if got else float("inf")
+
+
+def child_dispatch(n_jobs: int, n_workers: int, secure: str | None) -> dict:
+    """No-op dispatch from the first claim to the last ack, plain or secure."""
+    import zenoh
+
+    from factory.transport.refusals import read_counts, start_counting
+    from factory.transport.security import router_config
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-fleet-"))
+    zconf, refusals = None, None
+    if secure:
+        conf = router_config(Path(secure))
+        (tmp / "router.json5").write_text(json.dumps(conf))
+        zconf, refusals = str(tmp / "router.json5"), tmp / "refusals.json"
+        start_counting(refusals)
+    ep = f"{'tls' if secure else 'tcp'}/127.0.0.1:{port()}"
+    cfg = parse_config(dict(CFG, name="fleet-noop"))
+    with Coordinator(cfg, tmp, listen=[ep], pipeline=NoopPipeline(n_jobs), zenoh_config=zconf, refusals_file=refusals) as coord:
+        procs = spawn_workers(ep, n_workers, str(Path(secure) / "clients" / "worker.json5") if secure else None, "d")
+        while not any(c.get("leased") or c.get("done") for c in coord.table.counts().values()):
+            time.sleep(0.001)
+        t0 = time.perf_counter()
+        coord.wait(poll_s=0.005)
+        dt = time.perf_counter() - t0
+        for p in procs:
+            p.wait(timeout=60)
+        refused = read_counts(refusals)
+    del zenoh
+    return {"mode": "secure" if secure else "plain", "jobs": n_jobs, "workers": n_workers, "seconds": round(dt, 3),
+            "jobs_per_s": round(n_jobs / dt, 1), "refused": refused}
+
+
+def child_load(n_jobs: int, n_workers: int) -> dict:
+    """n_jobs queued no-op jobs, n_workers processes: RSS, rate and status latency over time."""
+    import zenoh
+
+    from factory.transport.session import make_config
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-load-"))
+    ep = f"tcp/127.0.0.1:{port()}"
+    cfg = parse_config(dict(CFG, name="fleet-load"))
+    me = psutil.Process()
+    t_setup = time.perf_counter()
+    with Coordinator(cfg, tmp, listen=[ep], pipeline=NoopPipeline(n_jobs)) as coord:
+        queued_s = time.perf_counter() - t_setup
+        rss_queued = me.memory_info().rss / 2**20
+        with zenoh.open(make_config(mode="client", connect=[ep])) as s:
+            procs = spawn_workers(ep, n_workers, None, "load")
+            marks = sorted({m for m in (10_000, 25_000, 50_000, 75_000, 100_000) if m <= n_jobs} | {n_jobs})
+            samples, lat = [], []
+            last_t, last_done = None, 0
+            while marks:
+                done = coord.table.counts().get("noop", {}).get("done", 0)
+                lat.append(status_ms(s, coord.run))
+                now = time.perf_counter()
+                if last_t is None and done > 0:
+                    last_t, last_done, t0 = now, done, now
+                if done >= marks[0]:
+                    samples.append({"done": done, "coordinator_rss_mb": round(me.memory_info().rss / 2**20, 1),
+                                    "jobs_per_s_window": round((done - last_done) / max(1e-9, now - last_t), 1),
+                                    "status_ms_max_window": round(max(lat), 1), "status_ms_median_window": round(sorted(lat)[len(lat) // 2], 1)})
+                    last_t, last_done, lat = now, done, []
+                    while marks and done >= marks[0]:
+                        marks.pop(0)
+                time.sleep(0.05)
+            total_s = time.perf_counter() - t0
+            for p in procs:
+                p.wait(timeout=120)
+    return {"jobs": n_jobs, "workers": n_workers, "enqueue_s": round(queued_s, 2), "rss_after_enqueue_mb": round(rss_queued, 1),
+            "samples": samples, "jobs_per_s": round(n_jobs / total_s, 1)}
+
+
+def child_assets() -> dict:
+    """MB/s of asset fetches over zenoh (the 8 LM-O models when ../shared/data is there)."""
+    import shutil
+
+    import zenoh
+
+    from factory.config import load_config
+    from factory.transport.assets import resolve
+    from factory.transport.session import make_config
+
+    lmo = ROOT / "examples" / "lmo.toml"
+    cfg = load_config(lmo) if (ROOT.parent / "shared" / "data" / "lmo").is_dir() else parse_config(CFG)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-assets-"))
+    ep = f"tcp/127.0.0.1:{port()}"
+    import os
+
+    os.environ["PHYSIM_CACHE"] = str(tmp / "cache")
+    with Coordinator(cfg, tmp, listen=[ep]) as coord, zenoh.open(make_config(mode="client", connect=[ep])) as s:
+        t0 = time.perf_counter()
+        resolve(cfg, {"session": s}, coord.run)
+        dt = time.perf_counter() - t0
+        mb = coord.status()["assets"]["bytes"] / 2**20
+        files = coord.status()["assets"]["served"]
+    shutil.rmtree(tmp, ignore_errors=True)
+    return {"config": cfg.name, "files": files, "mb": round(mb, 2), "seconds": round(dt, 3), "mb_per_s": round(mb / dt, 1)}
+
+
+def run_child(*args: str) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", *args], cwd=ROOT, capture_output=True, text=True, timeout=3600)
+    lines = [x for x in out.stdout.splitlines() if x.startswith("{")]
+    if out.returncode != 0 or not lines:
+        raise SystemExit(f"child {args} failed ({out.returncode}):\n{out.stdout[-2000:]}\n{out.stderr[-3000:]}")
+    return json.loads(lines[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--jobs", type=int, default=5000, help="no-op jobs per dispatch measurement")
+    ap.add_argument("--load-jobs", type=int, default=100_000)
+    ap.add_argument("--load-workers", type=int, default=16)
+    ap.add_argument("--repeat", type=int, default=2, help="alternating plain/secure dispatch runs")
+    ap.add_argument("--only", choices=["security", "load", "assets"])
+    ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        mode = args.child[0]
+        if mode == "dispatch":
+            print(json.dumps(child_dispatch(int(args.child[1]), 2, args.child[2] if len(args.child) > 2 else None)))
+        elif mode == "load":
+            print(json.dumps(child_load(int(args.child[1]), int(args.child[2]))))
+        elif mode == "assets":
+            print(json.dumps(child_assets()))
+        sys.stdout.flush()
+        return
+    out: dict = {"machine": f"{psutil.cpu_count()} cpus"}
+    if args.only in (None, "security"):
+        from factory.transport.security import make_certs
+
+        secure = Path(tempfile.mkdtemp(prefix="bench-secure-"))
+        make_certs(secure)
+        runs: dict[str, list[float]] = {"plain": [], "secure": []}
+        for _ in range(args.repeat):
+            runs["plain"].append(run_child("dispatch", str(args.jobs))["jobs_per_s"])
+            r = run_child("dispatch", str(args.jobs), str(secure))
+            runs["secure"].append(r["jobs_per_s"])
+            assert not r["refused"], r["refused"]  # legitimate workers trigger no refusal
+        best = {k: max(v) for k, v in runs.items()}
+        out["security"] = {"jobs": args.jobs, "jobs_per_s": runs, "best": best,
+                           "cost_pct": round(100 * (1 - best["secure"] / best["plain"]), 1)}
+    if args.only in (None, "assets"):
+        out["assets"] = run_child("assets")
+    if args.only in (None, "load"):
+        out["load"] = run_child("load", str(args.load_jobs), str(args.load_workers))
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
