@@ -30,6 +30,7 @@ bench: setup
 	$(PY) tests/bench/bench_scenes.py
 	$(PY) tests/bench/bench_factory.py
 	$(PY) tests/bench/bench_jobs.py
+	$(PY) tests/bench/bench_fleet.py
 	$(PY) tests/bench/bench_train.py
 
 schemas: setup

@@ -1,0 +1,88 @@
+"""claim/<kind>: a worker asks for jobs of one kind (a `ClaimRequest`), the reply is a
+`ClaimReply` with up to MAX_JOBS_PER_CLAIM jobs or why there are none. Served on a thread of
+its own from zenoh's FIFO channel."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import zenoh
+
+from factory.coordinator.common import MAX_CLAIM_BYTES, MAX_JOBS_PER_CLAIM, Reject, RunState, log
+from factory.jobs.table import JobTable
+from factory.transport import keys
+from factory.transport.session import payload_bytes, payload_len
+from schemas import physim_pb2 as pbm
+
+
+class ClaimService:
+    """Hands jobs to live workers: first those still leased to the asker (granted in a reply it
+    never received, same attempt), then queued ones in index order."""
+
+    def __init__(self, table: JobTable, pipeline: Any, run: str, *, lease_s: float, alive: set[tuple[str, str]],
+                 workers: dict[str, set[str]], state: RunState, reject: Reject) -> None:
+        self.table = table
+        self.pipeline = pipeline
+        self.run = run
+        self.lease_s = lease_s
+        self.alive = alive  # (worker, kind) whose liveliness token is up (kept by the liveness service)
+        self.workers = workers  # worker id -> kinds
+        self.state = state
+        self.reject = reject
+
+    def serve(self, queryable: Any, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                query = queryable.recv()
+            except Exception:  # noqa: BLE001 - closed
+                return
+            if stop.is_set():
+                query.drop()
+                return
+            try:
+                reply = self.claim(query)
+                query.reply(query.key_expr, reply.SerializeToString())
+            except Exception as exc:  # noqa: BLE001
+                self.reject("claim_error", repr(exc))
+                self.state.halt_on_storage(exc)
+            finally:
+                query.drop()
+
+    def claim(self, query: zenoh.Query) -> pbm.ClaimReply:
+        kind = keys.last_segment(str(query.key_expr))
+        size = payload_len(query)  # every payload is bounded before it is copied or parsed
+        if size > MAX_CLAIM_BYTES:
+            self.reject("claim_oversized", f"{size} bytes")
+            return pbm.ClaimReply(reason="claim payload too large")
+        data = payload_bytes(query)
+        try:
+            req = pbm.ClaimRequest.FromString(data)
+        except Exception as exc:  # noqa: BLE001
+            self.reject("claim_malformed", repr(exc))
+            return pbm.ClaimReply(reason="claim payload is not a ClaimRequest")
+        if not req.worker_id or not req.worker_id.isprintable() or req.kind != kind:
+            self.reject("claim_malformed", f"worker_id={req.worker_id!r} kind={req.kind!r} key kind={kind!r}")
+            return pbm.ClaimReply(reason="ClaimRequest needs worker_id and the kind of its key")
+        return self.claim_for(req.worker_id, kind, req.max_jobs)
+
+    def claim_for(self, worker_id: str, kind: str, max_jobs: int = 1) -> pbm.ClaimReply:
+        if self.state.stopped is not None:
+            return pbm.ClaimReply(reason=f"stopped: {self.state.stopped}", run=self.run)
+        if kind not in self.pipeline.kinds:  # e.g. simulate for the uniform pipeline: done once the run is
+            return pbm.ClaimReply(reason="done" if self.state.run_done() else f"no {kind} jobs in run {self.run}", run=self.run)
+        if (worker_id, kind) not in self.alive:
+            # a worker gets jobs only once its liveliness token is seen, so its death requeues them at once
+            return pbm.ClaimReply(reason="no-liveliness", run=self.run)
+        n = min(max(1, max_jobs), MAX_JOBS_PER_CLAIM)
+        rows = self.table.redeliver(kind, worker_id, self.lease_s, n)  # granted before, never received
+        if rows:
+            log.info("worker %s claims again while holding %s: handed again", worker_id, ", ".join(r.job_id for r in rows))
+        else:
+            rows = self.table.claim_many(kind, worker_id, self.lease_s, n)
+        if not rows:
+            return pbm.ClaimReply(reason="done" if self.state.run_done() else "idle", run=self.run)
+        self.workers.setdefault(worker_id, set()).add(kind)
+        jobs = [pbm.Job(job_id=row.job_id, run=self.run, kind=row.kind, index=row.index, seed=row.seed,
+                        attempt=row.attempts, payload=row.payload, lease_s=self.lease_s) for row in rows]
+        return pbm.ClaimReply(has_job=True, job=jobs[0], more=jobs[1:], run=self.run)

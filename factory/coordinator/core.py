@@ -1,0 +1,203 @@
+"""The coordinator: job table + zenoh endpoints + MCAP store, wired together. Each endpoint's
+work is a service of its own (claims, results, liveness, status, store reads, assets); this
+class builds them over one job table and one shard writer, recovers the run folder, opens the
+session, declares the keys, starts the threads and closes it all."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from factory.config import SceneConfig
+from factory.coordinator.assets import AssetHandler
+from factory.coordinator.claims import ClaimService
+from factory.coordinator.common import MAX_PAYLOAD_BYTES, CoordinatorStats, Rejections, RunState, log
+from factory.coordinator.liveness import LivenessService
+from factory.coordinator.recovery import check_same_config, recover_store, run_metadata
+from factory.coordinator.results import ResultService
+from factory.coordinator.status import StatusService
+from factory.coordinator.store_service import StoreReadService, serve_queries
+from factory.errors import ConfigError
+from factory.jobs.table import JobTable
+from factory.pipeline import GeneratePipeline
+from factory.store.writer import ShardWriter
+from factory.transport import keys
+from factory.transport.assets import AssetService, asset_key
+from factory.transport.session import make_config
+from schemas import physim_pb2 as pbm
+
+
+class Coordinator:
+    def __init__(self, cfg: SceneConfig, out: Path, *, listen: list[str], mode: str = "router", lease_s: float = 10.0,
+                 max_attempts: int = 3, backoff_base_s: float = 0.5, shard_bytes: int = 256 * 1024 * 1024,
+                 max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Any = None, zenoh_config: str | None = None,
+                 train_args_json: str | None = None, serve_runs: dict[str, Path] | None = None,
+                 connect: list[str] | None = None, refusals_file: Path | None = None) -> None:
+        self.cfg = cfg
+        self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.transport.refusals)
+        self.run = cfg.name
+        self.folder = Path(out) / self.run
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.listen, self.mode = listen, mode
+        self.connect = list(connect or [])  # join an existing zenoh router (its workers reach us through it)
+        self.stats = CoordinatorStats()
+        self.pipeline = pipeline or GeneratePipeline(cfg, train_args_json)
+        self.serve_runs = {n: Path(f) for n, f in (serve_runs or {}).items()}  # other runs read through our store API
+        for name, folder in self.serve_runs.items():
+            if name == self.run or not folder.is_dir():
+                raise ConfigError(str(folder), "serve_runs", f"run {name!r} must be another run's existing folder")
+        self.zenoh_config = zenoh_config
+        pipe_cfg = getattr(self.pipeline, "cfg", None)
+        self.assets = AssetService(cfg, *([pipe_cfg] if pipe_cfg is not None and pipe_cfg is not cfg else []))
+        self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
+        check_same_config(self.table, self.pipeline, self.folder)
+        self.workers: dict[str, set[str]] = {}  # worker id -> kinds
+        self._alive: set[tuple[str, str]] = set()  # (worker, kind) whose liveliness token is up
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._store_queues: list[tuple[str, Any, Any]] = []  # (run, queryable, serve) of store reads
+        self._store_lock = threading.Lock()
+        self._state = RunState(self.table)  # `stopped` and the stage lock
+        recover_store(self.folder, self.table, self.pipeline, self.stats)
+        self.writer = ShardWriter(self.folder, metadata=run_metadata(cfg, self.pipeline, self.run), max_bytes=shard_bytes)
+        self.table.add(self.pipeline.initial_jobs())
+        self.table.add(self.pipeline.stage_jobs(self.table))  # a restart after the last render
+        self.session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+
+        # The services, each given only what it uses.
+        rejections = Rejections(self.stats)
+        self._guard = rejections.guard
+        self.claims = ClaimService(self.table, self.pipeline, self.run, lease_s=lease_s, alive=self._alive,
+                                   workers=self.workers, state=self._state, reject=rejections.reject)
+        self.liveness = LivenessService(self.table, lease_s=lease_s, alive=self._alive, workers=self.workers,
+                                        writer=self.writer, store_lock=self._store_lock, reject=rejections.reject)
+        self.results = ResultService(self.table, self.pipeline, writer=self.writer, store_lock=self._store_lock,
+                                     stats=self.stats, state=self._state, reject=rejections.reject,
+                                     next_jobs=self.claims.claim_for, max_payload_bytes=max_payload_bytes)
+        self.status_service = StatusService(self.run, self.table, self.stats, alive=self._alive, workers=self.workers,
+                                            assets=self.assets, refusals_file=refusals_file, state=self._state)
+        self.store_reads = StoreReadService(self.run, self.folder, cfg.class_names, self.serve_runs)
+        self.asset_handler = AssetHandler(self.assets, self.stats, rejections.reject)
+
+    # ---------------------------------------------------------------- settings the services share
+    @property
+    def lease_s(self) -> float:
+        return self.claims.lease_s
+
+    @lease_s.setter
+    def lease_s(self, value: float) -> None:  # claims grant leases of this length, renewals extend by it
+        self.claims.lease_s = self.liveness.lease_s = value
+
+    @property
+    def max_payload_bytes(self) -> int:
+        return self.results.max_payload_bytes
+
+    @max_payload_bytes.setter
+    def max_payload_bytes(self, value: int) -> None:
+        self.results.max_payload_bytes = value
+
+    @property
+    def stopped(self) -> str | None:
+        """Why this coordinator stopped serving (the store failed), or None."""
+        return self._state.stopped
+
+    @stopped.setter
+    def stopped(self, why: str | None) -> None:
+        self._state.stopped = why
+
+    # ---------------------------------------------------------------- zenoh
+    def start(self) -> Coordinator:
+        self.session = zenoh.open(make_config(mode=self.mode, listen=self.listen, connect=self.connect, config_file=self.zenoh_config))
+        s, run = self.session, self.run
+        # Served by our own threads from zenoh's FIFO channels (blocking recv is the fastest path).
+        self._claims_q = s.declare_queryable(keys.claim(run, "*"))
+        self._results_q = s.declare_queryable(keys.result(run, "*"))
+        self._decls += [self._claims_q, self._results_q]
+        self._decls.append(s.declare_subscriber(keys.lease(run, "*"), self._guard("lease", self.liveness.on_lease)))
+        self._decls.append(s.liveliness().declare_subscriber(keys.alive(run, "*", "*"), self._guard("alive", self.liveness.on_alive),
+                                                             history=True))
+        self._decls.append(s.declare_queryable(keys.status(run), self._guard("status", self.status_service.on_status)))
+        # Store reads (a whole scene's images per request) run on threads of their own, one per
+        # served run, so a slow read never holds a zenoh thread that claims and leases need.
+        for name, serve in self.store_reads.readers():
+            q = s.declare_queryable(keys.store_read(name, "**"))
+            self._decls.append(q)
+            self._store_queues.append((name, q, self._guard("store", serve)))
+        # assets (meshes, textures, collision files) by sha256, on a thread of their own
+        self._assets_q = s.declare_queryable(asset_key(run, "*"))
+        self._decls.append(self._assets_q)
+        self._store_queues.append((f"{run}-assets", self._assets_q, self._guard("asset", self.asset_handler.on_asset)))
+        self._events = s.declare_publisher(keys.events(run, "progress"))
+        targets: list[tuple[str, Any, tuple[Any, ...]]] = [
+            ("claims", self.claims.serve, (self._claims_q, self._stop)),
+            ("results", self.results.serve, (self._results_q, self._stop)),
+            ("reaper", self.liveness.reap, (self._stop, self._events, self.status)),
+        ]
+        targets += [(f"store-{name}", serve_queries, (q, serve, self._stop)) for name, q, serve in self._store_queues]
+        for name, target, args in targets:
+            t = threading.Thread(target=target, args=args, name=f"coordinator-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def _claim_for(self, worker_id: str, kind: str, max_jobs: int = 1) -> pbm.ClaimReply:
+        return self.claims.claim_for(worker_id, kind, max_jobs)
+
+    # ---------------------------------------------------------------- status
+    def status(self) -> dict[str, Any]:
+        return self.status_service.status()
+
+    def unserved_kinds(self) -> list[str]:
+        """Kinds with queued jobs that no live worker serves: the run waits for a worker of that kind."""
+        return self.status_service.unserved_kinds()
+
+    # ---------------------------------------------------------------- lifecycle
+    def is_done(self) -> bool:
+        return self.table.unfinished() == 0
+
+    def wait(self, timeout_s: float | None = None, poll_s: float = 0.1) -> bool:
+        deadline = None if timeout_s is None else time.time() + timeout_s
+        while not self.is_done():
+            if self.stopped is not None or (deadline is not None and time.time() > deadline):
+                return False
+            time.sleep(poll_s)
+        return True
+
+    def close(self) -> None:
+        self._stop.set()
+        if self.session is not None:  # wake the threads blocked in recv()
+            wake = [keys.claim(self.run, "_wake"), keys.result(self.run, "_wake")]
+            wake += [keys.store_read(name, "_wake") for name, _, _ in self._store_queues]
+            for key in wake:
+                try:
+                    for _ in self.session.get(key, timeout=1.0):
+                        pass
+                except Exception:  # noqa: BLE001
+                    pass
+        for t in self._threads:
+            t.join(timeout=5)
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        with self._store_lock:
+            try:
+                self.writer.finish()
+            except OSError as exc:  # e.g. the disk is full: the shard stays open-ended, recovered on restart
+                log.error("could not finish the current shard: %s", exc)
+        self.table.close()
+
+    def __enter__(self) -> Coordinator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

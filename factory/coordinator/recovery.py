@@ -1,0 +1,92 @@
+"""At start: a run folder continues only with the configuration and pipeline it was started
+with; shards cut short by a crash are repaired, jobs whose artifacts are stored are marked done,
+leases of the previous process are void. Also the metadata every shard carries."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from factory import __version__
+from factory.config import SceneConfig
+from factory.coordinator.common import CoordinatorStats, log
+from factory.errors import ConfigError
+from factory.jobs.table import DONE, JobTable
+from factory.pipeline import SIMULATE
+from factory.store.reader import is_complete, iter_messages, recover_shard, shards
+from schemas import physim_pb2 as pbm
+
+
+def check_same_config(table: JobTable, pipeline: Any, folder: Path) -> None:
+    stored = table.get_meta("config_json")
+
+    def essence(text: str) -> dict[str, Any]:  # where the file lives does not change the run
+        d = json.loads(text)
+        d.pop("source", None)
+        return d
+
+    generator = pipeline.generator
+    spec = json.dumps(pipeline.restart_spec(), sort_keys=True)
+    stored_spec = table.get_meta("pipeline_json")
+    if stored is not None and stored_spec is not None and stored_spec != spec:
+        raise ConfigError(str(folder / "jobs.sqlite"), "pipeline",
+                          f"this run was started as {stored_spec}, not {spec}; continue it with "
+                          f"`factory coordinator --resume {folder} --listen ...`")
+    if stored_spec is None:
+        table.set_meta("pipeline_json", spec)
+    if stored is None:
+        table.set_meta("config_json", pipeline.config_json)
+        table.set_meta("generator", generator)
+    elif essence(stored) != essence(pipeline.config_json) or (table.get_meta("generator") or "generate") != generator:
+        raise ConfigError(str(folder / "jobs.sqlite"), "config",
+                          "this run folder was started with a different configuration; use another --out or run name")
+
+
+def recover_store(folder: Path, table: JobTable, pipeline: Any, stats: CoordinatorStats) -> None:
+    """Repair shards cut short by a crash; mark jobs whose artifacts are stored as done."""
+    for path in shards(folder):
+        if not is_complete(path):
+            kept = recover_shard(path)
+            stats.recovered_messages += kept
+            log.warning("recovered %s: %d messages kept", path.name, kept)
+    stored: dict[str, pbm.SceneState] = {}
+    done_ids: set[str] = set()
+    for m in iter_messages(folder, {"/provenance", "/scene_state"}):
+        if m.topic == "/provenance":
+            done_ids.add(m.message.job_id)
+        else:
+            stored[f"{SIMULATE}-{m.message.scene_index:06d}"] = m.message
+    for jid in sorted(done_ids):
+        row = table.get(jid)
+        if row is None or row.state == DONE:
+            continue
+        followups = pipeline.scene_followups(stored[jid]) if row.kind == SIMULATE and jid in stored else []
+        table.complete(jid, followups)
+        stats.reconciled_jobs += 1
+    released = table.release_all_leases()
+    if released:
+        log.warning("requeued %d jobs leased before the restart", released)
+
+
+def versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    out = {"physim-factory": __version__}
+    for pkg in ("pybullet", "eclipse-zenoh", "mcap", "numpy", "trimesh", "protobuf"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def run_metadata(cfg: SceneConfig, pipeline: Any, run: str) -> dict[str, dict[str, str]]:
+    """The MCAP metadata records of every shard of the run."""
+    return {
+        "physim.config": {"config_json": pipeline.config_json, "source": cfg.source},
+        "physim.run": {"run": run, "seed": str(cfg.seed), "num_scenes": str(cfg.num_scenes),
+                       "class_names": json.dumps(cfg.class_names), "source": pipeline.source,
+                       "generator": pipeline.generator},
+        "physim.versions": versions(),
+    }

@@ -1,0 +1,57 @@
+"""status: the run's progress as one JSON object (the status queryable, events/progress and
+`factory status` all show it)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from factory.coordinator.common import CoordinatorStats, RunState
+from factory.jobs.table import JobTable
+from factory.transport.assets import AssetService
+from factory.transport.refusals import read_counts
+
+
+class StatusService:
+    def __init__(self, run: str, table: JobTable, stats: CoordinatorStats, *, alive: set[tuple[str, str]],
+                 workers: dict[str, set[str]], assets: AssetService, refusals_file: Path | None, state: RunState) -> None:
+        self.run = run
+        self.table = table
+        self.stats = stats
+        self.alive = alive
+        self.workers = workers
+        self.assets = assets
+        self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.transport.refusals)
+        self.state = state
+
+    def status(self) -> dict[str, Any]:
+        st = self.stats
+        span = (st.last_image_s - st.first_image_s) if st.first_image_s and st.last_image_s else 0.0
+        elapsed = time.time() - st.started_s
+        return {
+            "run": self.run,
+            "counts": self.table.counts(),
+            "workers": {w: sorted(k) for w, k in sorted(self.workers.items())},
+            "images": st.images,
+            "images_per_s": st.images / elapsed if elapsed > 0 else 0.0,
+            "images_per_s_steady": (st.images / span) if span > 0 else 0.0,
+            "rejected": dict(st.rejected),
+            "refused": read_counts(self.refusals_file),
+            "assets": {"files": len(self.assets.paths), "served": st.assets_served, "bytes": st.asset_bytes},
+            "failures": [{"job_id": r.job_id, "attempts": r.attempts, "error": (r.error or "")[-2000:]} for r in self.table.failures()],
+            "unserved_kinds": self.unserved_kinds(),
+            "stopped": self.state.stopped,
+            "done": self.table.unfinished() == 0,
+        }
+
+    def unserved_kinds(self) -> list[str]:
+        """Kinds with queued jobs that no live worker serves: the run waits for a worker of that kind."""
+        served = {k for _, k in self.alive}
+        return sorted(k for k, c in self.table.counts().items() if c.get("queued", 0) and k not in served)
+
+    def on_status(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.status()).encode())

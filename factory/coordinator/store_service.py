@@ -1,0 +1,90 @@
+"""store/read/...: readers on other hosts (a trainer, a register worker) read a run's dataset
+through the coordinator. Each served run (this one and those of `serve_runs`) and the asset
+queryable get a thread of their own (`serve_queries`), so a slow read of a whole scene never
+holds a zenoh thread that claims and leases need."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from schemas import physim_pb2 as pbm
+
+Serve = Callable[[zenoh.Query], None]
+
+
+def serve_queries(queryable: Any, serve: Serve, stop: threading.Event) -> None:
+    """Answer one queryable's queries from its FIFO channel until `stop` (or it is closed)."""
+    while not stop.is_set():
+        try:
+            query = queryable.recv()
+        except Exception:  # noqa: BLE001 - closed
+            return
+        try:
+            if not stop.is_set():
+                serve(query)
+        finally:
+            query.drop()
+
+
+class StoreReadService:
+    def __init__(self, run: str, folder: Path, class_names: list[str], serve_runs: dict[str, Path]) -> None:
+        self.run = run
+        self.folder = folder
+        self.class_names = class_names
+        self.serve_runs = serve_runs  # other runs' folders, by run name
+
+    def readers(self) -> list[tuple[str, Serve]]:
+        """(run name, serve) of every run read through this coordinator, this one first."""
+        return [(self.run, self.on_store_read)] + [(name, self.store_reader(folder)) for name, folder in self.serve_runs.items()]
+
+    def on_store_read(self, query: zenoh.Query) -> None:
+        self.read_store(query, self.folder, self.class_names)
+
+    def store_reader(self, folder: Path) -> Serve:
+        def serve(query: zenoh.Query) -> None:
+            from factory.store.reader import read_metadata
+
+            names = json.loads(read_metadata(folder).get("physim.run", {}).get("class_names", "[]"))
+            self.read_store(query, folder, names)
+        return serve
+
+    @staticmethod
+    def read_store(query: zenoh.Query, folder: Path, class_names: list[str]) -> None:
+        """index | scene/<scene> (every view, one RenderOutput) | sample/<scene>/<view> |
+        checkpoint (the newest, as stored) of one run folder."""
+        from factory.store.dataset import read_index, read_view, read_views
+        from factory.store.reader import latest_checkpoint_bytes
+
+        parts = str(query.key_expr).split("/store/read/", 1)[1].split("/")
+        if parts == ["index"]:
+            index = read_index(folder)
+            index["class_names"] = class_names or index["class_names"]
+            query.reply(query.key_expr, json.dumps(index).encode())
+        elif parts == ["checkpoint"]:
+            found = latest_checkpoint_bytes(folder)
+            if found is None:
+                query.reply_err(f"run {folder.name} holds no checkpoint".encode())
+            else:
+                query.reply(query.key_expr, found[1])
+        elif len(parts) == 2 and parts[0] == "scene" and parts[1].isdigit():
+            scene = int(parts[1])
+            out = pbm.RenderOutput(scene_index=scene)
+            out.views.extend(v for _, v in sorted(read_views(folder, scene).items()))
+            if not out.views:
+                query.reply_err(f"no views of scene {scene}".encode())
+            else:
+                query.reply(query.key_expr, out.SerializeToString())
+        elif len(parts) == 3 and parts[0] == "sample" and parts[1].isdigit() and parts[2].isdigit():
+            view = read_view(folder, int(parts[1]), int(parts[2]))
+            if view is None:
+                query.reply_err(f"no sample scene {parts[1]} view {parts[2]}".encode())
+            else:
+                query.reply(query.key_expr, view.SerializeToString())
+        else:
+            query.reply_err(b"store/read/index, store/read/scene/<scene>, store/read/sample/<scene>/<view> or store/read/checkpoint")

@@ -1,0 +1,467 @@
+"""The coordinator's services one by one, over a real JobTable and ShardWriter in tmp_path and
+without a zenoh session: queries and samples are small stand-ins carrying real zenoh payloads."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+from conftest import table_config
+
+from factory.config import parse_config
+from factory.coordinator import MAX_JOBS_PER_CLAIM, Coordinator, CoordinatorStats
+from factory.coordinator.assets import AssetHandler
+from factory.coordinator.claims import ClaimService
+from factory.coordinator.common import Rejections, RunState
+from factory.coordinator.liveness import LivenessService
+from factory.coordinator.results import ResultService
+from factory.coordinator.status import StatusService
+from factory.coordinator.store_service import StoreReadService, serve_queries
+from factory.errors import ConfigError
+from factory.jobs.table import DONE, FAILED, LEASED, QUEUED, JobTable, NewJob
+from factory.pipeline import Accepted, NoopPipeline
+from factory.store.reader import iter_messages
+from factory.store.writer import ShardWriter
+from factory.transport import keys
+from factory.transport.assets import AssetService
+from schemas import physim_pb2 as pbm
+
+RUN = "r"
+KIND = "noop"
+
+
+class Query:
+    """What the services use of a zenoh.Query (or Sample): key, payload, replies, drop."""
+
+    def __init__(self, key: str, payload: bytes | None = None, kind: Any = None) -> None:
+        self.key_expr = key
+        self.payload = None if payload is None else zenoh.ZBytes(payload)
+        self.kind = kind
+        self.replies: list[bytes] = []
+        self.errors: list[bytes] = []
+        self.dropped = False
+
+    def reply(self, key: str, data: bytes) -> None:
+        assert str(key) == self.key_expr
+        self.replies.append(bytes(data))
+
+    def reply_err(self, data: bytes) -> None:
+        self.errors.append(bytes(data))
+
+    def drop(self) -> None:
+        self.dropped = True
+
+
+class Queryable:
+    """A FIFO of queries; recv() raises once it is empty, as a closed zenoh queryable does."""
+
+    def __init__(self, queries: list[Query]) -> None:
+        self.queries = list(queries)
+
+    def recv(self) -> Query:
+        if not self.queries:
+            raise RuntimeError("closed")
+        return self.queries.pop(0)
+
+    def try_recv(self) -> Query | None:
+        return self.queries.pop(0) if self.queries else None
+
+
+class Services:
+    """The services wired as Coordinator wires them, over one table and one writer."""
+
+    def __init__(self, folder: Path, pipeline: Any = None, *, n: int = 5, lease_s: float = 10.0, max_attempts: int = 3) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        self.folder = folder
+        self.pipeline = pipeline or NoopPipeline(n)
+        self.table = JobTable(folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=0.0)
+        self.table.add(self.pipeline.initial_jobs())
+        self.writer = ShardWriter(folder, metadata={})
+        self.stats = CoordinatorStats()
+        self.state = RunState(self.table)
+        self.alive: set[tuple[str, str]] = set()
+        self.workers: dict[str, set[str]] = {}
+        self.lock = threading.Lock()
+        reject = Rejections(self.stats).reject
+        self.claims = ClaimService(self.table, self.pipeline, RUN, lease_s=lease_s, alive=self.alive, workers=self.workers,
+                                   state=self.state, reject=reject)
+        self.liveness = LivenessService(self.table, lease_s=lease_s, alive=self.alive, workers=self.workers,
+                                        writer=self.writer, store_lock=self.lock, reject=reject)
+        self.results = ResultService(self.table, self.pipeline, writer=self.writer, store_lock=self.lock, stats=self.stats,
+                                     state=self.state, reject=reject, next_jobs=self.claims.claim_for,
+                                     max_payload_bytes=1 << 20)
+        self.status = StatusService(RUN, self.table, self.stats, alive=self.alive, workers=self.workers,
+                                    assets=AssetService(), refusals_file=None, state=self.state)
+
+    def live(self, worker: str, kind: str = KIND) -> None:
+        self.liveness.on_alive(Query(keys.alive(RUN, kind, worker), kind=zenoh.SampleKind.PUT))
+
+    def stored(self, topics: set[str]) -> list[Any]:
+        self.writer.finish()
+        return [m.message for m in iter_messages(self.folder, topics)]
+
+    def close(self) -> None:
+        self.writer.finish()
+        self.table.close()
+
+
+@pytest.fixture
+def sv(tmp_path: Path) -> Any:
+    s = Services(tmp_path / "run")
+    yield s
+    s.close()
+
+
+def claim_query(worker: str, kind: str = KIND, key_kind: str | None = None, max_jobs: int = 0) -> Query:
+    req = pbm.ClaimRequest(worker_id=worker, kind=kind, max_jobs=max_jobs)
+    return Query(keys.claim(RUN, key_kind or kind), req.SerializeToString())
+
+
+def result_query(job: pbm.Job | str, worker: str, attempt: int = 1, status: Any = pbm.Result.OK, **kw: Any) -> Query:
+    job_id = job if isinstance(job, str) else job.job_id
+    res = pbm.Result(job_id=job_id, worker_id=worker, attempt=attempt, status=status, **kw)
+    return Query(keys.result(RUN, job_id), res.SerializeToString())
+
+
+def ack_of(q: Query) -> pbm.ResultAck:
+    assert q.dropped and len(q.replies) == 1
+    return pbm.ResultAck.FromString(q.replies[0])
+
+
+# ---------------------------------------------------------------- claims
+def test_claims_hand_jobs_in_index_order_up_to_the_bound(tmp_path: Path) -> None:
+    sv = Services(tmp_path / "run", n=0)
+    sv.table.add([NewJob(f"{KIND}-{i:06d}", KIND, i, i, b"p%d" % i) for i in (7, 2, 100, 0, 5)])  # added out of order
+    sv.table.add([NewJob(f"{KIND}-{i:06d}", KIND, i, i, b"") for i in range(200, 300)])
+    sv.live("w")
+    sv.live("v")
+    reply = sv.claims.claim_for("w", KIND, 3)
+    jobs = [reply.job, *reply.more]
+    assert reply.has_job and reply.run == RUN
+    assert [j.index for j in jobs] == [0, 2, 5] and [j.payload for j in jobs] == [b"p0", b"p2", b"p5"]
+    assert all(j.attempt == 1 and j.lease_s == 10.0 and j.kind == KIND and j.run == RUN for j in jobs)
+    assert sv.workers == {"w": {KIND}, "v": {KIND}}
+    big = sv.claims.claim_for("v", KIND, 10_000)
+    assert 1 + len(big.more) == MAX_JOBS_PER_CLAIM and big.job.index == 7
+    assert sv.table.counts()[KIND][LEASED] == 3 + MAX_JOBS_PER_CLAIM
+    sv.live("u")
+    none_asked = sv.claims.claim_for("u", KIND, 0)  # at least one
+    assert none_asked.has_job and not none_asked.more
+    sv.close()
+
+
+def test_a_claim_hands_again_the_jobs_still_leased_to_the_asker(sv: Services) -> None:
+    sv.live("w")
+    sv.live("v")
+    first = sv.claims.claim_for("w", KIND, 2)
+    held = [first.job.job_id] + [j.job_id for j in first.more]
+    sv.claims.claim_for("v", KIND, 1)
+    again = sv.claims.claim_for("w", KIND, 4)  # the reply was lost: the same jobs, the same attempt, nothing new
+    assert [again.job.job_id] + [j.job_id for j in again.more] == held
+    assert [again.job.attempt] + [j.attempt for j in again.more] == [1, 1]
+    assert sv.table.counts()[KIND][LEASED] == 3
+    one = sv.claims.claim_for("w", KIND, 1)
+    assert one.job.job_id == held[0] and not one.more
+    sv.table.complete(held[0])
+    sv.table.complete(held[1])
+    fresh = sv.claims.claim_for("w", KIND, 1)
+    assert fresh.job.job_id not in held and fresh.job.attempt == 1
+
+
+def test_redelivery_renews_the_lease(tmp_path: Path) -> None:
+    sv = Services(tmp_path / "run", lease_s=5.0)
+    sv.live("w")
+    t0 = time.time()
+    sv.table.claim_many(KIND, "w", 5.0, 1, now=t0 - 100)  # a lease that would have lapsed long ago
+    reply = sv.claims.claim_for("w", KIND, 1)
+    assert reply.job.job_id == f"{KIND}-000000" and reply.job.attempt == 1
+    assert sv.liveness.requeue_lapsed() == []
+    assert sv.liveness.requeue_lapsed(now=time.time() + 6) == [f"{KIND}-000000"]
+    sv.close()
+
+
+def test_claims_need_liveliness_a_known_kind_and_a_running_store(sv: Services) -> None:
+    assert sv.claims.claim_for("w", KIND).reason == "no-liveliness"
+    assert sv.table.counts()[KIND][LEASED] == 0
+    sv.live("w", "render")
+    assert sv.claims.claim_for("w", KIND).reason == "no-liveliness"  # its token is for another kind
+    assert sv.claims.claim_for("w", "render").reason == f"no render jobs in run {RUN}"
+    sv.live("w")
+    sv.state.halt("the store failed: disk full")
+    assert sv.claims.claim_for("w", KIND).reason == "stopped: the store failed: disk full"
+    sv.state.stopped = None
+    while (reply := sv.claims.claim_for("w", KIND, 64)).has_job:
+        for job in [reply.job, *reply.more]:
+            sv.table.complete(job.job_id)
+    assert reply.reason == "done" and sv.claims.claim_for("w", "render").reason == "done"
+
+
+def test_claim_requests_are_checked_and_refusals_counted(sv: Services) -> None:
+    sv.live("w")
+    assert sv.claims.claim(Query(keys.claim(RUN, KIND), b"x" * 5000)).reason == "claim payload too large"
+    assert sv.claims.claim(Query(keys.claim(RUN, KIND), b"\xff\xff")).reason == "claim payload is not a ClaimRequest"
+    assert sv.claims.claim(claim_query("w", key_kind="render")).reason == "ClaimRequest needs worker_id and the kind of its key"
+    assert sv.claims.claim(claim_query("")).reason == "ClaimRequest needs worker_id and the kind of its key"
+    assert sv.claims.claim(claim_query("w\n")).reason == "ClaimRequest needs worker_id and the kind of its key"
+    assert sv.stats.rejected == {"claim_oversized": 1, "claim_malformed": 4}
+    assert sv.claims.claim(claim_query("w")).has_job
+
+
+def test_the_claim_thread_answers_and_drops_every_query(sv: Services) -> None:
+    sv.live("w")
+    queries = [claim_query("w"), Query(keys.claim(RUN, KIND), b"\xff\xff"), claim_query("nobody")]
+    sv.claims.serve(Queryable(queries), threading.Event())  # returns once the queryable is closed
+    replies = [pbm.ClaimReply.FromString(q.replies[0]) for q in queries]
+    assert all(q.dropped for q in queries)
+    assert replies[0].has_job and replies[1].reason == "claim payload is not a ClaimRequest" and replies[2].reason == "no-liveliness"
+
+
+# ---------------------------------------------------------------- liveness
+def test_only_the_holder_renews_a_lease(tmp_path: Path) -> None:
+    sv = Services(tmp_path / "run", lease_s=10.0)
+    old = time.time() - 100
+    a, b = sv.table.claim_many(KIND, "w", 10.0, 2, now=old)  # both leases lapsed
+    for job_id, worker in ((a.job_id, "w"), (b.job_id, "mallory")):
+        sv.liveness.on_lease(Query(keys.lease(RUN, job_id), pbm.Lease(job_id=job_id, worker_id=worker).SerializeToString()))
+    assert sv.liveness.requeue_lapsed() == [b.job_id]
+    assert sv.table.get(a.job_id).state == LEASED and sv.table.get(b.job_id).state == QUEUED
+    assert sv.stored({"/failures"}) == []  # requeued, not failed: nothing recorded
+    sv.close()
+
+
+def test_malformed_leases_are_refused_and_counted(sv: Services) -> None:
+    row = sv.table.claim(KIND, "w", 10.0, now=time.time() - 100)
+    lease = pbm.Lease(job_id=row.job_id, worker_id="w").SerializeToString()
+    sv.liveness.on_lease(Query(keys.lease(RUN, row.job_id), b"x" * 2000))
+    sv.liveness.on_lease(Query(keys.lease(RUN, row.job_id), b"\xff\xff"))
+    sv.liveness.on_lease(Query(keys.lease(RUN, "another-job"), lease))
+    assert sv.stats.rejected == {"lease_oversized": 1, "lease_malformed": 2}
+    assert sv.liveness.requeue_lapsed() == [row.job_id]  # none of them renewed it
+
+
+def test_a_lapsed_lease_on_the_last_attempt_fails_and_is_recorded(tmp_path: Path) -> None:
+    sv = Services(tmp_path / "run", max_attempts=1)
+    row = sv.table.claim(KIND, "w", 1.0, now=0.0)
+    assert sv.liveness.requeue_lapsed(now=2.0) == [row.job_id]
+    assert sv.table.get(row.job_id).state == FAILED
+    (failure,) = sv.stored({"/failures"})
+    assert (failure.job_id, failure.kind, failure.attempts, failure.error) == (row.job_id, KIND, 1, "lease lapsed")
+    sv.close()
+
+
+def test_liveliness_tracks_workers_and_a_delete_requeues_only_that_kind(sv: Services) -> None:
+    sv.table.add([NewJob("render-000000", "render", 0, 0, b"")])
+    sv.live("w")
+    sv.live("w", "render")
+    sv.live("v")
+    assert sv.alive == {("w", KIND), ("w", "render"), ("v", KIND)} and sv.workers == {"w": {KIND, "render"}, "v": {KIND}}
+    mine = sv.claims.claim_for("w", KIND).job.job_id
+    theirs = sv.claims.claim_for("v", KIND).job.job_id
+    render = sv.table.claim("render", "w", 10.0).job_id  # a kind this pipeline does not hand out
+    sv.liveness.on_alive(Query(keys.alive(RUN, KIND, "w"), kind=zenoh.SampleKind.DELETE))
+    assert sv.alive == {("w", "render"), ("v", KIND)} and sv.workers == {"w": {"render"}, "v": {KIND}}
+    assert sv.table.get(mine).state == QUEUED and sv.table.get(mine).attempts == 1
+    assert sv.table.get(theirs).state == LEASED and sv.table.get(render).state == LEASED
+    sv.liveness.on_alive(Query(keys.alive(RUN, "render", "w"), kind=zenoh.SampleKind.DELETE))
+    assert "w" not in sv.workers and sv.table.get(render).state == QUEUED
+
+
+# ---------------------------------------------------------------- results
+class StoringPipeline(NoopPipeline):
+    """A job's output is one message on /out (so results are written and fsynced)."""
+
+    def accept(self, row: Any, payload: bytes) -> Accepted:
+        return Accepted([("/out", pbm.SceneState(scene_index=row.index))], row.index + 1, [], images=1)
+
+
+def test_malformed_results_are_refused_and_counted(sv: Services) -> None:
+    sv.live("w")
+    job = sv.claims.claim_for("w", KIND).job
+    queries = [Query(keys.result(RUN, job.job_id), b"\xff\xff"),
+               result_query(job, ""),
+               Query(keys.result(RUN, "other-job"), pbm.Result(job_id=job.job_id, worker_id="w", attempt=1).SerializeToString()),
+               Query(keys.result(RUN, keys.RESULT_BATCH), pbm.ResultBatch().SerializeToString()),
+               result_query("nope", "w")]
+    sv.results.answer(queries)
+    acks = [ack_of(q) for q in queries]
+    assert [a.reason for a in acks] == ["payload is not a Result", "Result.job_id must match the key and name its worker",
+                                        "Result.job_id must match the key and name its worker",
+                                        f"a ResultBatch holds 1 to {MAX_JOBS_PER_CLAIM} results", "unknown job"]
+    assert not any(a.accepted for a in acks)
+    assert sv.stats.rejected == {"result_malformed": 4, "result_unknown_job": 1}
+    assert sv.table.get(job.job_id).state == LEASED
+
+
+def test_a_result_from_a_non_holder_is_refused(sv: Services) -> None:
+    sv.live("w")
+    job = sv.claims.claim_for("w", KIND).job
+    queries = [result_query(job, "mallory"), result_query(job, "mallory", status=pbm.Result.FATAL, error="boom"),
+               result_query(job, "w", attempt=2, status=pbm.Result.ERROR, error="stale")]
+    sv.results.answer(queries)
+    acks = [ack_of(q) for q in queries]
+    assert [a.reason for a in acks] == ["this worker was never granted this attempt",
+                                        "only the current lease holder may report a failure",
+                                        "only the current lease holder may report a failure"]
+    assert not any(a.accepted for a in acks) and sv.stats.rejected == {"result_not_holder": 3}
+    row = sv.table.get(job.job_id)
+    assert (row.state, row.worker, row.attempts) == (LEASED, "w", 1)
+
+
+def test_results_are_stored_with_one_fsync_per_batch_and_ack_the_next_jobs(tmp_path: Path, monkeypatch: Any) -> None:
+    sv = Services(tmp_path / "run", StoringPipeline(4))
+    sv.live("w")
+    reply = sv.claims.claim_for("w", KIND, 2)
+    jobs = [reply.job, *reply.more]
+    commits = []
+    real_commit = sv.writer.commit
+    monkeypatch.setattr(sv.writer, "commit", lambda: (commits.append(sv.writer.dirty), real_commit()))
+    queries = [result_query(jobs[0], "w", duration_s=0.5), result_query(jobs[1], "w", next_kind=KIND, next_max_jobs=2),
+               result_query(jobs[1], "w")]  # the same job twice in one batch
+    sv.results.answer(queries)
+    assert commits == [True]
+    acks = [ack_of(q) for q in queries]
+    assert acks[0].accepted and not acks[0].next.has_job
+    assert acks[1].accepted and [acks[1].next.job.index] + [j.index for j in acks[1].next.more] == [2, 3]
+    assert acks[2].accepted and acks[2].duplicate and acks[2].reason == "already done"
+    assert [sv.table.get(j.job_id).state for j in jobs] == [DONE, DONE] and sv.stats.images == 2
+    assert [m.scene_index for m in sv.stored({"/out"})] == [0, 1]
+    prov = [(p.job_id, p.worker_id, p.attempt) for p in sv.stored({"/provenance"})]
+    assert prov == [(jobs[0].job_id, "w", 1), (jobs[1].job_id, "w", 1)]
+    sv.close()
+
+
+def test_a_result_batch_gets_one_ack_per_result_and_the_holders_failure_counts(sv: Services) -> None:
+    sv.live("w")
+    reply = sv.claims.claim_for("w", KIND, 2)
+    a, b = reply.job, reply.more[0]
+    batch = pbm.ResultBatch(results=[pbm.Result(job_id=a.job_id, worker_id="w", attempt=1),
+                                     pbm.Result(job_id=b.job_id, worker_id="w", attempt=1, status=pbm.Result.FATAL, error="x\nboom",
+                                                next_kind=KIND)])
+    q = Query(keys.result(RUN, keys.RESULT_BATCH), batch.SerializeToString())
+    sv.results.answer([q])
+    back = pbm.ResultBatchAck.FromString(q.replies[0])
+    assert [(x.accepted, x.reason) for x in back.acks] == [(True, ""), (True, FAILED)]
+    assert back.next.has_job and back.next.job.index == 2
+    assert sv.table.get(a.job_id).state == DONE and sv.table.get(b.job_id).state == FAILED
+    (failure,) = sv.stored({"/failures"})
+    assert (failure.job_id, failure.error) == (b.job_id, "x\nboom")
+
+
+def test_a_stopped_coordinator_accepts_no_result(sv: Services) -> None:
+    sv.live("w")
+    job = sv.claims.claim_for("w", KIND).job
+    sv.state.halt("the store failed: disk full")
+    sv.state.halt("a later reason is not kept")
+    q = result_query(job, "w")
+    sv.results.answer([q])
+    assert ack_of(q).reason == "coordinator stopped: the store failed: disk full" and not ack_of(q).accepted
+    assert sv.table.get(job.job_id).state == LEASED
+
+
+def test_the_result_thread_takes_what_arrived_as_one_batch(sv: Services) -> None:
+    sv.live("w")
+    reply = sv.claims.claim_for("w", KIND, 3)
+    queries = [result_query(j, "w") for j in [reply.job, *reply.more]]
+    batches = []
+    real_answer = sv.results.answer
+    sv.results.answer = lambda batch: (batches.append(len(batch)), real_answer(batch))  # type: ignore[method-assign]
+    sv.results.serve(Queryable(queries), threading.Event())
+    assert batches == [3] and all(ack_of(q).accepted for q in queries)
+
+
+# ---------------------------------------------------------------- status, assets, store reads
+def test_status_counts_and_unserved_kinds(sv: Services) -> None:
+    sv.table.add([NewJob("render-000000", "render", 0, 0, b""), NewJob("train-000000", "train", 0, 0, b"")])
+    assert sv.status.unserved_kinds() == ["noop", "render", "train"]
+    sv.live("w")
+    sv.live("v", "render")
+    sv.claims.claim_for("w", KIND, 2)
+    assert sv.status.unserved_kinds() == ["train"]
+    st = sv.status.status()
+    assert st["run"] == RUN and st["counts"] == sv.table.counts()
+    assert st["counts"][KIND] == {QUEUED: 3, LEASED: 2, DONE: 0, FAILED: 0}
+    assert st["workers"] == {"v": ["render"], "w": [KIND]} and st["unserved_kinds"] == ["train"]
+    assert (st["stopped"], st["done"], st["images"], st["rejected"], st["failures"]) == (None, False, 0, {}, [])
+    assert list(st) == ["run", "counts", "workers", "images", "images_per_s", "images_per_s_steady", "rejected", "refused",
+                        "assets", "failures", "unserved_kinds", "stopped", "done"]
+    sv.state.halt("why")
+    q = Query(keys.status(RUN))
+    sv.status.on_status(q)
+    assert json.loads(q.replies[0])["stopped"] == "why"
+
+
+def test_assets_are_served_by_sha_and_refusals_counted(tmp_path: Path) -> None:
+    f = tmp_path / "mesh.obj"
+    f.write_bytes(b"v 0 0 0\n")
+    sha = hashlib.sha256(f.read_bytes()).hexdigest()
+    service = AssetService()
+    service.paths[sha] = f
+    stats = CoordinatorStats()
+    handler = AssetHandler(service, stats, Rejections(stats).reject)
+    ok, unknown = Query(f"factory/v1/{RUN}/asset/{sha}"), Query(f"factory/v1/{RUN}/asset/{'0' * 64}")
+    handler.on_asset(ok)
+    handler.on_asset(unknown)
+    assert ok.replies == [b"v 0 0 0\n"] and (stats.assets_served, stats.asset_bytes) == (1, 8)
+    assert unknown.errors == [b"no such asset in this run"]
+    f.write_bytes(b"changed")
+    changed = Query(f"factory/v1/{RUN}/asset/{sha}")
+    handler.on_asset(changed)
+    assert changed.errors and b"changed on disk" in changed.errors[0]
+    assert stats.rejected == {"asset_unknown": 1, "asset_unreadable": 1} and stats.assets_served == 1
+
+
+def test_store_reads_answer_each_query_and_name_what_they_serve(tmp_path: Path) -> None:
+    (tmp_path / "other").mkdir()
+    reads = StoreReadService(RUN, tmp_path, ["duck"], {"other": tmp_path / "other"})
+    assert [name for name, _ in reads.readers()] == [RUN, "other"]
+    bad, ckpt = Query(keys.store_read(RUN, "nonsense")), Query(keys.store_read(RUN, "checkpoint"))
+    stats = CoordinatorStats()
+    serve_queries(Queryable([bad, ckpt]), Rejections(stats).guard("store", reads.on_store_read), threading.Event())
+    assert bad.dropped and ckpt.dropped and not bad.replies and not ckpt.replies
+    assert bad.errors == [b"store/read/index, store/read/scene/<scene>, store/read/sample/<scene>/<view> or store/read/checkpoint"]
+    assert ckpt.errors == [f"run {tmp_path.name} holds no checkpoint".encode()]
+    stop = threading.Event()
+    stop.set()
+    late = Query(keys.store_read(RUN, "index"))
+    serve_queries(Queryable([late]), reads.on_store_read, stop)
+    assert not late.dropped  # a stopped service takes no query
+
+
+def test_guard_counts_and_swallows_callback_errors() -> None:
+    stats = CoordinatorStats()
+
+    def boom(_: Any) -> None:
+        raise ValueError("x")
+
+    Rejections(stats).guard("status", boom)(None)
+    assert stats.rejected == {"status_error": 1}
+
+
+# ---------------------------------------------------------------- the coordinator's wiring
+def test_the_coordinator_wires_one_table_and_shares_its_settings(tmp_path: Path) -> None:
+    cfg = parse_config(table_config(name="wired"))
+    coord = Coordinator(cfg, tmp_path, listen=[], pipeline=NoopPipeline(3), lease_s=5.0, max_payload_bytes=1234)
+    try:
+        assert coord.claims.table is coord.table is coord.results.table is coord.liveness.table is coord.status_service.table
+        assert coord.results.writer is coord.writer is coord.liveness.writer
+        assert coord.lease_s == 5.0 and coord.max_payload_bytes == 1234
+        coord.lease_s = 60.0
+        coord.max_payload_bytes = 1000
+        assert (coord.claims.lease_s, coord.liveness.lease_s, coord.results.max_payload_bytes) == (60.0, 60.0, 1000)
+        coord.liveness.on_alive(Query(keys.alive("wired", KIND, "w"), kind=zenoh.SampleKind.PUT))
+        assert coord.workers == {"w": {KIND}} and coord.unserved_kinds() == []
+        assert coord._claim_for("w", KIND).job.lease_s == 60.0
+        coord.results.state.halt("the store failed: test")
+        assert coord.stopped == "the store failed: test" and coord.status()["stopped"] == coord.stopped
+        assert coord._claim_for("w", KIND).reason == "stopped: the store failed: test"
+        assert not coord.wait(timeout_s=1)
+    finally:
+        coord.close()
+    with pytest.raises(ConfigError, match="was started as"):
+        Coordinator(cfg, tmp_path, listen=[], pipeline=NoopPipeline(4))
