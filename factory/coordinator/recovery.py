@@ -55,8 +55,9 @@ def recover_store(folder: Path, table: JobTable, pipeline: Any, stats: Coordinat
     for m in iter_messages(folder, {"/provenance", "/scene_state"}):
         if m.topic == "/provenance":
             done_ids.add(m.message.job_id)
-        else:
-            stored[f"{SIMULATE}-{m.message.scene_index:06d}"] = m.message
+        else:  # as our own class (the store's decoder makes a class of its own from the schema)
+            scene = pbm.SceneState.FromString(m.data)
+            stored[f"{SIMULATE}-{scene.scene_index:06d}"] = scene
     for jid in sorted(done_ids):
         row = table.get(jid)
         if row is None or row.state == DONE:

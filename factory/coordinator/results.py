@@ -142,7 +142,17 @@ class ResultService:
         if not batch.results or len(batch.results) > MAX_JOBS_PER_CLAIM:
             self.reject("result_malformed", f"batch of {len(batch.results)} results")
             return pbm.ResultAck(reason=f"a ResultBatch holds 1 to {MAX_JOBS_PER_CLAIM} results")
-        return [self.prepare_result(r.job_id, r.SerializeToString(), in_batch, askers) for r in batch.results]
+        out = []
+        for r in batch.results:  # one result's failure refuses that result only: the others stay atomic
+            try:
+                out.append(self.prepare_result(r.job_id, r.SerializeToString(), in_batch, askers))
+            except (OSError, sqlite3.OperationalError):
+                raise  # the store failed: the whole batch is refused and the coordinator stops
+            except Exception as exc:  # noqa: BLE001
+                self.reject("result_error", f"{r.job_id[:80]}: {exc!r}")
+                log.exception("result %s of a batch failed", r.job_id[:80])
+                out.append(pbm.ResultAck(reason=f"coordinator error: {exc}"))
+        return out
 
     def prepare_result(self, key_job_id: str, data: bytes, in_batch: set[str], askers: list[Asker] | None = None) -> Any:
         """Validate and write a result's messages (not yet durable). Returns an ack, or a
@@ -168,6 +178,9 @@ class ResultService:
             return pbm.ResultAck(accepted=True, duplicate=True, reason="already done")
         if row.state == FAILED:
             return pbm.ResultAck(accepted=False, reason="job already failed")
+        if res.status not in pbm.Result.Status.values():
+            self.reject("result_malformed", f"{res.job_id}: unknown status {res.status} from {res.worker_id!r}")
+            return pbm.ResultAck(reason=f"unknown Result.status {res.status}")
         holder = row.state == LEASED and row.worker == res.worker_id and row.attempts == res.attempt
         if res.status != pbm.Result.OK:
             if not holder:  # a stale or foreign error must not fail or requeue the job under its holder

@@ -32,6 +32,14 @@ def serve_queries(queryable: Any, serve: Serve, stop: threading.Event) -> None:
             query.drop()
 
 
+def _index(text: str) -> int | None:
+    """A scene or view index of a key: ASCII digits, at most a uint32 (None otherwise)."""
+    if not (0 < len(text) <= 10 and text.isascii() and text.isdigit()):
+        return None
+    value = int(text)
+    return value if value < 2**32 else None
+
+
 class StoreReadService:
     def __init__(self, run: str, folder: Path, class_names: list[str], serve_runs: dict[str, Path]) -> None:
         self.run = run
@@ -61,7 +69,8 @@ class StoreReadService:
         from factory.store.dataset import read_index, read_view, read_views
         from factory.store.reader import latest_checkpoint_bytes
 
-        parts = str(query.key_expr).split("/store/read/", 1)[1].split("/")
+        key = str(query.key_expr)
+        parts = key.split("/store/read/", 1)[1].split("/") if "/store/read/" in key else []
         if parts == ["index"]:
             index = read_index(folder)
             index["class_names"] = class_names or index["class_names"]
@@ -72,7 +81,7 @@ class StoreReadService:
                 query.reply_err(f"run {folder.name} holds no checkpoint".encode())
             else:
                 query.reply(query.key_expr, found[1])
-        elif len(parts) == 2 and parts[0] == "scene" and parts[1].isdigit():
+        elif len(parts) == 2 and parts[0] == "scene" and _index(parts[1]) is not None:
             scene = int(parts[1])
             out = pbm.RenderOutput(scene_index=scene)
             out.views.extend(v for _, v in sorted(read_views(folder, scene).items()))
@@ -80,7 +89,7 @@ class StoreReadService:
                 query.reply_err(f"no views of scene {scene}".encode())
             else:
                 query.reply(query.key_expr, out.SerializeToString())
-        elif len(parts) == 3 and parts[0] == "sample" and parts[1].isdigit() and parts[2].isdigit():
+        elif len(parts) == 3 and parts[0] == "sample" and _index(parts[1]) is not None and _index(parts[2]) is not None:
             view = read_view(folder, int(parts[1]), int(parts[2]))
             if view is None:
                 query.reply_err(f"no sample scene {parts[1]} view {parts[2]}".encode())

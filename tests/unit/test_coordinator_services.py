@@ -465,3 +465,30 @@ def test_the_coordinator_wires_one_table_and_shares_its_settings(tmp_path: Path)
         coord.close()
     with pytest.raises(ConfigError, match="was started as"):
         Coordinator(cfg, tmp_path, listen=[], pipeline=NoopPipeline(4))
+
+
+def test_a_restart_after_a_durable_but_unrecorded_scene_completes_it(tmp_path: Path) -> None:
+    """A crash after a simulate result was fsynced and before the job table said done: the
+    restart reads the stored scene back, marks the job done and queues its render job."""
+    from workers.scene.messages import scene_to_proto
+    from workers.simulate.physics import settle
+
+    cfg = parse_config(table_config(num_scenes=2))
+    first = Coordinator(cfg, tmp_path, listen=[])
+    row = first.table.claim("simulate", "w", 30.0)
+    assert row is not None
+    accepted = first.pipeline.accept(row, scene_to_proto(settle(cfg, row.index), seed=cfg.seed).SerializeToString())
+    for topic, msg in accepted.topics:
+        first.writer.write(topic, msg, accepted.log_time_ns)
+    first.writer.write("/provenance", pbm.Provenance(job_id=row.job_id, kind=row.kind, index=row.index, attempt=row.attempts,
+                                                     worker_id="w"), accepted.log_time_ns)
+    first.writer.commit()  # durable; the process dies before table.complete (the shard is left unfinished)
+    first.table.close()
+    again = Coordinator(cfg, tmp_path, listen=[])
+    try:
+        assert again.table.get(row.job_id).state == DONE
+        assert again.table.get("render-000000").state == QUEUED
+        assert again.stats.reconciled_jobs == 1
+    finally:
+        again.writer.finish()
+        again.table.close()
