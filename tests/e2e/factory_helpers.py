@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -113,3 +114,46 @@ def wait_for(pred, timeout_s: float, what: str, poll_s: float = 0.05):  # type: 
             return v
         time.sleep(poll_s)
     raise AssertionError(f"timed out after {timeout_s}s waiting for {what}")
+
+
+MESH_FOLDER_CONFIG = """
+name = "fetched"
+seed = 5
+num_scenes = 2
+[[objects]]
+path = "meshes/duck.obj"
+scale = 0.05
+collision = "meshes/duck_vhacd.obj"
+[[objects]]
+path = "meshes/soccerball.obj"
+scale = 0.07
+collision = "hull"
+[surface]
+kind = "table"
+size = [0.35, 0.35, 0.05]
+[camera]
+fx = 300.0
+fy = 300.0
+cx = 159.5
+cy = 119.5
+width = 320
+height = 240
+[cameras]
+look_at = [{ eye = [0.45, 0.0, 0.45], target = [0, 0, 0] }]
+[scene]
+objects = [2, 3]
+"""
+
+
+def mesh_folder_config(folder: Path) -> Path:
+    """Two pybullet_data meshes (with materials, textures, a collision file) copied to
+    folder/meshes and a config `fetched.toml` that names them by path; returns the mesh folder."""
+    import pybullet_data
+
+    src = Path(pybullet_data.getDataPath())
+    meshes = folder / "meshes"
+    meshes.mkdir(parents=True)
+    for name in ("duck.obj", "duck.mtl", "duckCM.png", "duck_vhacd.obj", "soccerball.obj", "soccerball.mtl", "colors16.png"):
+        shutil.copy(src / name, meshes / name)
+    (folder / "fetched.toml").write_text(MESH_FOLDER_CONFIG)
+    return meshes

@@ -16,8 +16,7 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT
-from factory_helpers import dataset, env, factory, free_endpoint, last_json, wait_for
-from test_assets import _meshes
+from factory_helpers import dataset, env, factory, free_endpoint, last_json, mesh_folder_config, wait_for
 
 from factory.config import load_config
 from factory.coordinator import Coordinator
@@ -80,32 +79,25 @@ def _reference(tmp_path: Path, cfg) -> dict:  # type: ignore[no-untyped-def]
     return dataset(tmp_path / "reference" / cfg.name)
 
 
-def _done(db: Path) -> int:
+def _jobs(db: Path, where: str, *args: str) -> int:
+    """Jobs of the run's table matching `where`, read while the coordinator writes it (-1: unreadable)."""
     try:
         with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1) as con:
-            return int(con.execute("SELECT COUNT(*) FROM jobs WHERE state='done'").fetchone()[0])
-    except sqlite3.Error:
-        return 0
-
-
-def _done_by(db: Path, worker: str) -> int:
-    try:
-        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1) as con:
-            return int(con.execute("SELECT COUNT(*) FROM jobs WHERE state='done' AND worker=?", (worker,)).fetchone()[0])
-    except sqlite3.Error:
-        return 0
-
-
-def _leased_to(db: Path, worker: str) -> int:
-    try:
-        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1) as con:
-            return int(con.execute("SELECT COUNT(*) FROM jobs WHERE state='leased' AND worker=?", (worker,)).fetchone()[0])
+            return int(con.execute(f"SELECT COUNT(*) FROM jobs WHERE {where}", args).fetchone()[0])
     except sqlite3.Error:
         return -1
 
 
+def _done_by(db: Path, worker: str) -> int:
+    return _jobs(db, "state='done' AND worker=?", worker)
+
+
+def _leased_to(db: Path, worker: str) -> int:
+    return _jobs(db, "state='leased' AND worker=?", worker)
+
+
 def _setup(tmp_path: Path, scenes: int):  # type: ignore[no-untyped-def]
-    meshes = _meshes(tmp_path)
+    meshes = mesh_folder_config(tmp_path)
     toml = tmp_path / "fetched.toml"
     toml.write_text(toml.read_text().replace("num_scenes = 2", f"num_scenes = {scenes}"))
     secure = tmp_path / "secure"
@@ -159,7 +151,7 @@ def test_a_partitioned_worker_host_is_requeued_rejoins_and_nothing_is_lost_or_do
     _ip("-n", cluster["w1"], "link", "set", cluster["link-w1"], "down")  # the partition
     # w1's session times out at the coordinator: its leased jobs go back to the queue
     wait_for(lambda: _leased_to(db, "w1") == 0, 120, "w1's jobs requeued")
-    w1_at_cut = _done_by(db, "w1")
+    w1_at_cut = wait_for(lambda: _done_by(db, "w1") if _done_by(db, "w1") > 0 else None, 10, "the table readable")
     _ip("-n", cluster["w1"], "link", "set", cluster["link-w1"], "up")  # healed
     # nobody else works yet: the run goes on only if w1 rejoins
     wait_for(lambda: _done_by(db, "w1") > w1_at_cut or coord.poll() is not None, 240,

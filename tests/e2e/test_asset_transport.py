@@ -12,54 +12,15 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pybullet_data
 import pytest
 import zenoh
 from conftest import ROOT
-from factory_helpers import dataset, env, free_endpoint
+from factory_helpers import dataset, env, free_endpoint, mesh_folder_config
 
 from factory.config import load_config
 from factory.coordinator import Coordinator
 from factory.transport.assets import asset_key, resolve_spec
 from factory.transport.session import make_config
-
-CONFIG = """
-name = "fetched"
-seed = 5
-num_scenes = 2
-[[objects]]
-path = "meshes/duck.obj"
-scale = 0.05
-collision = "meshes/duck_vhacd.obj"
-[[objects]]
-path = "meshes/soccerball.obj"
-scale = 0.07
-collision = "hull"
-[surface]
-kind = "table"
-size = [0.35, 0.35, 0.05]
-[camera]
-fx = 300.0
-fy = 300.0
-cx = 159.5
-cy = 119.5
-width = 320
-height = 240
-[cameras]
-look_at = [{ eye = [0.45, 0.0, 0.45], target = [0, 0, 0] }]
-[scene]
-objects = [2, 3]
-"""
-
-
-def _meshes(folder: Path) -> Path:
-    src = Path(pybullet_data.getDataPath())
-    meshes = folder / "meshes"
-    meshes.mkdir(parents=True)
-    for name in ("duck.obj", "duck.mtl", "duckCM.png", "duck_vhacd.obj", "soccerball.obj", "soccerball.mtl", "colors16.png"):
-        shutil.copy(src / name, meshes / name)
-    (folder / "fetched.toml").write_text(CONFIG)
-    return meshes
 
 
 def _isolated_worker(endpoint: str, hidden: Path, cache: Path) -> subprocess.Popen:
@@ -76,7 +37,7 @@ needs_unshare = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("unshar
 
 @needs_unshare
 def test_a_worker_without_the_files_fetches_them_and_makes_the_same_dataset(tmp_path):
-    meshes = _meshes(tmp_path)
+    meshes = mesh_folder_config(tmp_path)
     cfg = load_config(tmp_path / "fetched.toml")
     assert [len(o.files) for o in cfg.objects] == [4, 3]  # duck: obj, mtl, texture, collision
     endpoint = free_endpoint()
@@ -108,7 +69,7 @@ def test_a_worker_without_the_files_fetches_them_and_makes_the_same_dataset(tmp_
 
 @needs_unshare
 def test_a_file_changed_after_the_start_never_mixes_into_the_run(tmp_path):
-    meshes = _meshes(tmp_path)
+    meshes = mesh_folder_config(tmp_path)
     cfg = load_config(tmp_path / "fetched.toml")
     endpoint = free_endpoint()
     with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=2, backoff_base_s=0.05) as coord:
@@ -129,7 +90,7 @@ def test_a_file_changed_after_the_start_never_mixes_into_the_run(tmp_path):
 
 
 def test_the_worker_cache_is_bounded_and_checks_hashes(tmp_path, monkeypatch):
-    meshes = _meshes(tmp_path)
+    meshes = mesh_folder_config(tmp_path)
     cfg = load_config(tmp_path / "fetched.toml")
     monkeypatch.setenv("PHYSIM_CACHE", str(tmp_path / "cache"))
     from factory.transport import assets
