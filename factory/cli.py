@@ -135,10 +135,10 @@ def _summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
     summ = summarize(coord.folder)
     out = {
         "run": coord.run, "folder": str(coord.folder), "scenes": summ["scenes_rendered"], "images": summ["images"],
-        "labels": sum(summ["instances_per_class"].values()), "failures": len(st["failures"]),
+        "labels": sum(summ["instances_per_class"].values()), "failures": st["failed"],
         "dropped_objects": summ["dropped_objects"], "elapsed_s": round(elapsed_s, 2),
         "images_per_s": round(summ["images"] / elapsed_s, 2) if elapsed_s > 0 else 0.0, "rejected": st["rejected"],
-        "refused": st["refused"], "assets": st["assets"],
+        "refused": st["refused"], "assets": st["assets"], "cancelled": st["cancelled"],
         "objects": summ["settled_objects"], "solved_cameras": summ["solved_cameras"],
         "reference_matches": summ["reference_matches"], "visib_fract_histogram": summ["visib_fract_histogram"],
         "mean_visib_fract": round(summ["mean_visib_fract"], 3), "settle_steps": summ["settle_steps"],
@@ -149,14 +149,18 @@ def _summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
     for k in ("scenes", "images", "labels", "failures", "elapsed_s", "images_per_s"):
         t.add_row(k, str(out[k]))
     console.print(t)
-    for f in st["failures"]:
+    if st["cancelled"]:
+        console.print(f"[red]run {coord.run} was {st['cancelled']}[/]")
+    for f in st["failures"][:10]:
         console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {f['error'].strip().splitlines()[-1] if f['error'] else ''}")
+    if st["failed"] > 10:
+        console.print(f"[red]... {st['failed'] - 10} more failed jobs[/] (factory inspect {coord.folder})")
     return out
 
 
-def serve_locally(coord, n_workers: int, endpoint: str) -> dict:  # type: ignore[no-untyped-def]
+def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] = ()) -> dict:  # type: ignore[no-untyped-def]
     """Run a coordinator until its run is done, with `n_workers` local worker processes (0: only
-    workers that connect from elsewhere); the run's summary."""
+    workers that connect from elsewhere; `worker_args`: e.g. their --zenoh-config); the run's summary."""
     import subprocess
     import time
 
@@ -164,7 +168,7 @@ def serve_locally(coord, n_workers: int, endpoint: str) -> dict:  # type: ignore
     t0 = time.time()
     with coord:
         cmd = [sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--kinds", ",".join(coord.pipeline.kinds),
-               "--exit-when-done", "--run", coord.run]
+               "--exit-when-done", "--run", coord.run, *worker_args]
         for i in range(n_workers):
             workers.append(subprocess.Popen(cmd + ["--id", f"local-{coord.run}-{i}"], stdin=subprocess.DEVNULL))
         try:
@@ -241,13 +245,24 @@ def _cmd_certs(args: argparse.Namespace) -> int:
 def _cmd_coordinator(args: argparse.Namespace) -> int:
     import time
 
-    _secure_coordinator(args)
-    cfg, coord = _coordinator_from_args(args, args.listen)
+    if args.connect:  # submit the run to a fleet: join its router (the admin's client config) as a peer
+        if args.secure:
+            raise FactoryError("--secure DIR makes this coordinator the fleet's TLS router; to join one, give --connect "
+                               "with --zenoh-config (e.g. clients/admin.json5 of `factory certs`)")
+        if args.listen:
+            _secure_coordinator(args)
+    else:
+        _secure_coordinator(args)
+    cfg, coord = _coordinator_from_args(args, args.listen or [])
+    if args.connect:
+        coord.mode, coord.connect = "peer", [args.connect]
+    where = f"joined the router at {args.connect}" if args.connect else f"listening on {', '.join(args.listen)}"
     t0 = time.time()
     with coord:
-        console.print(f"coordinator for run [bold]{coord.run}[/] listening on {', '.join(args.listen)}; data in {coord.folder}")
+        console.print(f"coordinator for run [bold]{coord.run}[/] {where}; data in {coord.folder}")
         _progress(coord)
         out = _summary(coord, time.time() - t0)
+        coord.linger()  # workers still connected hear that the run is done before we go
         while args.keep_serving:
             time.sleep(1)
     print(json.dumps(out))
@@ -293,15 +308,28 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     return w.serve()
 
 
+def _client_session(connect: str, zenoh_config: str | None):  # type: ignore[no-untyped-def]
+    """A zenoh client session to a coordinator, or a clear error when none can be opened."""
+    import zenoh
+
+    from factory.transport.session import make_config
+
+    try:
+        return zenoh.open(make_config(mode="client", connect=[connect], config_file=zenoh_config))
+    except zenoh.ZError as exc:
+        raise FactoryError(f"cannot reach a coordinator at {connect}: {str(exc).splitlines()[0][:300]}") from exc
+
+
 def _cmd_status(args: argparse.Namespace) -> int:
     import zenoh
     from rich.table import Table
 
     from factory.transport import keys
-    from factory.transport.session import make_config, payload_bytes
+    from factory.transport.session import payload_bytes
 
-    with zenoh.open(make_config(mode="client", connect=[args.connect], config_file=args.zenoh_config)) as s:
-        replies = [json.loads(payload_bytes(r.ok)) for r in s.get(keys.status(args.run), timeout=5.0) if r.ok is not None]
+    with _client_session(args.connect, args.zenoh_config) as s:
+        replies = [json.loads(payload_bytes(r.ok)) for r in s.get(keys.status(args.run), timeout=5.0, target=zenoh.QueryTarget.ALL,
+                                                                 consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
     if not replies:
         console.print(f"[red]no coordinator answered at {args.connect}[/]")
         return 1
@@ -312,8 +340,12 @@ def _cmd_status(args: argparse.Namespace) -> int:
         for kind, c in sorted(st["counts"].items()):
             t.add_row(kind, *(str(c.get(s, 0)) for s in ("queued", "leased", "done", "failed")))
         console.print(t)
-        for f in st["failures"]:
+        if st.get("cancelled"):
+            console.print(f"[red]run {st['run']} was {st['cancelled']}[/]")
+        for f in st["failures"][:10]:
             console.print(f"[red]failed[/] {f['job_id']} ({f['attempts']} attempts): {f['error'].strip().splitlines()[0] if f['error'] else ''}")
+        if st.get("failed", 0) > 10:
+            console.print(f"[red]... {st['failed'] - 10} more failed jobs[/] (`factory inspect` on the run folder lists them)")
         if st["rejected"]:
             console.print(f"rejected messages: {st['rejected']}")
         if st.get("refused"):
@@ -323,6 +355,30 @@ def _cmd_status(args: argparse.Namespace) -> int:
                           f"(start one: factory worker --connect ... --kinds {kind})")
     if args.json:
         print(json.dumps(replies))
+    return 0
+
+
+def _cmd_cancel(args: argparse.Namespace) -> int:
+    import getpass
+
+    from factory.transport import keys
+    from factory.transport.session import payload_bytes
+
+    req = json.dumps({"reason": args.reason, "by": getpass.getuser()}).encode()
+    with _client_session(args.connect, args.zenoh_config) as s:
+        replies = list(s.get(keys.admin(args.run, "cancel"), payload=req, timeout=10.0))
+    answers = [json.loads(payload_bytes(r.ok)) for r in replies if r.ok is not None]
+    errors = [payload_bytes(r.err).decode(errors="replace") for r in replies if r.err is not None]
+    if not answers:
+        why = f": {'; '.join(errors)}" if errors else " (none there, or this user may not: cancelling needs the admin role)"
+        console.print(f"[red]no coordinator of run {args.run} at {args.connect} cancelled it[/]{why}")
+        return 1
+    for a in answers:
+        if a["already"]:
+            console.print(f"run [bold]{a['run']}[/]: nothing to cancel ({a['reason']})")
+        else:
+            console.print(f"run [bold]{a['run']}[/] {a['reason']}: {a['cancelled']} unfinished jobs failed")
+    print(json.dumps(answers))
     return 0
 
 
@@ -515,14 +571,18 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 
     budget = BUDGETS[args.budget]
     budget = replace(budget, scenes=args.scenes or budget.scenes, steps=args.steps or budget.steps)
-    listen = args.listen or [f"tcp/127.0.0.1:{_free_port()}"]
     if args.workers == 0 and not args.listen:
         raise FactoryError("--workers 0 needs --listen ENDPOINT for workers on other machines to connect to")
+    if args.listen or args.secure:  # an endpoint other hosts reach: TLS, credentials and ACL (or --insecure)
+        _secure_coordinator(args)
+    listen = args.listen or [f"tcp/127.0.0.1:{_free_port()}"]
+    worker_args = _local_worker_args(args)
 
     def generate(gcfg, pipe, data: Path) -> dict:  # type: ignore[no-untyped-def]
         """Each training set is a run of the factory: a coordinator, local and remote workers."""
-        coord = Coordinator(gcfg, data, listen=listen, pipeline=pipe)
-        summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"))
+        coord = Coordinator(gcfg, data, listen=listen, pipeline=pipe, zenoh_config=args.zenoh_config,
+                            refusals_file=getattr(args, "refusals_file", None))
+        summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"), worker_args)
         if summary["failures"]:
             raise FactoryError(f"run {gcfg.name}: {summary['failures']} jobs failed; see `factory inspect {data / gcfg.name}`")
         return summary
@@ -561,10 +621,12 @@ def _cmd_label(args: argparse.Namespace) -> int:
                             serve_runs=serve, lease_s=args.lease_s, zenoh_config=args.zenoh_config)
         summary = serve_locally(coord, args.workers, args.connect)
     else:
+        if args.listen or args.secure:  # an endpoint other hosts reach: TLS, credentials and ACL (or --insecure)
+            _secure_coordinator(args)
         listen = args.listen or [f"tcp/127.0.0.1:{_free_port()}"]
         coord = Coordinator(cfg, out.parent, listen=listen, pipeline=pipe, serve_runs=serve, lease_s=args.lease_s,
-                            zenoh_config=args.zenoh_config)
-        summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"))
+                            zenoh_config=args.zenoh_config, refusals_file=getattr(args, "refusals_file", None))
+        summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"), _local_worker_args(args))
     report = label_report(capture, out, cfg.class_names)
     (out / "label_report.json").write_text(json.dumps(report, indent=2))
     sheet = label_sheet_png(capture, out, out / "labels.png")
@@ -587,6 +649,23 @@ def _cmd_label(args: argparse.Namespace) -> int:
 
 
 ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")  # workers.train.model.ARCHS, without importing torch
+
+
+def security_opts(p: argparse.ArgumentParser) -> None:
+    """--secure/--mtls/--insecure of every command that serves a coordinator on --listen."""
+    p.add_argument("--secure", metavar="DIR", help="TLS, credentials and access control by role from DIR (made by `factory certs DIR`)")
+    p.add_argument("--mtls", action="store_true", help="with --secure: clients must also present a certificate of the CA")
+    p.add_argument("--insecure", action="store_true", help="serve a non-loopback endpoint without TLS, credentials and access control")
+
+
+def _local_worker_args(args: argparse.Namespace) -> list[str]:
+    """What local worker processes need to reach a --secure coordinator: the worker's client config."""
+    if not getattr(args, "secure", None):
+        return []
+    conf = Path(args.secure) / "clients" / "worker.json5"
+    if not conf.is_file():
+        raise FactoryError(f"{conf}: missing; local workers of a --secure coordinator use the `worker` user of `factory certs`")
+    return ["--zenoh-config", str(conf)]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -631,9 +710,9 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--keep-serving", action="store_true")
     co.add_argument("--resume", help="continue this run folder with the configuration and pipeline stored in it")
     co.add_argument("--zenoh-config", help="zenoh JSON5 file (see deploy/coordinator.json5)")
-    co.add_argument("--secure", metavar="DIR", help="TLS, credentials and access control by role from DIR (made by `factory certs DIR`)")
-    co.add_argument("--mtls", action="store_true", help="with --secure: clients must also present a certificate of the CA")
-    co.add_argument("--insecure", action="store_true", help="serve a non-loopback endpoint without TLS, credentials and access control")
+    co.add_argument("--connect", help="submit this run to a running fleet: join the zenoh router at this endpoint "
+                                      "(a secure one: --zenoh-config with the admin's client config)")
+    security_opts(co)
     co.set_defaults(func=_cmd_coordinator)
     ce = sub.add_parser("certs", help="a CA, the coordinator's certificate, users with roles and zenoh configs, for --secure")
     ce.add_argument("folder")
@@ -661,6 +740,12 @@ def build_parser() -> argparse.ArgumentParser:
     stp.add_argument("--json", action="store_true")
     stp.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, credentials)")
     stp.set_defaults(func=_cmd_status)
+    ca = sub.add_parser("cancel", help="cancel a run: its unfinished jobs fail with the reason (admin role)")
+    ca.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    ca.add_argument("--run", required=True)
+    ca.add_argument("--reason", default="", help="recorded with every cancelled job")
+    ca.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, the admin's credentials)")
+    ca.set_defaults(func=_cmd_cancel)
     ins = sub.add_parser("inspect", help="channels, counts, classes, label statistics, failures of a run")
     ins.add_argument("dir")
     ins.add_argument("--json", action="store_true", help="then the summary as one JSON line")
@@ -713,6 +798,8 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--workers", type=int, default=2, help="local worker processes per training set (0: remote workers only)")
     xp.add_argument("--listen", action="append", default=None,
                     help="coordinator endpoint for workers on other machines (default: a loopback port)")
+    xp.add_argument("--zenoh-config", help="zenoh JSON5 file of the training sets' coordinators (TLS, credentials, ACL)")
+    security_opts(xp)
     xp.add_argument("--methods", default=DEFAULT_TABLE1_METHODS,
                     help="table1: generators; table3: registration methods (default: all four)")
     xp.add_argument("--model", help="table3: a training run whose detector gives the second segmentation source")
@@ -740,6 +827,7 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--lease-s", type=float, default=30.0)
     lb.add_argument("--connect", help="join the zenoh router at this endpoint (workers connected to it do the jobs)")
     lb.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, credentials)")
+    security_opts(lb)
     lb.set_defaults(func=_cmd_label)
     sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
     sh.add_argument("dir")
@@ -752,7 +840,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    if getattr(args, "listen", "") is None and args.command not in ("label", "experiment"):  # those pick a free port
+    if (getattr(args, "listen", "") is None and args.command not in ("label", "experiment")  # those pick a free port
+            and not getattr(args, "connect", None)):  # a coordinator joining a router need not listen
         args.listen = ["tcp/127.0.0.1:7447"]
     try:
         return int(args.func(args))

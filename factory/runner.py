@@ -187,31 +187,48 @@ class Worker:
             k = min(k, self.max_jobs - self.jobs_done)
         return max(1, min(self.batch_max, k))
 
-    def _claim(self, session: zenoh.Session, kind: str) -> tuple[list[pbm.Job], str]:
+    def _claim(self, session: zenoh.Session, kind: str, retries: int = 3) -> tuple[list[pbm.Job], str]:
+        """Jobs of `kind` from every coordinator that answers (with `--run *`, each run of the
+        fleet's router answers: the jobs of all of them are held and done), or why there are
+        none: "done" only when every run that answered is done."""
         req = pbm.ClaimRequest(worker_id=self.worker_id, kind=kind, max_jobs=self._batch_size()).SerializeToString()
+        jobs: list[pbm.Job] = []
+        reasons: list[str] = []
+        declared = False
         try:
             # a claim answered after we stop waiting is not lost: the next claim gets it again
-            replies = session.get(keys.claim(self.run, kind), payload=req, timeout=CLAIM_TIMEOUT_S)
+            # every run's coordinator answers a claim on run "*": no consolidation (their replies
+            # would share the query's key), all of them asked
+            replies = session.get(keys.claim(self.run, kind), payload=req, timeout=CLAIM_TIMEOUT_S,
+                                  target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
             for reply in replies:
                 if reply.ok is None:
                     continue
                 msg = pbm.ClaimReply.FromString(payload_bytes(reply.ok))
                 if msg.has_job:
-                    jobs = [msg.job, *msg.more]
-                    for job in jobs:
+                    for job in (msg.job, *msg.more):
                         self._hold(job)
-                    return jobs, ""
-                if msg.reason == "no-liveliness" and msg.run:
+                        jobs.append(job)
+                elif msg.reason == "no-liveliness" and msg.run:
                     stale = self._tokens.pop((msg.run, kind), None)
                     if stale is not None:  # a restarted coordinator never saw it: declare again
                         stale.undeclare()
                     self._token(session, msg.run, kind)
-                    time.sleep(0.02)  # let the token reach the coordinator
-                    return self._claim(session, kind)
-                return [], msg.reason
+                    declared = True
+                else:
+                    reasons.append(msg.reason)
         except Exception as exc:  # noqa: BLE001 - no coordinator reachable right now
             log.debug("claim failed: %s", exc)
-        return [], "unreachable"
+        if jobs:
+            return jobs, ""
+        if declared:  # a run we had no token for: ask again once the token has reached it
+            if retries > 0:
+                time.sleep(0.02)
+                return self._claim(session, kind, retries - 1)
+            return [], "no-liveliness"
+        if not reasons:
+            return [], "unreachable"
+        return [], "done" if all(r == "done" for r in reasons) else next(r for r in reasons if r != "done")
 
     def _token(self, session: zenoh.Session, run: str, kind: str) -> None:
         if (run, kind) not in self._tokens:
@@ -241,8 +258,9 @@ class Worker:
                 self.jobs_done += 1
                 if self.max_jobs is not None and self.jobs_done >= self.max_jobs:
                     self.stop.set()
-                if queue and len(pending) < self._batch_size() and not self.stop.is_set():
-                    continue  # the batch is not full yet
+                if (queue and len(pending) < self._batch_size() and not self.stop.is_set()
+                        and queue[0].run == pending[-1][0].run):
+                    continue  # the batch is not full yet (a batch holds the results of one run)
             if pending:
                 more = not queue and self._wants_more()
                 queue += self._ship_pending(session, pending, ask=more)

@@ -42,7 +42,7 @@ class ClaimService:
                 return
             try:
                 reply = self.claim(query)
-                query.reply(query.key_expr, reply.SerializeToString())
+                query.reply(keys.claim(self.run, keys.last_segment(str(query.key_expr))), reply.SerializeToString())
             except Exception as exc:  # noqa: BLE001
                 self.reject("claim_error", repr(exc))
                 self.state.halt_on_storage(exc)

@@ -13,6 +13,7 @@ from typing import Any
 import zenoh
 
 from factory.config import SceneConfig
+from factory.coordinator.admin import AdminService
 from factory.coordinator.assets import AssetHandler
 from factory.coordinator.claims import ClaimService
 from factory.coordinator.common import MAX_PAYLOAD_BYTES, CoordinatorStats, Rejections, RunState, log
@@ -32,6 +33,8 @@ from schemas import physim_pb2 as pbm
 
 
 class Coordinator:
+    """One run's coordinator (see the package docstring for its services)."""
+
     def __init__(self, cfg: SceneConfig, out: Path, *, listen: list[str], mode: str = "router", lease_s: float = 10.0,
                  max_attempts: int = 3, backoff_base_s: float = 0.5, shard_bytes: int = 256 * 1024 * 1024,
                  max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Any = None, zenoh_config: str | None = None,
@@ -83,6 +86,7 @@ class Coordinator:
                                             assets=self.assets, refusals_file=refusals_file, state=self._state)
         self.store_reads = StoreReadService(self.run, self.folder, cfg.class_names, self.serve_runs)
         self.asset_handler = AssetHandler(self.assets, self.stats, rejections.reject)
+        self.admin = AdminService(self.run, self.table, record_failed=self.liveness.record_failed, reject=rejections.reject)
 
     # ---------------------------------------------------------------- settings the services share
     @property
@@ -132,6 +136,7 @@ class Coordinator:
         self._assets_q = s.declare_queryable(asset_key(run, "*"))
         self._decls.append(self._assets_q)
         self._store_queues.append((f"{run}-assets", self._assets_q, self._guard("asset", self.asset_handler.on_asset)))
+        self._decls.append(s.declare_queryable(keys.admin(run, "cancel"), self._guard("admin", self.admin.on_cancel)))
         self._events = s.declare_publisher(keys.events(run, "progress"))
         targets: list[tuple[str, Any, tuple[Any, ...]]] = [
             ("claims", self.claims.serve, (self._claims_q, self._stop)),
@@ -167,6 +172,15 @@ class Coordinator:
                 return False
             time.sleep(poll_s)
         return True
+
+    def linger(self, grace_s: float = 10.0, poll_s: float = 0.1) -> bool:
+        """After the run is done: keep answering until every live worker has left (a worker of
+        `--exit-when-done` leaves once its claims are answered "done"), at most `grace_s`, so
+        no worker is left asking a coordinator that is gone. True when all have left."""
+        deadline = time.time() + grace_s
+        while self._alive and time.time() < deadline:
+            time.sleep(poll_s)
+        return not self._alive
 
     def close(self) -> None:
         self._stop.set()

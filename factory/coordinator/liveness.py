@@ -90,12 +90,16 @@ class LivenessService:
     def record_failed(self, job_ids: list[str]) -> None:
         """A /failures record for each of these jobs that has now failed for good (a lapsed lease or
         a lost worker on its last attempt), as for a handler's error: `inspect` shows them all."""
-        for jid in job_ids:
-            row = self.table.get(jid)
-            if row is not None and row.state == FAILED:
+        rows = [r for r in (self.table.get(j) for j in job_ids) if r is not None and r.state == FAILED]
+        if not rows:
+            return
+        with self.store_lock:  # one commit (one fsync) for them all: a cancel may fail many
+            for row in rows:
                 failure = pbm.JobFailure(job_id=row.job_id, kind=row.kind, index=row.index, attempts=row.attempts,
                                          error=row.error or "")
-                with self.store_lock:
-                    self.writer.write("/failures", failure, int(time.time_ns()))
-                    self.writer.commit()
-                log.error("job %s failed after %d attempts: %s", row.job_id, row.attempts, row.error)
+                self.writer.write("/failures", failure, int(time.time_ns()))
+            self.writer.commit()
+        for row in rows[:20]:
+            log.error("job %s failed after %d attempts: %s", row.job_id, row.attempts, row.error)
+        if len(rows) > 20:
+            log.error("... and %d more jobs failed: %s", len(rows) - 20, rows[-1].error)

@@ -12,8 +12,11 @@ import zenoh
 
 from factory.coordinator.common import CoordinatorStats, RunState
 from factory.jobs.table import JobTable
+from factory.transport import keys
 from factory.transport.assets import AssetService
 from factory.transport.refusals import read_counts
+
+MAX_LISTED = 50  # failed jobs listed in a status object (all are counted; `factory inspect` shows every one)
 
 
 class StatusService:
@@ -42,9 +45,13 @@ class StatusService:
             "rejected": dict(st.rejected),
             "refused": read_counts(self.refusals_file),
             "assets": {"files": len(self.assets.paths), "served": st.assets_served, "bytes": st.asset_bytes},
-            "failures": [{"job_id": r.job_id, "attempts": r.attempts, "error": (r.error or "")[-2000:]} for r in self.table.failures()],
+            # the first MAX_LISTED failed jobs (a cancelled 100k-job run keeps status small), and how many
+            "failures": [{"job_id": r.job_id, "attempts": r.attempts, "error": (r.error or "")[-2000:]}
+                         for r in self.table.failures(MAX_LISTED)],
+            "failed": self.table.failed(),
             "unserved_kinds": self.unserved_kinds(),
             "stopped": self.state.stopped,
+            "cancelled": self.table.cancelled(),
             "done": self.table.unfinished() == 0,
         }
 
@@ -54,4 +61,4 @@ class StatusService:
         return sorted(k for k, c in self.table.counts().items() if c.get("queued", 0) and k not in served)
 
     def on_status(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, json.dumps(self.status()).encode())
+        query.reply(keys.status(self.run), json.dumps(self.status()).encode())  # this run's own key (a query may be for run *)

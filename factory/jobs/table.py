@@ -82,8 +82,38 @@ class JobTable:
 
     # -- lifecycle --
     def add(self, jobs: list[NewJob]) -> None:
+        """Queue new jobs (a job id already in the table is kept as it is). A cancelled run
+        takes no new jobs: a later stage, or a restart's initial jobs, are not added."""
         with self._lock:
-            self._add(jobs)
+            if self._cancelled() is None:
+                self._add(jobs)
+
+    def _cancelled(self) -> str | None:
+        row = self._db.execute("SELECT value FROM meta WHERE key='cancelled'").fetchone()
+        return row[0] if row else None
+
+    def cancelled(self) -> str | None:
+        """Why the run was cancelled (`cancel`), or None."""
+        with self._lock:
+            return self._cancelled()
+
+    def cancel(self, reason: str) -> list[str]:
+        """Fail every queued and leased job with `reason`, in one transaction, and take no new
+        jobs from now on (the run is over; its stored results stay). The ids cancelled."""
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                ids = [r[0] for r in self._db.execute("SELECT job_id FROM jobs WHERE state IN (?, ?) ORDER BY kind, idx",
+                                                      (QUEUED, LEASED))]
+                self._db.execute("UPDATE jobs SET state=?, error=?, lease_deadline=NULL WHERE state IN (?, ?)",
+                                 (FAILED, reason, QUEUED, LEASED))
+                self._db.execute("INSERT OR REPLACE INTO meta(key, value) VALUES ('cancelled', ?)", (reason,))
+                self._db.execute("COMMIT")
+            except BaseException:
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
+                raise
+            return ids
 
     def _add(self, jobs: list[NewJob]) -> None:
         self._db.executemany(
@@ -182,7 +212,8 @@ class JobTable:
             self._db.execute("BEGIN")
             try:
                 self._db.execute("UPDATE jobs SET state=?, done_at=?, lease_deadline=NULL WHERE job_id=?", (DONE, time.time(), job_id))
-                self._add(list(followups))
+                if self._cancelled() is None:  # (a result stored as the run was cancelled: done, nothing follows)
+                    self._add(list(followups))
                 self._db.execute("COMMIT")
             except BaseException:
                 if self._db.in_transaction:  # SQLite may have rolled back itself (a full disk)
@@ -243,10 +274,16 @@ class JobTable:
             out.setdefault(kind, dict.fromkeys(STATES, 0))[state] = n
         return out
 
-    def failures(self) -> list[JobRow]:
+    def failures(self, limit: int | None = None) -> list[JobRow]:
+        """Failed jobs in (kind, index) order, the first `limit` of them when given."""
         with self._lock:
-            ids = [r[0] for r in self._db.execute("SELECT job_id FROM jobs WHERE state=? ORDER BY kind, idx", (FAILED,))]
+            ids = [r[0] for r in self._db.execute("SELECT job_id FROM jobs WHERE state=? ORDER BY kind, idx LIMIT ?",
+                                                  (FAILED, -1 if limit is None else limit))]
             return [r for r in (self._get(j) for j in ids) if r is not None]
+
+    def failed(self) -> int:
+        with self._lock:
+            return int(self._db.execute("SELECT COUNT(*) FROM jobs WHERE state=?", (FAILED,)).fetchone()[0])
 
     def unfinished(self) -> int:
         with self._lock:

@@ -30,6 +30,11 @@ def store_read(run: str, *parts: str) -> str:
     return "/".join([f"{PREFIX}/{run}/store/read", *parts])
 
 
+def admin(run: str, verb: str) -> str:
+    """admin/<verb>: run administration (admin/cancel), allowed to the admin role only."""
+    return f"{PREFIX}/{run}/admin/{verb}"
+
+
 def events(run: str, topic: str) -> str:
     return f"{PREFIX}/{run}/events/{topic}"
 

@@ -29,6 +29,7 @@ PATTERNS = (
     ("tls_handshake", b"zenoh_link_tls::unicast: received corrupt message"),
     ("tls_handshake", b"zenoh_link_tls::unicast: received fatal alert"),
     ("tls_handshake", b"zenoh_link_tls::unicast: Can not accept TLS connection"),
+    ("tls_no_client_certificate", b"zenoh_link_tls::unicast: peer sent no certificates"),  # --mtls
 )
 _ACL = re.compile(rb" is unauthorized to (.+?) \((ingress|egress)\) on (\S+)")
 _USER = re.compile(rb"Username\(([^)]*)\)")

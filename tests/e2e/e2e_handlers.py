@@ -8,6 +8,12 @@ def always_fails(job: Any, ctx: dict[str, Any]) -> bytes:
     raise RuntimeError(f"deliberate failure in {job.job_id} attempt {job.attempt}")
 
 
+def naps(job: Any, ctx: dict[str, Any]) -> bytes:
+    """Holds its job for 3 s (long enough to cancel the run under it), then returns nothing."""
+    time.sleep(3)
+    return b""
+
+
 def sleeps(job: Any, ctx: dict[str, Any]) -> bytes:
     time.sleep(120)
     return b""

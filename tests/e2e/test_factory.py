@@ -124,7 +124,7 @@ def test_kill_9_coordinator_and_restart(tmp_path, reference):
         assert coord.returncode == 0, err.decode()[-3000:]
     finally:
         for p in (coord, worker):
-            if p.poll() is None:
+            if p is not None and p.poll() is None:
                 p.kill()
     folder = tmp_path / "runs" / "small"
     for path in shards(folder):
@@ -258,6 +258,74 @@ def test_a_job_failed_by_a_lost_worker_is_recorded_and_inspected(tmp_path):
     report = last_json(factory("inspect", str(tmp_path / "runs" / "small"), "--json").stdout)
     assert [f["job_id"] for f in report["failed_jobs"]] == ["simulate-000000"]
     assert "victim disappeared" in report["failed_jobs"][0]["error"]
+
+
+def test_factory_cancel_ends_a_run_and_a_restart_keeps_it_cancelled(tmp_path):
+    cfg_path = write_config(tmp_path, scenes=3)
+    ep = free_endpoint()
+    args = [sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg_path), "--out", str(tmp_path / "runs"), "--listen", ep]
+    coord = subprocess.Popen(args, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    worker = None
+    try:
+        wait_for(lambda: coord.poll() is not None or factory("status", "--connect", ep, "--run", "small", check=False).returncode == 0,
+                 60, "the coordinator answering")
+        worker = spawn_worker(ep, "slow", "--handler", "simulate=e2e_handlers:naps", "--exit-when-done")
+        db = tmp_path / "runs" / "small" / "jobs.sqlite"
+        wait_for(lambda: _states(db).get("leased", 0) == 1, 60, "a job leased", poll_s=0.05)
+        done = factory("cancel", "--connect", ep, "--run", "small", "--reason", "wrong table size")
+        (answer,) = last_json(done.stdout)
+        assert answer["cancelled"] == 3 and "wrong table size" in answer["reason"]  # the 3 simulate jobs (renders follow them)
+        out, err = coord.communicate(timeout=60)  # the run is over: the coordinator ends, failing
+        assert worker.wait(timeout=60) == 0  # told the run is done; its late result refused
+    finally:
+        for p in (coord, worker):
+            if p is not None and p.poll() is None:
+                p.kill()
+    assert coord.returncode == 1 and "wrong table size" in out + err
+    assert last_json(out)["failures"] == 3 and "wrong table size" in last_json(out)["cancelled"]
+    report = last_json(factory("inspect", str(tmp_path / "runs" / "small"), "--json").stdout)
+    assert len(report["failed_jobs"]) == 3 and all("wrong table size" in f["error"] for f in report["failed_jobs"])
+    # started again on the same folder: still cancelled, nothing queued again
+    again = factory("coordinator", "--config", str(cfg_path), "--out", str(tmp_path / "runs"), "--listen", free_endpoint(),
+                    check=False, timeout=60)
+    assert again.returncode == 1 and last_json(again.stdout)["failures"] == 3 and _states(db) == {"failed": 3}
+    nobody = factory("cancel", "--connect", free_endpoint(), "--run", "small", check=False, timeout=60)
+    assert nobody.returncode == 2 and "cannot reach a coordinator" in " ".join(nobody.stderr.split() + nobody.stdout.split())
+
+
+def test_one_fleet_serves_two_runs_at_once(tmp_path):
+    """A second run's coordinator joins the first one's router as a peer; workers of `--run *`
+    claim from both (each claim is answered by both runs), ship each run's results to it, and
+    end only when both runs are done. Each run's dataset equals the run made alone."""
+    a = load_config(write_config(tmp_path, name="a", scenes=2))
+    b = load_config(write_config(tmp_path, name="b", scenes=3, seed=22))
+    ep = free_endpoint()
+    with Coordinator(a, tmp_path / "fleet", listen=[ep]) as ca, \
+            Coordinator(b, tmp_path / "fleet", listen=[], mode="peer", connect=[ep]) as cb:
+        worker = subprocess.run([sys.executable, "-m", "factory.cli", "worker", "--connect", ep, "--exit-when-done", "--id", "w"],
+                                cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
+        assert worker.returncode == 0, worker.stderr[-3000:]
+        assert ca.is_done() and cb.is_done(), (ca.status()["counts"], cb.status()["counts"])
+        assert (ca.status()["images"], cb.status()["images"]) == (4, 6)
+        assert ca.status()["rejected"] == {} and cb.status()["rejected"] == {}
+    ep2 = free_endpoint()
+    with Coordinator(b, tmp_path / "alone-runs", listen=[ep2]) as c:
+        w = spawn_worker(ep2, "w2", "--exit-when-done")
+        assert c.wait(timeout_s=300)
+        w.wait(timeout=60)
+    assert dataset(tmp_path / "fleet" / "b") == dataset(tmp_path / "alone-runs" / "b")
+
+
+def _states(db) -> dict:  # type: ignore[no-untyped-def]
+    import sqlite3
+
+    con = sqlite3.connect(str(db))
+    try:
+        return dict(con.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state").fetchall())
+    except sqlite3.OperationalError:
+        return {}
+    finally:
+        con.close()
 
 
 def test_a_run_continues_from_its_folder_alone(tmp_path):
@@ -426,7 +494,7 @@ def test_kill_9_coordinator_at_640x480_on_lmo_where_every_result_crosses_a_chunk
         assert coord.returncode == 0, err.decode()[-3000:]
     finally:
         for p in (coord, worker):
-            if p.poll() is None:
+            if p is not None and p.poll() is None:
                 p.kill()
     folder = tmp_path / "runs" / "lmo"
     assert all(is_complete(p) for p in shards(folder))

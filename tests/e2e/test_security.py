@@ -81,6 +81,7 @@ def test_secure_coordinator_refuses_and_counts(tmp_path):
     coord = subprocess.Popen([sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg), "--out", str(tmp_path / "runs"),
                               "--listen", endpoint, "--secure", str(folder), "--keep-serving"],
                              cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    spawned: list[subprocess.Popen] = []
     try:
         def status(user: str = "admin") -> dict:
             try:
@@ -88,6 +89,11 @@ def test_secure_coordinator_refuses_and_counts(tmp_path):
                     got = _answers(s, keys.status("small"))
             except zenoh.ZError:  # not listening yet
                 return {}
+            return json.loads(got[0]) if got else {}
+
+        def status_of(run: str) -> dict:
+            with _client(folder, endpoint, "admin", users["admin"]) as s:
+                got = _answers(s, keys.status(run))
             return json.loads(got[0]) if got else {}
 
         wait_for(lambda: coord.poll() is not None or status(), 30, "the secure coordinator answering status")
@@ -114,17 +120,40 @@ def test_secure_coordinator_refuses_and_counts(tmp_path):
             assert _answers(w, keys.status("small")) == []
             assert _answers(w, keys.store_read("small", "index")) == []
 
+        # cancelling the run needs the admin role: the reader and the worker are refused
+        for user in ("reader", "worker"):
+            no = factory("cancel", "--connect", endpoint, "--run", "small", "--zenoh-config",
+                         str(folder / "clients" / f"{user}.json5"), check=False)
+            assert no.returncode == 1 and "admin role" in " ".join(no.stderr.split()), no.stderr
+
         def refused() -> dict:
             return status().get("refused", {})
 
         want = {"auth_missing_credentials", "auth_unknown_user", "auth_wrong_password", "tls_handshake",
                 "acl_denied_query_claim", "acl_denied_query_result", "acl_denied_query_asset", "acl_denied_put_lease",
-                "acl_denied_query_status", "acl_denied_query_store"}
+                "acl_denied_query_status", "acl_denied_query_store", "acl_denied_query_admin"}
         wait_for(lambda: want <= set(refused()), 10, f"refusals counted: {want}")
         st = status()
         assert "r" not in st["workers"] and st["counts"]["simulate"].get("leased", 0) == 0
+        # a run submitted to the fleet with the admin's credentials joins the router and is served;
+        # one submitted with a worker's is refused by the ACL (no worker ever sees it)
+        other, forged = write_config(tmp_path, name="other", scenes=1), write_config(tmp_path, name="forged", scenes=1)
+
+        def submit(cfg_path, user: str) -> subprocess.Popen:
+            spawned.append(subprocess.Popen([sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg_path), "--out",
+                                     str(tmp_path / "runs"), "--connect", endpoint, "--zenoh-config", str(folder / "clients" / f"{user}.json5")],
+                                    cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+            return spawned[-1]
+
+        submitted, refused_run = submit(other, "admin"), submit(forged, "worker")
+        wait_for(lambda: submitted.poll() is not None or bool(status_of("other")), 30, "the submitted run answering")
+        wait_for(lambda: any(k.startswith("acl_denied_declare") for k in refused()), 10, "the forged run's declarations refused")
+        assert status_of("forged") == {} and refused_run.poll() is None  # it waits, served by nobody
+        refused_run.kill()
+        refused_run.communicate()
+        time.sleep(1.0)  # its last refused messages counted
         before = refused()
-        # a worker with the worker role makes the run; it triggers no refusal
+        # a worker with the worker role makes both runs; it triggers no refusal
         worker = subprocess.run([sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--exit-when-done",
                                  "--zenoh-config", str(folder / "clients" / "worker.json5")],
                                 cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
@@ -132,12 +161,64 @@ def test_secure_coordinator_refuses_and_counts(tmp_path):
         st = status()
         assert st["done"] and st["images"] == 4 and not st["failures"] and st["rejected"] == {}
         assert refused() == before
+        out, err = submitted.communicate(timeout=60)
+        assert submitted.returncode == 0 and last_json(out)["images"] == 2, err[-3000:]
         # `factory status` with the reader's config shows the counts
         shown = factory("status", "--connect", endpoint, "--run", "small", "--json", "--zenoh-config",
                         str(folder / "clients" / "reader.json5"))
         assert last_json(shown.stdout)[0]["refused"]["auth_wrong_password"] >= 1
         assert "refused by the transport" in shown.stdout + shown.stderr
+        # the admin may cancel (here a finished run: nothing to cancel, and it stays finished)
+        ok = factory("cancel", "--connect", endpoint, "--run", "small", "--zenoh-config", str(folder / "clients" / "admin.json5"))
+        assert last_json(ok.stdout)[0] == {"run": "small", "cancelled": 0, "reason": "the run had already finished", "already": True}
+        assert status()["cancelled"] is None and status()["failed"] == 0
     finally:
+        for proc in spawned:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
         coord.terminate()
         out, err = coord.communicate(timeout=30)
     assert "factory.security: refused (auth_wrong_password)" in out + err
+
+
+@pytest.mark.slow
+def test_mutual_tls_needs_a_client_certificate_from_the_ca(tmp_path):
+    """--mtls: a client with the right credentials but no certificate of the CA gets no
+    session (counted as a TLS refusal); the worker's config from `factory certs --mtls`
+    carries its certificate and makes the run."""
+    folder = tmp_path / "sec"
+    factory("certs", str(folder), "--mtls")
+    users = dict(line.split(":") for line in (folder / "users.txt").read_text().split())
+    assert (folder / "clients" / "worker.crt").is_file()
+    endpoint = free_endpoint().replace("tcp/", "tls/")
+    cfg = write_config(tmp_path, scenes=1)
+    coord = subprocess.Popen([sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg), "--out", str(tmp_path / "runs"),
+                              "--listen", endpoint, "--secure", str(folder), "--mtls"],
+                             cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        def admin_status() -> dict:
+            conf = json.loads((folder / "clients" / "admin.json5").read_text())
+            conf["connect"] = {"endpoints": [endpoint]}
+            try:
+                with zenoh.open(zenoh.Config.from_json5(json.dumps(conf))) as s:
+                    got = _answers(s, keys.status("small"))
+            except zenoh.ZError:
+                return {}
+            return json.loads(got[0]) if got else {}
+
+        wait_for(lambda: coord.poll() is not None or admin_status(), 30, "the mTLS coordinator answering its admin")
+        with pytest.raises(zenoh.ZError):  # the CA trusted and the password right, but no client certificate
+            _client(folder, endpoint, "worker", users["worker"])
+        wait_for(lambda: admin_status().get("refused", {}).get("tls_no_client_certificate", 0) >= 1, 10, "the mTLS refusal counted")
+        worker = subprocess.run([sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--exit-when-done",
+                                 "--zenoh-config", str(folder / "clients" / "worker.json5")],
+                                cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
+        assert worker.returncode == 0, worker.stderr[-3000:]
+        out, err = coord.communicate(timeout=60)
+    finally:
+        if coord.poll() is None:
+            coord.kill()
+            coord.communicate()
+    assert coord.returncode == 0, err[-3000:]
+    assert last_json(out)["images"] == 2 and last_json(out)["failures"] == 0

@@ -16,6 +16,7 @@ from conftest import table_config
 
 from factory.config import parse_config
 from factory.coordinator import MAX_JOBS_PER_CLAIM, Coordinator, CoordinatorStats
+from factory.coordinator.admin import AdminService
 from factory.coordinator.assets import AssetHandler
 from factory.coordinator.claims import ClaimService
 from factory.coordinator.common import Rejections, RunState
@@ -98,6 +99,7 @@ class Services:
                                      max_payload_bytes=1 << 20)
         self.status = StatusService(RUN, self.table, self.stats, alive=self.alive, workers=self.workers,
                                     assets=AssetService(), refusals_file=None, state=self.state)
+        self.admin = AdminService(RUN, self.table, record_failed=self.liveness.record_failed, reject=reject)
 
     def live(self, worker: str, kind: str = KIND) -> None:
         self.liveness.on_alive(Query(keys.alive(RUN, kind, worker), kind=zenoh.SampleKind.PUT))
@@ -132,6 +134,58 @@ def result_query(job: pbm.Job | str, worker: str, attempt: int = 1, status: Any 
 def ack_of(q: Query) -> pbm.ResultAck:
     assert q.dropped and len(q.replies) == 1
     return pbm.ResultAck.FromString(q.replies[0])
+
+
+# ---------------------------------------------------------------- admin
+def test_cancel_fails_every_unfinished_job_and_the_run_takes_no_more(sv: Services) -> None:
+    sv.live("w")
+    first = sv.claims.claim_for("w", KIND).job
+    sv.results.answer([result_query(first, "w")])  # one job done before the cancel
+    held = sv.claims.claim_for("w", KIND).job  # one leased while the run is cancelled
+    q = Query(keys.admin(RUN, "cancel"), json.dumps({"reason": "wrong config", "by": "ops"}).encode())
+    sv.admin.on_cancel(q)
+    out = json.loads(q.replies[0])
+    assert out == {"run": RUN, "cancelled": 4, "reason": "cancelled by ops: wrong config", "already": False}
+    counts = sv.table.counts()[KIND]
+    assert (counts["done"], counts["failed"], counts["queued"], counts["leased"]) == (1, 4, 0, 0)
+    # the holder's late result is refused; nothing new is queued, claims say the run is done
+    late = result_query(held, "w")
+    sv.results.answer([late])
+    assert not ack_of(late).accepted and ack_of(late).reason == "job already failed"
+    sv.table.add([NewJob("noop-000099", KIND, 99, 0, b"")])
+    assert sv.table.get("noop-000099") is None
+    assert sv.claims.claim_for("w", KIND).reason == "done"
+    st = sv.status.status()
+    assert st["done"] and st["cancelled"] == "cancelled by ops: wrong config" and st["failed"] == 4
+    assert all(f["error"] == "cancelled by ops: wrong config" for f in st["failures"])
+    # a second cancel changes nothing; each cancelled job has its /failures record
+    again = Query(keys.admin(RUN, "cancel"), b"{}")
+    sv.admin.on_cancel(again)
+    assert json.loads(again.replies[0]) == {"run": RUN, "cancelled": 0, "reason": "already cancelled by ops: wrong config",
+                                            "already": True}
+    assert sorted(f.job_id for f in sv.stored({"/failures"})) == [f"{KIND}-{i:06d}" for i in range(1, 5)]
+
+
+def test_malformed_cancel_requests_are_refused_and_counted(sv: Services) -> None:
+    for payload, reason in ((b"\xff", "admin_malformed"), (b"[1]", "admin_malformed"), (b'{"reason": 3}', "admin_malformed"),
+                            (b"x" * 5000, "admin_oversized")):
+        before = sv.stats.rejected[reason]
+        q = Query(keys.admin(RUN, "cancel"), payload)
+        sv.admin.on_cancel(q)
+        assert q.errors and not q.replies and sv.stats.rejected[reason] == before + 1, payload[:10]
+    assert sv.stats.rejected == {"admin_malformed": 3, "admin_oversized": 1}
+    assert sv.table.cancelled() is None and sv.table.counts()[KIND]["queued"] == 5
+
+
+def test_status_lists_a_bounded_number_of_failures_and_counts_them_all(tmp_path: Path) -> None:
+    from factory.coordinator.status import MAX_LISTED
+
+    sv = Services(tmp_path / "run", n=MAX_LISTED + 30)
+    sv.admin.cancel("load test")
+    st = sv.status.status()
+    assert len(st["failures"]) == MAX_LISTED and st["failed"] == MAX_LISTED + 30
+    assert st["failures"][0]["job_id"] == f"{KIND}-000000"
+    sv.close()
 
 
 # ---------------------------------------------------------------- claims
@@ -389,7 +443,7 @@ def test_status_counts_and_unserved_kinds(sv: Services) -> None:
     assert st["workers"] == {"v": ["render"], "w": [KIND]} and st["unserved_kinds"] == ["train"]
     assert (st["stopped"], st["done"], st["images"], st["rejected"], st["failures"]) == (None, False, 0, {}, [])
     assert list(st) == ["run", "counts", "workers", "images", "images_per_s", "images_per_s_steady", "rejected", "refused",
-                        "assets", "failures", "unserved_kinds", "stopped", "done"]
+                        "assets", "failures", "failed", "unserved_kinds", "stopped", "cancelled", "done"]
     sv.state.halt("why")
     q = Query(keys.status(RUN))
     sv.status.on_status(q)
