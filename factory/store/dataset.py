@@ -9,7 +9,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 from typing import Any
 
-from factory.store.reader import iter_messages, read_metadata, shards
+from factory.store.reader import iter_messages, iter_shard, read_metadata, shards
 from schemas import physim_pb2 as pbm
 
 VIEW_TOPIC = re.compile(r"^/cam(\d+)/(rgb|depth|mask|labels)$")
@@ -77,26 +77,31 @@ def steps_distribution(steps: list[int], unsettled: int) -> dict[str, Any]:
             "max": int(a.max()), "mean": float(a.mean()), "at_bound_unsettled": unsettled}
 
 
-def summarize(folder: Path) -> dict[str, Any]:
-    """What `factory inspect` reports."""
+SUMMARY_VERSION = 1
+VISIB_BINS = 10
+
+
+def _shard_stats(path: Path) -> dict[str, Any]:
+    """What `summarize` needs of one shard, in a form that adds up over shards (JSON-able).
+    Images are counted, never decoded; labels, scene states and failures are parsed."""
+    import numpy as np
+
     channels: Counter[str] = Counter()
     schemas: dict[str, str] = {}
     scenes: set[int] = set()
-    settled_scenes: set[int] = set()
+    settled: set[int] = set()
     per_class_images: Counter[str] = Counter()
     per_class_instances: Counter[str] = Counter()
-    low_vis = 0
     visib: list[float] = []
     dropped: Counter[str] = Counter()
-    settled_objects = solved_cameras = reference_matches = 0  # test_distribution: cameras solved from reference poses
-    settle_steps: list[int] = []
-    unsettled = 0
+    low_vis = settled_objects = solved = matches = unsettled = 0
+    steps: list[int] = []
     failures = []
-    for m in iter_messages(folder):
+    for m in iter_shard(path, decode=False):
         channels[m.topic] += 1
         schemas[m.topic] = m.schema
         if m.topic.endswith("/labels"):
-            lab = m.message
+            lab = pbm.ViewLabels.FromString(m.data)
             scenes.add(lab.scene_index)
             seen = set()
             for o in lab.objects:
@@ -108,16 +113,86 @@ def summarize(folder: Path) -> dict[str, Any]:
                 low_vis += int(o.low_visibility)
             per_class_images.update(seen)
         elif m.topic == "/scene_state":
-            settled_scenes.add(m.message.scene_index)
-            dropped.update(d.reason for d in m.message.dropped)
-            settled_objects += sum(1 for o in m.message.objects if o.class_id != 0)  # not distractors
-            if m.message.settle_steps:  # 0: a scene that was not simulated here (imports, reconfigured)
-                settle_steps.append(m.message.settle_steps)
-                unsettled += int(not m.message.settled)
-            solved_cameras += m.message.solved_cameras
-            reference_matches += m.message.reference_matches
+            st = pbm.SceneState.FromString(m.data)
+            settled.add(st.scene_index)
+            dropped.update(d.reason for d in st.dropped)
+            settled_objects += sum(1 for o in st.objects if o.class_id != 0)  # not distractors
+            if st.settle_steps:  # 0: a scene that was not simulated here (imports, reconfigured)
+                steps.append(st.settle_steps)
+                unsettled += int(not st.settled)
+            solved += st.solved_cameras
+            matches += st.reference_matches
         elif m.topic == "/failures":
-            failures.append({"job_id": m.message.job_id, "attempts": m.message.attempts, "error": m.message.error})
+            f = pbm.JobFailure.FromString(m.data)
+            failures.append({"job_id": f.job_id, "attempts": f.attempts, "error": f.error})
+    return {"channels": dict(channels), "schemas": schemas, "scenes": sorted(scenes), "settled_scenes": sorted(settled),
+            "images_per_class": dict(per_class_images), "instances_per_class": dict(per_class_instances),
+            "visib_sum": float(np.sum(np.asarray(visib, np.float64))) if visib else 0.0, "visib_n": len(visib),
+            "visib_hist": visibility_histogram(visib, VISIB_BINS), "low_visibility": low_vis, "dropped": dict(dropped),
+            "settled_objects": settled_objects, "settle_steps": steps, "unsettled": unsettled, "solved_cameras": solved,
+            "reference_matches": matches, "failures": failures}
+
+
+def shard_stats(path: Path) -> dict[str, Any]:
+    """`_shard_stats` of a shard; a finished shard's are kept beside it (`.<shard>.summary.json`,
+    keyed by its size and mtime), so `factory inspect` reads each finished shard once: a
+    100,000-view run is summarised from small files. A shard still being written is read."""
+    from factory.store.reader import is_complete
+
+    if not is_complete(path):
+        return _shard_stats(path)
+    cache = path.with_name(f".{path.name}.summary.json")
+    st = path.stat()
+    key = [SUMMARY_VERSION, st.st_size, st.st_mtime_ns]
+    try:
+        cached = json.loads(cache.read_text())
+        if cached.get("key") == key:
+            return cached["stats"]
+    except (OSError, ValueError, KeyError, AttributeError):
+        pass
+    stats = _shard_stats(path)
+    try:  # (a read-only run folder is summarised all the same, just not kept)
+        tmp = cache.with_name(cache.name + ".tmp")
+        tmp.write_text(json.dumps({"key": key, "stats": stats}))
+        tmp.replace(cache)
+    except OSError:
+        pass
+    return stats
+
+
+def summarize(folder: Path) -> dict[str, Any]:
+    """What `factory inspect` reports."""
+    channels: Counter[str] = Counter()
+    schemas: dict[str, str] = {}
+    scenes: set[int] = set()
+    settled_scenes: set[int] = set()
+    per_class_images: Counter[str] = Counter()
+    per_class_instances: Counter[str] = Counter()
+    dropped: Counter[str] = Counter()
+    hist = [0] * VISIB_BINS
+    visib_sum, visib_n = 0.0, 0
+    low_vis = settled_objects = solved_cameras = reference_matches = unsettled = 0
+    settle_steps: list[int] = []
+    failures: list[dict[str, Any]] = []
+    for path in shards(folder):
+        s = shard_stats(path)
+        channels.update(s["channels"])
+        schemas.update(s["schemas"])
+        scenes.update(s["scenes"])
+        settled_scenes.update(s["settled_scenes"])
+        per_class_images.update(s["images_per_class"])
+        per_class_instances.update(s["instances_per_class"])
+        dropped.update(s["dropped"])
+        hist = [a + b for a, b in zip(hist, s["visib_hist"], strict=True)]
+        visib_sum += s["visib_sum"]
+        visib_n += s["visib_n"]
+        low_vis += s["low_visibility"]
+        settled_objects += s["settled_objects"]
+        settle_steps += s["settle_steps"]
+        unsettled += s["unsettled"]
+        solved_cameras += s["solved_cameras"]
+        reference_matches += s["reference_matches"]
+        failures += s["failures"]
     jobs = _job_counts(folder)
     recorded = {f["job_id"] for f in failures}
     failures += [f for f in _failed_jobs(folder) if f["job_id"] not in recorded]  # the job table knows every failed job
@@ -131,8 +206,8 @@ def summarize(folder: Path) -> dict[str, Any]:
         "images": channels.get("/cam0/rgb", 0) and sum(n for t, n in channels.items() if t.endswith("/rgb")),
         "images_per_class": dict(sorted(per_class_images.items())),
         "instances_per_class": dict(sorted(per_class_instances.items())),
-        "mean_visib_fract": sum(visib) / len(visib) if visib else 0.0,
-        "visib_fract_histogram": visibility_histogram(visib),
+        "mean_visib_fract": visib_sum / visib_n if visib_n else 0.0,
+        "visib_fract_histogram": hist,
         "low_visibility_labels": low_vis,
         "dropped_objects": dict(dropped),
         "settled_objects": settled_objects,

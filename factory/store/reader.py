@@ -47,32 +47,38 @@ def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool 
     through its summary's chunk index, so only the chunks that hold the range are read (a
     scene's views cost the same in a run of 10 or 100,000 scenes); a shard still being written
     or cut short is scanned."""
-    ranged = start_ns is not None or end_ns is not None
     for path in shards(folder):
-        factory = DecoderFactory()  # schema ids are per file, and the factory caches by id
-        decoders: dict[int, Any] = {}
-        with open(path, "rb") as f:
-            seeking = ranged and is_complete(path)
-            reader: Any = make_reader(f) if seeking else NonSeekingReader(f, record_size_limit=None)
-            try:
-                if seeking:
-                    found = reader.iter_messages(topics=sorted(topics) if topics else None, starting_at=start_ns,
-                                                 ending_before=end_ns, log_time_order=False)
-                else:
-                    found = reader.iter_messages(log_time_order=False)
-                for schema, channel, msg in found:
-                    if topics is not None and channel.topic not in topics:
-                        continue
-                    if ranged and not ((start_ns is None or msg.log_time >= start_ns) and (end_ns is None or msg.log_time < end_ns)):
-                        continue
-                    decoded = None
-                    if decode and schema is not None:
-                        if schema.id not in decoders:
-                            decoders[schema.id] = factory.decoder_for(channel.message_encoding, schema)
-                        decoded = decoders[schema.id](msg.data)
-                    yield StoredMessage(channel.topic, msg.log_time, schema.name if schema else "", msg.data, decoded)
-            except (McapError, EOFError, ValueError):
-                continue  # truncated tail: everything before it was returned
+        yield from iter_shard(path, topics, decode=decode, start_ns=start_ns, end_ns=end_ns)
+
+
+def iter_shard(path: Path, topics: set[str] | None = None, *, decode: bool = True,
+               start_ns: int | None = None, end_ns: int | None = None) -> Iterator[StoredMessage]:
+    """`iter_messages` of one shard file."""
+    ranged = start_ns is not None or end_ns is not None
+    factory = DecoderFactory()  # schema ids are per file, and the factory caches by id
+    decoders: dict[int, Any] = {}
+    with open(path, "rb") as f:
+        seeking = ranged and is_complete(path)
+        reader: Any = make_reader(f) if seeking else NonSeekingReader(f, record_size_limit=None)
+        try:
+            if seeking:
+                found = reader.iter_messages(topics=sorted(topics) if topics else None, starting_at=start_ns,
+                                             ending_before=end_ns, log_time_order=False)
+            else:
+                found = reader.iter_messages(log_time_order=False)
+            for schema, channel, msg in found:
+                if topics is not None and channel.topic not in topics:
+                    continue
+                if ranged and not ((start_ns is None or msg.log_time >= start_ns) and (end_ns is None or msg.log_time < end_ns)):
+                    continue
+                decoded = None
+                if decode and schema is not None:
+                    if schema.id not in decoders:
+                        decoders[schema.id] = factory.decoder_for(channel.message_encoding, schema)
+                    decoded = decoders[schema.id](msg.data)
+                yield StoredMessage(channel.topic, msg.log_time, schema.name if schema else "", msg.data, decoded)
+        except (McapError, EOFError, ValueError):
+            return  # truncated tail: everything before it was returned
 
 
 def latest_checkpoint_bytes(folder: Path) -> tuple[str, bytes] | None:

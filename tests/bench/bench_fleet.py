@@ -4,7 +4,10 @@
 - load: 100,000 queued no-op jobs, 16 worker processes: coordinator RSS at 10k, 50k and 100k
   jobs done (bounded), the dispatch rate per window (steady) and `status` query latency
   (< 200 ms) throughout;
-- asset fetch: MB/s of a mesh fetched from the coordinator over zenoh.
+- asset fetch: MB/s of a mesh fetched from the coordinator over zenoh;
+- inspect: `factory inspect` of a 100,000-view run (small images, 256 MB shards): the first
+  summary reads every finished shard once, later ones read the kept per-shard statistics
+  (target: seconds).
 
 Each measurement runs in a process of its own (`--child MODE`): zenoh's log set-up and the
 refusal counter are per process.
@@ -156,6 +159,52 @@ def child_assets() -> dict:
     return {"config": cfg.name, "files": files, "mb": round(mb, 2), "seconds": round(dt, 3), "mb_per_s": round(mb / dt, 1)}
 
 
+def child_inspect(n_views: int) -> dict:
+    """A run of n_views single-view scenes (80x60 images, as the store writes them), then
+    `factory inspect --json` on it: cold (every shard read) and warm (kept statistics)."""
+    import numpy as np
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    from factory.store.writer import ShardWriter
+    from schemas import physim_pb2 as pbm
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-inspect-")) / "big"
+    tmp.mkdir()
+    rng = np.random.default_rng(0)
+    mask = bytes(80 * 60 * 2)
+    t0 = time.perf_counter()
+    w = ShardWriter(tmp, metadata={"physim.run": {"run": "big", "class_names": json.dumps(["duck", "mug"])}})
+    for i in range(n_views):
+        ns = (i + 1) * 10**9
+        objs = [pbm.ObjectLabel(class_name=c, class_id=k + 1, px_count_visib=50, px_count_all=80, visib_fract=0.625)
+                for k, c in enumerate(("duck", "mug"))]
+        w.write("/scene_state", pbm.SceneState(scene_index=i, settle_steps=120, settled=True), ns)
+        w.write("/cam0/rgb", CompressedImage(format="png", data=rng.bytes(3000)), ns)  # (incompressible, as PNGs are)
+        w.write("/cam0/depth", RawImage(width=80, height=60, encoding="16UC1", step=160, data=rng.bytes(80 * 60 * 2)), ns)
+        w.write("/cam0/mask", RawImage(width=80, height=60, encoding="16UC1", step=160, data=mask), ns)
+        w.write("/cam0/labels", pbm.ViewLabels(scene_index=i, view_index=0, objects=objs), ns)
+        w.write("/provenance", pbm.Provenance(job_id=f"render-{i:06d}", index=i), ns)
+        if i % 500 == 499:
+            w.commit()
+    w.finish()
+    write_s = time.perf_counter() - t0
+    size_mb = sum(p.stat().st_size for p in tmp.glob("shard-*.mcap")) / 2**20
+    times = []
+    for _ in range(3):  # cold, then warm twice
+        t = time.perf_counter()
+        out = subprocess.run([sys.executable, "-m", "factory.cli", "inspect", str(tmp), "--json"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=3600)
+        times.append(round(time.perf_counter() - t, 2))
+        summ = json.loads([x for x in out.stdout.splitlines() if x.startswith("{")][-1])
+        assert summ["images"] == n_views and summ["scenes_rendered"] == n_views, summ["images"]
+    import shutil
+
+    shutil.rmtree(tmp.parent, ignore_errors=True)
+    return {"views": n_views, "shards": len(summ["shards"]), "mb": round(size_mb, 1), "write_s": round(write_s, 1),
+            "inspect_cold_s": times[0], "inspect_warm_s": times[1:]}
+
+
 def run_child(*args: str) -> dict:
     out = subprocess.run([sys.executable, __file__, "--child", *args], cwd=ROOT, capture_output=True, text=True, timeout=3600)
     lines = [x for x in out.stdout.splitlines() if x.startswith("{")]
@@ -170,7 +219,8 @@ def main() -> None:
     ap.add_argument("--load-jobs", type=int, default=100_000)
     ap.add_argument("--load-workers", type=int, default=16)
     ap.add_argument("--repeat", type=int, default=2, help="alternating plain/secure dispatch runs")
-    ap.add_argument("--only", choices=["security", "load", "assets"])
+    ap.add_argument("--inspect-views", type=int, default=100_000)
+    ap.add_argument("--only", choices=["security", "load", "assets", "inspect"])
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -181,6 +231,8 @@ def main() -> None:
             print(json.dumps(child_load(int(args.child[1]), int(args.child[2]))))
         elif mode == "assets":
             print(json.dumps(child_assets()))
+        elif mode == "inspect":
+            print(json.dumps(child_inspect(int(args.child[1]))))
         sys.stdout.flush()
         return
     out: dict = {"machine": f"{psutil.cpu_count()} cpus"}
@@ -202,6 +254,8 @@ def main() -> None:
         out["assets"] = run_child("assets")
     if args.only in (None, "load"):
         out["load"] = run_child("load", str(args.load_jobs), str(args.load_workers))
+    if args.only in (None, "inspect"):
+        out["inspect"] = run_child("inspect", str(args.inspect_views))
     print(json.dumps(out))
 
 

@@ -188,3 +188,54 @@ def test_a_time_range_reads_only_its_chunks(tmp_path, monkeypatch):
     read[0] = 0
     assert sum(1 for _ in iter_messages(tmp_path, {"/provenance"})) == 200  # unranged: everything
     assert read[0] >= size * 0.9
+
+
+def _labelled(folder: Path, scenes: range, *, max_bytes: int = 3000, w: ShardWriter | None = None) -> ShardWriter:
+    """Views with labels and scene states, over several shards."""
+    w = w or ShardWriter(folder, metadata={"physim.run": {"run": "t"}}, max_bytes=max_bytes)
+    for i in scenes:
+        ns = (i + 1) * 10**9
+        objs = [pbm.ObjectLabel(class_name=c, px_count_visib=10 + k, px_count_all=20, visib_fract=(10 + k) / 20,
+                                low_visibility=k == 0) for k, c in enumerate(("duck", "mug")[: 1 + i % 2])]
+        w.write("/cam0/labels", pbm.ViewLabels(scene_index=i, view_index=0, objects=objs), ns)
+        w.write("/cam0/rgb", CompressedImage(format="png", data=bytes(500)), ns)
+        w.write("/scene_state", pbm.SceneState(scene_index=i, settle_steps=100 + i, settled=i % 3 != 0), ns)
+        w.commit()
+    return w
+
+
+def test_summaries_of_finished_shards_are_kept_and_add_up(tmp_path):
+    """inspect's summary, read once per finished shard and then from the kept per-shard
+    statistics, equals the summary of every message read again; a rewritten shard is read anew;
+    the shard being written is always read."""
+    from factory.store.dataset import _shard_stats, summarize
+
+    w = _labelled(tmp_path, range(11))
+    w.max_bytes = 10**9  # the shard the last scene goes to stays open
+    _labelled(tmp_path, range(11, 12), w=w)
+    first = summarize(tmp_path)  # the last shard is still open: read, not kept
+    finished = [p for p in shards(tmp_path) if is_complete(p)]
+    assert len(finished) >= 2 and len(finished) < len(shards(tmp_path))
+    assert sorted(p.name for p in tmp_path.glob(".*.summary.json")) == sorted(f".{p.name}.summary.json" for p in finished)
+    assert first["scenes_rendered"] == 12 and first["images"] == 12 and first["scenes_settled"] == 12
+    assert first["instances_per_class"] == {"duck": 12, "mug": 6} and first["low_visibility_labels"] == 12
+    assert first["settle_steps"]["scenes"] == 12 and first["settle_steps"]["at_bound_unsettled"] == 4
+    assert sum(first["visib_fract_histogram"]) == 18
+    assert abs(first["mean_visib_fract"] - (12 * 0.5 + 6 * 0.55) / 18) < 1e-12
+    w.finish()
+    # a kept summary that is wrong shows (it is used), and one whose shard changed is not used
+    victim = finished[0]
+    cache = victim.with_name(f".{victim.name}.summary.json")
+    import json
+
+    kept = json.loads(cache.read_text())
+    assert kept["stats"] == json.loads(json.dumps(_shard_stats(victim)))
+    kept["stats"]["low_visibility"] += 1000
+    cache.write_text(json.dumps(kept))
+    assert summarize(tmp_path)["low_visibility_labels"] == 1012
+    import os
+
+    os.utime(victim, ns=(victim.stat().st_atime_ns, victim.stat().st_mtime_ns + 1))
+    again = summarize(tmp_path)
+    assert again["low_visibility_labels"] == 12
+    assert {k: v for k, v in again.items() if k != "shards"} == {k: v for k, v in first.items() if k != "shards"}
