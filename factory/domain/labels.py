@@ -71,13 +71,17 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int, origin
     return mask.astype(bool)
 
 
-def raster_window(uv: np.ndarray, faces: np.ndarray, width: int, height: int, pad: int) -> tuple[int, int, int, int] | None:
+def raster_window(uv: np.ndarray, faces: np.ndarray, width: int, height: int, pad: int,
+                  points: np.ndarray | None = None) -> tuple[int, int, int, int] | None:
     """The pixels (x0, y0, x1, y1) that can hold the silhouette of these faces, grown by pad and
     clipped to the image: rasterising and eroding there gives the same pixels as the whole
-    image (outside it the silhouette is empty, and the image border stays the border)."""
+    image (outside it the silhouette is empty, and the image border stays the border).
+    `points`: projected points that include every vertex of `faces` (e.g. all those in front
+    of the camera), bounded instead of finding the faces' own vertices: a window at least as
+    large, so the same pixels."""
     if not len(faces):
         return None
-    pts = uv[np.unique(faces)]
+    pts = uv[np.unique(faces)] if points is None else points
     lo = np.floor(pts.min(axis=0)).astype(int) - pad - 1
     hi = np.ceil(pts.max(axis=0)).astype(int) + pad + 2
     x0, y0 = max(0, int(lo[0])), max(0, int(lo[1]))
@@ -120,7 +124,7 @@ def label_object(
     visible = seg == body
     n_vis = int(visible.sum())
     occluded = 0
-    window = raster_window(uv_all, ok_faces, width, height, OCCLUSION_ERODE_PX) if box_a is not None else None
+    window = raster_window(uv_all, ok_faces, width, height, OCCLUSION_ERODE_PX, uv_front) if box_a is not None else None
     if window is not None:
         x0, y0, x1, y1 = window
         raster = rasterize(uv_all, ok_faces, x1 - x0, y1 - y0, (x0, y0))

@@ -3,7 +3,7 @@
   refusal counting that reads zenoh's log) vs plain TCP: <= 10% slower;
 - load: 100,000 queued no-op jobs, 16 worker processes: coordinator RSS at 10k, 50k and 100k
   jobs done (bounded), the dispatch rate per window (steady) and `status` query latency
-  (< 200 ms) throughout;
+  (< 200 ms) throughout; `render-load` the same with real simulate + render jobs at 160x120;
 - asset fetch: MB/s of a mesh fetched from the coordinator over zenoh;
 - inspect: `factory inspect` of a 100,000-view run (small images, 256 MB shards): the first
   summary reads every finished shard once, later ones read the kept per-shard statistics
@@ -45,9 +45,9 @@ def port() -> int:
         return int(s.getsockname()[1])
 
 
-def spawn_workers(ep: str, n: int, zenoh_config: str | None, prefix: str) -> list[subprocess.Popen]:
+def spawn_workers(ep: str, n: int, zenoh_config: str | None, prefix: str, kinds: str = "noop") -> list[subprocess.Popen]:
     extra = ["--zenoh-config", zenoh_config] if zenoh_config else []
-    return [subprocess.Popen([sys.executable, "-m", "factory.cli", "worker", "--connect", ep, "--kinds", "noop", "--exit-when-done",
+    return [subprocess.Popen([sys.executable, "-m", "factory.cli", "worker", "--connect", ep, "--kinds", kinds, "--exit-when-done",
                               "--id", f"{prefix}-{i}", *extra], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             for i in range(n)]
 
@@ -92,27 +92,29 @@ def child_dispatch(n_jobs: int, n_workers: int, secure: str | None) -> dict:
             "jobs_per_s": round(n_jobs / dt, 1), "refused": refused}
 
 
-def child_load(n_jobs: int, n_workers: int) -> dict:
-    """n_jobs queued no-op jobs, n_workers processes: RSS, rate and status latency over time."""
+def child_load(n_jobs: int, n_workers: int, real: bool = False) -> dict:
+    """n_jobs queued no-op jobs (real: n_jobs / 2 scenes of simulate + render jobs at 160x120,
+    one camera), n_workers processes: RSS, rate and status latency over time."""
     import zenoh
 
     from factory.transport.session import make_config
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-load-"))
     ep = f"tcp/127.0.0.1:{port()}"
-    cfg = parse_config(dict(CFG, name="fleet-load"))
+    cfg = parse_config(dict(CFG, name="fleet-render" if real else "fleet-load", num_scenes=max(1, n_jobs // 2)))
     me = psutil.Process()
     t_setup = time.perf_counter()
-    with Coordinator(cfg, tmp, listen=[ep], pipeline=NoopPipeline(n_jobs)) as coord:
+    n_jobs = 2 * cfg.num_scenes if real else n_jobs
+    with Coordinator(cfg, tmp, listen=[ep], pipeline=None if real else NoopPipeline(n_jobs)) as coord:
         queued_s = time.perf_counter() - t_setup
         rss_queued = me.memory_info().rss / 2**20
         with zenoh.open(make_config(mode="client", connect=[ep])) as s:
-            procs = spawn_workers(ep, n_workers, None, "load")
+            procs = spawn_workers(ep, n_workers, None, "load", "simulate,render" if real else "noop")
             marks = sorted({m for m in (10_000, 25_000, 50_000, 75_000, 100_000) if m <= n_jobs} | {n_jobs})
             samples, lat = [], []
             last_t, last_done = None, 0
             while marks:
-                done = coord.table.counts().get("noop", {}).get("done", 0)
+                done = sum(c.get("done", 0) for c in coord.table.counts().values())
                 lat.append(status_ms(s, coord.run))
                 now = time.perf_counter()
                 if last_t is None and done > 0:
@@ -128,8 +130,10 @@ def child_load(n_jobs: int, n_workers: int) -> dict:
             total_s = time.perf_counter() - t0
             for p in procs:
                 p.wait(timeout=120)
-    return {"jobs": n_jobs, "workers": n_workers, "enqueue_s": round(queued_s, 2), "rss_after_enqueue_mb": round(rss_queued, 1),
-            "samples": samples, "jobs_per_s": round(n_jobs / total_s, 1)}
+        images = coord.status()["images"]
+    return {"jobs": n_jobs, "kind": "simulate+render 160x120" if real else "noop", "workers": n_workers,
+            "enqueue_s": round(queued_s, 2), "rss_after_enqueue_mb": round(rss_queued, 1), "samples": samples,
+            "jobs_per_s": round(n_jobs / total_s, 1), **({"images": images, "images_per_s": round(images / total_s, 1)} if real else {})}
 
 
 def child_assets() -> dict:
@@ -220,7 +224,8 @@ def main() -> None:
     ap.add_argument("--load-workers", type=int, default=16)
     ap.add_argument("--repeat", type=int, default=2, help="alternating plain/secure dispatch runs")
     ap.add_argument("--inspect-views", type=int, default=100_000)
-    ap.add_argument("--only", choices=["security", "load", "assets", "inspect"])
+    ap.add_argument("--render-jobs", type=int, default=100_000, help="real simulate + render jobs of the render load")
+    ap.add_argument("--only", choices=["security", "load", "render-load", "assets", "inspect"])
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -228,7 +233,7 @@ def main() -> None:
         if mode == "dispatch":
             print(json.dumps(child_dispatch(int(args.child[1]), 2, args.child[2] if len(args.child) > 2 else None)))
         elif mode == "load":
-            print(json.dumps(child_load(int(args.child[1]), int(args.child[2]))))
+            print(json.dumps(child_load(int(args.child[1]), int(args.child[2]), len(args.child) > 3 and args.child[3] == "real")))
         elif mode == "assets":
             print(json.dumps(child_assets()))
         elif mode == "inspect":
@@ -254,6 +259,8 @@ def main() -> None:
         out["assets"] = run_child("assets")
     if args.only in (None, "load"):
         out["load"] = run_child("load", str(args.load_jobs), str(args.load_workers))
+    if args.only in (None, "render-load"):  # the same with real simulate + render jobs (2 per scene)
+        out["render_load"] = run_child("load", str(args.render_jobs), str(args.load_workers), "real")
     if args.only in (None, "inspect"):
         out["inspect"] = run_child("inspect", str(args.inspect_views))
     print(json.dumps(out))
