@@ -590,6 +590,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     methods = tuple(m for m in args.methods.split(",") if m)
     report = run_table1(cfg, real, Path(args.out), budget, generate, score_threshold=args.score_threshold,
                         arch=args.arch, pretrained=args.pretrained, methods=methods, white_balance=args.white_balance,
+                        reference_run=Path(args.reference) if args.reference else None,
                         progress=lambda m: console.print(f"[bold]table1[/]: {m}"))
     console.print((Path(args.out) / "table1.md").read_text())
     print(json.dumps(report))
@@ -810,6 +811,8 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"])
     xp.add_argument("--score-threshold", type=float, default=0.5)
     xp.add_argument("--white-balance", type=float, default=0.0, help="table1: white-balance augmentation probability")
+    xp.add_argument("--reference", help="table1: a run whose 6D poses test_distribution aims at (default: --real's own; "
+                                        "for a real run without poses, a `factory label` run of it)")
     xp.add_argument("--scenes", type=int, help="override the budget's scenes per training set")
     xp.add_argument("--steps", type=int, help="override the budget's training steps")
     xp.add_argument("--out", default="runs/experiment")

@@ -60,7 +60,11 @@ def _paired(rows: dict[str, dict[str, Any]], a: str, b: str) -> dict[str, float]
 
 def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, generate: Generate, *,
                score_threshold: float = 0.5, arch: str | None = None, pretrained: str = "imagenet",
-               methods: tuple[str, ...] = METHODS, progress: Any = None, white_balance: float = 0.0) -> dict[str, Any]:
+               methods: tuple[str, ...] = METHODS, progress: Any = None, white_balance: float = 0.0,
+               reference_run: Path | None = None) -> dict[str, Any]:
+    """Table I. `reference_run`: the 6D poses test_distribution aims its cameras at (default the
+    real run's own ground truth; for a real run without any, e.g. the APC shelf scene, a
+    `factory label` run of it: poses found by registration)."""
     from workers.train.data import LocalRun
     from workers.train.model import DEFAULT_ARCH
     from workers.train.trainer import TrainConfig, evaluate, load_model, train
@@ -76,7 +80,7 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
         if progress:
             progress(msg)
 
-    pipes = {m: make_pipeline(base, m, reference_run=real_run) for m in methods}  # bad input fails before any job
+    pipes = {m: make_pipeline(base, m, reference_run=reference_run or real_run) for m in methods}  # bad input fails before any job
     real_hist = _real_visibility(real_run)
     for method in methods:
         gcfg, pipe = pipes[method]

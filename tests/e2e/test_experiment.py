@@ -54,3 +54,31 @@ def test_table1_smoke(shared_data, tmp_path):
     assert d["low"] <= d["difference"] <= d["high"] and d["frames"] == 40
     assert "95% bootstrap" in (out / "table1.md").read_text() and report["best"] in methods
     assert set(report["timing_s"]["physics"]) == {"generate_s", "train_s", "evaluate_s"}
+
+
+def test_table1_reference_poses_come_from_another_run_when_asked(shared_data, tmp_path):
+    """--reference RUN: test_distribution aims at that run's 6D poses (the APC shelf scene has
+    none of its own: a `factory label` run of it has them). A run without any is refused, by
+    name, before any training set exists."""
+    real = tmp_path / "apc-real"
+    factory("import", "apc", str(shared_data / "apc" / "shelf-scene-0000"), "--out", str(real))
+    out = tmp_path / "t1"
+    bad = factory("experiment", "table1", "--config", str(ROOT / "examples" / "apc_shelf.toml"), "--real", str(real),
+                  "--budget", "smoke", "--out", str(out), check=False)
+    assert bad.returncode == 2 and "--reference" in bad.stderr and str(real) in " ".join(bad.stderr.split()).replace(" ", "")
+    assert not (out / "data").exists()
+    # a label run of the scene has a pose per accepted object and view: test_distribution aims at those
+    auto = tmp_path / "apc-auto"
+    factory("label", "--on", str(real), "--config", str(ROOT / "examples" / "apc_shelf.toml"), "--boxes", "gt",
+            "--out", str(auto), "--background", str(shared_data / "apc" / "bins" / "binB.ply"))
+    from dataclasses import replace
+
+    from factory.config import load_config
+    from factory.pipeline import load_reference_poses, make_pipeline
+
+    poses = load_reference_poses(auto)
+    assert {k: len(v) for k, v in poses.items()} == {"creativity_chenille_stems": 15, "kleenex_tissue_box": 15,
+                                                     "laugh_out_loud_joke_book": 15}
+    cfg = replace(load_config(ROOT / "examples" / "apc_shelf.toml"), num_scenes=1)
+    _, pipe = make_pipeline(cfg, "test_distribution", reference_run=auto)
+    assert len(pipe.references) == 45 and {r.class_name for r in pipe.references} == set(poses)
