@@ -364,7 +364,7 @@ def _cmd_cancel(args: argparse.Namespace) -> int:
     from factory.transport import keys
     from factory.transport.session import payload_bytes
 
-    req = json.dumps({"reason": args.reason, "by": getpass.getuser()}).encode()
+    req = json.dumps({"run": args.run, "reason": args.reason, "by": getpass.getuser()}).encode()
     with _client_session(args.connect, args.zenoh_config) as s:
         replies = list(s.get(keys.admin(args.run, "cancel"), payload=req, timeout=10.0))
     answers = [json.loads(payload_bytes(r.ok)) for r in replies if r.ok is not None]

@@ -13,6 +13,7 @@ import zenoh
 
 from factory.coordinator.common import Reject, log
 from factory.jobs.table import JobTable
+from factory.transport import keys
 from factory.transport.session import payload_bytes, payload_len
 
 MAX_ADMIN_BYTES = 4096
@@ -41,6 +42,12 @@ class AdminService:
         return {"run": self.run, "cancelled": len(ids), "reason": why, "already": False}
 
     def on_cancel(self, query: zenoh.Query) -> None:
+        """A cancel needs the exact key (a wildcard query such as factory/v1/** that reaches
+        this queryable cancels nothing) and a JSON payload naming this run."""
+        if str(query.key_expr) != keys.admin(self.run, "cancel"):
+            self.reject("admin_wildcard", str(query.key_expr)[:200])
+            query.reply_err(b"a cancel must name its run's admin/cancel key exactly")
+            return
         size = payload_len(query)
         if size > MAX_ADMIN_BYTES:
             self.reject("admin_oversized", f"{size} bytes")
@@ -53,6 +60,8 @@ class AdminService:
             reason, by = req.get("reason", ""), req.get("by", "")
             if not isinstance(reason, str) or not isinstance(by, str):
                 raise ValueError("reason and by must be strings")
+            if req.get("run") != self.run:
+                raise ValueError(f"the request names run {req.get('run')!r}, not {self.run!r}")
         except ValueError as exc:  # (json.JSONDecodeError and UnicodeDecodeError are ValueErrors)
             self.reject("admin_malformed", repr(exc)[:200])
             query.reply_err(f"malformed cancel request: {exc}".encode())

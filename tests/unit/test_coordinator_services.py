@@ -142,7 +142,7 @@ def test_cancel_fails_every_unfinished_job_and_the_run_takes_no_more(sv: Service
     first = sv.claims.claim_for("w", KIND).job
     sv.results.answer([result_query(first, "w")])  # one job done before the cancel
     held = sv.claims.claim_for("w", KIND).job  # one leased while the run is cancelled
-    q = Query(keys.admin(RUN, "cancel"), json.dumps({"reason": "wrong config", "by": "ops"}).encode())
+    q = Query(keys.admin(RUN, "cancel"), json.dumps({"run": RUN, "reason": "wrong config", "by": "ops"}).encode())
     sv.admin.on_cancel(q)
     out = json.loads(q.replies[0])
     assert out == {"run": RUN, "cancelled": 4, "reason": "cancelled by ops: wrong config", "already": False}
@@ -159,7 +159,7 @@ def test_cancel_fails_every_unfinished_job_and_the_run_takes_no_more(sv: Service
     assert st["done"] and st["cancelled"] == "cancelled by ops: wrong config" and st["failed"] == 4
     assert all(f["error"] == "cancelled by ops: wrong config" for f in st["failures"])
     # a second cancel changes nothing; each cancelled job has its /failures record
-    again = Query(keys.admin(RUN, "cancel"), b"{}")
+    again = Query(keys.admin(RUN, "cancel"), json.dumps({"run": RUN}).encode())
     sv.admin.on_cancel(again)
     assert json.loads(again.replies[0]) == {"run": RUN, "cancelled": 0, "reason": "already cancelled by ops: wrong config",
                                             "already": True}
@@ -167,13 +167,18 @@ def test_cancel_fails_every_unfinished_job_and_the_run_takes_no_more(sv: Service
 
 
 def test_malformed_cancel_requests_are_refused_and_counted(sv: Services) -> None:
-    for payload, reason in ((b"\xff", "admin_malformed"), (b"[1]", "admin_malformed"), (b'{"reason": 3}', "admin_malformed"),
-                            (b"x" * 5000, "admin_oversized")):
+    ok = json.dumps({"run": RUN}).encode()
+    for key, payload, reason in ((None, b"\xff", "admin_malformed"), (None, b"[1]", "admin_malformed"),
+                                 (None, b'{"run": "r", "reason": 3}', "admin_malformed"),
+                                 (None, b"{}", "admin_malformed"), (None, b'{"run": "other"}', "admin_malformed"),
+                                 (None, b"x" * 5000, "admin_oversized"),
+                                 # a wildcard query that meets the queryable (e.g. factory/v1/**) cancels nothing
+                                 (f"{keys.PREFIX}/{RUN}/**", ok, "admin_wildcard"), (f"{keys.PREFIX}/*/admin/cancel", ok, "admin_wildcard")):
         before = sv.stats.rejected[reason]
-        q = Query(keys.admin(RUN, "cancel"), payload)
+        q = Query(key or keys.admin(RUN, "cancel"), payload)
         sv.admin.on_cancel(q)
         assert q.errors and not q.replies and sv.stats.rejected[reason] == before + 1, payload[:10]
-    assert sv.stats.rejected == {"admin_malformed": 3, "admin_oversized": 1}
+    assert sv.stats.rejected == {"admin_malformed": 5, "admin_oversized": 1, "admin_wildcard": 2}
     assert sv.table.cancelled() is None and sv.table.counts()[KIND]["queued"] == 5
 
 
