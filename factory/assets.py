@@ -244,3 +244,62 @@ def hull_points(mesh: trimesh.Trimesh, limit: int = MAX_HULL_POINTS) -> np.ndarr
         chosen.append(k)
         dist = np.minimum(dist, np.linalg.norm(pts - pts[k], axis=1))
     return pts[chosen]
+
+
+LABEL_MESH_MIN_FACES = 4000  # a model with fewer faces is rasterised as it is
+LABEL_MESH_SAMPLES = 20000  # surface samples of the model for the distance check
+_raster_meshes: dict[tuple[str, float], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def label_raster_mesh(asset: PreparedAsset, tolerance_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) to rasterise the asset's silhouette with: the coarsest quadric
+    decimation (1/16, 1/8, 1/4, 1/2 of the faces) whose surface lies within `tolerance_mm`
+    of the model's both ways (the model's vertices and LABEL_MESH_SAMPLES surface samples
+    against the decimated surface, and the decimated vertices against the model), else the
+    model itself. Cached on disk by content hash and tolerance; deterministic."""
+    key = (asset.digest, float(tolerance_mm))
+    if key in _raster_meshes:
+        return _raster_meshes[key]
+    out: tuple[np.ndarray, np.ndarray] = (asset.vertices, asset.faces)
+    if tolerance_mm > 0 and len(asset.faces) >= LABEL_MESH_MIN_FACES:
+        path = cache_dir() / "label-meshes" / f"{asset.spec.name}-{asset.digest}-{tolerance_mm:g}mm.npz"
+        if path.is_file():
+            with np.load(path) as z:
+                out = (z["vertices"], z["faces"])
+        else:
+            out = _decimate_within(asset.vertices, asset.faces, tolerance_mm / 1000.0) or out
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.npz")
+            np.savez(tmp, vertices=out[0], faces=out[1])
+            os.replace(tmp, path)
+    _raster_meshes[key] = out
+    return out
+
+
+def _decimate_within(vertices: np.ndarray, faces: np.ndarray, tol_m: float) -> tuple[np.ndarray, np.ndarray] | None:
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces.astype(np.int32)))
+    model = o3d.t.geometry.RaycastingScene()
+    model.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    rng = np.random.default_rng(0)
+    tri = vertices[faces]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    pick = rng.choice(len(faces), LABEL_MESH_SAMPLES, p=area / area.sum())
+    a, b = rng.random((2, LABEL_MESH_SAMPLES, 1))
+    flip = (a + b) > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    samples = tri[pick, 0] + a * (tri[pick, 1] - tri[pick, 0]) + b * (tri[pick, 2] - tri[pick, 0])
+    probe = o3d.core.Tensor(np.vstack([vertices, samples]).astype(np.float32))
+    for k in (16, 8, 4, 2):
+        d = mesh.simplify_quadric_decimation(target_number_of_triangles=len(faces) // k)
+        dv, df = np.asarray(d.vertices, float), np.asarray(d.triangles, np.int64)
+        if not len(df):
+            continue
+        coarse = o3d.t.geometry.RaycastingScene()
+        coarse.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(d))
+        err = max(float(coarse.compute_distance(probe).numpy().max()),
+                  float(model.compute_distance(o3d.core.Tensor(dv.astype(np.float32))).numpy().max()))
+        if err <= tol_m:
+            return dv, df
+    return None

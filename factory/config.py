@@ -78,6 +78,10 @@ class RenderSettings:
     # scene per view, drawn from a pool of texture_pool textures made from the run's seed
     textures: bool = False
     texture_pool: int = 32
+    # labels: the visible fraction's silhouette raster uses a decimated model whose surface
+    # stays within this distance of the model's (0: always the full model); amodal boxes and
+    # visible masks never depend on it
+    label_mesh_tolerance_mm: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -437,7 +441,7 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         **{k: li.range(k, getattr(lbase, k)) for k in LightingRanges.__dataclass_fields__ if k != "enabled"},
     )
     re = top.sub("render")
-    re.unknown({"backend", "depth_noise", "color_jitter", "shadows", "textures", "texture_pool"})
+    re.unknown({"backend", "depth_noise", "color_jitter", "shadows", "textures", "texture_pool", "label_mesh_tolerance_mm"})
     render = RenderSettings(
         backend=re.string("backend", "auto", ("auto", "egl", "tiny")),
         depth_noise=re.boolean("depth_noise", False),
@@ -445,6 +449,7 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         shadows=re.boolean("shadows", True),
         textures=re.boolean("textures", False),
         texture_pool=re.integer("texture_pool", 32, minimum=1),
+        label_mesh_tolerance_mm=re.number("label_mesh_tolerance_mm", 0.3, minimum=0.0),
     )
     reality = _parse_reality(top.sub("reality"))
     distractors = _parse_distractors(top.sub("distractors"), seed)

@@ -116,18 +116,26 @@ def label_object(
     body: int,
     min_visible_fraction: float,
     min_visible_px: int,
+    raster_mesh: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> ObjectViewLabel:
-    """Labels of one object, from its mesh and the renderer's segmentation (body ids, -1 = none)."""
+    """Labels of one object, from its mesh and the renderer's segmentation (body ids, -1 = none).
+    `raster_mesh`: a decimated model (factory.assets.label_raster_mesh) whose silhouette stands
+    in for the model's when counting occluded pixels (the visible fraction); the amodal box and
+    the visible mask always come from the model and the segmentation."""
     T_cam_obj = invert(T_world_cam) @ T_world_obj
     uv_front, ok_faces, uv_all = project_mesh(vertices, faces, T_cam_obj, K, near)
+    if raster_mesh is not None and raster_mesh[1] is not faces:
+        r_front, r_faces, r_all = project_mesh(raster_mesh[0], raster_mesh[1], T_cam_obj, K, near)
+    else:
+        r_front, r_faces, r_all = uv_front, ok_faces, uv_all
     box_a = amodal_box(uv_front, width, height)
     visible = seg == body
     n_vis = int(visible.sum())
     occluded = 0
-    window = raster_window(uv_all, ok_faces, width, height, OCCLUSION_ERODE_PX, uv_front) if box_a is not None else None
+    window = raster_window(r_all, r_faces, width, height, OCCLUSION_ERODE_PX, r_front) if box_a is not None else None
     if window is not None:
         x0, y0, x1, y1 = window
-        raster = rasterize(uv_all, ok_faces, x1 - x0, y1 - y0, (x0, y0))
+        raster = rasterize(r_all, r_faces, x1 - x0, y1 - y0, (x0, y0))
         kernel = np.ones((2 * OCCLUSION_ERODE_PX + 1,) * 2, np.uint8)
         core = cv2.erode(raster.astype(np.uint8), kernel).astype(bool)
         s = seg[y0:y1, x0:x1]

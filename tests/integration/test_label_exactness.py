@@ -1,6 +1,8 @@
 """The labelling fast paths give the labels of the whole-image reference: every object of the
 example configurations, rendered by the real renderer, compared with a per-object silhouette
-rasterised over the whole image (the implementation before the fast paths)."""
+of the full model rasterised over the whole image (the implementation before the fast paths).
+Amodal and visible boxes are equal; the visible fraction is equal where the full model is
+rasterised and within 0.01 where a decimated model stands in for it (dense LM-O scans)."""
 
 from __future__ import annotations
 
@@ -49,8 +51,11 @@ CONFIGS = ["tabletop.toml", "lmo.toml"]
 
 @pytest.mark.parametrize("name", CONFIGS)
 def test_labels_equal_the_whole_image_reference(name, renderer, shared_data):
+    from factory.assets import label_raster_mesh
+
     cfg = load_config(ROOT / "examples" / name)
-    checked = 0
+    checked = decimated = 0
+    worst = 0.0
     for scene_index in range(2):
         scene = settle(cfg, scene_index)
         views = renderer.render_scene(cfg, scene_index, scene.objects)
@@ -65,6 +70,14 @@ def test_labels_equal_the_whole_image_reference(name, renderer, shared_data):
                 where = f"{name} scene {scene_index} view {v.view_index} object {obj.instance_id} ({obj.class_name})"
                 assert lab.amodal_box == box_a, where
                 assert lab.visible_box == box_v, where
-                assert lab.px_count_all == total and lab.visib_fract == fract, where
+                if label_raster_mesh(asset, cfg.render.label_mesh_tolerance_mm)[1] is asset.faces:
+                    assert lab.px_count_all == total and lab.visib_fract == fract, where
+                else:  # the decimated silhouette: within the issue's bound
+                    decimated += 1
+                    worst = max(worst, abs(lab.visib_fract - fract))
+                    assert abs(lab.visib_fract - fract) <= 0.01, (where, lab.visib_fract, fract)
                 checked += 1
     assert checked >= 16
+    if name == "lmo.toml":  # every LM-O scan is dense enough to be decimated
+        assert decimated == checked, (decimated, checked)
+    print(f"{name}: {checked} objects, {decimated} with a decimated silhouette, worst visible-fraction error {worst:.4f}")

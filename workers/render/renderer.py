@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pybullet as pb
 
-from factory.assets import cache_dir, prepare_asset
+from factory.assets import cache_dir, label_raster_mesh, prepare_asset
 from factory.config import SceneConfig, scene_camera_poses
 from factory.domain.camera import gl_projection, gl_view, linearize_depth, to_gl_list
 from factory.domain.labels import ObjectViewLabel, label_object
@@ -240,6 +240,7 @@ class Renderer:
                     T_world_cam=T_world_cam, K=intr.K, width=intr.width, height=intr.height, near=intr.near,
                     seg=seg, body=body, min_visible_fraction=cfg.scene.min_visible_fraction,
                     min_visible_px=cfg.scene.min_visible_px,
+                    raster_mesh=label_raster_mesh(asset, cfg.render.label_mesh_tolerance_mm),
                 ))
             if cfg.render.depth_noise:
                 depth_mm = noisy_depth(depth_mm, rng)
