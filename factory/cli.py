@@ -569,7 +569,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
         return _cmd_table3(args, cfg, real)
     from dataclasses import replace
 
-    budget = BUDGETS[args.budget]
+    budget = BUDGETS[args.budget].for_views(len(cfg.cameras))  # equal images whatever the rig (APC: 15 views)
     budget = replace(budget, scenes=args.scenes or budget.scenes, steps=args.steps or budget.steps)
     if args.workers == 0 and not args.listen:
         raise FactoryError("--workers 0 needs --listen ENDPOINT for workers on other machines to connect to")

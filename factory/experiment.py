@@ -33,17 +33,22 @@ TABLE_ORDER = ("uniform", "physics", "physics_light", "test_distribution")
 
 @dataclass(frozen=True)
 class Budget:
-    scenes: int
+    scenes: int  # per training set, for a rig of 4 views; `for_views` keeps the images equal
     steps: int
     min_size: int
     max_size: int
     batch: int = 4
 
+    def for_views(self, views: int) -> Budget:
+        """The scenes that make the same number of images (scenes x 4) with `views` cameras a
+        scene: 150 scenes of LM-O's 4 views and 40 of the APC shelf's 15 are both 600 images."""
+        return replace(self, scenes=max(1, -(-self.scenes * 4 // max(1, views))))
+
 
 BUDGETS = {
     "smoke": Budget(scenes=3, steps=8, min_size=240, max_size=320, batch=2),
     "small": Budget(scenes=60, steps=400, min_size=360, max_size=480),
-    # about 1 h 45 min on a 2-core CPU: 4 x (150 scenes = 600 images, 360 steps of 4 images at 480 px)
+    # about 1 h 45 min on a 2-core CPU: 4 x (600 images: 150 scenes x 4 views, 360 steps of 4 images at 480 px)
     "cpu": Budget(scenes=150, steps=360, min_size=480, max_size=640),
     "full": Budget(scenes=1000, steps=20000, min_size=480, max_size=640, batch=8),
 }
