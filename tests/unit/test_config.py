@@ -61,3 +61,14 @@ def test_apc_cam_info(shared_data):
 def test_missing_config_file(tmp_path: Path):
     with pytest.raises(ConfigError, match="no such configuration file"):
         load_config(tmp_path / "nope.toml")
+
+
+def test_table1_budgets_give_equal_images_whatever_the_rig():
+    from factory.experiment import BUDGETS
+
+    for name, views, scenes in (("lmo", 4, 150), ("apc_shelf", 15, 40)):
+        cfg = load_config(ROOT / "examples" / f"{name}.toml")
+        assert len(cfg.cameras) == views
+        b = BUDGETS["cpu"].for_views(len(cfg.cameras))
+        assert b.scenes == scenes and b.scenes * views == 600 and b.steps == BUDGETS["cpu"].steps
+    assert BUDGETS["smoke"].for_views(15).scenes == 1 and BUDGETS["cpu"].for_views(7).scenes * 7 >= 600
