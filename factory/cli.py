@@ -245,13 +245,10 @@ def _cmd_certs(args: argparse.Namespace) -> int:
 def _cmd_coordinator(args: argparse.Namespace) -> int:
     import time
 
-    if args.connect:  # submit the run to a fleet: join its router (the admin's client config) as a peer
-        if args.secure:
-            raise FactoryError("--secure DIR makes this coordinator the fleet's TLS router; to join one, give --connect "
-                               "with --zenoh-config (e.g. clients/admin.json5 of `factory certs`)")
-        if args.listen:
-            _secure_coordinator(args)
-    else:
+    if args.connect and args.secure:  # --connect submits the run to a fleet: a peer of its router
+        raise FactoryError("--secure DIR makes this coordinator the fleet's TLS router; to join one, give --connect "
+                           "with --zenoh-config (e.g. clients/admin.json5 of `factory certs`)")
+    if args.listen or not args.connect:
         _secure_coordinator(args)
     cfg, coord = _coordinator_from_args(args, args.listen or [])
     if args.connect:

@@ -123,8 +123,10 @@ def label_object(
     in for the model's when counting occluded pixels (the visible fraction); the amodal box and
     the visible mask always come from the model and the segmentation."""
     T_cam_obj = invert(T_world_cam) @ T_world_obj
-    uv_front, ok_faces, uv_all = project_mesh(vertices, faces, T_cam_obj, K, near)
-    if raster_mesh is not None and raster_mesh[1] is not faces:
+    decimated = raster_mesh is not None and raster_mesh[1] is not faces
+    # with a decimated raster the model's faces are never rasterised: only its vertices are projected
+    uv_front, ok_faces, uv_all = project_mesh(vertices, faces[:0] if decimated else faces, T_cam_obj, K, near)
+    if decimated:
         r_front, r_faces, r_all = project_mesh(raster_mesh[0], raster_mesh[1], T_cam_obj, K, near)
     else:
         r_front, r_faces, r_all = uv_front, ok_faces, uv_all
