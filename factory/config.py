@@ -593,7 +593,7 @@ def _parse_objects(top: _Fields, base_dir: Path) -> tuple[ObjectSpec, ...]:
             scale=_scale(f) if "scale" in entry else obj.scale,
         ))
     src = top.sub("objects_from")
-    src.unknown({"bop", "apc", "folder", "scale", "names", "density_kg_m3"})
+    src.unknown({"bop", "apc", "folder", "scale", "names", "density_kg_m3", "colors"})
     if src.table:
         objs.extend(_objects_from(src, base_dir))
     if not objs:
@@ -634,6 +634,28 @@ def _objects_from(src: _Fields, base_dir: Path) -> list[ObjectSpec]:
             out.append(ObjectSpec(name=mesh.stem, path=str(mesh), class_name=mesh.stem, scale=scale, density_kg_m3=density))
     if not out:
         raise src.error("bop/apc/folder", "found no mesh files")
+    return _with_colors(src, out)
+
+
+def _with_colors(src: _Fields, objs: list[ObjectSpec]) -> list[ObjectSpec]:
+    """`colors = { name = [r, g, b, a] }`: a colour for models that come without one (e.g. an
+    OBJ whose texture image is missing); every name must be one of the folder's objects."""
+    table = src.table.get("colors", {})
+    if not isinstance(table, dict):
+        raise src.error("colors", "must be a table of object name = [r, g, b, a]")
+    known = {o.name for o in objs}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise src.error("colors", f"no object named {', '.join(map(repr, unknown))}; objects: {', '.join(sorted(known))}")
+    sub = _Fields(src.source, f"{src.prefix}colors.", table)
+    out = []
+    for o in objs:
+        if o.name in table:
+            rgba = sub.vector(o.name, 4)
+            if not all(0.0 <= c <= 1.0 for c in rgba):
+                raise sub.error(o.name, f"colour components must be in 0..1, got {list(rgba)}")
+            o = replace(o, color=rgba)
+        out.append(o)
     return out
 
 

@@ -47,7 +47,25 @@ def test_examples_load(shared_data):
     lmo = load_config(ROOT / "examples" / "lmo.toml")
     assert len(lmo.objects) == 8 and lmo.intrinsics.fx == pytest.approx(572.4114)
     apc = load_config(ROOT / "examples" / "apc_shelf.toml")
-    assert len(apc.cameras) == 15 and apc.surface.kind == "shelf_bin"
+    assert len(apc.cameras) == 15 and apc.surface.kind == "shelf_bin" and apc.render.textures
+    colored = {o.name: o.color for o in apc.objects if o.color is not None}
+    assert colored == {"laugh_out_loud_joke_book": (0.8, 0.1, 0.1, 1.0)}
+
+
+def test_objects_from_colors_name_their_objects(shared_data):
+    import tomllib
+
+    path = ROOT / "examples" / "apc_shelf.toml"
+    data = tomllib.loads(path.read_text())
+    data["objects_from"]["apc"] = str(shared_data / "apc" / "objects")
+    for colors, field, needle in (({"no_such_book": [1, 0, 0, 1]}, "objects_from.colors", "'no_such_book'"),
+                                  ({"rawlings_baseball": [2.0, 0, 0, 1]}, "objects_from.colors.rawlings_baseball", "0..1"),
+                                  ({"rawlings_baseball": [1, 0]}, "objects_from.colors.rawlings_baseball", "")):
+        bad = copy.deepcopy(data)
+        bad["objects_from"]["colors"] = colors
+        with pytest.raises(ConfigError) as err:
+            parse_config(bad, source="apc.toml", base_dir=path.parent)
+        assert err.value.field == field and needle in str(err.value)
 
 
 def test_apc_cam_info(shared_data):
