@@ -413,6 +413,19 @@ def test_results_only_from_the_lease_holder(tmp_path):
         settled = scene_to_proto(settle(cfg, 0), seed=cfg.seed).SerializeToString()  # what a's attempt computed
         late = result(job.job_id, "a", 1, payload=settled)
         assert late.accepted and coord.table.get(job.job_id).state == "done"
+        # a partition's case: a's lease lapses, the requeued job is done by b, then a's late OK
+        # result of the same scene arrives: deduplicated, never stored twice (checked below)
+        coord.lease_s = 0.5
+        other = claim("a")
+        wait_for(lambda: coord.table.get(other.job_id).state == "queued", 10, "the second lease lapsed")
+        coord.lease_s = 60.0
+        again = claim("b")
+        assert again.job_id == other.job_id and again.attempt == 2
+        settled1 = scene_to_proto(settle(cfg, other.index), seed=cfg.seed).SerializeToString()
+        assert result(other.job_id, "b", 2, payload=settled1).accepted
+        assert coord.table.get(other.job_id).state == "done" and coord.table.get(other.job_id).worker == "b"
+        dup = result(other.job_id, "a", 1, payload=settled1)
+        assert dup.accepted and dup.duplicate
         for t in tokens:
             t.undeclare()
         worker = spawn_worker(endpoint, "real")
@@ -420,6 +433,8 @@ def test_results_only_from_the_lease_holder(tmp_path):
         worker.wait(timeout=30)
         report = coord.status()
     assert report["counts"]["render"]["done"] == 2 and not report["failures"], report["counts"]
+    states = dataset(tmp_path / "runs" / cfg.name)["states"]  # raises on any scene or view stored twice
+    assert sorted(states) == [0, 1]
 
 
 def test_a_full_disk_stops_the_coordinator_with_a_clear_error(tmp_path):
