@@ -172,17 +172,8 @@ def _face_texture(mesh: trimesh.Trimesh, rgba: np.ndarray, block: int = 4, level
 
 
 def _visual_mesh(mesh: trimesh.Trimesh, spec: ObjectSpec) -> trimesh.Trimesh:
-    visual = mesh.visual
-    if spec.color is None and isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and getattr(visual.material, "image", None) is not None:
-        return mesh
-    if spec.color is None and isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "vertex":
-        face_rgba = visual.vertex_colors[mesh.faces].astype(float).mean(axis=1).round().astype(np.uint8)
-    elif spec.color is None and isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "face":
-        face_rgba = visual.face_colors.astype(np.uint8)
-    else:
-        rgba = np.asarray(spec.color or _material_color(visual) or DEFAULT_RGBA, float)
-        face_rgba = np.tile((rgba * 255).round().astype(np.uint8), (len(mesh.faces), 1))
-    return _face_texture(mesh, face_rgba)
+    face_rgba = _face_colors(mesh, spec)
+    return mesh if face_rgba is None else _face_texture(mesh, face_rgba)
 
 
 def _material_color(visual: object) -> tuple[float, float, float, float] | None:
@@ -276,7 +267,56 @@ def label_raster_mesh(asset: PreparedAsset, tolerance_mm: float) -> tuple[np.nda
     return out
 
 
-def _decimate_within(vertices: np.ndarray, faces: np.ndarray, tol_m: float) -> tuple[np.ndarray, np.ndarray] | None:
+RENDER_MESH_MIN_FACES = 4000  # a model with fewer faces is drawn as it is
+RENDER_MESH_LEVELS = (64, 32, 16, 8, 4, 2)
+_render_objs: dict[tuple[str, float], str] = {}
+
+
+def render_visual_obj(asset: PreparedAsset, tolerance_mm: float) -> str:
+    """The OBJ the renderer draws the asset with: for a dense model coloured per vertex or per
+    face (e.g. the LM-O scans), the coarsest quadric decimation (1/64 .. 1/2 of the faces)
+    whose surface stays within `tolerance_mm` of the model's both ways (checked as for
+    `label_raster_mesh`), each face coloured as the model's nearest face; else (a textured or
+    small model, or tolerance 0) the asset's own OBJ. Drawing cost on a software GL grows with
+    the vertices, the pixels barely move: 0.5 mm is 0.4 px at LM-O's nearest camera (0.69 m,
+    fx 572). Cached on disk by content hash and tolerance; deterministic."""
+    key = (asset.digest, float(tolerance_mm))
+    if key in _render_objs:
+        return _render_objs[key]
+    out = asset.visual_obj
+    if tolerance_mm > 0 and len(asset.faces) >= RENDER_MESH_MIN_FACES:
+        folder = cache_dir() / "render-meshes" / f"{asset.spec.name}-{asset.digest}-{tolerance_mm:g}mm"
+        done = folder / "visual.obj"
+        if done.is_file():
+            out = str(done)
+        elif (face_rgba := _face_colors(load_mesh(asset.spec), asset.spec)) is not None:
+            coarse = _decimate_within(asset.vertices, asset.faces, tolerance_mm / 1000.0, RENDER_MESH_LEVELS)
+            if coarse is not None:
+                from scipy.spatial import cKDTree
+
+                dv, df = coarse
+                _, nearest = cKDTree(asset.vertices[asset.faces].mean(axis=1)).query(dv[df].mean(axis=1))
+                out = str(_write_obj(_face_texture(trimesh.Trimesh(dv, df, process=False), face_rgba[nearest]), folder))
+    _render_objs[key] = out
+    return out
+
+
+def _face_colors(mesh: trimesh.Trimesh, spec: ObjectSpec) -> np.ndarray | None:
+    """Per-face RGBA as `_visual_mesh` bakes them; None for a textured model (its UVs would
+    not survive decimation)."""
+    visual = mesh.visual
+    if spec.color is None and isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and getattr(visual.material, "image", None) is not None:
+        return None
+    if spec.color is None and isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "vertex":
+        return visual.vertex_colors[mesh.faces].astype(float).mean(axis=1).round().astype(np.uint8)
+    if spec.color is None and isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "face":
+        return visual.face_colors.astype(np.uint8)
+    rgba = np.asarray(spec.color or _material_color(visual) or DEFAULT_RGBA, float)
+    return np.tile((rgba * 255).round().astype(np.uint8), (len(mesh.faces), 1))
+
+
+def _decimate_within(vertices: np.ndarray, faces: np.ndarray, tol_m: float,
+                     levels: tuple[int, ...] = (16, 8, 4, 2)) -> tuple[np.ndarray, np.ndarray] | None:
     import open3d as o3d
 
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces.astype(np.int32)))
@@ -291,7 +331,7 @@ def _decimate_within(vertices: np.ndarray, faces: np.ndarray, tol_m: float) -> t
     a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
     samples = tri[pick, 0] + a * (tri[pick, 1] - tri[pick, 0]) + b * (tri[pick, 2] - tri[pick, 0])
     probe = o3d.core.Tensor(np.vstack([vertices, samples]).astype(np.float32))
-    for k in (16, 8, 4, 2):
+    for k in levels:
         d = mesh.simplify_quadric_decimation(target_number_of_triangles=len(faces) // k)
         dv, df = np.asarray(d.vertices, float), np.asarray(d.triangles, np.int64)
         if not len(df):

@@ -82,6 +82,10 @@ class RenderSettings:
     # stays within this distance of the model's (0: always the full model); amodal boxes and
     # visible masks never depend on it
     label_mesh_tolerance_mm: float = 0.3
+    # pixels: a dense vertex-coloured model is drawn by a decimation whose surface stays within
+    # this distance of the model's (0: always the full model); labels' amodal boxes still come
+    # from the full model
+    render_mesh_tolerance_mm: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -441,7 +445,8 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         **{k: li.range(k, getattr(lbase, k)) for k in LightingRanges.__dataclass_fields__ if k != "enabled"},
     )
     re = top.sub("render")
-    re.unknown({"backend", "depth_noise", "color_jitter", "shadows", "textures", "texture_pool", "label_mesh_tolerance_mm"})
+    re.unknown({"backend", "depth_noise", "color_jitter", "shadows", "textures", "texture_pool", "label_mesh_tolerance_mm",
+                "render_mesh_tolerance_mm"})
     render = RenderSettings(
         backend=re.string("backend", "auto", ("auto", "egl", "tiny")),
         depth_noise=re.boolean("depth_noise", False),
@@ -450,6 +455,7 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         textures=re.boolean("textures", False),
         texture_pool=re.integer("texture_pool", 32, minimum=1),
         label_mesh_tolerance_mm=re.number("label_mesh_tolerance_mm", 0.3, minimum=0.0),
+        render_mesh_tolerance_mm=re.number("render_mesh_tolerance_mm", 0.5, minimum=0.0),
     )
     reality = _parse_reality(top.sub("reality"))
     distractors = _parse_distractors(top.sub("distractors"), seed)

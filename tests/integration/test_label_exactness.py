@@ -81,3 +81,44 @@ def test_labels_equal_the_whole_image_reference(name, renderer, shared_data):
     if name == "lmo.toml":  # every LM-O scan is dense enough to be decimated
         assert decimated == checked, (decimated, checked)
     print(f"{name}: {checked} objects, {decimated} with a decimated silhouette, worst visible-fraction error {worst:.4f}")
+
+
+def test_decimated_render_meshes_move_labels_by_at_most_a_pixel(renderer, shared_data):
+    """LM-O's dense scans drawn by their decimations (`render_mesh_tolerance_mm`, 0.5 mm) against
+    the full models, same scenes and cameras: every visible box within 1 px, every visible
+    fraction within 0.01, amodal boxes equal (they come from the full model either way), and
+    the models are drawn with at most a quarter of their faces."""
+    from dataclasses import replace
+
+    from factory.assets import render_visual_obj
+
+    cfg = load_config(ROOT / "examples" / "lmo.toml")
+    full = replace(cfg, render=replace(cfg.render, render_mesh_tolerance_mm=0.0))
+    assert cfg.render.render_mesh_tolerance_mm == 0.5
+    for spec in cfg.objects:
+        asset = prepare_asset(spec)
+        drawn = render_visual_obj(asset, 0.5)
+        assert drawn != asset.visual_obj and render_visual_obj(asset, 0.0) == asset.visual_obj, spec.name
+        import trimesh
+
+        assert len(trimesh.load(drawn, force="mesh", process=False).faces) <= len(asset.faces) // 4, spec.name
+    checked, worst_box, worst_fract = 0, 0.0, 0.0
+    for scene_index in range(4):
+        scene = settle(cfg, scene_index)
+        fast = renderer.render_scene(cfg, scene_index, scene.objects)
+        exact = renderer.render_scene(full, scene_index, scene.objects)
+        for vf, ve in zip(fast, exact):
+            for a, b in zip(vf.labels, ve.labels):
+                where = f"scene {scene_index} view {vf.view_index} object {a.instance_id} ({a.class_name})"
+                assert a.amodal_box == b.amodal_box, where
+                assert (a.visible_box is None) == (b.visible_box is None), where
+                if a.visible_box is not None:
+                    d = float(np.abs(np.subtract(a.visible_box, b.visible_box)).max())
+                    worst_box = max(worst_box, d)
+                    assert d <= 1.0, (where, a.visible_box, b.visible_box)
+                worst_fract = max(worst_fract, abs(a.visib_fract - b.visib_fract))
+                assert abs(a.visib_fract - b.visib_fract) <= 0.01, (where, a.visib_fract, b.visib_fract)
+                checked += 1
+    assert checked >= 48
+    print(f"decimated render meshes: {checked} objects, worst visible-box shift {worst_box:.0f} px, "
+          f"worst visible-fraction change {worst_fract:.4f}")

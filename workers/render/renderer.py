@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pybullet as pb
 
-from factory.assets import cache_dir, label_raster_mesh, prepare_asset
+from factory.assets import cache_dir, label_raster_mesh, prepare_asset, render_visual_obj
 from factory.config import SceneConfig, scene_camera_poses
 from factory.domain.camera import gl_projection, gl_view, linearize_depth, to_gl_list
 from factory.domain.labels import ObjectViewLabel, label_object
@@ -92,7 +92,7 @@ class Renderer:
         self.client = pb.connect(pb.DIRECT)
         self.backend = "tiny"
         self._plugin = -1
-        self._pool: dict[str, list[int]] = {}  # asset digest -> bodies
+        self._pool: dict[tuple[str, str], list[int]] = {}  # (asset digest, OBJ drawn) -> bodies
         self._surfaces: dict[str, list[tuple[int, list[float], list[float]]]] = {}  # spec -> (body, pos, quat)
         self._textures: dict[tuple[int, int], np.ndarray] = {}  # (seed, k) -> RGB
         if backend in ("auto", "egl"):
@@ -195,15 +195,16 @@ class Renderer:
             if spec is None:
                 raise ValueError(f"the scene holds {obj.asset!r}, which the configuration does not list")
             asset = prepare_asset(spec)
-            pool = self._pool.setdefault(asset.digest, [])
-            k = taken.get(asset.digest, 0)
-            taken[asset.digest] = k + 1
+            drawn = render_visual_obj(asset, cfg.render.render_mesh_tolerance_mm)
+            pool = self._pool.setdefault((asset.digest, drawn), [])
+            k = taken.get((asset.digest, drawn), 0)
+            taken[(asset.digest, drawn)] = k + 1
             if k == len(pool):
-                pool.append(create_object(asset, obj.T_world_obj, c, dynamic=False))
+                pool.append(create_object(asset, obj.T_world_obj, c, dynamic=False, visual_obj=drawn))
             set_object_pose(pool[k], asset, obj.T_world_obj, c)
             bodies.append((obj, asset, pool[k]))
-        for digest, pool in self._pool.items():  # park what this scene does not use
-            for body in pool[taken.get(digest, 0):]:
+        for key, pool in self._pool.items():  # park what this scene does not use
+            for body in pool[taken.get(key, 0):]:
                 pb.resetBasePositionAndOrientation(body, PARKED, [0, 0, 0, 1], physicsClientId=c)
         intr = cfg.intrinsics
         proj = to_gl_list(gl_projection(intr))

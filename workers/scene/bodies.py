@@ -64,8 +64,9 @@ def collision_shape(asset: PreparedAsset, client: int) -> int:
     return pb.createCollisionShape(pb.GEOM_MESH, fileName=path, meshScale=scale, physicsClientId=client)
 
 
-def visual_shape(asset: PreparedAsset, client: int) -> int:
-    return pb.createVisualShape(pb.GEOM_MESH, fileName=asset.visual_obj, physicsClientId=client)
+def visual_shape(asset: PreparedAsset, client: int, visual_obj: str | None = None) -> int:
+    """The asset drawn by its own OBJ, or by `visual_obj` (e.g. a decimated one of the same model)."""
+    return pb.createVisualShape(pb.GEOM_MESH, fileName=visual_obj or asset.visual_obj, physicsClientId=client)
 
 
 def _inertial_frame(asset: PreparedAsset) -> np.ndarray:
@@ -74,14 +75,14 @@ def _inertial_frame(asset: PreparedAsset) -> np.ndarray:
 
 
 def create_object(asset: PreparedAsset, T_world_obj: np.ndarray, client: int, *, dynamic: bool = True,
-                  visual: bool = True) -> int:
+                  visual: bool = True, visual_obj: str | None = None) -> int:
     pos, quat = matrix_to_pose(T_world_obj)  # createMultiBody takes the link (model) frame
     if dynamic:
         col = collision_shape(asset, client)
         mass = asset.mass.mass_kg
     else:
         col, mass = -1, 0.0
-    vis = visual_shape(asset, client) if visual else -1  # physics alone needs no (slow to parse) visual mesh
+    vis = visual_shape(asset, client, visual_obj) if visual else -1  # physics alone needs no (slow to parse) visual mesh
     # Shapes are in the link frame; getBasePositionAndOrientation reports the inertial frame.
     body = pb.createMultiBody(
         baseMass=mass,
