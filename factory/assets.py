@@ -267,6 +267,27 @@ def label_raster_mesh(asset: PreparedAsset, tolerance_mm: float) -> tuple[np.nda
     return out
 
 
+_extreme_points: dict[str, np.ndarray] = {}
+
+
+def extreme_vertices(asset: PreparedAsset) -> np.ndarray:
+    """The model's vertices that are vertices of its convex hull: when all of them lie in front
+    of a camera, so does every vertex (depth is linear), and the projected bounds of all
+    vertices are attained among them (a perspective projection maps the hull onto the hull of
+    the images), so the amodal box is the same from these few. All vertices when the hull is
+    degenerate (a flat model)."""
+    got = _extreme_points.get(asset.digest)
+    if got is None:
+        from scipy.spatial import ConvexHull, QhullError
+
+        try:
+            got = asset.vertices[np.sort(ConvexHull(asset.vertices).vertices)]
+        except (QhullError, ValueError):
+            got = asset.vertices
+        _extreme_points[asset.digest] = got
+    return got
+
+
 RENDER_MESH_MIN_FACES = 4000  # a model with fewer faces is drawn as it is
 RENDER_MESH_LEVELS = (64, 32, 16, 8, 4, 2)
 _render_objs: dict[tuple[str, float], str] = {}

@@ -67,7 +67,7 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int, origin
         e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
         area2 = e1[:, 0].astype(np.int64) * e2[:, 1] - e1[:, 1].astype(np.int64) * e2[:, 0]
         front, back = tris[area2 > 0], tris[area2 < 0]
-        cv2.fillPoly(mask, list(front if len(front) >= len(back) else back), 1, lineType=cv2.LINE_8, shift=4)
+        cv2.fillPoly(mask, front if len(front) >= len(back) else back, 1, lineType=cv2.LINE_8, shift=4)  # (N, 3, 2): N polygons
     return mask.astype(bool)
 
 
@@ -117,15 +117,23 @@ def label_object(
     min_visible_fraction: float,
     min_visible_px: int,
     raster_mesh: tuple[np.ndarray, np.ndarray] | None = None,
+    extremes: np.ndarray | None = None,
 ) -> ObjectViewLabel:
     """Labels of one object, from its mesh and the renderer's segmentation (body ids, -1 = none).
     `raster_mesh`: a decimated model (factory.assets.label_raster_mesh) whose silhouette stands
     in for the model's when counting occluded pixels (the visible fraction); the amodal box and
-    the visible mask always come from the model and the segmentation."""
+    the visible mask always come from the model and the segmentation. `extremes`: the model's
+    convex-hull vertices (factory.assets.extreme_vertices); the amodal box is taken from them
+    alone when they are all in front of the camera (the same box)."""
     T_cam_obj = invert(T_world_cam) @ T_world_obj
     decimated = raster_mesh is not None and raster_mesh[1] is not faces
     # with a decimated raster the model's faces are never rasterised: only its vertices are projected
-    uv_front, ok_faces, uv_all = project_mesh(vertices, faces[:0] if decimated else faces, T_cam_obj, K, near)
+    uv_front = None
+    if decimated and extremes is not None:
+        uv_hull, _, _ = project_mesh(extremes, faces[:0], T_cam_obj, K, near)
+        uv_front = uv_hull if len(uv_hull) == len(extremes) else None
+    if uv_front is None:
+        uv_front, ok_faces, uv_all = project_mesh(vertices, faces[:0] if decimated else faces, T_cam_obj, K, near)
     if decimated:
         r_front, r_faces, r_all = project_mesh(raster_mesh[0], raster_mesh[1], T_cam_obj, K, near)
     else:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pybullet as pb
 
-from factory.assets import cache_dir, label_raster_mesh, prepare_asset, render_visual_obj
+from factory.assets import cache_dir, extreme_vertices, label_raster_mesh, prepare_asset, render_visual_obj
 from factory.config import SceneConfig, scene_camera_poses
 from factory.domain.camera import gl_projection, gl_view, linearize_depth, to_gl_list
 from factory.domain.labels import ObjectViewLabel, label_object
@@ -242,6 +242,7 @@ class Renderer:
                     seg=seg, body=body, min_visible_fraction=cfg.scene.min_visible_fraction,
                     min_visible_px=cfg.scene.min_visible_px,
                     raster_mesh=label_raster_mesh(asset, cfg.render.label_mesh_tolerance_mm),
+                    extremes=extreme_vertices(asset),
                 ))
             if cfg.render.depth_noise:
                 depth_mm = noisy_depth(depth_mm, rng)
