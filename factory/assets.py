@@ -63,7 +63,7 @@ def _digest(spec: ObjectSpec) -> str:
         if sib != p and sib.suffix.lower() in (".mtl", ".png", ".jpg"):
             h.update(sib.name.encode())
             h.update(str(sib.stat().st_size).encode())
-    h.update(repr((spec.scale, spec.color, "v5")).encode())
+    h.update(repr((spec.scale, spec.color, "v7")).encode())
     return h.hexdigest()[:16]
 
 
@@ -112,12 +112,33 @@ def load_mesh(spec: ObjectSpec, field: str = "objects") -> trimesh.Trimesh:
     return mesh
 
 
+HULL_FACE_M = 0.008  # a coloured point cloud's hull is cut into faces this small to carry its colours
+
+
 def _hull_from_points(points: np.ndarray, colors: np.ndarray | None) -> trimesh.Trimesh:
-    """A point-cloud-only model (scanned object): its convex hull, coloured by the mean colour."""
+    """A point-cloud-only model (scanned object): its convex hull. With point colours the hull
+    is subdivided into faces of at most HULL_FACE_M and each face takes the mean colour of
+    the points nearest to it (by face centre; a face no point is nearest to takes its nearest
+    point's), so a multicoloured scan stays multicoloured."""
     hull = trimesh.PointCloud(points).convex_hull
-    if colors is not None and len(colors) == len(points):
-        mean = np.asarray(colors, float)[:, :4].mean(axis=0)
-        hull.visual = trimesh.visual.ColorVisuals(hull, vertex_colors=np.tile(mean.astype(np.uint8), (len(hull.vertices), 1)))
+    if colors is None or len(colors) != len(points):
+        return hull
+    from scipy.spatial import cKDTree
+
+    v, f = trimesh.remesh.subdivide_to_size(hull.vertices, hull.faces, max_edge=HULL_FACE_M, max_iter=12)
+    hull = trimesh.Trimesh(v, f, process=False)
+    rgba = np.asarray(colors, float)[:, :4]
+    if rgba.shape[1] == 3:
+        rgba = np.hstack([rgba, np.full((len(rgba), 1), 255.0)])
+    centres = hull.vertices[hull.faces].mean(axis=1)
+    _, owner = cKDTree(centres).query(points)
+    count = np.bincount(owner, minlength=len(centres)).astype(float)
+    face = np.stack([np.bincount(owner, rgba[:, c], minlength=len(centres)) for c in range(4)], axis=1)
+    lonely = count == 0
+    if lonely.any():
+        _, near = cKDTree(points).query(centres[lonely])
+        face[lonely], count[lonely] = rgba[near], 1.0
+    hull.visual = trimesh.visual.ColorVisuals(hull, face_colors=np.round(face / count[:, None]).clip(0, 255).astype(np.uint8))
     return hull
 
 
@@ -194,6 +215,15 @@ def _write_obj(mesh: trimesh.Trimesh, folder: Path) -> Path:
     if material is not None:  # pybullet caches textures by file name: make it unique
         mesh = mesh.copy()
         mesh.visual.material.name = folder.name.replace("-", "_")
+        image = getattr(mesh.visual.material, "image", None)
+        if image is not None and (image.size[0] % 4 or image.size[1] % 4):
+            # pybullet uploads textures as RGB rows with OpenGL's default 4-byte row alignment: a
+            # width whose rows are not a multiple of 4 bytes (e.g. the APC tissue box's 697 px)
+            # is drawn sheared, as grey stripes. UVs are relative: a resized image maps the same.
+            from PIL import Image
+
+            size = tuple(-(-n // 4) * 4 for n in image.size)
+            mesh.visual.material.image = image.resize(size, Image.Resampling.LANCZOS)
     tmp = folder / f".tmp-{os.getpid()}"
     tmp.mkdir(exist_ok=True)
     text, files = trimesh.exchange.obj.export_obj(
@@ -294,11 +324,11 @@ _render_objs: dict[tuple[str, float], str] = {}
 
 
 def render_visual_obj(asset: PreparedAsset, tolerance_mm: float) -> str:
-    """The OBJ the renderer draws the asset with: for a dense model coloured per vertex or per
-    face (e.g. the LM-O scans), the coarsest quadric decimation (1/64 .. 1/2 of the faces)
+    """The OBJ the renderer draws the asset with: for a dense model coloured per vertex (e.g.
+    the LM-O scans), the coarsest quadric decimation (1/64 .. 1/2 of the faces)
     whose surface stays within `tolerance_mm` of the model's both ways (checked as for
     `label_raster_mesh`), each face coloured as the model's nearest face; else (a textured or
-    small model, or tolerance 0) the asset's own OBJ. Drawing cost on a software GL grows with
+    small or face-coloured model, or tolerance 0) the asset's own OBJ. Drawing cost on a software GL grows with
     the vertices, the pixels barely move: 0.5 mm is 0.4 px at LM-O's nearest camera (0.69 m,
     fx 572). Cached on disk by content hash and tolerance; deterministic."""
     key = (asset.digest, float(tolerance_mm))
@@ -310,7 +340,7 @@ def render_visual_obj(asset: PreparedAsset, tolerance_mm: float) -> str:
         done = folder / "visual.obj"
         if done.is_file():
             out = str(done)
-        elif (face_rgba := _face_colors(load_mesh(asset.spec), asset.spec)) is not None:
+        elif _vertex_coloured(mesh := load_mesh(asset.spec), asset.spec) and (face_rgba := _face_colors(mesh, asset.spec)) is not None:
             coarse = _decimate_within(asset.vertices, asset.faces, tolerance_mm / 1000.0, RENDER_MESH_LEVELS)
             if coarse is not None:
                 from scipy.spatial import cKDTree
@@ -320,6 +350,12 @@ def render_visual_obj(asset: PreparedAsset, tolerance_mm: float) -> str:
                 out = str(_write_obj(_face_texture(trimesh.Trimesh(dv, df, process=False), face_rgba[nearest]), folder))
     _render_objs[key] = out
     return out
+
+
+def _vertex_coloured(mesh: trimesh.Trimesh, spec: ObjectSpec) -> bool:
+    """A scan coloured per vertex (a smooth colour field that survives decimation); per-face
+    colours (e.g. a point cloud's hull carrying its colours) and textures would not."""
+    return spec.color is None and isinstance(mesh.visual, trimesh.visual.ColorVisuals) and mesh.visual.kind == "vertex"
 
 
 def _face_colors(mesh: trimesh.Trimesh, spec: ObjectSpec) -> np.ndarray | None:

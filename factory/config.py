@@ -599,7 +599,7 @@ def _parse_objects(top: _Fields, base_dir: Path) -> tuple[ObjectSpec, ...]:
             scale=_scale(f) if "scale" in entry else obj.scale,
         ))
     src = top.sub("objects_from")
-    src.unknown({"bop", "apc", "folder", "scale", "names", "density_kg_m3", "colors"})
+    src.unknown({"bop", "apc", "folder", "scale", "names", "density_kg_m3", "colors", "only"})
     if src.table:
         objs.extend(_objects_from(src, base_dir))
     if not objs:
@@ -640,6 +640,14 @@ def _objects_from(src: _Fields, base_dir: Path) -> list[ObjectSpec]:
             out.append(ObjectSpec(name=mesh.stem, path=str(mesh), class_name=mesh.stem, scale=scale, density_kg_m3=density))
     if not out:
         raise src.error("bop/apc/folder", "found no mesh files")
+    if "only" in src.table:  # e.g. the objects a work order says are in the bin
+        only = src.table["only"]
+        if not isinstance(only, list) or not only or not all(isinstance(n, str) for n in only):
+            raise src.error("only", f"must be a non-empty list of object names, got {only!r}")
+        missing = sorted(set(only) - {o.name for o in out})
+        if missing:
+            raise src.error("only", f"no object named {', '.join(map(repr, missing))}; objects: {', '.join(sorted(o.name for o in out))}")
+        out = [o for o in out if o.name in set(only)]
     return _with_colors(src, out)
 
 

@@ -52,20 +52,28 @@ def test_examples_load(shared_data):
     assert colored == {"laugh_out_loud_joke_book": (0.8, 0.1, 0.1, 1.0)}
 
 
-def test_objects_from_colors_name_their_objects(shared_data):
+def test_objects_from_colors_and_only_name_their_objects(shared_data):
     import tomllib
 
     path = ROOT / "examples" / "apc_shelf.toml"
     data = tomllib.loads(path.read_text())
     data["objects_from"]["apc"] = str(shared_data / "apc" / "objects")
-    for colors, field, needle in (({"no_such_book": [1, 0, 0, 1]}, "objects_from.colors", "'no_such_book'"),
-                                  ({"rawlings_baseball": [2.0, 0, 0, 1]}, "objects_from.colors.rawlings_baseball", "0..1"),
-                                  ({"rawlings_baseball": [1, 0]}, "objects_from.colors.rawlings_baseball", "")):
+    for key, value, field, needle in (("colors", {"no_such_book": [1, 0, 0, 1]}, "objects_from.colors", "'no_such_book'"),
+                                      ("colors", {"rawlings_baseball": [1, 0, 0, 1]}, "objects_from.colors", "'rawlings_baseball'"),
+                                      ("colors", {"kleenex_tissue_box": [2.0, 0, 0, 1]}, "objects_from.colors.kleenex_tissue_box", "0..1"),
+                                      ("colors", {"kleenex_tissue_box": [1, 0]}, "objects_from.colors.kleenex_tissue_box", ""),
+                                      ("only", ["kleenex_tissue_box", "bunny_book"], "objects_from.only", "'bunny_book'"),
+                                      ("only", [], "objects_from.only", "non-empty")):
         bad = copy.deepcopy(data)
-        bad["objects_from"]["colors"] = colors
+        bad["objects_from"][key] = value
         with pytest.raises(ConfigError) as err:
             parse_config(bad, source="apc.toml", base_dir=path.parent)
         assert err.value.field == field and needle in str(err.value)
+    # the work order's three objects; without `only`, all 16 models
+    assert [o.name for o in parse_config(data, source="apc.toml", base_dir=path.parent).objects] == \
+        ["creativity_chenille_stems", "kleenex_tissue_box", "laugh_out_loud_joke_book"]
+    del data["objects_from"]["only"]
+    assert len(parse_config(data, source="apc.toml", base_dir=path.parent).objects) == 16
 
 
 def test_apc_cam_info(shared_data):

@@ -61,7 +61,7 @@ def drop_region(cfg: SceneConfig) -> tuple[tuple[float, float], tuple[float, flo
     return ((max(xr[0], cx - w / 2), min(xr[1], cx + w / 2)), (max(yr[0], cy - d / 2), min(yr[1], cy + d / 2)))
 
 
-def initial_poses(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.Generator) -> list[np.ndarray]:
+def initial_poses(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.Generator) -> list[np.ndarray | None]:
     """x, y uniform over the surface, rotation uniform on SO(3) (or upright, see
     `upright_fraction`), z fixed above the surface.
 
@@ -71,6 +71,8 @@ def initial_poses(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.
     xr, yr = drop_region(cfg)
     ceiling = inner_height(cfg.surface)
     base_z = cfg.scene.drop_height_m if cfg.scene.placement == "drop" else 0.0
+    if np.isfinite(ceiling):
+        return _poses_in_bin(cfg, assets, rng, xr, yr, base_z, ceiling)
     placed: list[tuple[np.ndarray, float]] = []  # (centre in surface frame, radius)
     poses = []
     for asset in assets:
@@ -88,6 +90,77 @@ def initial_poses(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.
         placed.append((p, r))
         poses.append(cfg.surface.T @ pose_to_matrix(p, q))
     return poses
+
+
+BIN_TRIES = 100  # rotations and positions tried per object inside a bin, per restart
+BIN_RESTARTS = 20  # whole placements tried before an object that does not fit is left out
+BIN_GAP_M = 0.004  # clearance to the walls, the ceiling and other objects' boxes at the start
+
+
+def _poses_in_bin(cfg: SceneConfig, assets: list[PreparedAsset], rng: np.random.Generator,
+                  xr: tuple[float, float], yr: tuple[float, float], base_z: float, ceiling: float) -> list[np.ndarray | None]:
+    """Start poses inside a bin or tote: each object, the longest first, in a rotation (half
+    the draws uniform or upright, half lying along the bin's longer side) whose box of hull
+    points fits between the walls with its lowest point base_z above the floor, or resting on
+    the boxes of objects already placed under it, and its top below the ceiling. When an
+    object finds no room in BIN_TRIES draws the whole placement starts again (BIN_RESTARTS
+    times); an object that fits in none is left out (None: the scene records it as
+    `no_room`). None starts through a wall or the ceiling (pybullet would shoot it out,
+    onto the roof)."""
+    from scipy.spatial.transform import Rotation
+
+    top = ceiling - BIN_GAP_M
+    along_y = (yr[1] - yr[0]) >= (xr[1] - xr[0])
+    # the longest first: what fits only lengthwise needs the bin still empty
+    order = sorted(range(len(assets)), key=lambda i: (-float(np.ptp(assets[i].hull_vertices, axis=0).max()), i))
+    best: list[np.ndarray | None] = [None] * len(assets)
+    for _ in range(BIN_RESTARTS):
+        boxes: list[tuple[np.ndarray, np.ndarray]] = []  # (lo, hi) in the surface frame
+        poses: list[np.ndarray | None] = [None] * len(assets)
+        for k in order:
+            pts = assets[k].hull_vertices
+            for _ in range(BIN_TRIES):
+                if rng.random() < 0.5:
+                    q = sample_object_rotation(rng, cfg.scene.upright_fraction, cfg.scene.upright_tilt_deg)
+                else:
+                    q = _lying_rotation(pts, rng, along_y)
+                rot = Rotation.from_quat(q).apply(pts)
+                lo, hi = rot.min(axis=0), rot.max(axis=0)
+                x_lo, x_hi = xr[0] + BIN_GAP_M - lo[0], xr[1] - BIN_GAP_M - hi[0]
+                y_lo, y_hi = yr[0] + BIN_GAP_M - lo[1], yr[1] - BIN_GAP_M - hi[1]
+                if x_lo > x_hi or y_lo > y_hi or base_z - lo[2] + hi[2] > top:
+                    continue
+                p = np.array([rng.uniform(x_lo, x_hi), rng.uniform(y_lo, y_hi), base_z - lo[2]])
+                under = [b for b in boxes if np.all(p[:2] + lo[:2] < b[1][:2] + BIN_GAP_M) and np.all(p[:2] + hi[:2] > b[0][:2] - BIN_GAP_M)]
+                if under:  # rest above what is already there, if it still fits below the ceiling
+                    p[2] = max(b[1][2] for b in under) + BIN_GAP_M - lo[2]
+                if p[2] + hi[2] <= top:
+                    boxes.append((p + lo, p + hi))
+                    poses[k] = cfg.surface.T @ pose_to_matrix(p, q)
+                    break
+        if sum(P is not None for P in poses) > sum(P is not None for P in best):
+            best = poses
+        if all(P is not None for P in poses):
+            break
+    return best
+
+
+def _lying_rotation(pts: np.ndarray, rng: np.random.Generator, along_y: bool, jitter_deg: float = 8.0) -> np.ndarray:
+    """A rotation that lays the object's longest principal axis along the bin's longer side
+    (y or x), its shortest or middle one vertical at random, any flips, a few degrees of
+    jitter."""
+    from scipy.spatial.transform import Rotation
+
+    c = pts - pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(c.T @ c)  # ascending: short, mid, long
+    short, mid, long_ = vecs[:, 0], vecs[:, 1], vecs[:, 2]
+    up = short if rng.random() < 0.5 else mid
+    a = np.array([0.0, 1.0, 0.0]) if along_y else np.array([1.0, 0.0, 0.0])
+    signs = rng.choice([-1.0, 1.0], size=2)
+    src = np.stack([long_ * signs[0], up * signs[1]])
+    R, _ = Rotation.align_vectors(np.stack([a, np.array([0.0, 0.0, 1.0])]), src)
+    jitter = Rotation.from_rotvec(np.radians(jitter_deg) * rng.uniform(-1.0, 1.0, 3))
+    return (jitter * R).as_quat()
 
 
 def build_world(cfg: SceneConfig, assets: list[PreparedAsset], poses: list[np.ndarray], client: int) -> list[int]:
@@ -116,11 +189,13 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
     specs = [cfg.objects[i] for i in chosen] + choose_distractors(cfg, rng)
     assets = [prepare_asset(s) for s in specs]
     poses = initial_poses(cfg, assets, rng)
+    no_room = {k for k, P in enumerate(poses) if P is None}  # (in a bin only)
     ph = cfg.physics
     client = pb.connect(pb.DIRECT)
     try:
-        bodies = build_world(cfg, assets, poses, client)
-        alive = dict(enumerate(bodies))
+        placed = [k for k in range(len(assets)) if k not in no_room]
+        bodies = build_world(cfg, [assets[k] for k in placed], [poses[k] for k in placed], client)
+        alive = dict(zip(placed, bodies))
         fell: set[int] = set()
         redrops = {k: cfg.scene.redrops for k in alive}
         calm, steps, settled = 0, 0, False
@@ -150,7 +225,7 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
             if calm >= ph.settled_checks:
                 settled = True
                 break
-        return _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses)
+        return _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses, no_room)
     finally:
         pb.disconnect(physicsClientId=client)
 
@@ -170,11 +245,14 @@ def _redrop(cfg: SceneConfig, asset: PreparedAsset, body: int, alive: dict[int, 
     pb.resetBaseVelocity(body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=client)
 
 
-def _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses) -> SettledScene:  # type: ignore[no-untyped-def]
+def _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses, no_room=frozenset()) -> SettledScene:  # type: ignore[no-untyped-def]
     (x0, x1), (y0, y1) = support_region(cfg.surface)
     T_sw = invert(cfg.surface.T)
     objects, dropped = [], []
     for k, spec in enumerate(specs):
+        if k in no_room:
+            dropped.append((spec.name, "no_room"))
+            continue
         if k in fell:
             dropped.append((spec.name, "fell_off"))
             continue
@@ -191,4 +269,5 @@ def _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled
             continue
         class_id = cfg.class_id(spec.class_name) if spec.class_name else 0  # 0: a distractor
         objects.append(PlacedObject(len(objects) + 1, spec.name, spec.class_name, class_id, T))
-    return SettledScene(scene_index, tuple(objects), tuple(dropped), steps, settled, cfg.surface.T.copy(), tuple(poses))
+    return SettledScene(scene_index, tuple(objects), tuple(dropped), steps, settled, cfg.surface.T.copy(),
+                        tuple(P for P in poses if P is not None))
