@@ -86,7 +86,7 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
             progress(msg)
 
     pipes = {m: make_pipeline(base, m, reference_run=reference_run or real_run) for m in methods}  # bad input fails before any job
-    real_hist = _real_visibility(real_run)
+    real_hist = _real_visibility(real_run, reference_run)
     for method in methods:
         gcfg, pipe = pipes[method]
         note(f"generating: {method}")
@@ -155,7 +155,11 @@ def _write_report(cfg: SceneConfig, real_run: Path, real_hist: dict[str, Any], o
     if hists:
         text += "\n\nVisible fraction of the labelled objects (10 bins over 0..1, share of objects):\n\n| run | "
         text += " | ".join(f"{k / 10:.1f}" for k in range(10)) + " | mean |\n|---|" + "---|" * 11 + "\n"
-        for name, h in [("real " + real_run.name, real_hist["histogram"])] + hists:
+        real_name = "real " + real_run.name if real_hist["source"] == "real" else \
+            f"real {real_run.name} (registered poses of {real_hist['source']})"
+        if real_hist["source"] is None:  # a capture without amodal masks and no label run of it
+            text += f"| real {real_run.name} | " + " | ".join("-" for _ in range(10)) + " | not known |\n"
+        for name, h in ([] if real_hist["source"] is None else [(real_name, real_hist["histogram"])]) + hists:
             tot = max(1, sum(h))
             mean = sum((k + 0.5) / 10 * c for k, c in enumerate(h)) / tot
             text += f"| {name} | " + " | ".join(f"{c / tot:.2f}" for c in h) + f" | {mean:.2f} |\n"
@@ -170,11 +174,21 @@ def _write_report(cfg: SceneConfig, real_run: Path, real_hist: dict[str, Any], o
     return report
 
 
-def _real_visibility(real_run: Path) -> dict[str, Any]:
+def _real_visibility(real_run: Path, reference_run: Path | None = None) -> dict[str, Any]:
+    """The real frames' visible-fraction histogram. A capture with visible masks only (the APC
+    shelf scene: no amodal masks) has none: then a label run of it (`reference_run`, whose
+    registered models give every object's whole silhouette) stands in, and `source` names it;
+    `source` None: not known."""
     from factory.store.dataset import summarize
 
-    s = summarize(real_run)
-    return {"histogram": s["visib_fract_histogram"], "mean": round(s["mean_visib_fract"], 3)}
+    for run, source in ((real_run, "real"), (reference_run, None)):
+        if run is None:
+            continue
+        s = summarize(run)
+        if sum(s["visib_fract_histogram"]):
+            return {"histogram": s["visib_fract_histogram"], "mean": round(s["mean_visib_fract"], 3),
+                    "source": source or run.name}
+    return {"histogram": [0] * 10, "mean": None, "source": None}
 
 
 def bar_chart(rows: list[dict[str, Any]], path: Path) -> None:

@@ -82,3 +82,11 @@ def test_table1_reference_poses_come_from_another_run_when_asked(shared_data, tm
     cfg = replace(load_config(ROOT / "examples" / "apc_shelf.toml"), num_scenes=1)
     _, pipe = make_pipeline(cfg, "test_distribution", reference_run=auto)
     assert len(pipe.references) == 45 and {r.class_name for r in pipe.references} == set(poses)
+    # the capture has visible masks only: its visible fractions are not known, and the label
+    # run's (every object's whole silhouette from its registered model) stand in, named
+    from factory.experiment import _real_visibility
+
+    alone = _real_visibility(real)
+    assert alone["source"] is None and alone["mean"] is None
+    stand_in = _real_visibility(real, auto)
+    assert stand_in["source"] == "apc-auto" and sum(stand_in["histogram"]) == 45 and 0.5 < stand_in["mean"] <= 1.0
