@@ -29,6 +29,7 @@ class RegisterParams:
     background_cloud: str = ""  # a scan of the empty surface, e.g. an APC bin
     background_T_world: tuple[float, ...] = ()  # its pose in the capture's world frame (16, row-major); () = identity
     crop: str = "auto"  # surface | plane | none | auto (surface when the capture has camera poses)
+    consensus: bool = True  # detector boxes: those that agree across views (False: the best per view)
 
     def to_json(self) -> str:
         return json.dumps({f.name: getattr(self, f.name) for f in fields(self)}, sort_keys=True)

@@ -140,22 +140,28 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
 
 
 def detector_boxes(detector: Any, classes: list[str], images: list[pbm.ViewImages], wanted: list[str],
-                   score_threshold: float) -> tuple[Boxes, list[tuple[int, str, Box, float]]]:
-    """The best detection per class and view at or above the threshold, and all detections."""
+                   score_threshold: float, views: dict[int, View] | None = None,
+                   diameters: dict[str, float] | None = None) -> tuple[Boxes, list[tuple[int, str, Box, float]]]:
+    """Per class and view, the detection at or above the threshold that is kept (with `views`:
+    the one that agrees with the other views, workers.register.consensus; without: the best
+    score), and all detections."""
+    from workers.register.consensus import consistent_boxes
     from workers.scene.messages import decode_rgb
     from workers.train.trainer import predict
 
     preds = predict(detector, [decode_rgb(v.rgb_png) for v in images])
-    out: Boxes = {}
+    cands: dict[str, dict[int, list[tuple[float, Box]]]] = {}
     every = []
     for v, p in zip(images, preds):
-        best: dict[str, tuple[float, Box]] = {}
         for b, lab, sc in zip(p["boxes"], p["labels"], p["scores"]):
             name = classes[int(lab) - 1]
             box = tuple(float(x) for x in b)
             every.append((v.view_index, name, box, float(sc)))
-            if name in wanted and sc >= score_threshold and sc > best.get(name, (-1.0, box))[0]:
-                best[name] = (float(sc), box)  # type: ignore[assignment]
-        for name, (_, box) in best.items():
-            out.setdefault(name, {})[v.view_index] = [box]  # type: ignore[list-item]
-    return out, every
+            if name in wanted and sc >= score_threshold:
+                cands.setdefault(name, {}).setdefault(v.view_index, []).append((float(sc), box))  # type: ignore[arg-type]
+    for per_view in cands.values():
+        for bs in per_view.values():
+            bs.sort(key=lambda sb: -sb[0])
+    if views is not None:
+        return consistent_boxes(cands, views, diameters or {}), every
+    return {c: {i: [bs[0][1]] for i, bs in per_view.items()} for c, per_view in cands.items()}, every

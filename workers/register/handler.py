@@ -10,7 +10,7 @@ from factory.config import SceneConfig
 from factory.domain.registration import RegisterParams, params_from_json
 from factory.errors import Fatal
 from schemas import physim_pb2 as pbm
-from workers.register.capture import Models, detector_boxes, gt_boxes, label_views, load_background
+from workers.register.capture import Models, detector_boxes, gt_boxes, label_views, load_background, to_view
 
 
 def _params(text: str) -> RegisterParams:
@@ -57,7 +57,9 @@ def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source:
         if model_source is None:
             raise Fatal("register job with boxes = model names no model_run")
         detector, det_classes = _detector(ctx, model_source)
-        boxes, detections = detector_boxes(detector, det_classes, images, classes, params.score_threshold)
+        views = {v.view_index: to_view(v) for v in images} if params.consensus else None
+        diameters = {c: models.reg[c].model.diameter_m for c in classes}
+        boxes, detections = detector_boxes(detector, det_classes, images, classes, params.score_threshold, views, diameters)
     else:
         raise Fatal(f"register job boxes {req.boxes!r}: expected gt or model")
     _, out = label_views(cfg, models, req.scene_index, images, boxes, params, background, detections)
