@@ -16,7 +16,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from factory.assets import prepare_asset  # noqa: E402
+from factory.assets import label_raster_mesh, prepare_asset, render_visual_obj  # noqa: E402
 from factory.config import load_config  # noqa: E402
 from workers.render.renderer import Renderer  # noqa: E402
 from workers.simulate.physics import settle  # noqa: E402
@@ -29,8 +29,10 @@ def peak_rss_mb() -> float:
 def bench(config: Path, scenes: int, objects: int) -> dict:
     cfg = load_config(config)
     cfg = replace(cfg, scene=replace(cfg.scene, objects_min=objects, objects_max=objects) if objects else cfg.scene)
-    for o in cfg.objects:  # asset preparation (mesh, texture, vhacd) is cached: not part of a scene's cost
-        prepare_asset(o)
+    for o in cfg.objects:  # asset preparation (mesh, texture, vhacd, decimated render and label meshes) is
+        a = prepare_asset(o)  # cached on disk, once per model: not part of a scene's cost
+        render_visual_obj(a, cfg.render.render_mesh_tolerance_mm)
+        label_raster_mesh(a, cfg.render.label_mesh_tolerance_mm)
     settle(cfg, 10_000)  # warm the decomposition cache
     settle_ms, steps, kept = [], [], []
     settled = []
