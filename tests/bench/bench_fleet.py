@@ -110,7 +110,8 @@ def child_load(n_jobs: int, n_workers: int, real: bool = False) -> dict:
         rss_queued = me.memory_info().rss / 2**20
         with zenoh.open(make_config(mode="client", connect=[ep])) as s:
             procs = spawn_workers(ep, n_workers, None, "load", "simulate,render" if real else "noop")
-            marks = sorted({m for m in (10_000, 25_000, 50_000, 75_000, 100_000) if m <= n_jobs} | {n_jobs})
+            marks = sorted({m for m in (10_000, 25_000, 50_000, 75_000, 100_000) if m <= n_jobs}
+                           | {int(n_jobs * f) for f in (0.1, 0.25, 0.5, 0.75, 1.0)})
             samples, lat = [], []
             last_t, last_done = None, 0
             while marks:
@@ -120,7 +121,10 @@ def child_load(n_jobs: int, n_workers: int, real: bool = False) -> dict:
                 if last_t is None and done > 0:
                     last_t, last_done, t0 = now, done, now
                 if done >= marks[0]:
+                    # USS: the coordinator's own pages; RSS also counts the zenoh shared-memory segments of
+                    # workers on this host (16 MB mapped per worker once their results arrive)
                     samples.append({"done": done, "coordinator_rss_mb": round(me.memory_info().rss / 2**20, 1),
+                                    "coordinator_uss_mb": round(me.memory_full_info().uss / 2**20, 1),
                                     "jobs_per_s_window": round((done - last_done) / max(1e-9, now - last_t), 1),
                                     "status_ms_max_window": round(max(lat), 1), "status_ms_median_window": round(sorted(lat)[len(lat) // 2], 1)})
                     last_t, last_done, lat = now, done, []
