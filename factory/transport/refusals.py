@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import select
 import subprocess
 import sys
 import time
@@ -72,6 +73,10 @@ def main(counts_path: str) -> int:
     buf = b""
     fd = sys.stdin.fileno()
     while True:
+        if dirty and not select.select([fd], [], [], 0.1)[0]:  # quiet for 0.1 s: the last counts are written
+            _write_counts(path, counts)
+            dirty, last_write = False, time.monotonic()
+            continue
         chunk = os.read(fd, 1 << 16)
         if not chunk:
             break
