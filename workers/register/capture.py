@@ -109,10 +109,12 @@ def load_background(path: str, T_world_cloud: tuple[float, ...] = ()) -> np.ndar
 
 def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list[pbm.ViewImages], boxes: Boxes,
                 params: RegisterParams, background: np.ndarray | None = None,
-                detections: list[tuple[int, str, Box, float]] | None = None) -> tuple[list[ObjectResult], pbm.RegisterOutput]:
+                detections: list[tuple[int, str, Box, float]] | None = None,
+                views: dict[int, View] | None = None) -> tuple[list[ObjectResult], pbm.RegisterOutput]:
     """Register every modelled class of one capture; `detections` (all of them, with scores) are
-    recorded instead of `boxes` when the boxes came from a detector."""
-    views = {v.view_index: to_view(v) for v in images}
+    recorded instead of `boxes` when the boxes came from a detector; `views`: `images` already
+    decoded (to_view), when the caller has them."""
+    views = views or {v.view_index: to_view(v) for v in images}
     env = environment(cfg, list(views.values()), params, background)
     t0 = time.perf_counter()
     clouds = object_clouds(models.reg, views, boxes, env, params)

@@ -50,7 +50,7 @@ def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source:
         raise Fatal(f"capture {capture.name} has no views {missing} of scene {req.scene_index}")
     images = [got[v] for v in req.view_indices]
     classes = list(models.models)
-    detections = None
+    detections, views = None, None
     if req.boxes == "gt":
         boxes = gt_boxes(images, classes)
     elif req.boxes == "model":
@@ -62,7 +62,7 @@ def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source:
         boxes, detections = detector_boxes(detector, det_classes, images, classes, params.score_threshold, views, diameters)
     else:
         raise Fatal(f"register job boxes {req.boxes!r}: expected gt or model")
-    _, out = label_views(cfg, models, req.scene_index, images, boxes, params, background, detections)
+    _, out = label_views(cfg, models, req.scene_index, images, boxes, params, background, detections, views)
     return out
 
 
