@@ -39,13 +39,13 @@ def test_bad_values_name_field_and_value(mutate, field, needle):
 
 
 def test_examples_load(shared_data):
-    for name in ("tabletop", "lmo", "apc_shelf", "lmo_desk"):
+    for name in ("tabletop", "lmo", "apc_shelf"):
         cfg = load_config(ROOT / "examples" / f"{name}.toml")
         assert cfg.objects and cfg.cameras
-    desk = load_config(ROOT / "examples" / "lmo_desk.toml")
-    assert not desk.distractors.enabled and desk.render.textures and desk.scene.upright_fraction == 0.9
     lmo = load_config(ROOT / "examples" / "lmo.toml")
     assert len(lmo.objects) == 8 and lmo.intrinsics.fx == pytest.approx(572.4114)
+    # the ablation's best row: the upright prior and textures, no distractors
+    assert not lmo.distractors.enabled and lmo.render.textures and lmo.scene.upright_fraction == 0.9
     apc = load_config(ROOT / "examples" / "apc_shelf.toml")
     assert len(apc.cameras) == 15 and apc.surface.kind == "shelf_bin" and apc.render.textures
     colored = {o.name: o.color for o in apc.objects if o.color is not None}
