@@ -251,13 +251,14 @@ def test_depth_noise_and_jitter_take_effect_when_enabled(cfg, scenes, renderer):
 
 
 def test_piles_touch_and_nothing_is_lost(shared_data, renderer):
-    """examples/lmo.toml drops its objects over a small region: piles that occlude, re-dropped
-    when something falls off, so no object is lost."""
+    """examples/lmo.toml places its objects, mostly upright, over a 0.45 m square and lets them
+    settle: objects that touch and occlude in most scenes, re-dropped when something falls off,
+    so no object is lost."""
     from factory.config import load_config
 
     cfg = load_config(ROOT / "examples" / "lmo.toml")
     lost, touching, visib = 0, 0, []
-    for i in range(4):
+    for i in range(8):
         s = settle(cfg, i)
         lost += len(s.dropped)
         centres = np.array([o.T_world_obj[:3, 3] for o in s.objects])
@@ -266,8 +267,9 @@ def test_piles_touch_and_nothing_is_lost(shared_data, renderer):
         d = np.linalg.norm(centres[:, None] - centres[None], axis=2)
         touching += int(np.any((d < (r[:, None] + r[None])) & ~np.eye(len(r), dtype=bool)))
         visib += [lab.visib_fract for v in renderer.render_scene(cfg, i, s.objects)[:2] for lab in v.labels if lab.in_view]
-    assert lost == 0 and touching == 4
-    assert np.mean(visib) < 0.92  # objects occlude each other (a flat layout would be ~1.0)
+    assert lost == 0 and touching >= 6
+    # objects occlude each other (a flat layout would be ~1.0 everywhere)
+    assert np.mean(visib) < 0.95 and min(visib) < 0.5
 
 
 def test_redrops_bring_fallen_objects_back():
