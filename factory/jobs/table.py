@@ -65,6 +65,23 @@ class JobTable:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")  # durable against process crashes
         self._db.executescript(SCHEMA)
+        # jobs per kind and state, kept with every change under the lock: status, the reaper's
+        # progress events and `wait` read them in O(1) (a GROUP BY over 100,000 jobs took ~14 ms
+        # under the table's lock, twice per status and every 0.25 s, delaying claims)
+        self._n: dict[str, dict[str, int]] = {}
+        self._recount()
+
+    def _recount(self) -> None:
+        """The counts from the table itself (at open, and after a rolled-back transaction)."""
+        self._n = {}
+        for kind, state, n in self._db.execute("SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state"):
+            self._n.setdefault(kind, dict.fromkeys(STATES, 0))[state] = n
+
+    def _move(self, kind: str, old: str | None, new: str, k: int = 1) -> None:
+        c = self._n.setdefault(kind, dict.fromkeys(STATES, 0))
+        if old is not None:
+            c[old] -= k
+        c[new] += k
 
     def close(self) -> None:
         with self._lock:
@@ -112,14 +129,27 @@ class JobTable:
             except BaseException:
                 if self._db.in_transaction:
                     self._db.execute("ROLLBACK")
+                self._recount()
                 raise
+            for c in self._n.values():
+                c[FAILED] += c[QUEUED] + c[LEASED]
+                c[QUEUED] = c[LEASED] = 0
             return ids
 
     def _add(self, jobs: list[NewJob]) -> None:
-        self._db.executemany(
-            "INSERT OR IGNORE INTO jobs(job_id, kind, idx, seed, payload, state) VALUES (?,?,?,?,?,?)",
-            [(j.job_id, j.kind, j.index, j.seed, j.payload, QUEUED) for j in jobs],
-        )
+        by_kind: dict[str, list[NewJob]] = {}
+        for j in jobs:
+            by_kind.setdefault(j.kind, []).append(j)
+        try:
+            for kind, some in by_kind.items():  # per kind, to count what was new (ids already here are kept)
+                cur = self._db.executemany(
+                    "INSERT OR IGNORE INTO jobs(job_id, kind, idx, seed, payload, state) VALUES (?,?,?,?,?,?)",
+                    [(j.job_id, j.kind, j.index, j.seed, j.payload, QUEUED) for j in some],
+                )
+                self._move(kind, None, QUEUED, cur.rowcount)
+        except BaseException:
+            self._recount()  # (outside a transaction, a failed insert may have stored some rows)
+            raise
 
     def claim_many(self, kind: str, worker: str, lease_s: float, n: int, now: float | None = None) -> list[JobRow]:
         """Up to n jobs for one worker in one transaction (the same jobs, in the same order, as
@@ -140,6 +170,7 @@ class JobTable:
             except BaseException:
                 if self._db.in_transaction:  # SQLite may have rolled back itself (a full disk)
                     self._db.execute("ROLLBACK")
+                self._recount()
                 raise
         return out
 
@@ -174,6 +205,7 @@ class JobTable:
         )
         got = self._get(row[0])
         assert got is not None
+        self._move(kind, QUEUED, LEASED)
         self._db.execute("INSERT OR REPLACE INTO grants(job_id, attempt, worker) VALUES (?, ?, ?)", (got.job_id, got.attempts, worker))
         return got
 
@@ -212,12 +244,14 @@ class JobTable:
             self._db.execute("BEGIN")
             try:
                 self._db.execute("UPDATE jobs SET state=?, done_at=?, lease_deadline=NULL WHERE job_id=?", (DONE, time.time(), job_id))
+                self._move(row.kind, row.state, DONE)
                 if self._cancelled() is None:  # (a result stored as the run was cancelled: done, nothing follows)
                     self._add(list(followups))
                 self._db.execute("COMMIT")
             except BaseException:
                 if self._db.in_transaction:  # SQLite may have rolled back itself (a full disk)
                     self._db.execute("ROLLBACK")
+                self._recount()
                 raise
             return "ok"
 
@@ -233,12 +267,14 @@ class JobTable:
                 return row.state
             if fatal or row.attempts >= self.max_attempts:
                 self._db.execute("UPDATE jobs SET state=?, error=?, lease_deadline=NULL WHERE job_id=?", (FAILED, error, job_id))
+                self._move(row.kind, row.state, FAILED)
                 return FAILED
             delay = compute_backoff(row.attempts, base_s=self.backoff_base_s) if delay_s is None else delay_s
             self._db.execute(
                 "UPDATE jobs SET state=?, error=?, worker=NULL, lease_deadline=NULL, not_before=? WHERE job_id=?",
                 (QUEUED, error, now + delay, job_id),
             )
+            self._move(row.kind, row.state, QUEUED)
             return QUEUED
 
     def requeue_expired(self, now: float | None = None) -> list[str]:
@@ -264,15 +300,15 @@ class JobTable:
             cur = self._db.execute(
                 "UPDATE jobs SET state=?, worker=NULL, lease_deadline=NULL, attempts=MAX(attempts-1, 0) WHERE state=?", (QUEUED, LEASED)
             )
+            for c in self._n.values():
+                c[QUEUED] += c[LEASED]
+                c[LEASED] = 0
             return cur.rowcount
 
     def counts(self) -> dict[str, dict[str, int]]:
+        """Jobs per kind and state (kept as they change: no scan)."""
         with self._lock:
-            rows = self._db.execute("SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state").fetchall()
-        out: dict[str, dict[str, int]] = {}
-        for kind, state, n in rows:
-            out.setdefault(kind, dict.fromkeys(STATES, 0))[state] = n
-        return out
+            return {kind: dict(c) for kind, c in sorted(self._n.items())}
 
     def failures(self, limit: int | None = None) -> list[JobRow]:
         """Failed jobs in (kind, index) order, the first `limit` of them when given."""
@@ -283,8 +319,8 @@ class JobTable:
 
     def failed(self) -> int:
         with self._lock:
-            return int(self._db.execute("SELECT COUNT(*) FROM jobs WHERE state=?", (FAILED,)).fetchone()[0])
+            return sum(c[FAILED] for c in self._n.values())
 
     def unfinished(self) -> int:
         with self._lock:
-            return int(self._db.execute("SELECT COUNT(*) FROM jobs WHERE state IN (?, ?)", (QUEUED, LEASED)).fetchone()[0])
+            return sum(c[QUEUED] + c[LEASED] for c in self._n.values())
