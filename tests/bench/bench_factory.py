@@ -71,14 +71,22 @@ def timed_run(cfg, n_workers: int, kinds: str, pipeline=None, batch_max: int = 3
     return dt
 
 
-def in_process_loop(cfg_dict: dict) -> float:
+def up_config(cfg_dict: dict | None, path: str | None, scenes: int, name: str):  # type: ignore[no-untyped-def]
+    """The benchmark scene (or a TOML configuration, e.g. examples/lmo.toml) with `scenes` scenes."""
+    from factory.config import load_config
+
+    if path:
+        return load_config(path, overrides={"name": name, "num_scenes": scenes})
+    return parse_config(dict(cfg_dict or BENCH_SCENE, name=name, num_scenes=scenes))
+
+
+def in_process_loop(cfg) -> float:  # type: ignore[no-untyped-def]
     """images/s of the same handlers called in a plain loop (no queue, no store)."""
     from factory.config import SceneConfig
     from schemas import physim_pb2 as pbm
     from workers.render import handler as render
     from workers.simulate import handler as simulate
 
-    cfg = parse_config(cfg_dict)
     ctx: dict = {}
     render.warm_up(ctx)  # the same warm-up a worker does before its first claim
     t0 = time.perf_counter()
@@ -89,8 +97,7 @@ def in_process_loop(cfg_dict: dict) -> float:
     return cfg.num_scenes * len(cfg.cameras) / (time.perf_counter() - t0)
 
 
-def bench_up(cfg_dict: dict, n_workers: int) -> dict:
-    cfg = parse_config(dict(cfg_dict, name=f"bench-up-{n_workers}"))
+def bench_up(cfg, n_workers: int) -> dict:  # type: ignore[no-untyped-def]
     dt = timed_run(cfg, n_workers, "simulate,render")
     images = cfg.num_scenes * len(cfg.cameras)
     return {"workers": n_workers, "images": images, "seconds": round(dt, 2), "images_per_s": round(images / dt, 2)}
@@ -133,6 +140,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=5000)
     ap.add_argument("--scenes", type=int, default=20)
     ap.add_argument("--rss-scenes", type=int, default=1000)
+    ap.add_argument("--up-config", help="measure `up` on this TOML configuration (e.g. examples/lmo.toml) instead of the built-in scene")
     ap.add_argument("--only", choices=["dispatch", "up", "rss"])
     args = ap.parse_args()
     out: dict = {"machine": f"{psutil.cpu_count()} cpus"}
@@ -140,10 +148,13 @@ def main() -> None:
         out["dispatch"] = bench_dispatch(args.jobs, 2)
         out["dispatch_unbatched"] = bench_dispatch(args.jobs, 2, batch_max=1)
     if args.only in (None, "up"):
-        cfg = dict(BENCH_SCENE, num_scenes=args.scenes)
-        loop = in_process_loop(cfg)
-        one, two = bench_up(cfg, 1), bench_up(cfg, 2)
-        out["images_per_s"] = {"in_process_loop": round(loop, 2), "workers_1": one, "workers_2": two,
+        loop = in_process_loop(up_config(None, args.up_config, args.scenes, "bench-loop"))
+        one = bench_up(up_config(None, args.up_config, args.scenes, "bench-up-1"), 1)
+        two = bench_up(up_config(None, args.up_config, args.scenes, "bench-up-2"), 2)
+        per_core = two["images_per_s"] / min(2, psutil.cpu_count() or 2)
+        out["images_per_s"] = {"config": args.up_config or "built-in (tabletop objects, 640x480, 4 views)",
+                               "in_process_loop": round(loop, 2), "workers_1": one, "workers_2": two,
+                               "images_per_s_per_core_2_workers": round(per_core, 2),
                                "overhead_1_worker_pct": round(100 * (1 - one["images_per_s"] / loop), 1),
                                "speedup_2_vs_1": round(two["images_per_s"] / one["images_per_s"], 2)}
     if args.only in (None, "rss"):
