@@ -501,7 +501,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
     model, classes, _ = load_model(Path(args.model))
     (source,) = _sources([args.on], args.connect, args.zenoh_config)
-    report = evaluate(model, classes, source, score_threshold=args.score_threshold, out_dir=Path(args.out))
+    report = evaluate(model, classes, source, score_threshold=args.score_threshold, out_dir=Path(args.out), tta=args.tta)
     console.print(f"success rate {report['success_rate']:.3f} (IoU > 0.5, score >= {args.score_threshold}), "
                   f"AP {report['AP']:.3f}, AP50 {report['AP50']:.3f} on {report['objects']} objects; "
                   f"{report['ms_per_image']:.0f} ms/image ({report['device']}); wrote {args.out}")
@@ -587,7 +587,8 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     methods = tuple(m for m in args.methods.split(",") if m)
     report = run_table1(cfg, real, Path(args.out), budget, generate, score_threshold=args.score_threshold,
                         arch=args.arch, pretrained=args.pretrained, methods=methods, white_balance=args.white_balance,
-                        reference_run=Path(args.reference) if args.reference else None,
+                        reference_run=Path(args.reference) if args.reference else None, tta=args.tta,
+                        evaluate_only=args.evaluate_only,
                         progress=lambda m: console.print(f"[bold]table1[/]: {m}"))
     console.print((Path(args.out) / "table1.md").read_text())
     print(json.dumps(report))
@@ -782,6 +783,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--zenoh-config", help="zenoh JSON5 config for --connect (TLS, credentials)")
     ev.add_argument("--score-threshold", type=float, default=0.5)
     ev.add_argument("--out", default="eval", help="folder for report.json and detections.png")
+    ev.add_argument("--tta", default="flip", choices=["none", "flip"],
+                    help="test-time augmentation: flip also detects on the mirrored image and fuses the two (default)")
     ev.set_defaults(func=_cmd_evaluate)
     ex = sub.add_parser("export", help="export a run")
     ex.add_argument("format", choices=["coco"])
@@ -808,6 +811,11 @@ def build_parser() -> argparse.ArgumentParser:
     xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"])
     xp.add_argument("--score-threshold", type=float, default=0.5)
     xp.add_argument("--white-balance", type=float, default=0.0, help="table1: white-balance augmentation probability")
+    xp.add_argument("--tta", default="flip", choices=["none", "flip"],
+                    help="table1: test-time augmentation of the evaluation (flip: the mirrored image too, fused; default)")
+    xp.add_argument("--evaluate-only", action="store_true",
+                    help="table1: evaluate the detectors of a finished Table I in --out again (e.g. with another --tta); "
+                         "its training sets, detectors and their times are kept")
     xp.add_argument("--reference", help="table1: a run whose 6D poses test_distribution aims at (default: --real's own; "
                                         "for a real run without poses, a `factory label` run of it)")
     xp.add_argument("--scenes", type=int, help="override the budget's scenes per training set")

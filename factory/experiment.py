@@ -24,6 +24,7 @@ import numpy as np
 
 from factory.config import SceneConfig
 from factory.domain.reference import matches_reference  # noqa: F401 - re-exported for callers and tests
+from factory.errors import FactoryError
 from factory.evaluation import bootstrap_difference
 from factory.pipeline import GeneratePipeline, make_pipeline
 
@@ -66,10 +67,13 @@ def _paired(rows: dict[str, dict[str, Any]], a: str, b: str) -> dict[str, float]
 def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, generate: Generate, *,
                score_threshold: float = 0.5, arch: str | None = None, pretrained: str = "imagenet",
                methods: tuple[str, ...] = METHODS, progress: Any = None, white_balance: float = 0.0,
-               reference_run: Path | None = None) -> dict[str, Any]:
+               reference_run: Path | None = None, tta: str = "none", evaluate_only: bool = False) -> dict[str, Any]:
     """Table I. `reference_run`: the 6D poses test_distribution aims its cameras at (default the
     real run's own ground truth; for a real run without any, e.g. the APC shelf scene, a
-    `factory label` run of it: poses found by registration)."""
+    `factory label` run of it: poses found by registration). `tta`: test-time augmentation of
+    the evaluation (workers.train.trainer.predict). `evaluate_only`: the training sets and
+    detectors of an earlier Table I in `out` are evaluated again (e.g. with another `tta`); its
+    generation and training rows and times are kept."""
     from workers.train.data import LocalRun
     from workers.train.model import DEFAULT_ARCH
     from workers.train.trainer import TrainConfig, evaluate, load_model, train
@@ -87,8 +91,22 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
 
     pipes = {m: make_pipeline(base, m, reference_run=reference_run or real_run) for m in methods}  # bad input fails before any job
     real_hist = _real_visibility(real_run, reference_run)
+    earlier = _earlier_table(out, methods) if evaluate_only else None
     for method in methods:
         gcfg, pipe = pipes[method]
+        if earlier is not None:
+            row, data_runs[method], timing[method] = earlier[method]
+            model, classes, _ = load_model(out / f"model-{method}")
+            note(f"evaluating again: {method}")
+            t = time.time()
+            rep = evaluate(model, classes, LocalRun(real_run), score_threshold=score_threshold, out_dir=out / f"eval-{method}", tta=tta)
+            timing[method]["evaluate_s"] = round(time.time() - t, 1)
+            rows[method] = {**row, "success_rate": rep["success_rate"], "AP": rep["AP"], "AP50": rep["AP50"],
+                            "per_class": {c: v["success_rate"] for c, v in rep["per_class"].items()},
+                            "ms_per_image": rep["ms_per_image"], "per_image": rep["per_image"]}
+            report = _write_report(cfg, real_run, real_hist, out, budget, rows, timing, data_runs, score_threshold,
+                                   arch or DEFAULT_ARCH, pretrained, time.time() - t0, tta)
+            continue
         note(f"generating: {method}")
         t = time.time()
         summary = generate(gcfg, pipe, out / "data")
@@ -108,7 +126,7 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
         model, classes, _ = load_model(out / f"model-{method}")
         note(f"evaluating: {method}")
         t = time.time()
-        rep = evaluate(model, classes, LocalRun(real_run), score_threshold=score_threshold, out_dir=out / f"eval-{method}")
+        rep = evaluate(model, classes, LocalRun(real_run), score_threshold=score_threshold, out_dir=out / f"eval-{method}", tta=tta)
         timing[method]["evaluate_s"] = round(time.time() - t, 1)
         rows[method] = {"method": method, "run": gcfg.name, "training_images": res["images"], "steps": res["steps"],
                         "success_rate": rep["success_rate"], "AP": rep["AP"], "AP50": rep["AP50"], "final_loss": res["final_loss"],
@@ -118,20 +136,33 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
         if method == "test_distribution":
             rows[method]["reference_matches"] = data_runs[method].get("reference_matches")
         report = _write_report(cfg, real_run, real_hist, out, budget, rows, timing, data_runs, score_threshold,
-                               arch or DEFAULT_ARCH, pretrained, time.time() - t0)
+                               arch or DEFAULT_ARCH, pretrained, time.time() - t0, tta)
     return report
+
+
+def _earlier_table(out: Path, methods: tuple[str, ...]) -> dict[str, tuple[dict[str, Any], Any, dict[str, float]]]:
+    """Per method of a finished Table I in `out`: its row, its training set's summary and its times."""
+    path = out / "table1.json"
+    if not path.is_file():
+        raise FactoryError(f"{out}: no table1.json to evaluate again (run the Table I there first)")
+    prev = json.loads(path.read_text())
+    rows = {r["method"]: r for r in prev.get("rows", [])}
+    missing = [m for m in methods if m not in rows or not (out / f"model-{m}").is_dir()]
+    if missing:
+        raise FactoryError(f"{path}: no finished row and model-<method> folder for {', '.join(missing)}")
+    return {m: (rows[m], prev["data_runs"][m], dict(prev["timing_s"][m])) for m in methods}
 
 
 def _write_report(cfg: SceneConfig, real_run: Path, real_hist: dict[str, Any], out: Path, budget: Budget, rows: dict[str, dict[str, Any]],
                   timing: dict[str, dict[str, float]], data_runs: dict[str, Any], score_threshold: float, arch: str,
-                  pretrained: str, seconds: float) -> dict[str, Any]:
+                  pretrained: str, seconds: float, tta: str = "none") -> dict[str, Any]:
     """table1.json / .md / .png from the rows so far (written after every method)."""
     ordered = [rows[m] for m in TABLE_ORDER if m in rows]
     diffs = {f"{a} - uniform": _paired(rows, a, "uniform") for a in ("physics", "physics_light", "test_distribution")}
     diffs = {k: v for k, v in diffs.items() if v is not None}
     best = max(ordered, key=lambda r: r["success_rate"]) if ordered else None
     report = {"config": cfg.name, "real_run": str(real_run), "budget": budget.__dict__, "arch": arch, "pretrained": pretrained,
-              "score_threshold": score_threshold, "rows": [{k: v for k, v in r.items() if k != "per_image"} for r in ordered],
+              "score_threshold": score_threshold, "tta": tta, "rows": [{k: v for k, v in r.items() if k != "per_image"} for r in ordered],
               "differences": diffs, "best": best["method"] if best else None, "timing_s": timing,
               "data_runs": data_runs, "seconds": round(seconds, 1),
               "paper": {"uniform": 0.31, "physics": "0.64-0.70", "physics_light": "0.64-0.79", "self_learning": 0.82},
@@ -141,7 +172,8 @@ def _write_report(cfg: SceneConfig, real_run: Path, real_hist: dict[str, Any], o
         worst = min(r["per_class"].items(), key=lambda kv: kv[1]) if r["per_class"] else ("-", 0.0)
         lines.append(f"| {r['method']} | {r['training_images']} | {r['steps']} | {r['success_rate']:.3f} | {r['AP']:.3f} | "
                      f"{r['AP50']:.3f} | {worst[0]} {worst[1]:.2f} |")
-    text = f"# Table I on {real_run.name}\n\nbudget {budget}, {arch} ({pretrained}), score >= {score_threshold}\n\n" + "\n".join(lines) + "\n"
+    text = (f"# Table I on {real_run.name}\n\nbudget {budget}, {arch} ({pretrained}), score >= {score_threshold}, "
+            f"test-time augmentation: {tta}\n\n" + "\n".join(lines) + "\n")
     if best:
         text += f"\nBest: **{best['method']}** at {best['success_rate']:.3f} success.\n"
     for k, d in diffs.items():

@@ -207,25 +207,75 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
             "images_per_s": round(trained / seconds, 3) if seconds > 0 and trained else 0.0}
 
 
+TTA = ("none", "flip")
+
+
 @torch.inference_mode()
-def predict(model: torch.nn.Module, images: list[np.ndarray], batch: int = 4) -> list[dict[str, np.ndarray]]:
+def predict(model: torch.nn.Module, images: list[np.ndarray], batch: int = 4, tta: str = "none") -> list[dict[str, np.ndarray]]:
+    """Detections per image. `tta = "flip"`: the mirrored image too, its boxes mirrored back and
+    fused with the plain pass's (fuse_flipped)."""
+    if tta not in TTA:
+        raise ConfigError("<predict>", "tta", f"{tta!r}; known: {', '.join(TTA)}")
     dev = next(model.parameters()).device
     model.eval()
     out = []
     for i in range(0, len(images), batch):
         for r in model([to_tensor(im).to(dev) for im in images[i:i + batch]]):
             out.append({k: v.cpu().numpy() for k, v in r.items()})
+    if tta == "flip":
+        flipped = predict(model, [np.ascontiguousarray(im[:, ::-1]) for im in images], batch)
+        out = [fuse_flipped(a, b, im.shape[1]) for a, b, im in zip(out, flipped, images)]
     return out
 
 
+def fuse_flipped(plain: dict[str, np.ndarray], flipped: dict[str, np.ndarray], width: int, iou: float = 0.55) -> dict[str, np.ndarray]:
+    """One image's detections from the plain and the mirrored pass: the mirrored boxes mapped
+    back; per class, a box of one pass that overlaps (IoU >= `iou`) one of the other is averaged
+    with it, weighted by score, and keeps the higher score; the others are kept as they are.
+    Ordered by score, as the model's own output."""
+    fb = flipped["boxes"].astype(np.float64).copy()
+    fb[:, [0, 2]] = width - fb[:, [2, 0]]
+    boxes = np.concatenate([plain["boxes"].astype(np.float64), fb])
+    labels = np.concatenate([plain["labels"], flipped["labels"]])
+    scores = np.concatenate([plain["scores"], flipped["scores"]]).astype(np.float64)
+    src = np.r_[np.zeros(len(plain["boxes"]), int), np.ones(len(fb), int)]
+    used = np.zeros(len(boxes), bool)
+    keep_b, keep_l, keep_s = [], [], []
+    for i in np.argsort(-scores, kind="stable"):
+        if used[i]:
+            continue
+        used[i] = True
+        b, s = boxes[i], scores[i]
+        cand = np.nonzero(~used & (labels == labels[i]) & (src != src[i]))[0]
+        if len(cand):
+            ix1 = np.maximum(b[0], boxes[cand, 0])
+            iy1 = np.maximum(b[1], boxes[cand, 1])
+            ix2 = np.minimum(b[2], boxes[cand, 2])
+            iy2 = np.minimum(b[3], boxes[cand, 3])
+            inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
+            area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])  # noqa: E731
+            ov = inter / np.maximum(1e-9, area(b) + area(boxes[cand]) - inter)
+            j = int(np.argmax(ov))
+            if ov[j] >= iou:
+                k = cand[j]
+                used[k] = True
+                b = (b * s + boxes[k] * scores[k]) / (s + scores[k])
+        keep_b.append(b)
+        keep_l.append(labels[i])
+        keep_s.append(s)
+    n = len(keep_b)
+    return {"boxes": np.array(keep_b, np.float32).reshape(n, 4), "labels": np.array(keep_l, plain["labels"].dtype),
+            "scores": np.array(keep_s, np.float32)}
+
+
 def evaluate(model: torch.nn.Module, classes: list[str], source: RunSource, *, score_threshold: float = 0.5,
-             min_visib_fract: float = 0.1, out_dir: Path | None = None, sample_images: int = 8) -> dict[str, Any]:
+             min_visib_fract: float = 0.1, out_dir: Path | None = None, sample_images: int = 8, tta: str = "none") -> dict[str, Any]:
     """The paper's success rate and COCO AP on a run; a JSON report and a PNG of detections."""
     eval_classes = source.class_names()
     common = [c for c in eval_classes if c in classes]
     samples = to_samples(source, common, min_visib_fract=min_visib_fract)
     t0 = time.perf_counter()
-    preds = predict(model, [s.image for s in samples])
+    preds = predict(model, [s.image for s in samples], tta=tta)
     infer_s = time.perf_counter() - t0
     gts, dets, sizes = [], [], {}
     for i, (s, p) in enumerate(zip(samples, preds)):
@@ -239,7 +289,7 @@ def evaluate(model: torch.nn.Module, classes: list[str], source: RunSource, *, s
     ap = coco_ap(gts, dets, list(range(1, len(common) + 1)), sizes)
     per_image = per_image_hits(gts, dets, score_threshold=score_threshold)
     report = {
-        "run": source.name, "images": len(samples), "objects": len(gts), "score_threshold": score_threshold,
+        "run": source.name, "images": len(samples), "objects": len(gts), "score_threshold": score_threshold, "tta": tta,
         "success_rate": succ["success_rate"], "AP": ap["AP"], "AP50": ap["AP50"],
         "hits": succ["hits"], "false_positives": succ["false_positives"],
         "ms_per_image": round(1000 * infer_s / max(1, len(samples)), 1), "device": str(next(model.parameters()).device),
