@@ -94,47 +94,37 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
     earlier = _earlier_table(out, methods) if evaluate_only else None
     for method in methods:
         gcfg, pipe = pipes[method]
-        if earlier is not None:
+        if earlier is not None:  # its training set and detector as they are
             row, data_runs[method], timing[method] = earlier[method]
-            model, classes, _ = load_model(out / f"model-{method}")
-            note(f"evaluating again: {method}")
+        else:
+            note(f"generating: {method}")
             t = time.time()
-            rep = evaluate(model, classes, LocalRun(real_run), score_threshold=score_threshold, out_dir=out / f"eval-{method}", tta=tta)
-            timing[method]["evaluate_s"] = round(time.time() - t, 1)
-            rows[method] = {**row, "success_rate": rep["success_rate"], "AP": rep["AP"], "AP50": rep["AP50"],
-                            "per_class": {c: v["success_rate"] for c, v in rep["per_class"].items()},
-                            "ms_per_image": rep["ms_per_image"], "per_image": rep["per_image"]}
-            report = _write_report(cfg, real_run, real_hist, out, budget, rows, timing, data_runs, score_threshold,
-                                   arch or DEFAULT_ARCH, pretrained, time.time() - t0, tta)
-            continue
-        note(f"generating: {method}")
-        t = time.time()
-        summary = generate(gcfg, pipe, out / "data")
-        data_runs[method] = summary
-        timing[method] = {"generate_s": round(time.time() - t, 1)}
-        note(f"training: {method}")
-        t = time.time()
-        tcfg = TrainConfig(arch=arch or DEFAULT_ARCH, pretrained=pretrained, steps=budget.steps, batch=budget.batch,
-                           min_size=budget.min_size, max_size=budget.max_size, checkpoint_every=max(1, min(100, budget.steps)),
-                           warmup_steps=max(1, min(50, budget.steps // 10)), seed=cfg.seed, white_balance=white_balance)
-        def shown(step: int, total: int, loss: float, terms: dict, ips: float, method: str = method) -> None:
-            if step % 25 == 0 or step == total:
-                note(f"training {method}: step {step}/{total}, loss {loss:.3f}, {ips:.2f} images/s")
+            summary = generate(gcfg, pipe, out / "data")
+            data_runs[method] = summary
+            timing[method] = {"generate_s": round(time.time() - t, 1)}
+            note(f"training: {method}")
+            t = time.time()
+            tcfg = TrainConfig(arch=arch or DEFAULT_ARCH, pretrained=pretrained, steps=budget.steps, batch=budget.batch,
+                               min_size=budget.min_size, max_size=budget.max_size, checkpoint_every=max(1, min(100, budget.steps)),
+                               warmup_steps=max(1, min(50, budget.steps // 10)), seed=cfg.seed, white_balance=white_balance)
+            def shown(step: int, total: int, loss: float, terms: dict, ips: float, method: str = method) -> None:
+                if step % 25 == 0 or step == total:
+                    note(f"training {method}: step {step}/{total}, loss {loss:.3f}, {ips:.2f} images/s")
 
-        res = train(tcfg, [LocalRun(out / "data" / gcfg.name)], out / f"model-{method}", progress=shown)
-        timing[method]["train_s"] = round(time.time() - t, 1)
+            res = train(tcfg, [LocalRun(out / "data" / gcfg.name)], out / f"model-{method}", progress=shown)
+            timing[method]["train_s"] = round(time.time() - t, 1)
+            row = {"method": method, "run": gcfg.name, "training_images": res["images"], "steps": res["steps"],
+                   "final_loss": res["final_loss"], "train_images_per_s": res["images_per_s"]}
+            if method == "test_distribution":
+                row["reference_matches"] = data_runs[method].get("reference_matches")
         model, classes, _ = load_model(out / f"model-{method}")
         note(f"evaluating: {method}")
         t = time.time()
         rep = evaluate(model, classes, LocalRun(real_run), score_threshold=score_threshold, out_dir=out / f"eval-{method}", tta=tta)
         timing[method]["evaluate_s"] = round(time.time() - t, 1)
-        rows[method] = {"method": method, "run": gcfg.name, "training_images": res["images"], "steps": res["steps"],
-                        "success_rate": rep["success_rate"], "AP": rep["AP"], "AP50": rep["AP50"], "final_loss": res["final_loss"],
+        rows[method] = {**row, "success_rate": rep["success_rate"], "AP": rep["AP"], "AP50": rep["AP50"],
                         "per_class": {c: v["success_rate"] for c, v in rep["per_class"].items()},
-                        "train_images_per_s": res["images_per_s"], "ms_per_image": rep["ms_per_image"],
-                        "per_image": rep["per_image"]}
-        if method == "test_distribution":
-            rows[method]["reference_matches"] = data_runs[method].get("reference_matches")
+                        "ms_per_image": rep["ms_per_image"], "per_image": rep["per_image"]}
         report = _write_report(cfg, real_run, real_hist, out, budget, rows, timing, data_runs, score_threshold,
                                arch or DEFAULT_ARCH, pretrained, time.time() - t0, tta)
     return report

@@ -71,13 +71,13 @@ def timed_run(cfg, n_workers: int, kinds: str, pipeline=None, batch_max: int = 3
     return dt
 
 
-def up_config(cfg_dict: dict | None, path: str | None, scenes: int, name: str):  # type: ignore[no-untyped-def]
+def up_config(path: str | None, scenes: int, name: str):  # type: ignore[no-untyped-def]
     """The benchmark scene (or a TOML configuration, e.g. examples/lmo.toml) with `scenes` scenes."""
     from factory.config import load_config
 
     if path:
         return load_config(path, overrides={"name": name, "num_scenes": scenes})
-    return parse_config(dict(cfg_dict or BENCH_SCENE, name=name, num_scenes=scenes))
+    return parse_config(dict(BENCH_SCENE, name=name, num_scenes=scenes))
 
 
 def in_process_loop(cfg) -> float:  # type: ignore[no-untyped-def]
@@ -148,9 +148,9 @@ def main() -> None:
         out["dispatch"] = bench_dispatch(args.jobs, 2)
         out["dispatch_unbatched"] = bench_dispatch(args.jobs, 2, batch_max=1)
     if args.only in (None, "up"):
-        loop = in_process_loop(up_config(None, args.up_config, args.scenes, "bench-loop"))
-        one = bench_up(up_config(None, args.up_config, args.scenes, "bench-up-1"), 1)
-        two = bench_up(up_config(None, args.up_config, args.scenes, "bench-up-2"), 2)
+        loop = in_process_loop(up_config(args.up_config, args.scenes, "bench-loop"))
+        one = bench_up(up_config(args.up_config, args.scenes, "bench-up-1"), 1)
+        two = bench_up(up_config(args.up_config, args.scenes, "bench-up-2"), 2)
         per_core = two["images_per_s"] / min(2, psutil.cpu_count() or 2)
         out["images_per_s"] = {"config": args.up_config or "built-in (tabletop objects, 640x480, 4 views)",
                                "in_process_loop": round(loop, 2), "workers_1": one, "workers_2": two,

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torchvision.ops import box_iou
 
 from factory.errors import ConfigError, Fatal
 from factory.evaluation import Detection, GroundTruth, coco_ap, match, per_image_hits, success_rate
@@ -239,6 +240,7 @@ def fuse_flipped(plain: dict[str, np.ndarray], flipped: dict[str, np.ndarray], w
     labels = np.concatenate([plain["labels"], flipped["labels"]])
     scores = np.concatenate([plain["scores"], flipped["scores"]]).astype(np.float64)
     src = np.r_[np.zeros(len(plain["boxes"]), int), np.ones(len(fb), int)]
+    overlap = np.nan_to_num(box_iou(torch.from_numpy(boxes), torch.from_numpy(boxes)).numpy())
     used = np.zeros(len(boxes), bool)
     keep_b, keep_l, keep_s = [], [], []
     for i in np.argsort(-scores, kind="stable"):
@@ -248,16 +250,8 @@ def fuse_flipped(plain: dict[str, np.ndarray], flipped: dict[str, np.ndarray], w
         b, s = boxes[i], scores[i]
         cand = np.nonzero(~used & (labels == labels[i]) & (src != src[i]))[0]
         if len(cand):
-            ix1 = np.maximum(b[0], boxes[cand, 0])
-            iy1 = np.maximum(b[1], boxes[cand, 1])
-            ix2 = np.minimum(b[2], boxes[cand, 2])
-            iy2 = np.minimum(b[3], boxes[cand, 3])
-            inter = np.clip(ix2 - ix1, 0, None) * np.clip(iy2 - iy1, 0, None)
-            area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])  # noqa: E731
-            ov = inter / np.maximum(1e-9, area(b) + area(boxes[cand]) - inter)
-            j = int(np.argmax(ov))
-            if ov[j] >= iou:
-                k = cand[j]
+            k = cand[int(np.argmax(overlap[i, cand]))]
+            if overlap[i, k] >= iou:
                 used[k] = True
                 b = (b * s + boxes[k] * scores[k]) / (s + scores[k])
         keep_b.append(b)
