@@ -253,13 +253,15 @@ def test_depth_noise_and_jitter_take_effect_when_enabled(cfg, scenes, renderer):
 def test_piles_touch_and_nothing_is_lost(shared_data, renderer):
     """examples/lmo.toml places its objects, mostly upright, over a 0.45 m square and lets them
     settle: objects that touch and occlude in most scenes, re-dropped when something falls off,
-    so no object is lost."""
+    so no object is lost. Every pile comes to rest before the step bound (the LM-O models'
+    flickering contacts kept a quarter of them moving to it under an instantaneous-velocity test)."""
     from factory.config import load_config
 
     cfg = load_config(ROOT / "examples" / "lmo.toml")
     lost, touching, visib = 0, 0, []
     for i in range(8):
         s = settle(cfg, i)
+        assert s.settled and s.settle_steps < cfg.physics.max_steps // 2, (i, s.settle_steps)
         lost += len(s.dropped)
         centres = np.array([o.T_world_obj[:3, 3] for o in s.objects])
         radii = {o.name: prepare_asset(o).radius_m for o in cfg.objects}
@@ -270,6 +272,35 @@ def test_piles_touch_and_nothing_is_lost(shared_data, renderer):
     assert lost == 0 and touching >= 6
     # objects occlude each other (a flat layout would be ~1.0 everywhere)
     assert np.mean(visib) < 0.95 and min(visib) < 0.5
+
+
+def test_rest_is_judged_by_the_pose_change_over_a_window(cfg):
+    """A body with an instantaneous velocity that goes nowhere (flickering contacts) rests; a body
+    that moved between two checks with no velocity at the check (the top of a bounce) does not;
+    the motion is the window's speed over the tolerance."""
+    from workers.simulate.physics import RestCheck
+
+    client = pb.connect(pb.DIRECT)
+    try:
+        asset = prepare_asset(cfg.objects[0])
+        b = build_world(cfg, [asset], [make_transform(np.eye(3), [0.0, 0.0, 0.1])], client)[0]
+        rest = RestCheck(cfg.physics, client)
+        rest.start(b)
+        pb.resetBaseVelocity(b, [0.0, 0.0, 0.05], [0.0, 0.0, 0.3], physicsClientId=client)
+        assert not rest.moving(b) and rest.motion[b] == 0.0
+        window_s = cfg.physics.check_every / cfg.physics.timestep_hz
+        pos, quat = pb.getBasePositionAndOrientation(b, physicsClientId=client)
+        step = 2 * cfg.physics.linear_tol_m_s * window_s  # twice the tolerated distance in a window
+        pb.resetBasePositionAndOrientation(b, [pos[0] + step, pos[1], pos[2]], quat, physicsClientId=client)
+        pb.resetBaseVelocity(b, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=client)
+        assert rest.moving(b) and rest.motion[b] == pytest.approx(2.0)
+        turn = pb.getQuaternionFromEuler([0.0, 0.0, 3 * cfg.physics.angular_tol_rad_s * window_s])
+        _, q = pb.multiplyTransforms([0, 0, 0], quat, [0, 0, 0], turn)
+        pb.resetBasePositionAndOrientation(b, [pos[0] + step, pos[1], pos[2]], q, physicsClientId=client)
+        assert rest.moving(b) and rest.motion[b] == pytest.approx(3.0, rel=1e-3)
+        assert not rest.moving(b)  # and nothing changed since
+    finally:
+        pb.disconnect(physicsClientId=client)
 
 
 def test_redrops_bring_fallen_objects_back():

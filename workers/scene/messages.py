@@ -52,9 +52,15 @@ def label_to_proto(label: ObjectViewLabel) -> pbm.ObjectLabel:
     return msg
 
 
+# zlib's run-length strategy after the Sub filter: 3.4x (tabletop) and 2.6x (lmo) faster than
+# zlib level 3 with every filter tried, and smaller (50 vs 53 KiB, 220 vs 229 KiB a 640x480 view).
+PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+              cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+
+
 def encode_png(image: np.ndarray) -> bytes:
     img = image[..., ::-1] if image.ndim == 3 else image  # RGB -> BGR for OpenCV
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), PNG_PARAMS)
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()

@@ -30,7 +30,7 @@ from factory.errors import ConfigError, FactoryError
 from schemas import physim_pb2 as pbm
 from workers.scene.bodies import object_pose
 from workers.scene.messages import objects_from_proto
-from workers.simulate.physics import PlacedObject, build_world
+from workers.simulate.physics import PlacedObject, RestCheck, build_world
 
 PANDA_URDF = "franka_panda/panda.urdf"
 ARM_JOINTS = tuple(range(7))
@@ -194,20 +194,18 @@ def reconfigure(cfg: SceneConfig, scene: pbm.SceneState, step: int, seed: int, *
 
 
 def settle_in_place(cfg: SceneConfig, bodies: Sequence[int], client: int) -> tuple[int, bool]:
-    """Step until every body rests: the simulate worker's velocity criterion (steps, settled)."""
+    """Step until every body rests: the simulate worker's criterion (steps, settled)."""
     ph = cfg.physics
     calm = steps = 0
+    rest = RestCheck(ph, client)
+    for b in bodies:
+        rest.start(b)
     while steps < ph.max_steps:
         for _ in range(ph.check_every):
             pb.stepSimulation(physicsClientId=client)
         steps += ph.check_every
-        moving = False
-        for b in bodies:
-            lin, ang = pb.getBaseVelocity(b, physicsClientId=client)
-            if np.linalg.norm(lin) >= ph.linear_tol_m_s or np.linalg.norm(ang) >= ph.angular_tol_rad_s:
-                moving = True
-                break
-        calm = 0 if moving else calm + 1
+        moving = [rest.moving(b) for b in bodies]  # every window closed, so each starts where it ends
+        calm = 0 if any(moving) else calm + 1
         if calm >= ph.settled_checks:
             return steps, True
     return steps, False

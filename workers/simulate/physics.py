@@ -8,7 +8,7 @@ import numpy as np
 import pybullet as pb
 
 from factory.assets import PreparedAsset, prepare_asset
-from factory.config import ObjectSpec, SceneConfig
+from factory.config import ObjectSpec, PhysicsSettings, SceneConfig
 from factory.domain.sampling import STAGE_SIMULATE, rng_for, sample_drop_position, sample_object_rotation
 from factory.domain.surface import inner_height, support_region
 from factory.domain.transforms import invert, pose_to_matrix, transform_points
@@ -200,6 +200,9 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
         redrops = {k: cfg.scene.redrops for k in alive}
         calm, steps, settled = 0, 0, False
         T_sw = invert(cfg.surface.T)
+        rest = RestCheck(ph, client)
+        for b in alive.values():
+            rest.start(b)
         while steps < ph.max_steps:
             for _ in range(ph.check_every):
                 pb.stepSimulation(physicsClientId=client)
@@ -211,6 +214,7 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
                 if fallen and redrops[k] > 0:
                     redrops[k] -= 1  # drop it again over the pile, from above everything else
                     _redrop(cfg, assets[k], b, alive, client, rng)
+                    rest.start(b)
                     moving = True
                     continue
                 if fallen:
@@ -218,16 +222,45 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
                     pb.removeBody(b, physicsClientId=client)
                     del alive[k]
                     continue
-                lin, ang = pb.getBaseVelocity(b, physicsClientId=client)
-                if np.linalg.norm(lin) >= ph.linear_tol_m_s or np.linalg.norm(ang) >= ph.angular_tol_rad_s:
+                if rest.moving(b):
                     moving = True
             calm = 0 if moving else calm + 1
             if calm >= ph.settled_checks:
                 settled = True
                 break
-        return _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses, no_room)
+        return _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses, rest, no_room)
     finally:
         pb.disconnect(physicsClientId=client)
+
+
+class RestCheck:
+    """The settling criterion: a body rests when its *mean* velocity over a check window (the
+    pose change between two checks, `check_every` steps apart) is below the tolerances, not its
+    instantaneous one. A body whose contacts flicker (an instantaneous 0.1-0.2 rad/s that goes
+    nowhere, common for non-convex models) rests; one caught at the top of a bounce (an
+    instantaneous zero) does not. `motion` is the last window's speed over the tolerance:
+    >= 1 is moving."""
+
+    def __init__(self, ph: PhysicsSettings, client: int) -> None:
+        window_s = ph.check_every / ph.timestep_hz
+        self.max_m, self.max_rad = ph.linear_tol_m_s * window_s, ph.angular_tol_rad_s * window_s
+        self.client = client
+        self.last: dict[int, tuple] = {}
+        self.motion: dict[int, float] = {}
+
+    def start(self, body: int) -> None:
+        """(Re)start a body's window at its present pose (after creating or moving it)."""
+        self.last[body] = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        self.motion[body] = float("inf")
+
+    def moving(self, body: int) -> bool:
+        """Close the body's window at its present pose; whether it moved in it."""
+        pos, quat = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
+        p0, q0 = self.last[body]
+        turn = 2.0 * float(np.arccos(min(1.0, abs(float(np.dot(q0, quat))))))
+        self.motion[body] = max(float(np.linalg.norm(np.subtract(pos, p0))) / self.max_m, turn / self.max_rad)
+        self.last[body] = (pos, quat)
+        return self.motion[body] >= 1.0
 
 
 def _redrop(cfg: SceneConfig, asset: PreparedAsset, body: int, alive: dict[int, int], client: int,
@@ -245,7 +278,7 @@ def _redrop(cfg: SceneConfig, asset: PreparedAsset, body: int, alive: dict[int, 
     pb.resetBaseVelocity(body, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], physicsClientId=client)
 
 
-def _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses, no_room=frozenset()) -> SettledScene:  # type: ignore[no-untyped-def]
+def _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled, poses, rest, no_room=frozenset()) -> SettledScene:  # type: ignore[no-untyped-def]
     (x0, x1), (y0, y1) = support_region(cfg.surface)
     T_sw = invert(cfg.surface.T)
     objects, dropped = [], []
@@ -263,8 +296,7 @@ def _result(cfg, scene_index, specs, assets, alive, fell, client, steps, settled
         if not (x0 - tol <= p[0] <= x1 + tol and y0 - tol <= p[1] <= y1 + tol):
             dropped.append((spec.name, "fell_off"))
             continue
-        lin, ang = pb.getBaseVelocity(b, physicsClientId=client)
-        if np.linalg.norm(lin) >= cfg.physics.linear_tol_m_s * 4 or np.linalg.norm(ang) >= cfg.physics.angular_tol_rad_s * 4:
+        if rest.motion[b] >= 4.0:  # still moving at the step bound: its pose is no resting pose
             dropped.append((spec.name, "not_settled"))
             continue
         class_id = cfg.class_id(spec.class_name) if spec.class_name else 0  # 0: a distractor
