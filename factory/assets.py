@@ -242,15 +242,69 @@ def _write_obj(mesh: trimesh.Trimesh, folder: Path) -> Path:
 
 @lru_cache(maxsize=256)
 def prepare_asset(spec: ObjectSpec) -> PreparedAsset:
-    """Everything a pybullet body needs, cached on disk by content hash."""
-    mesh = load_mesh(spec)
+    """Everything a pybullet body needs, cached on disk by content hash: a process that
+    prepares a model another has prepared reads one small file instead of parsing the mesh
+    (an ASCII PLY of 20k vertices takes 0.2 s) and computing its mass, texture and hull."""
     digest = _digest(spec)
+    record = _prepared_path(spec, digest)
+    cached = _read_prepared(spec, digest, record)
+    if cached is not None:
+        return cached
+    mesh = load_mesh(spec)
     props, convex = mass_properties(mesh, spec)
     obj = _write_obj(_visual_mesh(mesh, spec), cache_dir() / "assets" / f"{spec.name}-{digest}")
-    return PreparedAsset(
+    asset = PreparedAsset(
         spec=spec, vertices=np.asarray(mesh.vertices, float), faces=np.asarray(mesh.faces, np.int64),
         visual_obj=str(obj), mass=props, convex=convex, digest=digest, hull_vertices=hull_points(mesh),
     )
+    _write_prepared(asset, record)
+    return asset
+
+
+def mesh_is_prepared(spec: ObjectSpec) -> bool:
+    """Whether this very content (file, scale, colour, mass settings) was prepared before, so
+    it loaded and validated then."""
+    try:
+        digest = _digest(spec)
+    except OSError:  # missing or unreadable: load_mesh says so, naming the field
+        return False
+    return _read_prepared(spec, digest, _prepared_path(spec, digest)) is not None
+
+
+def _prepared_path(spec: ObjectSpec, digest: str) -> Path:
+    key = hashlib.sha256(repr((digest, spec.density_kg_m3, spec.mass_kg, spec.collision, "prepared-v1")).encode())
+    return cache_dir() / "prepared" / f"{spec.name}-{key.hexdigest()[:16]}.npz"
+
+
+def _write_prepared(asset: PreparedAsset, path: Path) -> None:
+    import json
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    m = asset.mass
+    meta = {"mass_kg": m.mass_kg, "com": m.com, "inertia_diag": m.inertia_diag, "principal_quat": m.principal_quat,
+            "convex": asset.convex, "visual_obj": asset.visual_obj, "digest": asset.digest}
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, vertices=asset.vertices, faces=asset.faces, hull_vertices=asset.hull_vertices,
+             meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+    os.replace(tmp, path)  # whole or absent: a reader never sees half a record
+
+
+def _read_prepared(spec: ObjectSpec, digest: str, path: Path) -> PreparedAsset | None:
+    import json
+
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            meta = json.loads(z["meta"].tobytes())
+            vertices, faces, hull = z["vertices"], z["faces"], z["hull_vertices"]
+    except Exception:  # a damaged record is prepared again (and rewritten)
+        return None
+    if meta["digest"] != digest or not Path(meta["visual_obj"]).is_file():
+        return None
+    props = MassProperties(float(meta["mass_kg"]), tuple(meta["com"]), tuple(meta["inertia_diag"]), tuple(meta["principal_quat"]))
+    return PreparedAsset(spec=spec, vertices=vertices, faces=faces, visual_obj=meta["visual_obj"], mass=props,
+                         convex=bool(meta["convex"]), digest=digest, hull_vertices=hull)
 
 
 def hull_points(mesh: trimesh.Trimesh, limit: int = MAX_HULL_POINTS) -> np.ndarray:

@@ -370,10 +370,11 @@ def load_config(path: str | Path, *, validate_meshes: bool = True, overrides: di
         data[key] = value
     cfg = parse_config(data, source=source, base_dir=path.parent)
     if validate_meshes:
-        from factory.assets import load_mesh
+        from factory.assets import load_mesh, mesh_is_prepared
 
         for i, obj in enumerate(cfg.objects):
-            load_mesh(obj, field=f"objects[{i}]")
+            if not mesh_is_prepared(obj):  # this very content was loaded and validated before
+                load_mesh(obj, field=f"objects[{i}]")
     return cfg
 
 

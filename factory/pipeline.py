@@ -127,11 +127,11 @@ class GeneratePipeline:
         if self._hulls is None:
             import trimesh
 
-            from factory.assets import hull_points, load_mesh
+            from factory.assets import prepare_asset
 
             self._hulls = {}
             for o in self.cfg.objects:
-                hull = trimesh.convex.convex_hull(hull_points(load_mesh(o)))
+                hull = trimesh.convex.convex_hull(prepare_asset(o).hull_vertices)
                 self._hulls[o.name] = np.asarray(hull.triangles, np.float32)
         return self._hulls
 

@@ -65,3 +65,35 @@ def test_builtins_load():
     for name in ("duck", "teddy", "mug", "lego", "jenga", "soccerball", "random_000"):
         a = prepare_asset(builtin_object(name))
         assert 0.02 < np.ptp(a.vertices, axis=0).max() < 0.25, name
+
+
+def test_a_prepared_model_is_read_back_not_recomputed(tmp_path, monkeypatch):
+    """The on-disk record of a prepared model gives what preparing it gives, is not used for
+    other content or other mass settings, and a damaged record is prepared again."""
+    import factory.assets as assets
+
+    monkeypatch.setenv("PHYSIM_CACHE", str(tmp_path / "cache"))
+    p = tmp_path / "brick.stl"
+    trimesh.creation.box(extents=(0.05, 0.04, 0.03)).export(p)
+    spec = _spec(p)
+    first = prepare_asset(spec)
+    prepare_asset.cache_clear()
+    calls = []
+    monkeypatch.setattr(assets, "load_mesh", lambda s, field="objects": calls.append(s) or load_mesh(s, field))
+    again = prepare_asset(spec)
+    assert calls == [] and assets.mesh_is_prepared(spec)
+    for f in ("vertices", "faces", "hull_vertices"):
+        assert np.array_equal(getattr(again, f), getattr(first, f))
+    assert (again.mass, again.convex, again.digest, again.visual_obj) == (first.mass, first.convex, first.digest, first.visual_obj)
+    heavy = ObjectSpec(**{**spec.__dict__, "mass_kg": 2.0})  # other mass settings: prepared anew
+    assert not assets.mesh_is_prepared(heavy) and prepare_asset(heavy).mass.mass_kg == pytest.approx(2.0)
+    trimesh.creation.box(extents=(0.06, 0.04, 0.03)).export(p)  # other content: prepared anew
+    prepare_asset.cache_clear()
+    assert not assets.mesh_is_prepared(spec)
+    assert prepare_asset(spec).vertices[:, 0].max() == pytest.approx(0.03) and len(calls) == 2
+    record = next((tmp_path / "cache" / "prepared").glob("brick-*.npz"), None)
+    for r in (tmp_path / "cache" / "prepared").glob("*.npz"):
+        r.write_bytes(b"damaged")
+    prepare_asset.cache_clear()
+    assert record is not None and prepare_asset(spec).vertices[:, 0].max() == pytest.approx(0.03) and len(calls) == 3
+    assert not assets.mesh_is_prepared(_spec(tmp_path / "gone.stl"))
