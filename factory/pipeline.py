@@ -228,7 +228,9 @@ def check_checkpoint(row: JobRow, data: bytes) -> None:
 
 
 class NoopPipeline:
-    """N jobs whose handlers do nothing: measures the queue itself."""
+    """N jobs whose handlers do nothing: measures the queue itself. With `store`, each result
+    also writes a small artifact (a SceneState of six object poses, about a simulate result's
+    size) and its provenance to the MCAP store, fsynced with its group before the ack."""
 
     kinds = ("noop",)
     generator = "noop"
@@ -237,8 +239,9 @@ class NoopPipeline:
     def stage_jobs(self, table: JobTable) -> list[NewJob]:
         return []
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, *, store: bool = False) -> None:
         self.n = n
+        self.store = store
         self.config_json = f'{{"noop": {n}}}'
 
     def initial_jobs(self) -> list[NewJob]:
@@ -248,7 +251,7 @@ class NoopPipeline:
         return self.n
 
     def restart_spec(self) -> dict[str, Any]:
-        return {"pipeline": "noop", "n": self.n}
+        return {"pipeline": "noop", "n": self.n, "store": self.store}
 
     def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:  # never called: no scenes
         raise NotImplementedError
@@ -257,7 +260,13 @@ class NoopPipeline:
         raise NotImplementedError
 
     def accept(self, row: JobRow, payload: bytes) -> Accepted:
-        return Accepted([], row.index + 1, [])
+        if not self.store:
+            return Accepted([], row.index + 1, [])
+        scene = pbm.SceneState(scene_index=row.index, settle_steps=240, settled=True)
+        for k in range(6):
+            scene.objects.add(instance_id=k + 1, asset=f"object-{k}", class_name=f"class-{k}", class_id=k + 1,
+                              T_world_obj=[float(row.index % 7 + k)] * 16)
+        return Accepted([("/scene_state", scene)], row.index + 1, [])
 
 
 def load_reference_poses(run: Any) -> dict[str, list[np.ndarray]]:

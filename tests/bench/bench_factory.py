@@ -1,5 +1,6 @@
 """Factory benchmarks (run on demand; prints JSON). Targets, not assertions:
-- dispatch >= 2,000 no-op jobs/s claim-to-ack on loopback with 2 workers
+- dispatch >= 5,000 no-op jobs/s claim-to-ack on loopback with 2 workers, and >= 2,000 jobs/s
+  when every result also writes a small artifact to the MCAP store (fsynced before its ack)
 - `factory up` images/s with 1 and 2 workers vs the same handlers in a plain loop
   (overhead <= 5%, 2 workers >= 1.8x 1 worker on 2 cores)
 - coordinator and worker peak RSS over 1,000 scenes (growth <= 10% after warm-up)
@@ -48,10 +49,10 @@ def workers(ep: str, n: int, kinds: str, batch_max: int = 32) -> list[subprocess
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in range(n)]
 
 
-def bench_dispatch(n_jobs: int, n_workers: int, batch_max: int = 32) -> dict:
+def bench_dispatch(n_jobs: int, n_workers: int, batch_max: int = 32, store: bool = False) -> dict:
     cfg = parse_config(dict(BENCH_SCENE, name="bench-noop"))
-    dt = timed_run(cfg, n_workers, "noop", NoopPipeline(n_jobs), batch_max=batch_max)
-    return {"jobs": n_jobs, "workers": n_workers, "batch_max": batch_max, "seconds": round(dt, 3),
+    dt = timed_run(cfg, n_workers, "noop", NoopPipeline(n_jobs, store=store), batch_max=batch_max)
+    return {"jobs": n_jobs, "workers": n_workers, "batch_max": batch_max, "mcap_writes": store, "seconds": round(dt, 3),
             "jobs_per_s": round(n_jobs / dt, 1)}
 
 
@@ -147,6 +148,7 @@ def main() -> None:
     if args.only in (None, "dispatch"):
         out["dispatch"] = bench_dispatch(args.jobs, 2)
         out["dispatch_unbatched"] = bench_dispatch(args.jobs, 2, batch_max=1)
+        out["dispatch_mcap_writes"] = bench_dispatch(args.jobs, 2, store=True)
     if args.only in (None, "up"):
         loop = in_process_loop(up_config(args.up_config, args.scenes, "bench-loop"))
         one = bench_up(up_config(args.up_config, args.scenes, "bench-up-1"), 1)

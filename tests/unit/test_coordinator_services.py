@@ -412,6 +412,26 @@ def test_a_result_batch_gets_one_ack_per_result_and_the_holders_failure_counts(s
     assert (failure.job_id, failure.error) == (b.job_id, "x\nboom")
 
 
+def test_the_benchmark_noop_pipeline_can_store_a_small_artifact_per_result(tmp_path: Path) -> None:
+    """bench_factory's dispatch with MCAP writes: each accepted no-op result stores one SceneState
+    of six poses (about a simulate result) and its provenance; without `store`, nothing."""
+    for store in (True, False):
+        sv = Services(tmp_path / f"run-{store}", NoopPipeline(3, store=store))
+        sv.live("w")
+        reply = sv.claims.claim_for("w", KIND, 3)
+        queries = [result_query(j, "w") for j in [reply.job, *reply.more]]
+        sv.results.answer(queries)
+        assert all(ack_of(q).accepted for q in queries)
+        scenes = sv.stored({"/scene_state"})
+        if store:
+            assert [m.scene_index for m in scenes] == [0, 1, 2] and {len(m.objects) for m in scenes} == {6}
+            assert 300 < scenes[0].ByteSize() < 2000 and len(sv.stored({"/provenance"})) == 3
+        else:
+            assert scenes == [] and sv.stored({"/provenance"}) == []
+        assert sv.pipeline.restart_spec() == {"pipeline": "noop", "n": 3, "store": store}
+        sv.close()
+
+
 def test_a_stopped_coordinator_accepts_no_result(sv: Services) -> None:
     sv.live("w")
     job = sv.claims.claim_for("w", KIND).job
