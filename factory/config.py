@@ -59,6 +59,7 @@ class SceneSampling:
 @dataclass(frozen=True)
 class PhysicsSettings:
     timestep_hz: float = 240.0
+    solver_iterations: int = 10  # Bullet's own default; pybullet's 50 doubled the settling time
     max_steps: int = 2400
     check_every: int = 12
     settled_checks: int = 3

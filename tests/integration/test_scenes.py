@@ -303,6 +303,22 @@ def test_rest_is_judged_by_the_pose_change_over_a_window(cfg):
         pb.disconnect(physicsClientId=client)
 
 
+def test_solver_iterations_reach_pybullet():
+    from factory.config import load_config
+
+    for name, want in (("tabletop", 10), ("apc_shelf", 50)):
+        cfg = load_config(ROOT / "examples" / f"{name}.toml", validate_meshes=False)
+        client = pb.connect(pb.DIRECT)
+        try:
+            build_world(cfg, [], [], client)
+            assert cfg.physics.solver_iterations == want
+            assert pb.getPhysicsEngineParameters(physicsClientId=client)["numSolverIterations"] == want
+        finally:
+            pb.disconnect(physicsClientId=client)
+    with pytest.raises(Exception, match="solver_iterations"):
+        parse_config(table_config(physics={"solver_iterations": 0}))
+
+
 def test_redrops_bring_fallen_objects_back():
     small = {"kind": "table", "size": [0.16, 0.16, 0.05]}
     base = table_config(num_scenes=4, surface=small, scene={"objects": [5, 6], "margin_m": 0.0, "drop_height_m": 0.15},

@@ -168,7 +168,7 @@ def build_world(cfg: SceneConfig, assets: list[PreparedAsset], poses: list[np.nd
     ph = cfg.physics
     pb.setGravity(0, 0, -9.81, physicsClientId=client)
     pb.setTimeStep(1.0 / ph.timestep_hz, physicsClientId=client)
-    pb.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=client)
+    pb.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=ph.solver_iterations, physicsClientId=client)
     for b in create_surface(cfg.surface, client):
         pb.changeDynamics(b, -1, lateralFriction=ph.friction, physicsClientId=client)
     bodies = []
