@@ -10,6 +10,7 @@ import pkgutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pybullet as pb
 
@@ -49,8 +50,6 @@ PARKED = [0.0, 0.0, -1000.0]  # far outside every view frustum
 def _write_textured_boxes(folder: Path, texture: np.ndarray, spec: SurfaceSpec) -> None:
     """One OBJ per surface box (centred, in the box frame) with UVs over each face and a
     material that maps the texture; written to a temporary folder, then moved in place."""
-    import cv2
-
     tmp = folder.with_name(f".{folder.name}-{os.getpid()}")
     tmp.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(tmp / "texture.png"), texture[..., ::-1])
@@ -220,7 +219,7 @@ class Renderer:
                 lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse, lightSpecularCoeff=light.specular,
                 shadow=int(cfg.render.shadows), renderer=self._renderer_flag, physicsClientId=c,
             )
-            rgb = np.asarray(rgba, np.uint8).reshape(intr.height, intr.width, 4)[..., :3].copy()
+            rgb = cv2.cvtColor(np.asarray(rgba, np.uint8).reshape(intr.height, intr.width, 4), cv2.COLOR_RGBA2RGB)
             depth_m = linearize_depth(np.asarray(zbuf, np.float64).reshape(intr.height, intr.width), intr.near, intr.far)
             seg = np.asarray(seg, np.int64).reshape(intr.height, intr.width)
             depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
