@@ -17,6 +17,7 @@ Generators (Table I of the paper), all served to workers like any other run:
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -100,18 +101,19 @@ class GeneratePipeline:
         return {"pipeline": "generate", "generator": self.generator, "train_args_json": self.train_args_json,
                 "references": [[r.class_name, list(r.T_cam_obj)] for r in self.references]}
 
-    def initial_jobs(self) -> list[NewJob]:
+    def initial_jobs(self) -> Iterator[NewJob]:
+        """The first jobs, made as they are taken (the coordinator queues them in chunks: a
+        million scenes' payloads are never held at once)."""
         if self.generator == "uniform":
-            return [NewJob(job_id(RENDER, i), RENDER, i, job_seed(self.cfg.seed, STAGE_RENDER, i),
-                           pbm.RenderJob(config_json=self.config_json, scene=pbm.SceneState(scene_index=i, seed=self.cfg.seed),
-                                         mode="paste").SerializeToString())
-                    for i in range(self.cfg.num_scenes)]
+            for i in range(self.cfg.num_scenes):
+                yield NewJob(job_id(RENDER, i), RENDER, i, job_seed(self.cfg.seed, STAGE_RENDER, i),
+                             pbm.RenderJob(config_json=self.config_json, scene=pbm.SceneState(scene_index=i, seed=self.cfg.seed),
+                                           mode="paste").SerializeToString())
+            return
         first = 1 if self.generator == "reconfigure" else self.cfg.num_scenes  # the arm's scenes follow one another
-        return [
-            NewJob(job_id(SIMULATE, i), SIMULATE, i, job_seed(self.cfg.seed, STAGE_SIMULATE, i),
-                   pbm.SimulateJob(config_json=self.config_json, scene_index=i, references=self.references).SerializeToString())
-            for i in range(first)
-        ]
+        for i in range(first):
+            yield NewJob(job_id(SIMULATE, i), SIMULATE, i, job_seed(self.cfg.seed, STAGE_SIMULATE, i),
+                         pbm.SimulateJob(config_json=self.config_json, scene_index=i, references=self.references).SerializeToString())
 
     def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:
         """A settled scene is rendered; under `reconfigure` the arm then makes the next one from it."""
@@ -244,8 +246,8 @@ class NoopPipeline:
         self.store = store
         self.config_json = f'{{"noop": {n}}}'
 
-    def initial_jobs(self) -> list[NewJob]:
-        return [NewJob(job_id("noop", i), "noop", i, i, b"") for i in range(self.n)]
+    def initial_jobs(self) -> Iterator[NewJob]:
+        return (NewJob(job_id("noop", i), "noop", i, i, b"") for i in range(self.n))
 
     def total(self, kind: str) -> int:
         return self.n

@@ -12,6 +12,7 @@ capture run. Every step is a job; everything lands in one run:
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -88,7 +89,7 @@ class SelfLearnPipeline:
             return self.spec.rounds * len(self.capture_scenes)
         return self.cfg.num_scenes
 
-    def initial_jobs(self) -> list[NewJob]:
+    def initial_jobs(self) -> Iterator[NewJob]:
         return self.synthetic.initial_jobs()
 
     def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:

@@ -5,6 +5,7 @@ session, declares the keys, starts the threads and closes it all."""
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 from pathlib import Path
@@ -30,6 +31,8 @@ from factory.transport import keys
 from factory.transport.assets import AssetService, asset_key
 from factory.transport.session import make_config
 from schemas import physim_pb2 as pbm
+
+ENQUEUE_CHUNK = 10_000  # initial jobs made and queued at a time (their payloads carry the configuration)
 
 
 class Coordinator:
@@ -67,7 +70,9 @@ class Coordinator:
         self._state = RunState(self.table)  # `stopped` and the stage lock
         recover_store(self.folder, self.table, self.pipeline, self.stats)
         self.writer = ShardWriter(self.folder, metadata=run_metadata(cfg, self.pipeline, self.run), max_bytes=shard_bytes)
-        self.table.add(self.pipeline.initial_jobs())
+        jobs = iter(self.pipeline.initial_jobs())  # queued in chunks, before any claim is served
+        while chunk := list(itertools.islice(jobs, ENQUEUE_CHUNK)):
+            self.table.add(chunk)
         self.table.add(self.pipeline.stage_jobs(self.table))  # a restart after the last render
         self.session: zenoh.Session | None = None
         self._decls: list[Any] = []

@@ -3,7 +3,10 @@
   refusal counting that reads zenoh's log) vs plain TCP: <= 10% slower;
 - load: 100,000 queued no-op jobs, 16 worker processes: coordinator RSS at 10k, 50k and 100k
   jobs done (bounded), the dispatch rate per window (steady) and `status` query latency
-  (< 200 ms) throughout; `render-load` the same with real simulate + render jobs at 160x120;
+  (< 200 ms) throughout; `render-load` the same with real simulate + render jobs at 160x120,
+  and the coordinator's RSS / USS once the workers have gone;
+- churn: waves of real workers that come and go on one coordinator: RSS / USS after each wave
+  (bounded: what a departed worker's shared memory held is released);
 - asset fetch: MB/s of a mesh fetched from the coordinator over zenoh;
 - inspect: `factory inspect` of a 100,000-view run (small images, 256 MB shards): the first
   summary reads every finished shard once, later ones read the kept per-shard statistics
@@ -134,10 +137,43 @@ def child_load(n_jobs: int, n_workers: int, real: bool = False) -> dict:
             total_s = time.perf_counter() - t0
             for p in procs:
                 p.wait(timeout=120)
+            time.sleep(2.0)  # the workers' sessions closed: what the coordinator holds on its own
+            after_exit = {"coordinator_rss_mb": round(me.memory_info().rss / 2**20, 1),
+                          "coordinator_uss_mb": round(me.memory_full_info().uss / 2**20, 1),
+                          "coordinator_shared_mb": round(me.memory_full_info().shared / 2**20, 1)}
         images = coord.status()["images"]
     return {"jobs": n_jobs, "kind": "simulate+render 160x120" if real else "noop", "workers": n_workers,
             "enqueue_s": round(queued_s, 2), "rss_after_enqueue_mb": round(rss_queued, 1), "samples": samples,
+            "after_workers_exit": after_exit,
             "jobs_per_s": round(n_jobs / total_s, 1), **({"images": images, "images_per_s": round(images / total_s, 1)} if real else {})}
+
+
+def child_churn(waves: int, n_workers: int, wave_s: float) -> dict:
+    """Workers that come and go: `waves` waves of n_workers real simulate + render workers, each
+    stopped (SIGTERM) after wave_s seconds, on one coordinator; its RSS and USS after each wave
+    (a local worker's zenoh shared-memory segment is mapped by the coordinator while it lives)."""
+    import signal
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-churn-"))
+    ep = f"tcp/127.0.0.1:{port()}"
+    cfg = parse_config(dict(CFG, name="fleet-churn", num_scenes=1_000_000))
+    me = psutil.Process()
+    waves_out = []
+    with Coordinator(cfg, tmp, listen=[ep]) as coord:
+        for wave in range(waves):
+            procs = spawn_workers(ep, n_workers, None, f"churn{wave}", "simulate,render")
+            time.sleep(wave_s)
+            peak = me.memory_info().rss / 2**20
+            for p in procs:
+                p.send_signal(signal.SIGTERM)
+            for p in procs:
+                p.wait(timeout=60)
+            time.sleep(2.0)
+            info = me.memory_full_info()
+            waves_out.append({"wave": wave, "done": sum(c.get("done", 0) for c in coord.table.counts().values()),
+                              "rss_with_workers_mb": round(peak, 1), "rss_after_mb": round(info.rss / 2**20, 1),
+                              "uss_after_mb": round(info.uss / 2**20, 1)})
+    return {"waves": waves_out, "workers_per_wave": n_workers, "wave_s": wave_s}
 
 
 def child_assets() -> dict:
@@ -229,7 +265,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2, help="alternating plain/secure dispatch runs")
     ap.add_argument("--inspect-views", type=int, default=100_000)
     ap.add_argument("--render-jobs", type=int, default=100_000, help="real simulate + render jobs of the render load")
-    ap.add_argument("--only", choices=["security", "load", "render-load", "assets", "inspect"])
+    ap.add_argument("--churn-waves", type=int, default=8, help="waves of workers that come and go (churn)")
+    ap.add_argument("--only", choices=["security", "load", "render-load", "churn", "assets", "inspect"])
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -238,6 +275,8 @@ def main() -> None:
             print(json.dumps(child_dispatch(int(args.child[1]), 2, args.child[2] if len(args.child) > 2 else None)))
         elif mode == "load":
             print(json.dumps(child_load(int(args.child[1]), int(args.child[2]), len(args.child) > 3 and args.child[3] == "real")))
+        elif mode == "churn":
+            print(json.dumps(child_churn(int(args.child[1]), int(args.child[2]), float(args.child[3]))))
         elif mode == "assets":
             print(json.dumps(child_assets()))
         elif mode == "inspect":
@@ -265,6 +304,8 @@ def main() -> None:
         out["load"] = run_child("load", str(args.load_jobs), str(args.load_workers))
     if args.only in (None, "render-load"):  # the same with real simulate + render jobs (2 per scene)
         out["render_load"] = run_child("load", str(args.render_jobs), str(args.load_workers), "real")
+    if args.only in (None, "churn"):
+        out["churn"] = run_child("churn", str(args.churn_waves), "4", "12")
     if args.only in (None, "inspect"):
         out["inspect"] = run_child("inspect", str(args.inspect_views))
     print(json.dumps(out))

@@ -546,6 +546,33 @@ def test_the_coordinator_wires_one_table_and_shares_its_settings(tmp_path: Path)
         Coordinator(cfg, tmp_path, listen=[], pipeline=NoopPipeline(4))
 
 
+def test_initial_jobs_are_made_and_queued_in_chunks(tmp_path: Path, monkeypatch: Any) -> None:
+    """A run's first jobs are taken from the pipeline as they are queued, a chunk at a time, so
+    a million scenes' payloads (each carries the configuration) are never in memory at once."""
+    from factory.coordinator import core
+
+    tables: list[Any] = []  # the coordinator's table, once it has queued something
+    seen: list[int] = []  # jobs in the table when each job is made
+    real_add = core.JobTable.add
+    monkeypatch.setattr(core.JobTable, "add", lambda self, jobs: (tables.append(self), real_add(self, jobs))[1])
+
+    class Counting(NoopPipeline):
+        def initial_jobs(self):  # type: ignore[no-untyped-def]
+            for job in super().initial_jobs():
+                seen.append(tables[0].counts()["noop"]["queued"] if tables else 0)
+                yield job
+
+    n = 2 * core.ENQUEUE_CHUNK + 5
+    coord = Coordinator(parse_config(table_config(name="chunks")), tmp_path, listen=[], pipeline=Counting(n))
+    try:
+        assert coord.table.counts()["noop"]["queued"] == n
+        # the job after each full chunk is made only once that chunk is in the table
+        assert seen[core.ENQUEUE_CHUNK - 1] == 0
+        assert seen[core.ENQUEUE_CHUNK] == core.ENQUEUE_CHUNK and seen[2 * core.ENQUEUE_CHUNK] == 2 * core.ENQUEUE_CHUNK
+    finally:
+        coord.close()
+
+
 def test_a_restart_after_a_durable_but_unrecorded_scene_completes_it(tmp_path: Path) -> None:
     """A crash after a simulate result was fsynced and before the job table said done: the
     restart reads the stored scene back, marks the job done and queues its render job."""
