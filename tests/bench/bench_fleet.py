@@ -266,6 +266,8 @@ def main() -> None:
     ap.add_argument("--inspect-views", type=int, default=100_000)
     ap.add_argument("--render-jobs", type=int, default=100_000, help="real simulate + render jobs of the render load")
     ap.add_argument("--churn-waves", type=int, default=8, help="waves of workers that come and go (churn)")
+    ap.add_argument("--churn-workers", type=int, default=4, help="workers per churn wave")
+    ap.add_argument("--churn-wave-s", type=float, default=12.0, help="seconds a churn wave works")
     ap.add_argument("--only", choices=["security", "load", "render-load", "churn", "assets", "inspect"])
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -305,7 +307,7 @@ def main() -> None:
     if args.only in (None, "render-load"):  # the same with real simulate + render jobs (2 per scene)
         out["render_load"] = run_child("load", str(args.render_jobs), str(args.load_workers), "real")
     if args.only in (None, "churn"):
-        out["churn"] = run_child("churn", str(args.churn_waves), "4", "12")
+        out["churn"] = run_child("churn", str(args.churn_waves), str(args.churn_workers), str(args.churn_wave_s))
     if args.only in (None, "inspect"):
         out["inspect"] = run_child("inspect", str(args.inspect_views))
     print(json.dumps(out))
