@@ -8,6 +8,7 @@ publishes a job, and the workers build pybullet bodies from its output.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from dataclasses import dataclass
 from functools import lru_cache
@@ -276,22 +277,24 @@ def _prepared_path(spec: ObjectSpec, digest: str) -> Path:
     return cache_dir() / "prepared" / f"{spec.name}-{key.hexdigest()[:16]}.npz"
 
 
-def _write_prepared(asset: PreparedAsset, path: Path) -> None:
-    import json
-
+def _save_npz(path: Path, **arrays: np.ndarray) -> None:
+    """Write arrays to `path` whole or not at all (a temporary file, then renamed): a reader,
+    in this or another process, never sees half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _write_prepared(asset: PreparedAsset, path: Path) -> None:
     m = asset.mass
     meta = {"mass_kg": m.mass_kg, "com": m.com, "inertia_diag": m.inertia_diag, "principal_quat": m.principal_quat,
             "convex": asset.convex, "visual_obj": asset.visual_obj, "digest": asset.digest}
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, vertices=asset.vertices, faces=asset.faces, hull_vertices=asset.hull_vertices,
-             meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
-    os.replace(tmp, path)  # whole or absent: a reader never sees half a record
+    _save_npz(path, vertices=asset.vertices, faces=asset.faces, hull_vertices=asset.hull_vertices,
+              meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
 
 
 def _read_prepared(spec: ObjectSpec, digest: str, path: Path) -> PreparedAsset | None:
-    import json
-
     if not path.is_file():
         return None
     try:
@@ -343,10 +346,7 @@ def label_raster_mesh(asset: PreparedAsset, tolerance_mm: float) -> tuple[np.nda
                 out = (z["vertices"], z["faces"])
         else:
             out = _decimate_within(asset.vertices, asset.faces, tolerance_mm / 1000.0) or out
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.npz")
-            np.savez(tmp, vertices=out[0], faces=out[1])
-            os.replace(tmp, path)
+            _save_npz(path, vertices=out[0], faces=out[1])
     _raster_meshes[key] = out
     return out
 

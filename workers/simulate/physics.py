@@ -209,8 +209,8 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
             steps += ph.check_every
             moving = False
             for k, b in list(alive.items()):
-                pos, _ = pb.getBasePositionAndOrientation(b, physicsClientId=client)
-                fallen = transform_points(T_sw, np.array([pos]))[0, 2] < -0.1
+                pose = pb.getBasePositionAndOrientation(b, physicsClientId=client)
+                fallen = transform_points(T_sw, np.array([pose[0]]))[0, 2] < -0.1
                 if fallen and redrops[k] > 0:
                     redrops[k] -= 1  # drop it again over the pile, from above everything else
                     _redrop(cfg, assets[k], b, alive, client, rng)
@@ -222,7 +222,7 @@ def settle(cfg: SceneConfig, scene_index: int) -> SettledScene:
                     pb.removeBody(b, physicsClientId=client)
                     del alive[k]
                     continue
-                if rest.moving(b):
+                if rest.moving(b, pose):
                     moving = True
             calm = 0 if moving else calm + 1
             if calm >= ph.settled_checks:
@@ -253,9 +253,10 @@ class RestCheck:
         self.last[body] = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
         self.motion[body] = float("inf")
 
-    def moving(self, body: int) -> bool:
-        """Close the body's window at its present pose; whether it moved in it."""
-        pos, quat = pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
+    def moving(self, body: int, pose: tuple | None = None) -> bool:
+        """Close the body's window at its present pose (`pose`, when the caller has just read
+        it); whether it moved in it."""
+        pos, quat = pose if pose is not None else pb.getBasePositionAndOrientation(body, physicsClientId=self.client)
         p0, q0 = self.last[body]
         turn = 2.0 * float(np.arccos(min(1.0, abs(float(np.dot(q0, quat))))))
         self.motion[body] = max(float(np.linalg.norm(np.subtract(pos, p0))) / self.max_m, turn / self.max_rad)
