@@ -8,6 +8,8 @@
 - churn: waves of real workers that come and go on one coordinator: RSS / USS after each wave
   (bounded: what a departed worker's shared memory held is released);
 - asset fetch: MB/s of a mesh fetched from the coordinator over zenoh;
+- store reads: a remote reader's latency for the index, one view and one scene, and views/s
+  for a whole run, read through the coordinator over zenoh by the persistent index;
 - inspect: `factory inspect` of a 100,000-view run (small images, 256 MB shards): the first
   summary reads every finished shard once, later ones read the kept per-shard statistics
   (target: seconds).
@@ -249,6 +251,54 @@ def child_inspect(n_views: int) -> dict:
             "inspect_cold_s": times[0], "inspect_warm_s": times[1:]}
 
 
+def child_store_reads(n_scenes: int, samples: int) -> dict:
+    """A real run of n_scenes scenes (simulate + render at 160x120, 4 cameras, 2 workers), then a
+    remote reader over zenoh (workers/train/data.py's RemoteRun, as a trainer on another host
+    reads): the index, single views and whole scenes at random, and every view."""
+    import random
+
+    import zenoh
+
+    from factory.transport.session import make_config
+    from workers.train.data import RemoteRun
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-store-"))
+    ep = f"tcp/127.0.0.1:{port()}"
+    cams = [{"eye": [0.5 * x, 0.5 * y, 0.5], "target": [0, 0, 0]} for x, y in ((1, 0), (0, 1), (-1, 0), (0, -1))]
+    cfg = parse_config(dict(CFG, name="fleet-store", num_scenes=n_scenes, cameras={"look_at": cams}))
+    with Coordinator(cfg, tmp, listen=[ep]) as coord:
+        procs = spawn_workers(ep, 2, None, "store", "simulate,render")
+        coord.wait(poll_s=0.05)
+        for p in procs:
+            p.wait(timeout=120)
+        with zenoh.open(make_config(mode="client", connect=[ep])) as s:
+            reader = RemoteRun(s, coord.run)
+
+            def timed(fn) -> float:  # type: ignore[no-untyped-def]
+                t = time.perf_counter()
+                fn()
+                return 1000 * (time.perf_counter() - t)
+
+            index_ms = timed(reader.index)
+            rng = random.Random(0)
+            view_ms = sorted(timed(lambda: reader.view(rng.randrange(n_scenes), rng.randrange(4))) for _ in range(samples))
+            scene_ms = sorted(timed(lambda: reader.scene_views(rng.randrange(n_scenes))) for _ in range(samples))
+            t = time.perf_counter()
+            n = len(reader.views())
+            all_s = time.perf_counter() - t
+    import shutil
+
+    shutil.rmtree(tmp, ignore_errors=True)
+
+    def q(xs: list[float], f: float) -> float:
+        return round(xs[min(len(xs) - 1, int(f * len(xs)))], 2)
+
+    return {"scenes": n_scenes, "views": n, "index_ms": round(index_ms, 1),
+            "view_ms": {"median": q(view_ms, 0.5), "p90": q(view_ms, 0.9), "max": round(view_ms[-1], 2)},
+            "scene_of_4_views_ms": {"median": q(scene_ms, 0.5), "p90": q(scene_ms, 0.9), "max": round(scene_ms[-1], 2)},
+            "every_view_s": round(all_s, 2), "views_per_s": round(n / all_s, 1)}
+
+
 def run_child(*args: str) -> dict:
     out = subprocess.run([sys.executable, __file__, "--child", *args], cwd=ROOT, capture_output=True, text=True, timeout=3600)
     lines = [x for x in out.stdout.splitlines() if x.startswith("{")]
@@ -268,7 +318,8 @@ def main() -> None:
     ap.add_argument("--churn-waves", type=int, default=8, help="waves of workers that come and go (churn)")
     ap.add_argument("--churn-workers", type=int, default=4, help="workers per churn wave")
     ap.add_argument("--churn-wave-s", type=float, default=12.0, help="seconds a churn wave works")
-    ap.add_argument("--only", choices=["security", "load", "render-load", "churn", "assets", "inspect"])
+    ap.add_argument("--store-scenes", type=int, default=2000, help="scenes of the run the store reads are timed on")
+    ap.add_argument("--only", choices=["security", "load", "render-load", "churn", "assets", "store-reads", "inspect"])
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -281,6 +332,8 @@ def main() -> None:
             print(json.dumps(child_churn(int(args.child[1]), int(args.child[2]), float(args.child[3]))))
         elif mode == "assets":
             print(json.dumps(child_assets()))
+        elif mode == "store-reads":
+            print(json.dumps(child_store_reads(int(args.child[1]), int(args.child[2]))))
         elif mode == "inspect":
             print(json.dumps(child_inspect(int(args.child[1]))))
         sys.stdout.flush()
@@ -306,6 +359,8 @@ def main() -> None:
         out["load"] = run_child("load", str(args.load_jobs), str(args.load_workers))
     if args.only in (None, "render-load"):  # the same with real simulate + render jobs (2 per scene)
         out["render_load"] = run_child("load", str(args.render_jobs), str(args.load_workers), "real")
+    if args.only in (None, "store-reads"):
+        out["store_reads"] = run_child("store-reads", str(args.store_scenes), "200")
     if args.only in (None, "churn"):
         out["churn"] = run_child("churn", str(args.churn_waves), str(args.churn_workers), str(args.churn_wave_s))
     if args.only in (None, "inspect"):
