@@ -303,6 +303,14 @@ class RenderOutput(_message.Message):
     views: _containers.RepeatedCompositeFieldContainer[ViewImages]
     def __init__(self, scene_index: _Optional[int] = ..., views: _Optional[_Iterable[_Union[ViewImages, _Mapping]]] = ...) -> None: ...
 
+class StoredViews(_message.Message):
+    __slots__ = ("views", "next_scene")
+    VIEWS_FIELD_NUMBER: _ClassVar[int]
+    NEXT_SCENE_FIELD_NUMBER: _ClassVar[int]
+    views: _containers.RepeatedCompositeFieldContainer[ViewImages]
+    next_scene: int
+    def __init__(self, views: _Optional[_Iterable[_Union[ViewImages, _Mapping]]] = ..., next_scene: _Optional[int] = ...) -> None: ...
+
 class Provenance(_message.Message):
     __slots__ = ("job_id", "kind", "index", "attempt", "worker_id", "seed", "duration_s")
     JOB_ID_FIELD_NUMBER: _ClassVar[int]

@@ -16,6 +16,10 @@ import zenoh
 from schemas import physim_pb2 as pbm
 
 Serve = Callable[[zenoh.Query], None]
+MAX_REPLY_BYTES = 64 * 1024 * 1024  # a store/read/scenes reply stops after the scene that passes this
+MAX_SCENES_PER_REPLY = 1000
+USAGE = (b"store/read/index, store/read/scene/<scene>, store/read/scenes/<first>/<last>, "
+         b"store/read/sample/<scene>/<view> or store/read/checkpoint")
 
 
 def serve_queries(queryable: Any, serve: Serve, stop: threading.Event) -> None:
@@ -64,8 +68,11 @@ class StoreReadService:
 
     @staticmethod
     def read_store(query: zenoh.Query, folder: Path, class_names: list[str]) -> None:
-        """index | scene/<scene> (every view, one RenderOutput) | sample/<scene>/<view> |
-        checkpoint (the newest, as stored) of one run folder."""
+        """index | scene/<scene> (every view, one RenderOutput) | scenes/<first>/<last> (many
+        scenes' views, one StoredViews of at most MAX_REPLY_BYTES past one scene or
+        MAX_SCENES_PER_REPLY scenes; `next_scene` says where to go on) | sample/<scene>/<view> |
+        checkpoint (the newest, as stored) of one run folder. Every read but the checkpoint's goes
+        through the folder's persistent index: its cost does not grow with the run."""
         from factory.store.dataset import read_index, read_view, read_views
         from factory.store.reader import latest_checkpoint_bytes
 
@@ -89,6 +96,16 @@ class StoreReadService:
                 query.reply_err(f"no views of scene {scene}".encode())
             else:
                 query.reply(query.key_expr, out.SerializeToString())
+        elif len(parts) == 3 and parts[0] == "scenes" and _index(parts[1]) is not None and _index(parts[2]) is not None:
+            first, last = int(parts[1]), int(parts[2])
+            if last < first:
+                query.reply_err(f"scenes {first}..{last}: the last scene is before the first".encode())
+                return
+            out = StoreReadService.read_scene_range(folder, first, last)
+            if not out.views:
+                query.reply_err(f"no views of scenes {first}..{last}".encode())
+            else:
+                query.reply(query.key_expr, out.SerializeToString())
         elif len(parts) == 3 and parts[0] == "sample" and _index(parts[1]) is not None and _index(parts[2]) is not None:
             view = read_view(folder, int(parts[1]), int(parts[2]))
             if view is None:
@@ -96,4 +113,29 @@ class StoreReadService:
             else:
                 query.reply(query.key_expr, view.SerializeToString())
         else:
-            query.reply_err(b"store/read/index, store/read/scene/<scene>, store/read/sample/<scene>/<view> or store/read/checkpoint")
+            query.reply_err(USAGE)
+
+    @staticmethod
+    def read_scene_range(folder: Path, first: int, last: int) -> pbm.StoredViews:
+        """The stored views of scenes first..last (in the index), as many as one reply holds."""
+        from factory.store.dataset import read_scenes
+        from factory.store.index import open_index
+
+        index = open_index(folder)
+        if index is None:
+            from factory.store.dataset import read_index
+
+            stored = sorted(s for s in map(int, read_index(folder)["scenes"]) if first <= s <= last)
+        else:
+            with index:
+                stored = sorted(index.views(first, last))
+        out = pbm.StoredViews(next_scene=last + 1)
+        size = 0
+        for n, (scene, views) in enumerate(read_scenes(folder, stored)):
+            if n and (size >= MAX_REPLY_BYTES or n >= MAX_SCENES_PER_REPLY):
+                out.next_scene = scene
+                break
+            for _, v in sorted(views.items()):
+                out.views.append(v)
+                size += v.ByteSize()
+        return out

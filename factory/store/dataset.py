@@ -6,6 +6,7 @@ import json
 import re
 import sqlite3
 from collections import Counter, defaultdict
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -16,29 +17,27 @@ VIEW_TOPIC = re.compile(r"^/cam(\d+)/(rgb|depth|mask|labels)$")
 
 
 def read_index(folder: Path) -> dict[str, Any]:
+    """{"scenes": {scene: [views]}, "class_names": [...]}, from the persistent index (a scan of
+    every shard where the folder has none)."""
+    from factory.store.index import open_index
+
     scenes: dict[int, set[int]] = defaultdict(set)
-    for m in iter_messages(folder, decode=False):
-        hit = VIEW_TOPIC.match(m.topic)
-        if hit and hit.group(2) == "labels":
-            lab = pbm.ViewLabels.FromString(m.data)
-            scenes[lab.scene_index].add(lab.view_index)
+    index = open_index(folder)
+    if index is not None:
+        with index:
+            scenes.update(index.views())
+    else:
+        for m in iter_messages(folder, decode=False):
+            hit = VIEW_TOPIC.match(m.topic)
+            if hit and hit.group(2) == "labels":
+                lab = pbm.ViewLabels.FromString(m.data)
+                scenes[lab.scene_index].add(lab.view_index)
     names = json.loads(read_metadata(folder).get("physim.run", {}).get("class_names", "[]"))
     return {"scenes": {str(k): sorted(v) for k, v in sorted(scenes.items())}, "class_names": names}
 
 
-def read_views(folder: Path, scene: int | None = None) -> dict[tuple[int, int], pbm.ViewImages]:
-    """Every stored view (or one scene's) as ViewImages, keyed by (scene, view)."""
-    from factory.store.channels import scene_log_time_ns
-
-    want_ns = None if scene is None else scene_log_time_ns(scene)
-    parts: dict[tuple[int, int], dict[str, Any]] = defaultdict(dict)
-    ranged = {} if want_ns is None else {"start_ns": want_ns, "end_ns": want_ns + 1}
-    for m in iter_messages(folder, decode=False, **ranged):
-        hit = VIEW_TOPIC.match(m.topic)
-        if not hit:
-            continue
-        scene_index = m.log_time_ns // 1_000_000_000 - 1
-        parts[(scene_index, int(hit.group(1)))][hit.group(2)] = m.data
+def _views(parts: dict[tuple[int, int], dict[str, bytes]]) -> dict[tuple[int, int], pbm.ViewImages]:
+    """ViewImages of the views whose four messages (rgb, depth, mask, labels) are all there."""
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
@@ -52,6 +51,42 @@ def read_views(folder: Path, scene: int | None = None) -> dict[tuple[int, int], 
             labels=pbm.ViewLabels.FromString(p["labels"]),
         )
     return out
+
+
+def _parts(messages: Any) -> dict[tuple[int, int], dict[str, bytes]]:
+    parts: dict[tuple[int, int], dict[str, bytes]] = defaultdict(dict)
+    for topic, log_time_ns, data in messages:
+        hit = VIEW_TOPIC.match(topic)
+        if hit:
+            parts[(log_time_ns // 1_000_000_000 - 1, int(hit.group(1)))][hit.group(2)] = data
+    return parts
+
+
+def read_views(folder: Path, scene: int | None = None) -> dict[tuple[int, int], pbm.ViewImages]:
+    """Every stored view (or one scene's, through the index) as ViewImages, keyed by (scene, view)."""
+    if scene is not None:
+        return next(iter(read_scenes(folder, [scene])))[1]
+    return _views(_parts((m.topic, m.log_time_ns, m.data) for m in iter_messages(folder, decode=False)))
+
+
+def read_scenes(folder: Path, scenes: Iterable[int]) -> Iterator[tuple[int, dict[tuple[int, int], pbm.ViewImages]]]:
+    """(scene, its views) of each scene asked for, in that order, read through one opening of
+    the folder's index: only the chunks that hold each scene are read."""
+    from factory.store.channels import scene_log_time_ns
+    from factory.store.index import open_index
+
+    index = open_index(folder)
+    try:
+        for scene in scenes:
+            ns = scene_log_time_ns(scene)
+            if index is not None:
+                found = ((t, lt, d) for t, lt, _, d in index.messages(ns, ns + 1))
+            else:
+                found = ((m.topic, m.log_time_ns, m.data) for m in iter_messages(folder, decode=False, start_ns=ns, end_ns=ns + 1))
+            yield scene, _views(_parts(found))
+    finally:
+        if index is not None:
+            index.close()
 
 
 def read_view(folder: Path, scene: int, view: int) -> pbm.ViewImages | None:

@@ -43,12 +43,49 @@ def is_complete(path: Path) -> bool:
 def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool = True,
                   start_ns: int | None = None, end_ns: int | None = None) -> Iterator[StoredMessage]:
     """Messages of every shard in file order, up to the last complete chunk of each; with a
-    time range [start_ns, end_ns), only those logged in it. A finished shard is then read
-    through its summary's chunk index, so only the chunks that hold the range are read (a
-    scene's views cost the same in a run of 10 or 100,000 scenes); a shard still being written
-    or cut short is scanned."""
+    time range [start_ns, end_ns) of at most `INDEXED_SPAN_NS`, only those logged in it, read
+    through the folder's persistent index (`factory.store.index`): only the chunks that hold the
+    range are read, so a scene's views cost the same in a run of 10 or 100,000 scenes, while it
+    is written as after. Without an index (a read-only folder) a finished shard is read through
+    its summary's chunk index and one still being written is scanned."""
+    if start_ns is not None and end_ns is not None and 0 < end_ns - start_ns <= INDEXED_SPAN_NS:
+        from factory.store.index import open_index
+
+        index = open_index(folder)
+        if index is not None:
+            with index:
+                found = list(index.messages(start_ns, end_ns, topics))
+            for topic, log_time, schema, data in found:
+                yield StoredMessage(topic, log_time, schema, data, _decode(schema, data) if decode else None)
+            return
     for path in shards(folder):
         yield from iter_shard(path, topics, decode=decode, start_ns=start_ns, end_ns=end_ns)
+
+
+INDEXED_SPAN_NS = 1000 * 1_000_000_000  # ranges of up to 1,000 scenes go through the index
+
+
+def _decode(schema: str, data: bytes) -> Any:
+    """A message by its schema's name, as this process's class of it (None if it has none)."""
+    from google.protobuf import descriptor_pool, message_factory
+
+    import schemas.physim_pb2  # noqa: F401 - registers the project's types
+    from factory.store import channels  # noqa: F401 - and the foxglove ones the store writes
+
+    pool = descriptor_pool.Default()
+    try:
+        return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema)).FromString(data)
+    except KeyError:
+        pass
+    if schema.startswith("foxglove."):
+        import importlib
+
+        try:
+            importlib.import_module(f"foxglove_schemas_protobuf.{schema[9:]}_pb2")
+            return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema)).FromString(data)
+        except (ImportError, KeyError):
+            pass
+    return None
 
 
 def iter_shard(path: Path, topics: set[str] | None = None, *, decode: bool = True,
@@ -138,4 +175,7 @@ def recover_shard(path: Path) -> int:
         dst.flush()
         os.fsync(dst.fileno())
     os.replace(tmp, path)
+    from factory.store.index import reindex_shard
+
+    reindex_shard(path)  # its chunks moved
     return kept

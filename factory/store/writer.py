@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import os
+import sqlite3
 import time
 from pathlib import Path
 from typing import Any
@@ -11,14 +13,18 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 SHARD_GLOB = "shard-*.mcap"
+log = logging.getLogger("physim.store")
 CHUNK_ONLY_AT_COMMIT = 1 << 40
 
 
 class ShardWriter:
     """Append-only writer over a folder of shards. `commit()` makes everything written so far
-    durable (chunk closed, flushed, fsynced): only then is a result acknowledged."""
+    durable (chunk closed, flushed, fsynced): only then is a result acknowledged. Each commit's
+    chunk then goes into the folder's persistent index (`factory.store.index`), which reads of
+    one scene use; an index that cannot be written is given up (reads then scan)."""
 
-    def __init__(self, folder: Path, *, metadata: dict[str, dict[str, str]], max_bytes: int = 256 * 1024 * 1024) -> None:
+    def __init__(self, folder: Path, *, metadata: dict[str, dict[str, str]], max_bytes: int = 256 * 1024 * 1024,
+                 index: bool = True) -> None:
         self.folder = folder
         self.metadata = metadata
         self.max_bytes = max_bytes
@@ -30,6 +36,10 @@ class ShardWriter:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self.dirty = False  # messages written since the last commit
+        self._use_index = index
+        self._index: Any = None  # an IndexWriter while a shard is open
+        self._pending: Any = None  # the index entry of the chunk being built
+        self._indexed_end = 0
 
     @property
     def current_path(self) -> Path | None:
@@ -47,6 +57,8 @@ class ShardWriter:
             self._writer.add_metadata(name, data)
         self._channels.clear()
         self._schemas.clear()
+        self._pending = None
+        self._indexed_end = 0  # the index covers this shard up to here (no chunk before the first commit)
 
     def write(self, topic: str, message: Any, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         if self._writer is None:
@@ -57,7 +69,16 @@ class ShardWriter:
             if type_name not in self._schemas:
                 self._schemas[type_name] = register_schema(self._writer, type(message))
             self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="protobuf", schema_id=self._schemas[type_name])
+            self._entry().channels[self._channels[topic]] = (topic, type_name)
         self.dirty = True
+        if self._use_index:
+            from factory.store.index import SECOND, view_key
+
+            e = self._entry()
+            e.seconds.add(log_time_ns // SECOND)
+            view = view_key(topic, log_time_ns)
+            if view:
+                e.views.add(view)
         self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=message.SerializeToString(),
                                  publish_time=publish_time_ns if publish_time_ns is not None else log_time_ns)
 
@@ -69,14 +90,50 @@ class ShardWriter:
         self.dirty = True  # commit() must fsync it
         self._writer.add_attachment(now, now, name, media_type, data)
 
+    def _entry(self) -> Any:
+        from factory.store.index import ChunkEntry
+
+        if self._pending is None:
+            self._pending = ChunkEntry(0, 0)
+        return self._pending
+
     def commit(self) -> None:
         if self._writer is None or not self.dirty:
             return
+        start = self._file.tell()
         self._writer.flush()
         os.fsync(self._file.fileno())
         self.dirty = False
+        self._add_to_index(start, self._file.tell())
         if self._file.tell() >= self.max_bytes:
             self.finish()
+
+    def _add_to_index(self, start: int, end: int) -> None:
+        """The chunk just made durable (the records of [start, end)) into the index."""
+        pending, self._pending = self._pending, None
+        if not self._use_index or pending is None:
+            return
+        from factory.store.index import IndexWriter, chunk_offsets
+
+        path = Path(self._file.name)
+        try:
+            if self._index is None:
+                self._index = IndexWriter(self.folder)
+            found = chunk_offsets(path, start, end)
+            entries = []
+            for i, (offset, length) in enumerate(found):  # one chunk a commit (attachments are records of their own)
+                entries.append(type(pending)(offset, length, pending.seconds, pending.views, pending.channels if i == 0 else {}))
+            self._index.add(path.name, entries, self._indexed_end, end)
+            self._indexed_end = end
+        except (sqlite3.Error, OSError) as e:
+            self._give_up_index(e)
+
+    def _give_up_index(self, e: Exception) -> None:
+        log.warning("%s: store index given up (%s); reads will scan the shards", self.folder, e)
+        self._use_index = False
+        if self._index is not None:
+            self._index.close()
+            self._index = None
 
     def finish(self) -> None:
         if self._writer is not None:
@@ -84,5 +141,12 @@ class ShardWriter:
             self._file.flush()
             os.fsync(self._file.fileno())
             self._file.close()
+            if self._index is not None:
+                try:
+                    self._index.finished(Path(self._file.name))
+                    self._index.close()  # (no -wal / -shm files left beside a finished run)
+                    self._index = None
+                except (sqlite3.Error, OSError) as e:
+                    self._give_up_index(e)
         self._writer = None
         self._file = None

@@ -109,6 +109,18 @@ def test_train_worker_reads_through_the_store_api(runs, tmp_path):
             remote = RemoteRun(s, "heldout")
             assert remote.class_names() == ["duck", "lego", "soccerball"]
             got = [(v.labels.SerializeToString(), v.rgb_png) for v in remote.views()]
+            asked: list[tuple[str, ...]] = []
+            real_get = remote._get
+            remote._get = lambda *parts: asked.append(parts) or real_get(*parts)  # type: ignore[method-assign]
+            from factory.coordinator import store_service
+
+            store_service.MAX_SCENES_PER_REPLY = 3  # (the coordinator serves from this process)
+            try:
+                again = [(v.labels.SerializeToString(), v.rgb_png) for v in remote.views()]
+            finally:
+                store_service.MAX_SCENES_PER_REPLY = 1000
+            remote._get = real_get  # type: ignore[method-assign]
+            assert again == got and asked == [("scenes", "0", "7"), ("scenes", "3", "7"), ("scenes", "6", "7")]
             one = {k: v.SerializeToString() for k, v in remote.scene_views(3).items()}  # a scene in one read
             with pytest.raises(RuntimeError, match="no views of scene 99"):
                 remote.scene_views(99)

@@ -503,13 +503,45 @@ def test_store_reads_answer_each_query_and_name_what_they_serve(tmp_path: Path) 
     stats = CoordinatorStats()
     serve_queries(Queryable([bad, ckpt]), Rejections(stats).guard("store", reads.on_store_read), threading.Event())
     assert bad.dropped and ckpt.dropped and not bad.replies and not ckpt.replies
-    assert bad.errors == [b"store/read/index, store/read/scene/<scene>, store/read/sample/<scene>/<view> or store/read/checkpoint"]
+    assert bad.errors == [b"store/read/index, store/read/scene/<scene>, store/read/scenes/<first>/<last>, "
+                          b"store/read/sample/<scene>/<view> or store/read/checkpoint"]
     assert ckpt.errors == [f"run {tmp_path.name} holds no checkpoint".encode()]
     stop = threading.Event()
     stop.set()
     late = Query(keys.store_read(RUN, "index"))
     serve_queries(Queryable([late]), reads.on_store_read, stop)
     assert not late.dropped  # a stopped service takes no query
+
+
+def test_store_reads_many_scenes_a_request_and_say_where_to_go_on(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """store/read/scenes/<first>/<last>: the stored views of a range of scenes in one reply, cut
+    after the scene that passes the byte bound (never before the first), with `next_scene` where
+    the next request starts; an empty or reversed range is an error reply."""
+    from test_store_index import write_scene
+
+    from factory.coordinator import store_service
+    from factory.store.dataset import read_views
+
+    w = ShardWriter(tmp_path, metadata={})
+    for s in (0, 1, 2, 4, 5, 9):
+        write_scene(w, s, views=2)
+    reads = StoreReadService(RUN, tmp_path, ["duck"], {})
+
+    def ask(*parts: str) -> Query:
+        q = Query(keys.store_read(RUN, *parts))
+        reads.on_store_read(q)
+        return q
+
+    whole = pbm.StoredViews.FromString(ask("scenes", "1", "5").replies[0])
+    assert [(v.labels.scene_index, v.view_index) for v in whole.views] == [(1, 0), (1, 1), (2, 0), (2, 1), (4, 0), (4, 1), (5, 0), (5, 1)]
+    assert whole.next_scene == 6
+    assert whole.views[2].SerializeToString() == read_views(tmp_path, 2)[(2, 0)].SerializeToString()
+    monkeypatch.setattr(store_service, "MAX_REPLY_BYTES", 1)  # every scene passes it: one scene a reply
+    cut = pbm.StoredViews.FromString(ask("scenes", "2", "9").replies[0])
+    assert {v.labels.scene_index for v in cut.views} == {2} and cut.next_scene == 4
+    assert ask("scenes", "6", "8").errors == [b"no views of scenes 6..8"]
+    assert ask("scenes", "5", "4").errors == [b"scenes 5..4: the last scene is before the first"]
+    assert ask("scenes", "5").errors and ask("scenes", "x", "9").errors
 
 
 def test_guard_counts_and_swallows_callback_errors() -> None:

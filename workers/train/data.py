@@ -67,6 +67,18 @@ class LocalRun:
         return found[1]
 
 
+def scene_ranges(scenes: list[int], gap: int = 16) -> list[tuple[int, int]]:
+    """Sorted scene indices as (first, last) ranges, joined over gaps of up to `gap` scenes
+    (a gap costs the reply at most those scenes; a range of its own costs a request)."""
+    out: list[tuple[int, int]] = []
+    for s in scenes:
+        if out and s - out[-1][1] <= gap:
+            out[-1] = (out[-1][0], s)
+        else:
+            out.append((s, s))
+    return out
+
+
 class RemoteRun:
     """A run served by a coordinator over zenoh (store/read/**): no shared filesystem."""
 
@@ -97,12 +109,20 @@ class RemoteRun:
         return list(self._index().get("class_names", []))
 
     def views(self) -> list[pbm.ViewImages]:
-        """Every view, one request per scene (the coordinator reads only that scene's chunks)."""
-        out = []
-        for scene, vs in sorted(self.index().items(), key=lambda kv: int(kv[0])):
-            got = self.scene_views(int(scene))
-            out += [got[v] for v in vs if v in got]
-        return out
+        """Every view, many scenes a request (store/read/scenes/<first>/<last>: the coordinator
+        reads each scene's chunks through its index and says where the next reply starts)."""
+        wanted = {int(k): set(v) for k, v in self.index().items()}
+        got: dict[tuple[int, int], pbm.ViewImages] = {}
+        for first, last in scene_ranges(sorted(wanted)):
+            at = first
+            while at <= last:
+                reply = pbm.StoredViews.FromString(self._get("scenes", str(at), str(last)))
+                for v in reply.views:
+                    got[(v.labels.scene_index, v.view_index)] = v
+                if reply.next_scene <= at:
+                    raise RuntimeError(f"store/read/scenes/{at}/{last}: the reply does not go on (next scene {reply.next_scene})")
+                at = reply.next_scene
+        return [got[(s, v)] for s in sorted(wanted) for v in sorted(wanted[s]) if (s, v) in got]
 
     def view(self, scene: int, view: int) -> pbm.ViewImages:
         return pbm.ViewImages.FromString(self._get("sample", str(scene), str(view)))

@@ -1,0 +1,302 @@
+"""The store's persistent index: `store-index.sqlite` in a run folder says, for every second of
+log time (a scene: `channels.scene_log_time_ns`), which chunks of which shards hold its
+messages, and which views each scene has. A read of one scene or view seeks to those chunks
+and decompresses them alone, so it costs the same in a run of 10 or 100,000 scenes, while the
+run is being written as after.
+
+The shards stay the dataset: the index can always be made again from them. `ShardWriter`
+adds each commit's chunk after the chunk is fsynced (so the index never names bytes that are not
+durable); a reader also scans whatever a shard holds beyond the bytes the index covers (a crash
+between the shard's fsync and the index's commit, a run written before the index existed), and
+a finished shard that the index does not cover is indexed once, on first read. A shard
+rewritten by `recover_shard` is indexed again from its new bytes. A folder whose index cannot be
+opened (read-only, damaged) is read by scanning, as before.
+"""
+
+from __future__ import annotations
+
+import io
+import re
+import sqlite3
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Message, Schema
+from mcap.stream_reader import breakup_chunk
+
+INDEX_NAME = "store-index.sqlite"
+MAGIC_LEN = 8
+SECOND = 1_000_000_000
+VIEW_LABELS = re.compile(r"^/cam(\d+)/labels$")
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS shards(name TEXT PRIMARY KEY, bytes INTEGER NOT NULL, complete_size INTEGER, complete_mtime INTEGER);
+CREATE TABLE IF NOT EXISTS channels(shard TEXT NOT NULL, id INTEGER NOT NULL, topic TEXT NOT NULL, schema TEXT NOT NULL,
+                                    PRIMARY KEY(shard, id));
+CREATE TABLE IF NOT EXISTS seconds(second INTEGER NOT NULL, shard TEXT NOT NULL, offset INTEGER NOT NULL, length INTEGER NOT NULL,
+                                   PRIMARY KEY(second, shard, offset));
+CREATE TABLE IF NOT EXISTS views(scene INTEGER NOT NULL, view INTEGER NOT NULL, PRIMARY KEY(scene, view));
+"""
+
+
+@dataclass
+class ChunkEntry:
+    """What the index keeps of one chunk: where it is, which seconds and views it holds, and
+    the channels (id -> topic, schema name) it registers."""
+    offset: int
+    length: int  # of the whole record, opcode and length included
+    seconds: set[int] = field(default_factory=set)
+    views: set[tuple[int, int]] = field(default_factory=set)
+    channels: dict[int, tuple[str, str]] = field(default_factory=dict)
+
+
+def view_key(topic: str, log_time: int) -> tuple[int, int] | None:
+    hit = VIEW_LABELS.match(topic)
+    return (log_time // SECOND - 1, int(hit.group(1))) if hit else None
+
+
+def _records(f: Any, start: int, end: int | None) -> Iterator[tuple[int, int, int]]:
+    """(offset, opcode, record length) of the whole records in [start, end) of an MCAP file
+    (end None: to the end of the file); stops at a truncated record or the data section's end."""
+    f.seek(0, io.SEEK_END)
+    size = f.tell()
+    end = size if end is None else min(end, size)
+    pos = max(start, MAGIC_LEN)
+    while pos + 9 <= end:
+        f.seek(pos)
+        opcode, length = struct.unpack("<BQ", f.read(9))
+        if pos + 9 + length > end:
+            return
+        yield pos, opcode, 9 + length
+        if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+            return
+        pos += 9 + length
+
+
+def chunk_offsets(path: Path, start: int, end: int) -> list[tuple[int, int]]:
+    """(offset, length) of the chunk records among the records of [start, end) of a shard."""
+    with open(path, "rb") as f:
+        return [(pos, n) for pos, op, n in _records(f, start, end) if op == Opcode.CHUNK]
+
+
+def read_chunk(f: Any, offset: int, length: int) -> list[Any]:
+    """The records inside the chunk at `offset` (Schema, Channel, Message)."""
+    f.seek(offset + 9)
+    chunk = Chunk.read(ReadDataStream(io.BytesIO(f.read(length - 9))))
+    return breakup_chunk(chunk)
+
+
+def scan_shard(path: Path, start: int = 0, known: dict[int, tuple[str, str]] | None = None) -> tuple[list[ChunkEntry], int]:
+    """Index the chunks of a shard from byte `start` on (every chunk is decompressed once); the
+    bytes covered. `known`: channels registered before `start`."""
+    channels = dict(known or {})
+    schemas: dict[int, str] = {}
+    entries: list[ChunkEntry] = []
+    covered = max(start, MAGIC_LEN)
+    with open(path, "rb") as f:
+        try:
+            for pos, op, n in _records(f, start, None):
+                if op == Opcode.CHUNK:
+                    e = ChunkEntry(pos, n)
+                    for r in read_chunk(f, pos, n):
+                        if isinstance(r, Schema):
+                            schemas[r.id] = r.name
+                        elif isinstance(r, Channel):
+                            e.channels[r.id] = channels[r.id] = (r.topic, schemas.get(r.schema_id, ""))
+                        elif isinstance(r, Message) and r.channel_id in channels:
+                            e.seconds.add(r.log_time // SECOND)
+                            v = view_key(channels[r.channel_id][0], r.log_time)
+                            if v:
+                                e.views.add(v)
+                    entries.append(e)
+                covered = pos + n
+        except (McapError, EOFError, ValueError, struct.error):
+            pass  # a damaged chunk ends what can be read of the shard, as for any reader
+    return entries, covered
+
+
+def _connect(folder: Path) -> sqlite3.Connection:
+    """The index's connection; a file that is not an index (damaged) is made again: the shards
+    hold everything it said."""
+    path = folder / INDEX_NAME
+    for attempt in range(2):
+        con = sqlite3.connect(path, timeout=30.0, isolation_level=None, check_same_thread=False)
+        try:
+            con.execute("PRAGMA journal_mode=WAL")
+            con.execute("PRAGMA synchronous=NORMAL")  # the shards are the truth: a lost index commit is scanned again
+            con.executescript(_SCHEMA)
+            return con
+        except sqlite3.DatabaseError as e:
+            con.close()
+            if attempt or isinstance(e, sqlite3.OperationalError):  # locked, read-only: not damage
+                raise
+            for p in (path, path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")):
+                p.unlink(missing_ok=True)
+    raise AssertionError("unreachable")
+
+
+class IndexWriter:
+    """The writer's side: one connection, one transaction per commit."""
+
+    def __init__(self, folder: Path) -> None:
+        self.con = _connect(folder)
+
+    def add(self, shard: str, entries: Iterable[ChunkEntry], start: int, end: int) -> None:
+        """The chunks found in bytes [start, end) of a shard. The bytes the index covers grow to
+        `end` only where they reached `start`: what lies between is scanned by readers."""
+        rows = list(entries)
+        with self.con:
+            self.con.execute("BEGIN")
+            row = self.con.execute("SELECT bytes FROM shards WHERE name = ?", (shard,)).fetchone()
+            covered = row[0] if row else MAGIC_LEN
+            if start <= covered:
+                covered = max(covered, end)
+            for e in rows:
+                self.con.executemany("INSERT OR IGNORE INTO channels VALUES (?, ?, ?, ?)",
+                                     [(shard, i, t, s) for i, (t, s) in e.channels.items()])
+                self.con.executemany("INSERT OR IGNORE INTO seconds VALUES (?, ?, ?, ?)",
+                                     [(sec, shard, e.offset, e.length) for sec in e.seconds])
+                self.con.executemany("INSERT OR IGNORE INTO views VALUES (?, ?)", sorted(e.views))
+            self.con.execute("INSERT INTO shards(name, bytes) VALUES (?, ?) ON CONFLICT(name) DO UPDATE "
+                             "SET bytes = excluded.bytes", (shard, covered))
+
+    def finished(self, path: Path) -> None:
+        """The shard is complete: its index rows stand for its final size and mtime."""
+        st = path.stat()
+        with self.con:
+            self.con.execute("UPDATE shards SET complete_size = ?, complete_mtime = ? WHERE name = ?",
+                             (st.st_size, st.st_mtime_ns, path.name))
+
+    def forget(self, shard: str) -> None:
+        with self.con:
+            self.con.execute("BEGIN")
+            for table in ("shards", "channels", "seconds"):
+                self.con.execute(f"DELETE FROM {table} WHERE {'name' if table == 'shards' else 'shard'} = ?", (shard,))
+
+    def close(self) -> None:
+        self.con.close()
+
+
+def reindex_shard(path: Path) -> None:
+    """Index a shard from scratch (after `recover_shard` rewrote it). Views stay: they are the
+    same scenes, wherever their chunks now are."""
+    from factory.store.reader import is_complete
+
+    try:
+        w = IndexWriter(path.parent)
+    except sqlite3.Error:
+        return
+    try:
+        w.forget(path.name)
+        entries, covered = scan_shard(path)
+        w.add(path.name, entries, 0, covered)
+        if is_complete(path):
+            w.finished(path)
+    finally:
+        w.close()
+
+
+@dataclass
+class _ShardView:
+    """What the index says of one shard, with the tail beyond it scanned."""
+    path: Path
+    channels: dict[int, tuple[str, str]]
+    tail: list[ChunkEntry]
+
+
+class StoreIndex:
+    """A reader's view of the index of one run folder (opened per request: cheap, and always
+    current)."""
+
+    def __init__(self, folder: Path) -> None:
+        from factory.store.reader import is_complete, shards
+
+        self.folder = folder
+        self.con = _connect(folder)
+        rows = {name: (b, cs, cm) for name, b, cs, cm in self.con.execute("SELECT name, bytes, complete_size, complete_mtime FROM shards")}
+        self.shards: dict[str, _ShardView] = {}
+        for path in shards(folder):
+            st = path.stat()
+            b, cs, cm = rows.get(path.name, (0, None, None))
+            known = {i: (t, s) for i, t, s in self.con.execute("SELECT id, topic, schema FROM channels WHERE shard = ?", (path.name,))}
+            if cs == st.st_size and cm == st.st_mtime_ns:
+                tail: list[ChunkEntry] = []
+            else:
+                tail, covered = scan_shard(path, b, known) if st.st_size > b else ([], b)
+                if is_complete(path):  # finished and not (all) indexed: index it once, for good
+                    w = IndexWriter(folder)
+                    try:
+                        w.add(path.name, tail, b, covered)
+                        w.finished(path)
+                    finally:
+                        w.close()
+                    tail = []
+                    known = {i: (t, s) for i, t, s in self.con.execute("SELECT id, topic, schema FROM channels WHERE shard = ?", (path.name,))}
+            for e in tail:
+                known.update(e.channels)
+            self.shards[path.name] = _ShardView(path, known, tail)
+
+    def close(self) -> None:
+        self.con.close()
+
+    def __enter__(self) -> StoreIndex:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def views(self, first: int = 0, last: int = 2**63 - 1) -> dict[int, set[int]]:
+        """{scene: views} of the stored scenes in [first, last]."""
+        out: dict[int, set[int]] = {}
+        for s, v in self.con.execute("SELECT scene, view FROM views WHERE scene BETWEEN ? AND ?", (first, last)):
+            out.setdefault(s, set()).add(v)
+        for sv in self.shards.values():
+            for e in sv.tail:
+                for s, v in e.views:
+                    if first <= s <= last:
+                        out.setdefault(s, set()).add(v)
+        return out
+
+    def chunks(self, seconds: Iterable[int]) -> list[tuple[str, int, int]]:
+        """(shard, offset, length) of the chunks holding messages of these seconds, in file order."""
+        want = sorted(set(seconds))
+        found: set[tuple[str, int, int]] = set()
+        for sec in want:
+            found.update(self.con.execute("SELECT shard, offset, length FROM seconds WHERE second = ?", (sec,)))
+        wanted = set(want)
+        for name, sv in self.shards.items():
+            found.update((name, e.offset, e.length) for e in sv.tail if e.seconds & wanted)
+        return sorted(f for f in found if f[0] in self.shards)
+
+    def messages(self, start_ns: int, end_ns: int, topics: set[str] | None = None) -> Iterator[tuple[str, int, str, bytes]]:
+        """(topic, log_time, schema name, data) of the messages logged in [start_ns, end_ns)."""
+        seconds = range(start_ns // SECOND, (end_ns - 1) // SECOND + 1)
+        by_shard: dict[str, list[tuple[int, int]]] = {}
+        for shard, offset, length in self.chunks(seconds):
+            by_shard.setdefault(shard, []).append((offset, length))
+        for shard, chunks in by_shard.items():
+            sv = self.shards[shard]
+            with open(sv.path, "rb") as f:
+                for offset, length in chunks:
+                    for r in read_chunk(f, offset, length):
+                        if isinstance(r, Channel):
+                            sv.channels.setdefault(r.id, (r.topic, ""))
+                        elif isinstance(r, Message) and start_ns <= r.log_time < end_ns and r.channel_id in sv.channels:
+                            topic, schema = sv.channels[r.channel_id]
+                            if topics is None or topic in topics:
+                                yield topic, r.log_time, schema, r.data
+
+
+def open_index(folder: Path) -> StoreIndex | None:
+    """The folder's index, or None where it cannot be opened or written (then scan)."""
+    if not folder.is_dir():
+        return None
+    try:
+        return StoreIndex(folder)
+    except (sqlite3.Error, OSError):
+        return None
