@@ -91,6 +91,43 @@ def read_chunk(f: Any, offset: int, length: int) -> list[Any]:
     return breakup_chunk(chunk)
 
 
+def chunk_messages(f: Any, offset: int, length: int, start_ns: int, end_ns: int,
+                   channels: dict[int, tuple[str, str]]) -> Iterator[tuple[int, int, bytes]]:
+    """(channel id, log time, data) of the messages in [start_ns, end_ns) of the chunk at
+    `offset`, without parsing the others (a commit's chunk may hold many scenes): the chunk is
+    decompressed, each record's header read, and only the messages in range copied. Channels the
+    chunk registers go into `channels`."""
+    f.seek(offset + 9)
+    body = f.read(length - 9)
+    (compression_len,) = struct.unpack_from("<I", body, 28)
+    compression = body[32:32 + compression_len].decode()
+    at = 32 + compression_len
+    (records_len,) = struct.unpack_from("<Q", body, at)
+    raw = body[at + 8:at + 8 + records_len]
+    if compression == "zstd":
+        import zstandard
+
+        (uncompressed,) = struct.unpack_from("<Q", body, 16)
+        raw = zstandard.decompress(raw, max_output_size=uncompressed)
+    elif compression:
+        yield from ((r.channel_id, r.log_time, r.data) for r in read_chunk(f, offset, length)
+                    if isinstance(r, Message) and start_ns <= r.log_time < end_ns)
+        return
+    view = memoryview(raw)
+    pos, end = 0, len(raw)
+    while pos + 9 <= end:
+        opcode, n = struct.unpack_from("<BQ", view, pos)
+        body_at = pos + 9
+        if opcode == Opcode.MESSAGE:
+            channel_id, _, log_time = struct.unpack_from("<HIQ", view, body_at)
+            if start_ns <= log_time < end_ns:
+                yield channel_id, log_time, bytes(view[body_at + 22:body_at + n])
+        elif opcode == Opcode.CHANNEL:
+            channel_id, _, topic_len = struct.unpack_from("<HHI", view, body_at)
+            channels.setdefault(channel_id, (bytes(view[body_at + 8:body_at + 8 + topic_len]).decode(), ""))
+        pos = body_at + n
+
+
 def scan_shard(path: Path, start: int = 0, known: dict[int, tuple[str, str]] | None = None) -> tuple[list[ChunkEntry], int]:
     """Index the chunks of a shard from byte `start` on (every chunk is decompressed once); the
     bytes covered. `known`: channels registered before `start`."""
@@ -128,7 +165,9 @@ def _connect(folder: Path) -> sqlite3.Connection:
         con = sqlite3.connect(path, timeout=30.0, isolation_level=None, check_same_thread=False)
         try:
             con.execute("PRAGMA journal_mode=WAL")
-            con.execute("PRAGMA synchronous=NORMAL")  # the shards are the truth: a lost index commit is scanned again
+            # the shards are the truth: an index commit lost with the machine is read from them
+            # again, and a damaged index is made again (below)
+            con.execute("PRAGMA synchronous=OFF")
             con.executescript(_SCHEMA)
             return con
         except sqlite3.DatabaseError as e:
@@ -283,13 +322,11 @@ class StoreIndex:
             sv = self.shards[shard]
             with open(sv.path, "rb") as f:
                 for offset, length in chunks:
-                    for r in read_chunk(f, offset, length):
-                        if isinstance(r, Channel):
-                            sv.channels.setdefault(r.id, (r.topic, ""))
-                        elif isinstance(r, Message) and start_ns <= r.log_time < end_ns and r.channel_id in sv.channels:
-                            topic, schema = sv.channels[r.channel_id]
+                    for channel_id, log_time, data in chunk_messages(f, offset, length, start_ns, end_ns, sv.channels):
+                        if channel_id in sv.channels:
+                            topic, schema = sv.channels[channel_id]
                             if topics is None or topic in topics:
-                                yield topic, r.log_time, schema, r.data
+                                yield topic, log_time, schema, data
 
 
 def open_index(folder: Path) -> StoreIndex | None:

@@ -12,6 +12,8 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
+from factory.store.index import ChunkEntry, IndexWriter, chunk_offsets, view_key
+
 SHARD_GLOB = "shard-*.mcap"
 log = logging.getLogger("physim.store")
 CHUNK_ONLY_AT_COMMIT = 1 << 40
@@ -72,13 +74,12 @@ class ShardWriter:
             self._entry().channels[self._channels[topic]] = (topic, type_name)
         self.dirty = True
         if self._use_index:
-            from factory.store.index import SECOND, view_key
-
-            e = self._entry()
-            e.seconds.add(log_time_ns // SECOND)
-            view = view_key(topic, log_time_ns)
-            if view:
-                e.views.add(view)
+            e = self._pending or self._entry()
+            e.seconds.add(log_time_ns // 1_000_000_000)
+            if topic.endswith("/labels"):
+                view = view_key(topic, log_time_ns)
+                if view:
+                    e.views.add(view)
         self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=message.SerializeToString(),
                                  publish_time=publish_time_ns if publish_time_ns is not None else log_time_ns)
 
@@ -90,9 +91,7 @@ class ShardWriter:
         self.dirty = True  # commit() must fsync it
         self._writer.add_attachment(now, now, name, media_type, data)
 
-    def _entry(self) -> Any:
-        from factory.store.index import ChunkEntry
-
+    def _entry(self) -> ChunkEntry:
         if self._pending is None:
             self._pending = ChunkEntry(0, 0)
         return self._pending
@@ -113,8 +112,6 @@ class ShardWriter:
         pending, self._pending = self._pending, None
         if not self._use_index or pending is None:
             return
-        from factory.store.index import IndexWriter, chunk_offsets
-
         path = Path(self._file.name)
         try:
             if self._index is None:
@@ -122,7 +119,7 @@ class ShardWriter:
             found = chunk_offsets(path, start, end)
             entries = []
             for i, (offset, length) in enumerate(found):  # one chunk a commit (attachments are records of their own)
-                entries.append(type(pending)(offset, length, pending.seconds, pending.views, pending.channels if i == 0 else {}))
+                entries.append(ChunkEntry(offset, length, pending.seconds, pending.views, pending.channels if i == 0 else {}))
             self._index.add(path.name, entries, self._indexed_end, end)
             self._indexed_end = end
         except (sqlite3.Error, OSError) as e:

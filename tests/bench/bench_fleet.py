@@ -244,24 +244,19 @@ def child_inspect(n_views: int) -> dict:
         times.append(round(time.perf_counter() - t, 2))
         summ = json.loads([x for x in out.stdout.splitlines() if x.startswith("{")][-1])
         assert summ["images"] == n_views and summ["scenes_rendered"] == n_views, summ["images"]
+    ep = f"tcp/127.0.0.1:{port()}"  # the same run read through a coordinator's store API (serve_runs)
+    with Coordinator(parse_config(dict(CFG, name="serving")), tmp.parent / "coord", listen=[ep], serve_runs={"big": tmp}):
+        reads = remote_reads(ep, "big", n_views, 1, 200, every=False)
     import shutil
 
     shutil.rmtree(tmp.parent, ignore_errors=True)
     return {"views": n_views, "shards": len(summ["shards"]), "mb": round(size_mb, 1), "write_s": round(write_s, 1),
-            "inspect_cold_s": times[0], "inspect_warm_s": times[1:]}
+            "inspect_cold_s": times[0], "inspect_warm_s": times[1:], "views_per_commit": 500, "store_reads": reads}
 
 
 def child_store_reads(n_scenes: int, samples: int) -> dict:
-    """A real run of n_scenes scenes (simulate + render at 160x120, 4 cameras, 2 workers), then a
-    remote reader over zenoh (workers/train/data.py's RemoteRun, as a trainer on another host
-    reads): the index, single views and whole scenes at random, and every view."""
-    import random
-
-    import zenoh
-
-    from factory.transport.session import make_config
-    from workers.train.data import RemoteRun
-
+    """A real run of n_scenes scenes (simulate + render at 160x120, 4 cameras, 2 workers), then
+    `remote_reads` of it while its coordinator still holds the last shard open."""
     tmp = Path(tempfile.mkdtemp(prefix="bench-store-"))
     ep = f"tcp/127.0.0.1:{port()}"
     cams = [{"eye": [0.5 * x, 0.5 * y, 0.5], "target": [0, 0, 0]} for x, y in ((1, 0), (0, 1), (-1, 0), (0, -1))]
@@ -271,32 +266,48 @@ def child_store_reads(n_scenes: int, samples: int) -> dict:
         coord.wait(poll_s=0.05)
         for p in procs:
             p.wait(timeout=120)
-        with zenoh.open(make_config(mode="client", connect=[ep])) as s:
-            reader = RemoteRun(s, coord.run)
-
-            def timed(fn) -> float:  # type: ignore[no-untyped-def]
-                t = time.perf_counter()
-                fn()
-                return 1000 * (time.perf_counter() - t)
-
-            index_ms = timed(reader.index)
-            rng = random.Random(0)
-            view_ms = sorted(timed(lambda: reader.view(rng.randrange(n_scenes), rng.randrange(4))) for _ in range(samples))
-            scene_ms = sorted(timed(lambda: reader.scene_views(rng.randrange(n_scenes))) for _ in range(samples))
-            t = time.perf_counter()
-            n = len(reader.views())
-            all_s = time.perf_counter() - t
+        got = remote_reads(ep, coord.run, n_scenes, 4, samples)
     import shutil
 
     shutil.rmtree(tmp, ignore_errors=True)
+    return {"scenes": n_scenes, **got}
 
-    def q(xs: list[float], f: float) -> float:
-        return round(xs[min(len(xs) - 1, int(f * len(xs)))], 2)
 
-    return {"scenes": n_scenes, "views": n, "index_ms": round(index_ms, 1),
-            "view_ms": {"median": q(view_ms, 0.5), "p90": q(view_ms, 0.9), "max": round(view_ms[-1], 2)},
-            "scene_of_4_views_ms": {"median": q(scene_ms, 0.5), "p90": q(scene_ms, 0.9), "max": round(scene_ms[-1], 2)},
-            "every_view_s": round(all_s, 2), "views_per_s": round(n / all_s, 1)}
+def remote_reads(ep: str, run: str, n_scenes: int, n_views: int, samples: int, every: bool = True) -> dict:
+    """A remote reader over zenoh (workers/train/data.py's RemoteRun, as a trainer on another
+    host reads): the index, single views and whole scenes at random, and every view."""
+    import random
+
+    import zenoh
+
+    from factory.transport.session import make_config
+    from workers.train.data import RemoteRun
+
+    with zenoh.open(make_config(mode="client", connect=[ep])) as s:
+        reader = RemoteRun(s, run)
+
+        def timed(fn) -> float:  # type: ignore[no-untyped-def]
+            t = time.perf_counter()
+            fn()
+            return 1000 * (time.perf_counter() - t)
+
+        index_ms = timed(reader.index)
+        rng = random.Random(0)
+        view_ms = sorted(timed(lambda: reader.view(rng.randrange(n_scenes), rng.randrange(n_views))) for _ in range(samples))
+        scene_ms = sorted(timed(lambda: reader.scene_views(rng.randrange(n_scenes))) for _ in range(samples))
+        out = {"index_ms": round(index_ms, 1),
+               "view_ms": {"median": q(view_ms, 0.5), "p90": q(view_ms, 0.9), "max": round(view_ms[-1], 2)},
+               f"scene_of_{n_views}_views_ms": {"median": q(scene_ms, 0.5), "p90": q(scene_ms, 0.9), "max": round(scene_ms[-1], 2)}}
+        if every:
+            t = time.perf_counter()
+            n = len(reader.views())
+            all_s = time.perf_counter() - t
+            out.update(views=n, every_view_s=round(all_s, 2), views_per_s=round(n / all_s, 1))
+    return out
+
+
+def q(xs: list[float], f: float) -> float:
+    return round(xs[min(len(xs) - 1, int(f * len(xs)))], 2)
 
 
 def run_child(*args: str) -> dict:

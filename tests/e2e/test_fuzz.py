@@ -87,10 +87,11 @@ NUMBERS = st.one_of(st.integers(0, 3).map(str), st.integers(0, 2**80).map(str),
                     st.text(alphabet="0123456789\u00b2\u00b3\u00b9\u0660\u0661\u0662\u0966\u0967\uff11", min_size=1, max_size=6),
                     st.sampled_from(["-1", "+1", " 1", "1.0", "0x1", "1e3", "00", "9" * 5000, str(2**32), str(2**64)]))
 ODD_NUMBERS = ["0", "1", "-1", "00", "\u00b2", "\u0661", "1.5", str(2**32 - 1), str(2**32), str(2**64), "9" * 4301]
-STORE_WORDS = ["index", "checkpoint", "scene", "sample", "0", "1", "*", "**", "_wake", "..", "read"]
+STORE_WORDS = ["index", "checkpoint", "scene", "scenes", "sample", "0", "1", "*", "**", "_wake", "..", "read"]
 STORE_PARTS = st.one_of(
     st.just(("index",)), st.just(("checkpoint",)),
     st.tuples(st.just("scene"), NUMBERS), st.tuples(st.just("sample"), NUMBERS, NUMBERS),
+    st.tuples(st.just("scenes"), NUMBERS, NUMBERS),
     st.lists(CHUNKS, min_size=1, max_size=4).map(tuple), st.lists(st.sampled_from(STORE_WORDS), min_size=1, max_size=4).map(tuple))
 SHA_LIKE = st.one_of(
     st.binary(min_size=32, max_size=32).map(bytes.hex), st.binary(min_size=32, max_size=32).map(lambda b: b.hex().upper()),
@@ -623,6 +624,9 @@ def test_store_reads_of_odd_numbers_get_an_error_reply(tmp_path):
                "scene of 5000 digits": keys.store_read(run, "scene", "9" * 5000),
                "superscript sample": keys.store_read(run, "sample", "\u00b2", "0"),
                "view of 5000 digits": keys.store_read(run, "sample", "0", "9" * 5000),
+               "scenes to 2**32": keys.store_read(run, "scenes", "0", str(2**32)),
+               "scenes from superscript": keys.store_read(run, "scenes", "\u00b2", "1"),
+               "scenes to the last uint32": keys.store_read(run, "scenes", "0", str(2**32 - 1)),
                "store/*/index": f"{keys.PREFIX}/{run}/store/*/index"}  # a wildcard for "read": no "/store/read/" in the key
         answers = {what: ["error" if r.err is not None else "data" for r in s.get(key, timeout=2.0)] for what, key in odd.items()}
         assert answers == {what: ["error"] for what in odd}, answers

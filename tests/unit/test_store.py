@@ -144,9 +144,10 @@ def test_settle_steps_distribution():
 
 
 def test_a_time_range_reads_only_its_chunks(tmp_path, monkeypatch):
-    """A finished shard is read through its chunk index: one scene of 200 costs a small share
-    of the file (a full scan per view made training through the store quadratic), and a shard
-    still being written is scanned and gives the same messages."""
+    """A time range is read through the store's index: one scene of 200 costs a small share of
+    the file (a full scan per view made training through the store quadratic), in the shard
+    still being written as in the finished one (tests/unit/test_store_index.py: the same cost in
+    a run of any size)."""
     import builtins
     import random
 
@@ -157,7 +158,7 @@ def test_a_time_range_reads_only_its_chunks(tmp_path, monkeypatch):
         w.write("/cam0/rgb", CompressedImage(format="png", data=rnd.randbytes(20_000)), (i + 1) * 10**9)
         w.commit()
     open_ranged = [m.message.job_id for m in iter_messages(tmp_path, {"/provenance"}, start_ns=57 * 10**9, end_ns=57 * 10**9 + 1)]
-    assert open_ranged == ["j56"]  # still open: scanned
+    assert open_ranged == ["j56"]  # still open
     w.finish()
     (path,) = shards(tmp_path)
     size = path.stat().st_size
