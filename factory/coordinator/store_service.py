@@ -16,7 +16,7 @@ import zenoh
 from schemas import physim_pb2 as pbm
 
 Serve = Callable[[zenoh.Query], None]
-MAX_REPLY_BYTES = 64 * 1024 * 1024  # a store/read/scenes reply stops after the scene that passes this
+MAX_REPLY_BYTES = 8 * 1024 * 1024  # a store/read/scenes reply stops after the scene that passes this (8 MiB: 2,024 views/s over loopback zenoh, 64 MiB: 1,156)
 MAX_SCENES_PER_REPLY = 1000
 USAGE = (b"store/read/index, store/read/scene/<scene>, store/read/scenes/<first>/<last>, "
          b"store/read/sample/<scene>/<view> or store/read/checkpoint")
