@@ -16,6 +16,7 @@ opened (read-only, damaged) is read by scanning, as before.
 from __future__ import annotations
 
 import io
+import logging
 import re
 import sqlite3
 import struct
@@ -28,9 +29,11 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Schema
+import zstandard
 from mcap.stream_reader import breakup_chunk
 
 INDEX_NAME = "store-index.sqlite"
+log = logging.getLogger("physim.store")
 MAGIC_LEN = 8
 SECOND = 1_000_000_000
 VIEW_LABELS = re.compile(r"^/cam(\d+)/labels$")
@@ -40,8 +43,12 @@ CREATE TABLE IF NOT EXISTS channels(shard TEXT NOT NULL, id INTEGER NOT NULL, to
                                     PRIMARY KEY(shard, id));
 CREATE TABLE IF NOT EXISTS seconds(second INTEGER NOT NULL, shard TEXT NOT NULL, offset INTEGER NOT NULL, length INTEGER NOT NULL,
                                    PRIMARY KEY(second, shard, offset));
-CREATE TABLE IF NOT EXISTS views(scene INTEGER NOT NULL, view INTEGER NOT NULL, PRIMARY KEY(scene, view));
+CREATE TABLE IF NOT EXISTS views(scene INTEGER NOT NULL, view INTEGER NOT NULL, shard TEXT NOT NULL, PRIMARY KEY(scene, view, shard));
 """
+
+
+class StaleIndex(Exception):
+    """The index names a chunk the shard does not hold there (the shard was rewritten)."""
 
 
 @dataclass
@@ -97,7 +104,10 @@ def chunk_messages(f: Any, offset: int, length: int, start_ns: int, end_ns: int,
     `offset`, without parsing the others (a commit's chunk may hold many scenes): the chunk is
     decompressed, each record's header read, and only the messages in range copied. Channels the
     chunk registers go into `channels`."""
-    f.seek(offset + 9)
+    f.seek(offset)
+    head = f.read(9)
+    if len(head) < 9 or struct.unpack("<BQ", head) != (Opcode.CHUNK, length - 9):
+        raise StaleIndex(f"{getattr(f, 'name', '?')}: no chunk of {length} bytes at offset {offset}")
     body = f.read(length - 9)
     (compression_len,) = struct.unpack_from("<I", body, 28)
     compression = body[32:32 + compression_len].decode()
@@ -105,8 +115,6 @@ def chunk_messages(f: Any, offset: int, length: int, start_ns: int, end_ns: int,
     (records_len,) = struct.unpack_from("<Q", body, at)
     raw = body[at + 8:at + 8 + records_len]
     if compression == "zstd":
-        import zstandard
-
         (uncompressed,) = struct.unpack_from("<Q", body, 16)
         raw = zstandard.decompress(raw, max_output_size=uncompressed)
     elif compression:
@@ -200,7 +208,7 @@ class IndexWriter:
                                      [(shard, i, t, s) for i, (t, s) in e.channels.items()])
                 self.con.executemany("INSERT OR IGNORE INTO seconds VALUES (?, ?, ?, ?)",
                                      [(sec, shard, e.offset, e.length) for sec in e.seconds])
-                self.con.executemany("INSERT OR IGNORE INTO views VALUES (?, ?)", sorted(e.views))
+                self.con.executemany("INSERT OR IGNORE INTO views VALUES (?, ?, ?)", [(sc, v, shard) for sc, v in sorted(e.views)])
             self.con.execute("INSERT INTO shards(name, bytes) VALUES (?, ?) ON CONFLICT(name) DO UPDATE "
                              "SET bytes = excluded.bytes", (shard, covered))
 
@@ -214,7 +222,7 @@ class IndexWriter:
     def forget(self, shard: str) -> None:
         with self.con:
             self.con.execute("BEGIN")
-            for table in ("shards", "channels", "seconds"):
+            for table in ("shards", "channels", "seconds", "views"):
                 self.con.execute(f"DELETE FROM {table} WHERE {'name' if table == 'shards' else 'shard'} = ?", (shard,))
 
     def close(self) -> None:
@@ -222,8 +230,7 @@ class IndexWriter:
 
 
 def reindex_shard(path: Path) -> None:
-    """Index a shard from scratch (after `recover_shard` rewrote it). Views stay: they are the
-    same scenes, wherever their chunks now are."""
+    """Index a shard from scratch (after `recover_shard` rewrote it, or a finished shard changed)."""
     from factory.store.reader import is_complete
 
     try:
@@ -253,32 +260,48 @@ class StoreIndex:
     current)."""
 
     def __init__(self, folder: Path) -> None:
-        from factory.store.reader import is_complete, shards
+        from factory.store.reader import shards
 
         self.folder = folder
         self.con = _connect(folder)
-        rows = {name: (b, cs, cm) for name, b, cs, cm in self.con.execute("SELECT name, bytes, complete_size, complete_mtime FROM shards")}
         self.shards: dict[str, _ShardView] = {}
         for path in shards(folder):
-            st = path.stat()
-            b, cs, cm = rows.get(path.name, (0, None, None))
-            known = {i: (t, s) for i, t, s in self.con.execute("SELECT id, topic, schema FROM channels WHERE shard = ?", (path.name,))}
-            if cs == st.st_size and cm == st.st_mtime_ns:
-                tail: list[ChunkEntry] = []
-            else:
-                tail, covered = scan_shard(path, b, known) if st.st_size > b else ([], b)
-                if is_complete(path):  # finished and not (all) indexed: index it once, for good
-                    w = IndexWriter(folder)
-                    try:
-                        w.add(path.name, tail, b, covered)
-                        w.finished(path)
-                    finally:
-                        w.close()
-                    tail = []
-                    known = {i: (t, s) for i, t, s in self.con.execute("SELECT id, topic, schema FROM channels WHERE shard = ?", (path.name,))}
-            for e in tail:
-                known.update(e.channels)
-            self.shards[path.name] = _ShardView(path, known, tail)
+            self.shards[path.name] = self._load(path)
+
+    def _row(self, name: str) -> tuple[int, int | None, int | None]:
+        row = self.con.execute("SELECT bytes, complete_size, complete_mtime FROM shards WHERE name = ?", (name,)).fetchone()
+        return row or (0, None, None)
+
+    def _channels(self, name: str) -> dict[int, tuple[str, str]]:
+        return {i: (t, s) for i, t, s in self.con.execute("SELECT id, topic, schema FROM channels WHERE shard = ?", (name,))}
+
+    def _load(self, path: Path) -> _ShardView:
+        """What the index says of a shard, and the chunks past the bytes it covers. A finished
+        shard that changed since (rewritten: its offsets moved) is indexed again; a finished one
+        the index does not wholly cover is indexed once, for good."""
+        from factory.store.reader import is_complete
+
+        st = path.stat()
+        b, cs, cm = self._row(path.name)
+        if cs is not None and (cs, cm) != (st.st_size, st.st_mtime_ns):
+            reindex_shard(path)
+            b, cs, cm = self._row(path.name)
+        tail: list[ChunkEntry] = []
+        if (cs, cm) != (st.st_size, st.st_mtime_ns):
+            known = self._channels(path.name)
+            tail, covered = scan_shard(path, b, known) if st.st_size > b else ([], b)
+            if is_complete(path):
+                w = IndexWriter(self.folder)
+                try:
+                    w.add(path.name, tail, b, covered)
+                    w.finished(path)
+                finally:
+                    w.close()
+                tail = []
+        known = self._channels(path.name)
+        for e in tail:
+            known.update(e.channels)
+        return _ShardView(path, known, tail)
 
     def close(self) -> None:
         self.con.close()
@@ -292,8 +315,9 @@ class StoreIndex:
     def views(self, first: int = 0, last: int = 2**63 - 1) -> dict[int, set[int]]:
         """{scene: views} of the stored scenes in [first, last]."""
         out: dict[int, set[int]] = {}
-        for s, v in self.con.execute("SELECT scene, view FROM views WHERE scene BETWEEN ? AND ?", (first, last)):
-            out.setdefault(s, set()).add(v)
+        for s, v, shard in self.con.execute("SELECT scene, view, shard FROM views WHERE scene BETWEEN ? AND ?", (first, last)):
+            if shard in self.shards:  # (a shard removed from the folder takes its views with it)
+                out.setdefault(s, set()).add(v)
         for sv in self.shards.values():
             for e in sv.tail:
                 for s, v in e.views:
@@ -312,21 +336,39 @@ class StoreIndex:
             found.update((name, e.offset, e.length) for e in sv.tail if e.seconds & wanted)
         return sorted(f for f in found if f[0] in self.shards)
 
-    def messages(self, start_ns: int, end_ns: int, topics: set[str] | None = None) -> Iterator[tuple[str, int, str, bytes]]:
-        """(topic, log_time, schema name, data) of the messages logged in [start_ns, end_ns)."""
+    def messages(self, start_ns: int, end_ns: int, topics: set[str] | None = None) -> list[tuple[str, int, str, bytes]]:
+        """(topic, log_time, schema name, data) of the messages logged in [start_ns, end_ns). A
+        shard whose chunks are not where the index says (rewritten behind its back) is indexed
+        again and read once more."""
         seconds = range(start_ns // SECOND, (end_ns - 1) // SECOND + 1)
         by_shard: dict[str, list[tuple[int, int]]] = {}
         for shard, offset, length in self.chunks(seconds):
             by_shard.setdefault(shard, []).append((offset, length))
+        out: list[tuple[str, int, str, bytes]] = []
         for shard, chunks in by_shard.items():
-            sv = self.shards[shard]
-            with open(sv.path, "rb") as f:
-                for offset, length in chunks:
-                    for channel_id, log_time, data in chunk_messages(f, offset, length, start_ns, end_ns, sv.channels):
-                        if channel_id in sv.channels:
-                            topic, schema = sv.channels[channel_id]
-                            if topics is None or topic in topics:
-                                yield topic, log_time, schema, data
+            try:
+                out += self._read(self.shards[shard], chunks, start_ns, end_ns, topics)
+            except (StaleIndex, struct.error, ValueError, UnicodeDecodeError, MemoryError, zstandard.ZstdError) as e:
+                sv = self.shards[shard]
+                log.warning("%s: the store index does not match the shard (%s); indexed again", sv.path, e)
+                reindex_shard(sv.path)
+                self.shards[shard] = self._load(sv.path)
+                again = [(o, n) for sh, o, n in self.chunks(seconds) if sh == shard]
+                out += self._read(self.shards[shard], again, start_ns, end_ns, topics)
+        return out
+
+    @staticmethod
+    def _read(sv: _ShardView, chunks: list[tuple[int, int]], start_ns: int, end_ns: int,
+              topics: set[str] | None) -> list[tuple[str, int, str, bytes]]:
+        out = []
+        with open(sv.path, "rb") as f:
+            for offset, length in chunks:
+                for channel_id, log_time, data in chunk_messages(f, offset, length, start_ns, end_ns, sv.channels):
+                    if channel_id in sv.channels:
+                        topic, schema = sv.channels[channel_id]
+                        if topics is None or topic in topics:
+                            out.append((topic, log_time, schema, data))
+        return out
 
 
 def open_index(folder: Path) -> StoreIndex | None:

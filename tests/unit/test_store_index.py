@@ -196,3 +196,26 @@ def test_a_shard_rewritten_by_recovery_is_indexed_again(tmp_path, monkeypatch):
     got = indexed(crashed)
     assert got == scanned(crashed, monkeypatch) and sorted(map(int, got[0]["scenes"])) == list(range(8))
     assert all(len(v) == 2 for v in got[1].values())
+
+
+@pytest.mark.parametrize("finished", [True, False])
+def test_a_shard_rewritten_behind_the_index_is_indexed_again(tmp_path, monkeypatch, caplog, finished):
+    """A shard rewritten by something that does not know the index (here recovery with its
+    reindexing switched off): a finished one shows by its size and mtime, a cut one by a chunk
+    that is not where the index says; either is indexed again and reads stay right."""
+    w = ShardWriter(tmp_path, metadata={})
+    for s in range(8):
+        write_scene(w, s)
+    if finished:
+        w.finish()
+        assert read_view(tmp_path, 3, 1) is not None  # (read once as it was)
+    (path,) = shards(tmp_path)
+    before = path.read_bytes()
+    with monkeypatch.context() as m:
+        m.setattr(index, "reindex_shard", lambda path: None)
+        recover_shard(path)  # the same messages, other offsets (another writer, another layout)
+    assert path.read_bytes() != before
+    got = indexed(tmp_path)
+    assert got == scanned(tmp_path, monkeypatch) and sorted(map(int, got[0]["scenes"])) == list(range(8))
+    assert read_view(tmp_path, 7, 1) is not None
+    assert ("does not match the shard" in caplog.text) is not finished  # the cut one is found stale at its chunks
