@@ -25,14 +25,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Schema
-import zstandard
 from mcap.stream_reader import breakup_chunk
 
 INDEX_NAME = "store-index.sqlite"
+INDEX_VERSION = 1  # of the tables below: an index of another version is made again from the shards
 log = logging.getLogger("physim.store")
 MAGIC_LEN = 8
 SECOND = 1_000_000_000
@@ -176,6 +177,13 @@ def _connect(folder: Path) -> sqlite3.Connection:
             # the shards are the truth: an index commit lost with the machine is read from them
             # again, and a damaged index is made again (below)
             con.execute("PRAGMA synchronous=OFF")
+            if con.execute("PRAGMA user_version").fetchone()[0] != INDEX_VERSION:
+                con.execute("BEGIN IMMEDIATE")
+                if con.execute("PRAGMA user_version").fetchone()[0] != INDEX_VERSION:  # another layout: made again
+                    for table in ("shards", "channels", "seconds", "views"):
+                        con.execute(f"DROP TABLE IF EXISTS {table}")
+                    con.execute(f"PRAGMA user_version = {INDEX_VERSION}")
+                con.execute("COMMIT")
             con.executescript(_SCHEMA)
             return con
         except sqlite3.DatabaseError as e:

@@ -169,6 +169,13 @@ def test_a_damaged_or_unwritable_index_falls_back_to_the_shards(tmp_path, monkey
     want = scanned(tmp_path, monkeypatch)
     (tmp_path / INDEX_NAME).write_bytes(b"not a database" * 100)
     assert indexed(tmp_path) == want  # made again from the shards
+    con = sqlite3.connect(tmp_path / INDEX_NAME)
+    con.execute("PRAGMA user_version = 0")  # an index of an older layout
+    con.execute("DROP TABLE views")
+    con.execute("CREATE TABLE views(scene INTEGER, view INTEGER)")
+    con.commit()
+    con.close()
+    assert indexed(tmp_path) == want
 
     def read_only(*a, **kw):  # type: ignore[no-untyped-def]
         raise sqlite3.OperationalError("attempt to write a readonly database")
