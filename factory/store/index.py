@@ -177,6 +177,8 @@ def _connect(folder: Path) -> sqlite3.Connection:
             # the shards are the truth: an index commit lost with the machine is read from them
             # again, and a damaged index is made again (below)
             con.execute("PRAGMA synchronous=OFF")
+            con.execute("PRAGMA wal_autocheckpoint=64")  # a small write-ahead log (256 KiB, not 4 MiB) beside the run
+            con.execute(f"PRAGMA journal_size_limit={64 * 4096}")
             if con.execute("PRAGMA user_version").fetchone()[0] != INDEX_VERSION:
                 con.execute("BEGIN IMMEDIATE")
                 if con.execute("PRAGMA user_version").fetchone()[0] != INDEX_VERSION:  # another layout: made again

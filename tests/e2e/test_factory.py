@@ -442,7 +442,8 @@ def test_a_full_disk_stops_the_coordinator_with_a_clear_error(tmp_path):
     acknowledging results and says why; nothing hangs, nothing unacknowledged is marked done."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=600k", "tmpfs", str(disk)], capture_output=True).returncode:
+    # 720 KiB: the job table's write-ahead log, the store index's and the first results
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=720k", "tmpfs", str(disk)], capture_output=True).returncode:
         pytest.skip("mounting a small tmpfs needs root")
     try:
         cfg = load_config(write_config(tmp_path, scenes=12))
@@ -459,7 +460,7 @@ def test_a_full_disk_stops_the_coordinator_with_a_clear_error(tmp_path):
             finally:
                 worker.kill()
                 worker.wait()
-            done_renders = coord.table.counts()["render"]["done"]
+            done_renders = coord.table.counts().get("render", {}).get("done", 0)
         assert done_renders < 12
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
