@@ -382,8 +382,11 @@ class StoreIndex:
 
 
 def open_index(folder: Path) -> StoreIndex | None:
-    """The folder's index, or None where it cannot be opened or written (then scan)."""
-    if not folder.is_dir():
+    """The folder's index, or None where it cannot be opened or written (then scan) or the
+    folder holds no shard (nothing to index: no index file is made in a folder that is no run)."""
+    from factory.store.writer import SHARD_GLOB
+
+    if not folder.is_dir() or next(folder.glob(SHARD_GLOB), None) is None:
         return None
     try:
         return StoreIndex(folder)

@@ -145,6 +145,11 @@ def test_what_the_index_misses_is_read_from_the_shards(tmp_path, monkeypatch, ca
     assert read_view(tmp_path, 6, 0) is not None and counter.n < 3 * (2 * VIEW_BYTES + 2_000)  # indexed now
 
 
+def test_a_folder_without_shards_gets_no_index_file(tmp_path):
+    assert read_index(tmp_path)["scenes"] == {} and read_views(tmp_path, 0) == {}
+    assert not (tmp_path / INDEX_NAME).exists()
+
+
 def test_a_run_written_without_an_index_is_indexed_once_on_first_read(tmp_path, monkeypatch):
     w = ShardWriter(tmp_path, metadata={}, index=False)
     for s in range(30):
