@@ -118,20 +118,11 @@ class StoreReadService:
     @staticmethod
     def read_scene_range(folder: Path, first: int, last: int) -> pbm.StoredViews:
         """The stored views of scenes first..last (in the index), as many as one reply holds."""
-        from factory.store.dataset import read_scenes
-        from factory.store.index import open_index
+        from factory.store.dataset import read_scene_range
 
-        index = open_index(folder)
-        if index is None:
-            from factory.store.dataset import read_index
-
-            stored = sorted(s for s in map(int, read_index(folder)["scenes"]) if first <= s <= last)
-        else:
-            with index:
-                stored = sorted(index.views(first, last))
         out = pbm.StoredViews(next_scene=last + 1)
         size = 0
-        for n, (scene, views) in enumerate(read_scenes(folder, stored)):
+        for n, (scene, views) in enumerate(read_scene_range(folder, first, last)):
             if n and (size >= MAX_REPLY_BYTES or n >= MAX_SCENES_PER_REPLY):
                 out.next_scene = scene
                 break

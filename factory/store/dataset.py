@@ -10,6 +10,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+from factory.store.index import open_index, scene_of
 from factory.store.reader import iter_messages, iter_shard, read_metadata, shards
 from schemas import physim_pb2 as pbm
 
@@ -19,8 +20,6 @@ VIEW_TOPIC = re.compile(r"^/cam(\d+)/(rgb|depth|mask|labels)$")
 def read_index(folder: Path) -> dict[str, Any]:
     """{"scenes": {scene: [views]}, "class_names": [...]}, from the persistent index (a scan of
     every shard where the folder has none)."""
-    from factory.store.index import open_index
-
     scenes: dict[int, set[int]] = defaultdict(set)
     index = open_index(folder)
     if index is not None:
@@ -58,7 +57,7 @@ def _parts(messages: Any) -> dict[tuple[int, int], dict[str, bytes]]:
     for topic, log_time_ns, data in messages:
         hit = VIEW_TOPIC.match(topic)
         if hit:
-            parts[(log_time_ns // 1_000_000_000 - 1, int(hit.group(1)))][hit.group(2)] = data
+            parts[(scene_of(log_time_ns), int(hit.group(1)))][hit.group(2)] = data
     return parts
 
 
@@ -72,21 +71,38 @@ def read_views(folder: Path, scene: int | None = None) -> dict[tuple[int, int], 
 def read_scenes(folder: Path, scenes: Iterable[int]) -> Iterator[tuple[int, dict[tuple[int, int], pbm.ViewImages]]]:
     """(scene, its views) of each scene asked for, in that order, read through one opening of
     the folder's index: only the chunks that hold each scene are read."""
-    from factory.store.channels import scene_log_time_ns
-    from factory.store.index import open_index
-
     index = open_index(folder)
     try:
-        for scene in scenes:
-            ns = scene_log_time_ns(scene)
-            if index is not None:
-                found = ((t, lt, d) for t, lt, _, d in index.messages(ns, ns + 1))
-            else:
-                found = ((m.topic, m.log_time_ns, m.data) for m in iter_messages(folder, decode=False, start_ns=ns, end_ns=ns + 1))
-            yield scene, _views(_parts(found))
+        yield from _read_scenes(folder, index, scenes)
     finally:
         if index is not None:
             index.close()
+
+
+def read_scene_range(folder: Path, first: int, last: int) -> Iterator[tuple[int, dict[tuple[int, int], pbm.ViewImages]]]:
+    """`read_scenes` of the stored scenes first..last, the index opened once for both."""
+    index = open_index(folder)
+    try:
+        if index is not None:
+            stored = sorted(index.views(first, last))
+        else:
+            stored = sorted(s for s in map(int, read_index(folder)["scenes"]) if first <= s <= last)
+        yield from _read_scenes(folder, index, stored)
+    finally:
+        if index is not None:
+            index.close()
+
+
+def _read_scenes(folder: Path, index: Any, scenes: Iterable[int]) -> Iterator[tuple[int, dict[tuple[int, int], pbm.ViewImages]]]:
+    from factory.store.channels import scene_log_time_ns
+
+    for scene in scenes:
+        ns = scene_log_time_ns(scene)
+        if index is not None:
+            found = ((t, lt, d) for t, lt, _, d in index.messages(ns, ns + 1))
+        else:
+            found = ((m.topic, m.log_time_ns, m.data) for m in iter_messages(folder, decode=False, start_ns=ns, end_ns=ns + 1))
+        yield scene, _views(_parts(found))
 
 
 def read_view(folder: Path, scene: int, view: int) -> pbm.ViewImages | None:

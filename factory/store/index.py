@@ -63,9 +63,15 @@ class ChunkEntry:
     channels: dict[int, tuple[str, str]] = field(default_factory=dict)
 
 
+def scene_of(log_time: int) -> int:
+    """The scene a message belongs to by its log time (the inverse of `channels.scene_log_time_ns`)."""
+    return log_time // SECOND - 1
+
+
 def view_key(topic: str, log_time: int) -> tuple[int, int] | None:
+    """(scene, view) of a view's labels message; None for any other topic."""
     hit = VIEW_LABELS.match(topic)
-    return (log_time // SECOND - 1, int(hit.group(1))) if hit else None
+    return (scene_of(log_time), int(hit.group(1))) if hit else None
 
 
 def _records(f: Any, start: int, end: int | None) -> Iterator[tuple[int, int, int]]:
@@ -296,10 +302,12 @@ class StoreIndex:
         if cs is not None and (cs, cm) != (st.st_size, st.st_mtime_ns):
             reindex_shard(path)
             b, cs, cm = self._row(path.name)
+        known = self._channels(path.name)
         tail: list[ChunkEntry] = []
         if (cs, cm) != (st.st_size, st.st_mtime_ns):
-            known = self._channels(path.name)
             tail, covered = scan_shard(path, b, known) if st.st_size > b else ([], b)
+            for e in tail:
+                known.update(e.channels)
             if is_complete(path):
                 w = IndexWriter(self.folder)
                 try:
@@ -308,9 +316,6 @@ class StoreIndex:
                 finally:
                     w.close()
                 tail = []
-        known = self._channels(path.name)
-        for e in tail:
-            known.update(e.channels)
         return _ShardView(path, known, tail)
 
     def close(self) -> None:
@@ -335,24 +340,20 @@ class StoreIndex:
                         out.setdefault(s, set()).add(v)
         return out
 
-    def chunks(self, seconds: Iterable[int]) -> list[tuple[str, int, int]]:
-        """(shard, offset, length) of the chunks holding messages of these seconds, in file order."""
-        want = sorted(set(seconds))
-        found: set[tuple[str, int, int]] = set()
-        for sec in want:
-            found.update(self.con.execute("SELECT shard, offset, length FROM seconds WHERE second = ?", (sec,)))
-        wanted = set(want)
+    def chunks(self, first: int, last: int) -> list[tuple[str, int, int]]:
+        """(shard, offset, length) of the chunks holding messages of seconds first..last, in file order."""
+        found = set(self.con.execute("SELECT shard, offset, length FROM seconds WHERE second BETWEEN ? AND ?", (first, last)))
         for name, sv in self.shards.items():
-            found.update((name, e.offset, e.length) for e in sv.tail if e.seconds & wanted)
+            found.update((name, e.offset, e.length) for e in sv.tail if any(first <= sec <= last for sec in e.seconds))
         return sorted(f for f in found if f[0] in self.shards)
 
     def messages(self, start_ns: int, end_ns: int, topics: set[str] | None = None) -> list[tuple[str, int, str, bytes]]:
         """(topic, log_time, schema name, data) of the messages logged in [start_ns, end_ns). A
         shard whose chunks are not where the index says (rewritten behind its back) is indexed
         again and read once more."""
-        seconds = range(start_ns // SECOND, (end_ns - 1) // SECOND + 1)
+        seconds = (start_ns // SECOND, (end_ns - 1) // SECOND)
         by_shard: dict[str, list[tuple[int, int]]] = {}
-        for shard, offset, length in self.chunks(seconds):
+        for shard, offset, length in self.chunks(*seconds):
             by_shard.setdefault(shard, []).append((offset, length))
         out: list[tuple[str, int, str, bytes]] = []
         for shard, chunks in by_shard.items():
@@ -363,7 +364,7 @@ class StoreIndex:
                 log.warning("%s: the store index does not match the shard (%s); indexed again", sv.path, e)
                 reindex_shard(sv.path)
                 self.shards[shard] = self._load(sv.path)
-                again = [(o, n) for sh, o, n in self.chunks(seconds) if sh == shard]
+                again = [(o, n) for sh, o, n in self.chunks(*seconds) if sh == shard]
                 out += self._read(self.shards[shard], again, start_ns, end_ns, topics)
         return out
 

@@ -40,6 +40,9 @@ def is_complete(path: Path) -> bool:
         return False
 
 
+INDEXED_SPAN_NS = 1000 * 1_000_000_000  # ranges of up to 1,000 scenes go through the index
+
+
 def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool = True,
                   start_ns: int | None = None, end_ns: int | None = None) -> Iterator[StoredMessage]:
     """Messages of every shard in file order, up to the last complete chunk of each; with a
@@ -60,9 +63,6 @@ def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool 
             return
     for path in shards(folder):
         yield from iter_shard(path, topics, decode=decode, start_ns=start_ns, end_ns=end_ns)
-
-
-INDEXED_SPAN_NS = 1000 * 1_000_000_000  # ranges of up to 1,000 scenes go through the index
 
 
 def _decode(schema: str, data: bytes) -> Any:

@@ -12,7 +12,7 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
-from factory.store.index import ChunkEntry, IndexWriter, chunk_offsets, view_key
+from factory.store.index import SECOND, ChunkEntry, IndexWriter, chunk_offsets, view_key
 
 SHARD_GLOB = "shard-*.mcap"
 log = logging.getLogger("physim.store")
@@ -74,8 +74,8 @@ class ShardWriter:
             self._entry().channels[self._channels[topic]] = (topic, type_name)
         self.dirty = True
         if self._use_index:
-            e = self._pending or self._entry()
-            e.seconds.add(log_time_ns // 1_000_000_000)
+            e = self._entry()
+            e.seconds.add(log_time_ns // SECOND)
             if topic.endswith("/labels"):
                 view = view_key(topic, log_time_ns)
                 if view:
