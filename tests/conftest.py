@@ -1,7 +1,9 @@
 from __future__ import annotations
 
 import os
+import shutil
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -45,3 +47,58 @@ def renderer():  # type: ignore[no-untyped-def]
     r = Renderer("auto")
     yield r
     r.close()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _module_folders_removed(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """The folders a module's fixtures make with `tmp_path_factory` (runs shared by its tests) are
+    removed when the module ends, unless one of its tests failed: a session's disk use stays that
+    of one module, not the sum of all."""
+    made: list[Path] = []
+    mktemp = tmp_path_factory.mktemp
+
+    def recording(basename: str, numbered: bool = True) -> Path:
+        path = mktemp(basename, numbered)
+        made.append(path)
+        return path
+
+    failed = request.session.testsfailed
+    tmp_path_factory.mktemp = recording  # type: ignore[method-assign]
+    yield
+    del tmp_path_factory.mktemp  # the class's own again
+    if request.session.testsfailed == failed:
+        for path in made:
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def _mapped_files() -> set[str]:
+    """Every file some live process maps or holds open."""
+    held: set[str] = set()
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            held.update(line.split(None, 5)[5].strip() for line in (proc / "maps").read_text().splitlines() if line.count(" ") >= 5)
+            held.update(os.readlink(fd) for fd in (proc / "fd").iterdir())
+        except (OSError, IndexError):
+            continue
+    return held
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _orphaned_shared_memory_removed():  # type: ignore[no-untyped-def]
+    """zenoh keeps large payloads between local sessions in /dev/shm segments (16 MiB each); a
+    process the tests kill with SIGKILL leaves its segments behind. At the end of the session the
+    segments made during it that no live process maps are removed."""
+    shm = Path("/dev/shm")
+    start = time.time() - 1
+    yield
+    if not shm.is_dir():
+        return
+    held = _mapped_files()
+    for seg in shm.glob("*.zenoh"):
+        try:
+            if seg.stat().st_mtime >= start and str(seg) not in held:
+                seg.unlink()
+        except OSError:
+            continue
