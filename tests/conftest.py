@@ -72,10 +72,11 @@ def _module_folders_removed(request: pytest.FixtureRequest, tmp_path_factory: py
 
 
 def _mapped_files() -> set[str]:
-    """Every file some live process maps or holds open."""
+    """Every file another live process maps or holds open (this one maps the segments of the
+    peers its in-process coordinators heard from, to the end: eclipse-zenoh/zenoh#2787)."""
     held: set[str] = set()
     for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
             continue
         try:
             held.update(line.split(None, 5)[5].strip() for line in (proc / "maps").read_text().splitlines() if line.count(" ") >= 5)

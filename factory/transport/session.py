@@ -8,6 +8,13 @@ from collections.abc import Sequence
 import zenoh
 
 
+# zenoh's shared memory is off unless a config file sets it: with it, a router maps (and locks)
+# every local peer's 16 MiB pool for the rest of its life, so a coordinator grew 17 MB per worker
+# process that sent it results (eclipse-zenoh/zenoh#2787), and a killed process left its segments
+# in /dev/shm. Without it local payloads go over loopback TCP.
+SHARED_MEMORY = "transport/shared_memory"
+
+
 def make_config(*, mode: str = "peer", connect: Sequence[str] = (), listen: Sequence[str] = (),
                 config_file: str | None = None, multicast: bool = False) -> zenoh.Config:
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
@@ -17,6 +24,8 @@ def make_config(*, mode: str = "peer", connect: Sequence[str] = (), listen: Sequ
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast))
+    if conf.get_json(SHARED_MEMORY) == zenoh.Config().get_json(SHARED_MEMORY):  # a config file that sets it decides
+        conf.insert_json5(f"{SHARED_MEMORY}/enabled", "false")
     return conf
 
 
