@@ -72,8 +72,8 @@ def _module_folders_removed(request: pytest.FixtureRequest, tmp_path_factory: py
 
 
 def _mapped_files() -> set[str]:
-    """Every file another live process maps or holds open (this one maps the segments of the
-    peers its in-process coordinators heard from, to the end: eclipse-zenoh/zenoh#2787)."""
+    """Every file another live process maps or holds open (this one keeps the segments of the
+    peers its own sessions heard from mapped to the end: eclipse-zenoh/zenoh#2787)."""
     held: set[str] = set()
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit() or int(proc.name) == os.getpid():
@@ -88,9 +88,11 @@ def _mapped_files() -> set[str]:
 
 @pytest.fixture(scope="session", autouse=True)
 def _orphaned_shared_memory_removed():  # type: ignore[no-untyped-def]
-    """zenoh keeps large payloads between local sessions in /dev/shm segments (16 MiB each); a
-    process the tests kill with SIGKILL leaves its segments behind. At the end of the session the
-    segments made during it that no live process maps are removed."""
+    """The factory's sessions have zenoh's shared memory off (`make_config`), but a session the
+    tests open from a raw zenoh config (the security tests' clients) or a config file that turns it
+    on keeps large payloads in /dev/shm segments (16 MiB each), and a process killed with SIGKILL
+    leaves its segments behind. At the end of the session the segments made during it that no
+    other live process maps are removed."""
     shm = Path("/dev/shm")
     start = time.time() - 1
     yield

@@ -4,21 +4,18 @@ not zenoh's shared memory, unless a zenoh config file sets shared memory itself.
 from __future__ import annotations
 
 import json
-import socket
+import sys
 import threading
 from pathlib import Path
 
 import zenoh
 
-from factory.transport.session import SHARED_MEMORY, make_config
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "e2e"))
+from factory_helpers import free_endpoint  # noqa: E402
+
+from factory.transport.session import SHARED_MEMORY, make_config  # noqa: E402
 
 SHM = Path("/dev/shm")
-
-
-def _endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
 def _segments() -> set[Path]:
@@ -28,7 +25,7 @@ def _segments() -> set[Path]:
 def _send_large(config_file: str | None) -> tuple[int, set[Path]]:
     """A router and a client (as a coordinator and a worker); the client puts 1 MB; the bytes
     the router received and the segments made meanwhile."""
-    ep = _endpoint()
+    ep = free_endpoint()
     before = _segments()
     router = zenoh.open(make_config(mode="router", listen=[ep], config_file=config_file))
     got = threading.Event()
