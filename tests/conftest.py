@@ -42,7 +42,7 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session")
 def renderer():  # type: ignore[no-untyped-def]
-    from workers.render.renderer import Renderer
+    from factory.backends.render.renderer import Renderer
 
     r = Renderer("auto")
     yield r

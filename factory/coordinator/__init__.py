@@ -9,7 +9,7 @@
 - `liveness.LivenessService`: lease heartbeats, liveliness tokens, the reaper;
 - `status.StatusService`: the status object (queryable and events/progress);
 - `store_service.StoreReadService`: store/read/... of this run and of `serve_runs`;
-- `assets.AssetHandler`: asset/<sha256> (the files, from `factory.transport.assets`);
+- `assets.AssetHandler`: asset/<sha256> (the files, from `factory.queue.blobs`);
 - `admin.AdminService`: admin/cancel (the admin role ends a run: unfinished jobs fail with the reason);
 - `recovery`: at start, the same configuration, repaired shards, reconciled jobs;
 - `common`: wire limits, `CoordinatorStats`, refusals, the stop switch.

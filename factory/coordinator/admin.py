@@ -12,9 +12,9 @@ from collections.abc import Callable
 import zenoh
 
 from factory.coordinator.common import Reject, log
-from factory.jobs.table import JobTable
-from factory.transport import keys
-from factory.transport.session import payload_bytes, payload_len
+from factory.queue import keys
+from factory.queue.jobs import JobTable
+from factory.queue.session import payload_bytes, payload_len
 
 MAX_ADMIN_BYTES = 4096
 MAX_REASON_CHARS = 500

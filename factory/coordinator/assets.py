@@ -1,13 +1,13 @@
 """asset/<sha256>: the files a job names (meshes, materials, textures, collision files), read
-and re-hashed by `factory.transport.assets.AssetService`, on a thread of their own."""
+and re-hashed by `factory.queue.blobs.AssetService`, on a thread of their own."""
 
 from __future__ import annotations
 
 import zenoh
 
 from factory.coordinator.common import CoordinatorStats, Reject, log
-from factory.transport import keys
-from factory.transport.assets import AssetService
+from factory.queue import keys
+from factory.queue.blobs import AssetService
 
 
 class AssetHandler:

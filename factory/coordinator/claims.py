@@ -10,9 +10,9 @@ from typing import Any
 import zenoh
 
 from factory.coordinator.common import MAX_CLAIM_BYTES, MAX_JOBS_PER_CLAIM, Reject, RunState, log
-from factory.jobs.table import JobTable
-from factory.transport import keys
-from factory.transport.session import payload_bytes, payload_len
+from factory.queue import keys
+from factory.queue.jobs import JobTable
+from factory.queue.session import payload_bytes, payload_len
 from schemas import physim_pb2 as pbm
 
 

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from factory.jobs.table import JobTable
+from factory.queue.jobs import JobTable
 
 # Every service logs under the one name the coordinator always had (log lines show it).
 log = logging.getLogger("factory.coordinator")

@@ -13,7 +13,6 @@ from typing import Any
 
 import zenoh
 
-from factory.config import SceneConfig
 from factory.coordinator.admin import AdminService
 from factory.coordinator.assets import AssetHandler
 from factory.coordinator.claims import ClaimService
@@ -24,12 +23,13 @@ from factory.coordinator.results import ResultService
 from factory.coordinator.status import StatusService
 from factory.coordinator.store_service import StoreReadService, serve_queries
 from factory.errors import ConfigError
-from factory.jobs.table import JobTable
-from factory.pipeline import GeneratePipeline
+from factory.pipelines.generate import GeneratePipeline
+from factory.queue import keys
+from factory.queue.blobs import AssetService, asset_key
+from factory.queue.jobs import JobTable
+from factory.queue.session import make_config
+from factory.scene.config import SceneConfig
 from factory.store.writer import ShardWriter
-from factory.transport import keys
-from factory.transport.assets import AssetService, asset_key
-from factory.transport.session import make_config
 from schemas import physim_pb2 as pbm
 
 ENQUEUE_CHUNK = 10_000  # initial jobs made and queued at a time (their payloads carry the configuration)
@@ -44,7 +44,7 @@ class Coordinator:
                  train_args_json: str | None = None, serve_runs: dict[str, Path] | None = None,
                  connect: list[str] | None = None, refusals_file: Path | None = None) -> None:
         self.cfg = cfg
-        self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.transport.refusals)
+        self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.queue.refusals)
         self.run = cfg.name
         self.folder = Path(out) / self.run
         self.folder.mkdir(parents=True, exist_ok=True)

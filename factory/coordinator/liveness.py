@@ -13,10 +13,10 @@ from typing import Any
 import zenoh
 
 from factory.coordinator.common import MAX_LEASE_BYTES, Reject, log
-from factory.jobs.table import FAILED, JobTable
+from factory.queue import keys
+from factory.queue.jobs import FAILED, JobTable
+from factory.queue.session import payload_bytes, payload_len
 from factory.store.writer import ShardWriter
-from factory.transport import keys
-from factory.transport.session import payload_bytes, payload_len
 from schemas import physim_pb2 as pbm
 
 

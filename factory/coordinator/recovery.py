@@ -9,11 +9,11 @@ from pathlib import Path
 from typing import Any
 
 from factory import __version__
-from factory.config import SceneConfig
 from factory.coordinator.common import CoordinatorStats, log
 from factory.errors import ConfigError
-from factory.jobs.table import DONE, JobTable
-from factory.pipeline import SIMULATE
+from factory.pipelines.generate import SIMULATE
+from factory.queue.jobs import DONE, JobTable
+from factory.scene.config import SceneConfig
 from factory.store.reader import is_complete, iter_messages, recover_shard, shards
 from schemas import physim_pb2 as pbm
 

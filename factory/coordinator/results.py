@@ -13,10 +13,10 @@ from typing import Any
 
 from factory.coordinator.common import MAX_JOBS_PER_CLAIM, CoordinatorStats, Reject, RunState, log
 from factory.errors import DecodeError
-from factory.jobs.table import DONE, FAILED, LEASED, JobTable
+from factory.queue import keys
+from factory.queue.jobs import DONE, FAILED, LEASED, JobTable
+from factory.queue.session import payload_bytes, payload_len
 from factory.store.writer import ShardWriter
-from factory.transport import keys
-from factory.transport.session import payload_bytes, payload_len
 from schemas import physim_pb2 as pbm
 
 Asker = tuple[str, str, int]  # (worker_id, next_kind, next_max_jobs) of a result that asks for more

@@ -11,10 +11,10 @@ from typing import Any
 import zenoh
 
 from factory.coordinator.common import CoordinatorStats, RunState
-from factory.jobs.table import JobTable
-from factory.transport import keys
-from factory.transport.assets import AssetService
-from factory.transport.refusals import read_counts
+from factory.queue import keys
+from factory.queue.blobs import AssetService
+from factory.queue.jobs import JobTable
+from factory.queue.refusals import read_counts
 
 MAX_LISTED = 50  # failed jobs listed in a status object (all are counted; `factory inspect` shows every one)
 
@@ -28,7 +28,7 @@ class StatusService:
         self.alive = alive
         self.workers = workers
         self.assets = assets
-        self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.transport.refusals)
+        self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.queue.refusals)
         self.state = state
 
     def status(self) -> dict[str, Any]:

@@ -22,9 +22,9 @@ import psutil
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from factory.config import parse_config  # noqa: E402
 from factory.coordinator import Coordinator  # noqa: E402
-from factory.pipeline import NoopPipeline  # noqa: E402
+from factory.pipelines.generate import NoopPipeline  # noqa: E402
+from factory.scene.config import parse_config  # noqa: E402
 
 BENCH_SCENE = {
     "name": "bench", "seed": 3, "num_scenes": 20,
@@ -74,7 +74,7 @@ def timed_run(cfg, n_workers: int, kinds: str, pipeline=None, batch_max: int = 3
 
 def up_config(path: str | None, scenes: int, name: str):  # type: ignore[no-untyped-def]
     """The benchmark scene (or a TOML configuration, e.g. examples/lmo.toml) with `scenes` scenes."""
-    from factory.config import load_config
+    from factory.scene.config import load_config
 
     if path:
         return load_config(path, overrides={"name": name, "num_scenes": scenes})
@@ -83,10 +83,9 @@ def up_config(path: str | None, scenes: int, name: str):  # type: ignore[no-unty
 
 def in_process_loop(cfg) -> float:  # type: ignore[no-untyped-def]
     """images/s of the same handlers called in a plain loop (no queue, no store)."""
-    from factory.config import SceneConfig
+    from factory.handlers import render, simulate
+    from factory.scene.config import SceneConfig
     from schemas import physim_pb2 as pbm
-    from workers.render import handler as render
-    from workers.simulate import handler as simulate
 
     ctx: dict = {}
     render.warm_up(ctx)  # the same warm-up a worker does before its first claim

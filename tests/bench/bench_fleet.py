@@ -34,9 +34,9 @@ import psutil
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from factory.config import parse_config  # noqa: E402
 from factory.coordinator import Coordinator  # noqa: E402
-from factory.pipeline import NoopPipeline  # noqa: E402
+from factory.pipelines.generate import NoopPipeline  # noqa: E402
+from factory.scene.config import parse_config  # noqa: E402
 
 CFG = {"name": "fleet", "seed": 1, "num_scenes": 1, "objects": [{"builtin": "duck"}],
        "surface": {"kind": "table", "size": [0.4, 0.4, 0.05]},
@@ -58,7 +58,7 @@ def spawn_workers(ep: str, n: int, zenoh_config: str | None, prefix: str, kinds:
 
 
 def status_ms(session, run: str) -> float:  # type: ignore[no-untyped-def]
-    from factory.transport import keys
+    from factory.queue import keys
 
     t0 = time.perf_counter()
     got = [r for r in session.get(keys.status(run), timeout=5.0) if r.ok is not None]
@@ -70,8 +70,8 @@ def child_dispatch(n_jobs: int, n_workers: int, secure: str | None) -> dict:
     """No-op dispatch from the first claim to the last ack, plain or secure."""
     import zenoh
 
-    from factory.transport.refusals import read_counts, start_counting
-    from factory.transport.security import router_config
+    from factory.queue.refusals import read_counts, start_counting
+    from factory.queue.security import router_config
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-fleet-"))
     zconf, refusals = None, None
@@ -102,7 +102,7 @@ def child_load(n_jobs: int, n_workers: int, real: bool = False) -> dict:
     one camera), n_workers processes: RSS, rate and status latency over time."""
     import zenoh
 
-    from factory.transport.session import make_config
+    from factory.queue.session import make_config
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-load-"))
     ep = f"tcp/127.0.0.1:{port()}"
@@ -184,9 +184,9 @@ def child_assets() -> dict:
 
     import zenoh
 
-    from factory.config import load_config
-    from factory.transport.assets import resolve
-    from factory.transport.session import make_config
+    from factory.queue.blobs import resolve
+    from factory.queue.session import make_config
+    from factory.scene.config import load_config
 
     lmo = ROOT / "examples" / "lmo.toml"
     cfg = load_config(lmo) if (ROOT.parent / "shared" / "data" / "lmo").is_dir() else parse_config(CFG)
@@ -280,8 +280,8 @@ def remote_reads(ep: str, run: str, n_scenes: int, n_views: int, samples: int, e
 
     import zenoh
 
-    from factory.transport.session import make_config
-    from workers.train.data import RemoteRun
+    from factory.backends.detector.data import RemoteRun
+    from factory.queue.session import make_config
 
     with zenoh.open(make_config(mode="client", connect=[ep])) as s:
         reader = RemoteRun(s, run)
@@ -351,7 +351,7 @@ def main() -> None:
         return
     out: dict = {"machine": f"{psutil.cpu_count()} cpus"}
     if args.only in (None, "security"):
-        from factory.transport.security import make_certs
+        from factory.queue.security import make_certs
 
         secure = Path(tempfile.mkdtemp(prefix="bench-secure-"))
         make_certs(secure)

@@ -12,7 +12,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from factory.jobs.table import JobTable, NewJob  # noqa: E402
+from factory.queue.jobs import JobTable, NewJob  # noqa: E402
 
 
 def bench(n: int, claims: int = 500) -> dict:

@@ -24,15 +24,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT))
-from factory.config import SceneConfig, load_config  # noqa: E402
-from factory.domain.registration import METHODS, RegisterParams  # noqa: E402
-from factory.importers import import_apc, import_bop  # noqa: E402
+from factory.backends.register.estimate import ObjectResult, view_labels  # noqa: E402
+from factory.backends.register.projection import project  # noqa: E402
+from factory.experiments.importers import import_apc, import_bop  # noqa: E402
+from factory.experiments.table3 import bop_symmetries, captures_from_run, object_errors  # noqa: E402
+from factory.geometry.registration import METHODS, RegisterParams  # noqa: E402
+from factory.handlers.capture import Models, gt_boxes, label_views, load_background, to_view  # noqa: E402
+from factory.scene.config import SceneConfig, load_config  # noqa: E402
 from factory.store.dataset import read_views  # noqa: E402
 from factory.store.reader import read_metadata  # noqa: E402
-from factory.table3 import bop_symmetries, captures_from_run, object_errors  # noqa: E402
-from workers.register.capture import Models, gt_boxes, label_views, load_background, to_view  # noqa: E402
-from workers.register.labeler import ObjectResult, view_labels  # noqa: E402
-from workers.register.projection import project  # noqa: E402
 
 APC_MODELLED = ("creativity_chenille_stems", "kleenex_tissue_box", "laugh_out_loud_joke_book")
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}

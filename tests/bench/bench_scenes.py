@@ -16,10 +16,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from factory.assets import label_raster_mesh, prepare_asset, render_visual_obj  # noqa: E402
-from factory.config import load_config  # noqa: E402
-from workers.render.renderer import Renderer  # noqa: E402
-from workers.simulate.physics import settle  # noqa: E402
+from factory.backends.physics.settle import settle  # noqa: E402
+from factory.backends.render.renderer import Renderer  # noqa: E402
+from factory.scene.config import load_config  # noqa: E402
+from factory.scene.meshes import label_raster_mesh, prepare_asset, render_visual_obj  # noqa: E402
 
 
 def peak_rss_mb() -> float:

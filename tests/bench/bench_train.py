@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from workers.train.data import to_tensor  # noqa: E402
-from workers.train.model import ARCHS, build_detector, device  # noqa: E402
+from factory.backends.detector.data import to_tensor  # noqa: E402
+from factory.backends.detector.model import ARCHS, build_detector, device  # noqa: E402
 
 
 def bench(arch: str, min_size: int, max_size: int, iters: int) -> dict:

@@ -17,10 +17,10 @@ import zenoh
 from conftest import ROOT
 from factory_helpers import dataset, env, free_endpoint, mesh_folder_config
 
-from factory.config import load_config
 from factory.coordinator import Coordinator
-from factory.transport.assets import asset_key, resolve_spec
-from factory.transport.session import make_config
+from factory.queue.blobs import asset_key, resolve_spec
+from factory.queue.session import make_config
+from factory.scene.config import load_config
 
 
 def _isolated_worker(endpoint: str, hidden: Path, cache: Path) -> subprocess.Popen:
@@ -93,7 +93,7 @@ def test_the_worker_cache_is_bounded_and_checks_hashes(tmp_path, monkeypatch):
     meshes = mesh_folder_config(tmp_path)
     cfg = load_config(tmp_path / "fetched.toml")
     monkeypatch.setenv("PHYSIM_CACHE", str(tmp_path / "cache"))
-    from factory.transport import assets
+    from factory.queue import blobs as assets
 
     root = tmp_path / "cache" / "fetched"
     root.mkdir(parents=True)

@@ -9,8 +9,8 @@ import pytest
 from conftest import ROOT
 from factory_helpers import factory, last_json
 
-from factory.domain.transforms import make_transform
-from factory.experiment import matches_reference
+from factory.experiments.table1 import matches_reference
+from factory.geometry.transforms import make_transform
 
 pytestmark = pytest.mark.slow
 
@@ -89,8 +89,8 @@ def test_table1_reference_poses_come_from_another_run_when_asked(shared_data, tm
             "--out", str(auto), "--background", str(shared_data / "apc" / "bins" / "binB.ply"))
     from dataclasses import replace
 
-    from factory.config import load_config
-    from factory.pipeline import load_reference_poses, make_pipeline
+    from factory.pipelines.generate import load_reference_poses, make_pipeline
+    from factory.scene.config import load_config
 
     poses = load_reference_poses(auto)
     assert {k: len(v) for k, v in poses.items()} == {"creativity_chenille_stems": 15, "kleenex_tissue_box": 15,
@@ -100,7 +100,7 @@ def test_table1_reference_poses_come_from_another_run_when_asked(shared_data, tm
     assert len(pipe.references) == 45 and {r.class_name for r in pipe.references} == set(poses)
     # the capture has visible masks only: its visible fractions are not known, and the label
     # run's (every object's whole silhouette from its registered model) stand in, named
-    from factory.experiment import _real_visibility
+    from factory.experiments.table1 import _real_visibility
 
     alone = _real_visibility(real)
     assert alone["source"] is None and alone["mean"] is None

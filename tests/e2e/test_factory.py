@@ -17,11 +17,11 @@ from factory_helpers import dataset, env, factory, free_endpoint, last_json, spa
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from factory.config import load_config
 from factory.coordinator import Coordinator
+from factory.queue import keys
+from factory.queue.session import make_config, payload_bytes
+from factory.scene.config import load_config
 from factory.store.reader import is_complete, iter_messages, shards
-from factory.transport import keys
-from factory.transport.session import make_config, payload_bytes
 from schemas import physim_pb2 as pbm
 
 pytestmark = pytest.mark.slow
@@ -331,9 +331,9 @@ def _states(db) -> dict:  # type: ignore[no-untyped-def]
 def test_a_run_continues_from_its_folder_alone(tmp_path):
     from dataclasses import asdict
 
-    from factory.pipeline import GeneratePipeline
+    from factory.backends.detector.engine import TrainConfig
+    from factory.pipelines.generate import GeneratePipeline
     from factory.store.reader import latest_checkpoint_bytes
-    from workers.train.trainer import TrainConfig
 
     cfg_path = write_config(tmp_path, scenes=2)
     cfg = load_config(cfg_path)
@@ -407,8 +407,8 @@ def test_results_only_from_the_lease_holder(tmp_path):
         assert result(job.job_id, "b", 2, pbm.Result.ERROR).accepted
         assert coord.table.get(job.job_id).state == "queued"
         # a's late OK result of its lapsed attempt 1 is the first completed one: stored, the job done
-        from workers.scene.messages import scene_to_proto
-        from workers.simulate.physics import settle
+        from factory.backends.physics.settle import settle
+        from factory.store.messages import scene_to_proto
 
         settled = scene_to_proto(settle(cfg, 0), seed=cfg.seed).SerializeToString()  # what a's attempt computed
         late = result(job.job_id, "a", 1, payload=settled)
@@ -521,8 +521,8 @@ def test_a_claim_whose_reply_was_lost_is_handed_again(tmp_path):
     """A worker claims only when it holds no job of the kind, so jobs still leased to it when it
     claims were granted in a reply it never got (answered after it stopped waiting, or lost):
     they are handed again, same attempt, instead of lapsing unworked and costing an attempt."""
-    from workers.scene.messages import scene_to_proto
-    from workers.simulate.physics import settle
+    from factory.backends.physics.settle import settle
+    from factory.store.messages import scene_to_proto
 
     cfg = load_config(write_config(tmp_path, scenes=4))
     endpoint = free_endpoint()
@@ -558,8 +558,8 @@ def test_batched_claims_and_results(tmp_path):
     """A claim of several jobs gets them in index order, all leased to the asker; a ResultBatch
     is checked result by result (a forged one inside is refused and counted, the others are
     stored), and its ack carries the next jobs."""
-    from workers.scene.messages import scene_to_proto
-    from workers.simulate.physics import settle
+    from factory.backends.physics.settle import settle
+    from factory.store.messages import scene_to_proto
 
     cfg = load_config(write_config(tmp_path, scenes=5))
     endpoint = free_endpoint()

@@ -22,11 +22,11 @@ from factory_helpers import dataset, free_endpoint, spawn_worker, wait_for, writ
 from hypothesis import HealthCheck, Phase, Verbosity, given, settings
 from hypothesis import strategies as st
 
-from factory.config import load_config
 from factory.coordinator import MAX_CLAIM_BYTES, MAX_JOBS_PER_CLAIM, MAX_LEASE_BYTES, Coordinator
+from factory.queue import keys
+from factory.queue.session import make_config, payload_bytes
+from factory.scene.config import load_config
 from factory.store.reader import iter_messages
-from factory.transport import keys
-from factory.transport.session import make_config, payload_bytes
 from schemas import physim_pb2 as pbm
 
 pytestmark = pytest.mark.slow
@@ -647,8 +647,8 @@ def test_a_result_with_an_unknown_status_is_refused_and_counted(tmp_path):
 
 
 def test_a_batch_the_coordinator_fails_on_stores_nothing_twice(tmp_path):
-    from workers.scene.messages import scene_to_proto
-    from workers.simulate.physics import settle
+    from factory.backends.physics.settle import settle
+    from factory.store.messages import scene_to_proto
 
     cfg = load_config(write_config(tmp_path, scenes=2))
     endpoint = free_endpoint()

@@ -18,8 +18,8 @@ import pytest
 from conftest import ROOT
 from factory_helpers import dataset, env, factory, free_endpoint, last_json, mesh_folder_config, wait_for
 
-from factory.config import load_config
 from factory.coordinator import Coordinator
+from factory.scene.config import load_config
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("ip") or not shutil.which("unshare"),
                                 reason="needs root, ip (netns, veth) and unshare")

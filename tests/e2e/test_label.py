@@ -13,10 +13,10 @@ import pytest
 from conftest import ROOT
 from factory_helpers import factory, free_endpoint, last_json, spawn_worker, wait_for
 
-from factory.config import load_config
 from factory.coordinator import Coordinator
-from factory.importers import import_apc
-from factory.labeling import LabelPipeline, LabelSpec, label_config
+from factory.experiments.importers import import_apc
+from factory.pipelines.label import LabelPipeline, LabelSpec, label_config
+from factory.scene.config import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages, read_metadata
 
@@ -115,7 +115,7 @@ def test_label_through_an_existing_router_with_a_remote_worker(capture: Path, la
     import zenoh
     from factory_helpers import env
 
-    from factory.transport.session import make_config
+    from factory.queue.session import make_config
 
     reference, _ = labelled
     endpoint = free_endpoint()

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from factory_helpers import dataset, factory, free_endpoint, last_json, spawn_worker, wait_for, write_config
 
-from factory.config import load_config
 from factory.coordinator import Coordinator
 from factory.errors import ConfigError
-from factory.pipeline import make_pipeline
+from factory.pipelines.generate import make_pipeline
+from factory.scene.config import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages, read_metadata
 
@@ -90,8 +90,8 @@ def test_generators_differ_as_designed(setup):
 def test_test_distribution_meets_reference_poses(setup):
     """Solved cameras put settled objects at the reference object-in-camera poses: every scene
     has solved cameras and objects matching a reference (15 deg / 5 cm), and the labels' poses agree."""
-    from factory.domain.reference import matches_reference
-    from factory.pipeline import load_reference_poses
+    from factory.geometry.reference import matches_reference
+    from factory.pipelines.generate import load_reference_poses
 
     refs = load_reference_poses(setup["reference"])
     folder = setup["tmp"] / "one" / "small-test_distribution"

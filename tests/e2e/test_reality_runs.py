@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 from factory_helpers import dataset, free_endpoint, spawn_worker, write_config
 
-from factory.config import load_config
 from factory.coordinator import Coordinator
-from factory.pipeline import make_pipeline
+from factory.pipelines.generate import make_pipeline
+from factory.scene.config import load_config
 from factory.store.dataset import read_views
+from factory.store.messages import decode_rgb, decode_u16
 from factory.store.reader import iter_messages, read_metadata
-from workers.scene.messages import decode_rgb, decode_u16
 
 pytestmark = pytest.mark.slow
 

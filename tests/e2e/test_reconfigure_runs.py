@@ -10,8 +10,8 @@ import pytest
 from conftest import ROOT
 from factory_helpers import factory, last_json
 
-from factory.config import load_config
-from factory.pipeline import generator_config
+from factory.pipelines.generate import generator_config
+from factory.scene.config import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages
 from schemas import physim_pb2 as pbm
@@ -68,7 +68,7 @@ def test_captures_come_from_the_arm_cameras_with_the_reality_gap(run: tuple[Path
 
 
 def test_the_stored_scene_is_what_the_arm_makes_of_the_one_before(run: tuple[Path, Path, dict]) -> None:
-    from workers.scene.reconfigure import reconfigure
+    from factory.backends.physics.arm import reconfigure
 
     cfg_path, folder, _ = run
     cfg = generator_config(load_config(cfg_path), "reconfigure")

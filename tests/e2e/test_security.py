@@ -16,7 +16,7 @@ import zenoh
 from conftest import ROOT
 from factory_helpers import env, factory, free_endpoint, last_json, wait_for, write_config
 
-from factory.transport import keys
+from factory.queue import keys
 from schemas import physim_pb2 as pbm
 
 
@@ -64,7 +64,7 @@ def test_exposed_endpoints_need_tls_credentials_and_acl(tmp_path):
         assert bad.returncode == 2, bad.stderr
         assert "--listen" in bad.stderr and "--secure" in bad.stderr and "--insecure" in bad.stderr
         assert not (tmp_path / "runs" / "small" / "jobs.sqlite").exists()  # refused before any job exists
-    from factory.transport.security import check_exposure, config_getter, is_loopback
+    from factory.queue.security import check_exposure, config_getter, is_loopback
 
     assert is_loopback("tcp/127.0.0.1:7447") and is_loopback("tls/localhost:1") and is_loopback("tcp/[::1]:7447")
     assert not is_loopback("tcp/0.0.0.0:7447") and not is_loopback("tls/10.0.0.1:7447")

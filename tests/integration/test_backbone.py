@@ -9,10 +9,10 @@ import pytest
 import torch
 from torch import nn
 
+from factory.backends.detector.backbones import INPUT_MEAN, INPUT_STD, TAPS, Lite0Body, lite0_weights_path
+from factory.backends.detector.engine import load_model
+from factory.backends.detector.model import build_detector, check_arch, param_groups
 from factory.errors import ConfigError
-from workers.train.backbones import INPUT_MEAN, INPUT_STD, TAPS, Lite0Body, lite0_weights_path
-from workers.train.model import build_detector, check_arch, param_groups
-from workers.train.trainer import load_model
 
 torch.set_num_threads(2)
 BOOKSHOP = 454  # ImageNet class of the real APC shelf frame

@@ -9,13 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
-from factory.domain.camera import backproject_depth
-from factory.domain.transforms import transform_points
 from factory.errors import ConfigError
-from factory.importers import APC_2016, decode_apc_depth, import_apc, import_bop
+from factory.experiments.importers import APC_2016, decode_apc_depth, import_apc, import_bop
+from factory.geometry.camera import backproject_depth
+from factory.geometry.transforms import transform_points
 from factory.store.dataset import read_views, summarize
+from factory.store.messages import decode_u16
 from factory.store.reader import read_metadata
-from workers.scene.messages import decode_u16
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,7 @@ def test_malformed_folders_fail_clearly(shared_data, tmp_path):
 def test_imported_segmentation_labels_are_evaluation_targets(apc_run, lmo_run):
     """APC labels come from a segmentation (no amodal extent, so no visible fraction): the
     detection samples keep them; LM-O's partly hidden objects are filtered by visibility."""
-    from workers.train.data import LocalRun, to_samples
+    from factory.backends.detector.data import LocalRun, to_samples
 
     classes = ["creativity_chenille_stems", "kleenex_tissue_box", "laugh_out_loud_joke_book"]
     samples = to_samples(LocalRun(apc_run), classes)

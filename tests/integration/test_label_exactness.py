@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from factory.assets import prepare_asset
-from factory.config import load_config
-from factory.domain.labels import OCCLUSION_ERODE_PX, amodal_box, mask_box, project_mesh
-from factory.domain.transforms import invert
-from workers.simulate.physics import settle
+from factory.backends.physics.settle import settle
+from factory.geometry.labels import OCCLUSION_ERODE_PX, amodal_box, mask_box, project_mesh
+from factory.geometry.transforms import invert
+from factory.scene.config import load_config
+from factory.scene.meshes import prepare_asset
 
 
 def _reference_rasterize(uv, faces, width, height):
@@ -51,7 +51,7 @@ CONFIGS = ["tabletop.toml", "lmo.toml"]
 
 @pytest.mark.parametrize("name", CONFIGS)
 def test_labels_equal_the_whole_image_reference(name, renderer, shared_data):
-    from factory.assets import label_raster_mesh
+    from factory.scene.meshes import label_raster_mesh
 
     cfg = load_config(ROOT / "examples" / name)
     checked = decimated = 0
@@ -90,7 +90,7 @@ def test_decimated_render_meshes_move_labels_by_at_most_a_pixel(renderer, shared
     the models are drawn with at most a quarter of their faces."""
     from dataclasses import replace
 
-    from factory.assets import render_visual_obj
+    from factory.scene.meshes import render_visual_obj
 
     cfg = load_config(ROOT / "examples" / "lmo.toml")
     full = replace(cfg, render=replace(cfg.render, render_mesh_tolerance_mm=0.0))

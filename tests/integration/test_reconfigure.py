@@ -15,15 +15,7 @@ import pybullet_data
 import pytest
 from conftest import ROOT
 
-from factory.assets import prepare_asset
-from factory.config import load_config
-from factory.domain.camera import project_points
-from factory.domain.surface import support_region
-from factory.domain.transforms import invert, make_transform, matrix_to_pose, pose_to_matrix, transform_points
-from factory.errors import ConfigError
-from schemas import physim_pb2 as pbm
-from workers.scene.messages import objects_from_proto, scene_to_proto
-from workers.scene.reconfigure import (
+from factory.backends.physics.arm import (
     HAND_LINK,
     PANDA_URDF,
     T_HAND_CAM,
@@ -33,7 +25,15 @@ from workers.scene.reconfigure import (
     place_slots,
     reconfigure,
 )
-from workers.simulate.physics import build_world, settle
+from factory.backends.physics.settle import build_world, settle
+from factory.errors import ConfigError
+from factory.geometry.camera import project_points
+from factory.geometry.surface import support_region
+from factory.geometry.transforms import invert, make_transform, matrix_to_pose, pose_to_matrix, transform_points
+from factory.scene.config import load_config
+from factory.scene.meshes import prepare_asset
+from factory.store.messages import objects_from_proto, scene_to_proto
+from schemas import physim_pb2 as pbm
 
 # objects spread over a 0.4 m square of the 0.7 m table, so none rests on another
 OVERRIDES = {"num_scenes": 1, "scene": {"objects": [4, 4], "drop_region_m": [0.4, 0.4], "redrops": 3}}
@@ -162,9 +162,9 @@ def test_cameras_come_from_forward_kinematics_and_see_the_objects(cfg, steps):
 RERUN_SCRIPT = """
 import hashlib, sys
 sys.path.insert(0, {root!r})
-from factory.config import load_config
+from factory.scene.config import load_config
 from schemas import physim_pb2 as pbm
-from workers.scene.reconfigure import reconfigure
+from factory.backends.physics.arm import reconfigure
 cfg = load_config({path!r}, overrides={overrides!r})
 r = reconfigure(cfg, pbm.SceneState.FromString(bytes.fromhex({scene!r})), 0, {seed})
 print("RESULT", hashlib.sha256(r.scene.SerializeToString()).hexdigest())

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from factory.config import load_config
-from factory.domain.labels import box_iou
-from factory.domain.registration import RegisterParams, params_from_json
-from factory.importers import import_apc
+from factory.experiments.importers import import_apc
+from factory.geometry.labels import box_iou
+from factory.geometry.registration import RegisterParams, params_from_json
+from factory.scene.config import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import read_metadata
 
@@ -23,7 +23,7 @@ MODELLED = ("creativity_chenille_stems", "kleenex_tissue_box", "laugh_out_loud_j
 
 @pytest.fixture(scope="module")
 def apc(shared_data: Path, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
-    from workers.register.capture import Models, gt_boxes, load_background
+    from factory.handlers.capture import Models, gt_boxes, load_background
 
     run = tmp_path_factory.mktemp("apc") / "apc-real"
     import_apc(shared_data / "apc" / "shelf-scene-0000", run)
@@ -38,7 +38,7 @@ def apc(shared_data: Path, tmp_path_factory: pytest.TempPathFactory):  # type: i
 
 
 def _label(apc, **over):  # type: ignore[no-untyped-def]
-    from workers.register.capture import label_views
+    from factory.handlers.capture import label_views
 
     cfg, views, params, models, background, boxes = apc
     return label_views(cfg, models, 0, views, over.pop("boxes", boxes), replace(params, **over), background)
@@ -75,14 +75,14 @@ def test_ground_truth_boxes_give_accepted_poses_whose_projections_match_the_segm
 
 
 def test_a_wrong_model_is_rejected_and_labels_nothing(apc) -> None:  # type: ignore[no-untyped-def]
-    from workers.register.capture import Models
+    from factory.handlers.capture import Models
 
     cfg, views, params, models, background, boxes = apc
     wrong = Models.__new__(Models)  # the tissue box's cloud against the flat book's model
     wrong.models = {"kleenex_tissue_box": models.models["laugh_out_loud_joke_book"]}
     wrong.reg = {"kleenex_tissue_box": models.reg["laugh_out_loud_joke_book"]}
     wrong.casters = {"kleenex_tissue_box": models.casters["laugh_out_loud_joke_book"]}
-    from workers.register.capture import label_views
+    from factory.handlers.capture import label_views
 
     results, out = label_views(cfg, wrong, 0, views, boxes, params, background)
     (r,) = results

@@ -18,12 +18,20 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
-from factory.config import load_config
-from factory.domain.labels import box_iou
-from factory.domain.registration import METHODS, RegisterParams, pose_success
-from factory.domain.transforms import make_transform
-from factory.importers import import_bop
-from factory.table3 import DETECTOR, GROUND_TRUTH, bop_symmetries, captures_from_run, object_errors, run_table3, scene_poses
+from factory.experiments.importers import import_bop
+from factory.experiments.table3 import (
+    DETECTOR,
+    GROUND_TRUTH,
+    bop_symmetries,
+    captures_from_run,
+    object_errors,
+    run_table3,
+    scene_poses,
+)
+from factory.geometry.labels import box_iou
+from factory.geometry.registration import METHODS, RegisterParams, pose_success
+from factory.geometry.transforms import make_transform
+from factory.scene.config import load_config
 from schemas import physim_pb2 as pbm
 
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
@@ -33,7 +41,7 @@ MIN_SUCCESS = {"none": 2, "auto": 3}  # of 8, best method; measured 3 and 4 (the
 
 @pytest.fixture(scope="module")
 def lmo(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> dict[str, Any]:
-    from workers.register.capture import Models, gt_boxes, label_views
+    from factory.handlers.capture import Models, gt_boxes, label_views
 
     run = tmp_path_factory.mktemp("lmo") / "lmo-real"
     import_bop(shared_data / "lmo" / "test" / "000002", run)
@@ -125,7 +133,7 @@ def test_every_accepted_pose_projects_onto_its_ground_truth_box(lmo: dict[str, A
 
 
 def _swapped(models: Any, box_class: str, model_class: str) -> Any:
-    from workers.register.capture import Models
+    from factory.handlers.capture import Models
 
     wrong = Models.__new__(Models)
     wrong.models = {box_class: models.models[model_class]}
@@ -136,7 +144,7 @@ def _swapped(models: Any, box_class: str, model_class: str) -> Any:
 
 @pytest.mark.parametrize("box_class, model_class", [("ape", "driller"), ("duck", "driller"), ("cat", "eggbox")])
 def test_a_wrong_model_is_rejected_with_a_reason(lmo: dict[str, Any], box_class: str, model_class: str) -> None:
-    from workers.register.capture import label_views
+    from factory.handlers.capture import label_views
 
     cap = lmo["capture"]
     wrong = _swapped(lmo["models"], box_class, model_class)
@@ -148,7 +156,7 @@ def test_a_wrong_model_is_rejected_with_a_reason(lmo: dict[str, Any], box_class:
 
 
 def test_an_empty_cloud_is_rejected_without_a_pose(lmo: dict[str, Any]) -> None:
-    from workers.register.capture import label_views
+    from factory.handlers.capture import label_views
 
     cap = lmo["capture"]
     boxes = dict(lmo["boxes"])
@@ -163,7 +171,7 @@ def test_an_empty_cloud_is_rejected_without_a_pose(lmo: dict[str, Any]) -> None:
 def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path: Path) -> None:
     def shifted_boxes(cap: Any) -> dict[str, dict[int, list[tuple[float, float, float, float]]]]:
         """A stand-in detector: the ground-truth boxes 2 px to the right."""
-        from workers.register.capture import gt_boxes
+        from factory.handlers.capture import gt_boxes
 
         return {c: {v: [(b[0] + 2, b[1], b[2] + 2, b[3]) for b in bs] for v, bs in per.items()}
                 for c, per in gt_boxes(list(cap.views), list(cap.poses_world)).items()}

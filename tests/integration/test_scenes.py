@@ -15,13 +15,13 @@ import pytest
 import trimesh
 from conftest import ROOT, table_config
 
-from factory.assets import prepare_asset
-from factory.config import parse_config
-from factory.domain.camera import backproject_depth
-from factory.domain.labels import project_mesh
-from factory.domain.sampling import LightingRanges, rng_for, sample_light
-from factory.domain.transforms import make_transform, transform_points
-from workers.simulate.physics import PlacedObject, build_world, settle
+from factory.backends.physics.settle import PlacedObject, build_world, settle
+from factory.geometry.camera import backproject_depth
+from factory.geometry.labels import project_mesh
+from factory.geometry.sampling import LightingRanges, rng_for, sample_light
+from factory.geometry.transforms import make_transform, transform_points
+from factory.scene.config import parse_config
+from factory.scene.meshes import prepare_asset
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +157,7 @@ def test_lighting_changes_images_with_the_renderer_used(cfg, scenes, renderer):
 def test_tiny_renderer_fallback_labels_agree(cfg, scenes, renderer):
     """The fallback labels the same objects with the same boxes as the EGL renderer (within a
     few pixels: the two rasterise silhouettes differently)."""
-    from workers.render.renderer import Renderer
+    from factory.backends.render.renderer import Renderer
 
     with Renderer("tiny") as tiny:
         assert tiny.backend == "tiny"
@@ -180,9 +180,9 @@ def test_tiny_renderer_fallback_labels_agree(cfg, scenes, renderer):
 DETERMINISM_SCRIPT = """
 import hashlib, json, sys
 sys.path.insert(0, {root!r})
-from factory.config import parse_config
-from workers.render.renderer import Renderer
-from workers.simulate.physics import settle
+from factory.scene.config import parse_config
+from factory.backends.render.renderer import Renderer
+from factory.backends.physics.settle import settle
 cfg = parse_config(json.loads({cfg!r}))
 out = {{}}
 with Renderer("auto") as r:
@@ -212,7 +212,7 @@ def test_same_seed_in_two_processes_is_byte_identical():
 
 
 def test_shelf_bin_scene_from_real_calibration(shared_data, renderer):
-    from factory.config import load_config
+    from factory.scene.config import load_config
 
     cfg = load_config(ROOT / "examples" / "apc_shelf.toml")
     scene = settle(cfg, 0)
@@ -255,7 +255,7 @@ def test_piles_touch_and_nothing_is_lost(shared_data, renderer):
     settle: objects that touch and occlude in most scenes, re-dropped when something falls off,
     so no object is lost. Every pile comes to rest before the step bound (the LM-O models'
     flickering contacts kept a quarter of them moving to it under an instantaneous-velocity test)."""
-    from factory.config import load_config
+    from factory.scene.config import load_config
 
     cfg = load_config(ROOT / "examples" / "lmo.toml")
     lost, touching, visib = 0, 0, []
@@ -278,7 +278,7 @@ def test_rest_is_judged_by_the_pose_change_over_a_window(cfg):
     """A body with an instantaneous velocity that goes nowhere (flickering contacts) rests; a body
     that moved between two checks with no velocity at the check (the top of a bounce) does not;
     the motion is the window's speed over the tolerance."""
-    from workers.simulate.physics import RestCheck
+    from factory.backends.physics.settle import RestCheck
 
     client = pb.connect(pb.DIRECT)
     try:
@@ -304,7 +304,7 @@ def test_rest_is_judged_by_the_pose_change_over_a_window(cfg):
 
 
 def test_solver_iterations_reach_pybullet():
-    from factory.config import load_config
+    from factory.scene.config import load_config
 
     for name, want in (("tabletop", 10), ("apc_shelf", 50)):
         cfg = load_config(ROOT / "examples" / f"{name}.toml", validate_meshes=False)
@@ -337,8 +337,8 @@ def test_vhacd_collision_of_a_millimetre_model_has_its_real_size(shared_data):
     scaled vertices, so it must not be scaled a second time."""
     from dataclasses import replace as dc_replace
 
-    from factory.config import load_config
-    from workers.scene.bodies import create_object
+    from factory.backends.physics.bodies import create_object
+    from factory.scene.config import load_config
 
     cfg = load_config(ROOT / "examples" / "lmo.toml")
     duck = next(o for o in cfg.objects if o.name == "duck")
@@ -357,7 +357,7 @@ def test_vhacd_collision_of_a_millimetre_model_has_its_real_size(shared_data):
 
 
 def test_distractors_and_textures_render_unlabelled_clutter(renderer):
-    from workers.render.renderer import Renderer
+    from factory.backends.render.renderer import Renderer
 
     data = table_config(num_scenes=2, scene={"objects": [3, 4], "upright_fraction": 1.0},
                         distractors={"count": [3, 3], "shapes": 4, "size_m": [0.05, 0.08]},

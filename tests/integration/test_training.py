@@ -13,12 +13,12 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "e2e"))
 from factory_helpers import factory, free_endpoint, write_config  # noqa: E402
 
-from factory.config import load_config  # noqa: E402
+from factory.backends.detector.data import LocalRun, RemoteRun  # noqa: E402
+from factory.backends.detector.engine import TrainConfig, evaluate, latest_checkpoint, load_model, train  # noqa: E402
+from factory.backends.detector.model import build_detector  # noqa: E402
 from factory.errors import Fatal  # noqa: E402
+from factory.scene.config import load_config  # noqa: E402
 from factory.store.dataset import read_views  # noqa: E402
-from workers.train.data import LocalRun, RemoteRun  # noqa: E402
-from workers.train.model import build_detector  # noqa: E402
-from workers.train.trainer import TrainConfig, evaluate, latest_checkpoint, load_model, train  # noqa: E402
 
 pytestmark = pytest.mark.slow
 torch.set_num_threads(2)
@@ -99,7 +99,7 @@ def test_train_worker_reads_through_the_store_api(runs, tmp_path):
     import zenoh
 
     from factory.coordinator import Coordinator
-    from factory.transport.session import make_config
+    from factory.queue.session import make_config
 
     cfg_path = train_config(tmp_path, "heldout", 202, 8)
     endpoint = free_endpoint()

@@ -13,7 +13,7 @@ import zenoh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "e2e"))
 from factory_helpers import free_endpoint  # noqa: E402
 
-from factory.transport.session import SHARED_MEMORY, make_config  # noqa: E402
+from factory.queue.session import SHARED_MEMORY, make_config  # noqa: E402
 
 SHM = Path("/dev/shm")
 

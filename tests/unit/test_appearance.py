@@ -10,10 +10,10 @@ import pytest
 from conftest import table_config
 from scipy.spatial.transform import Rotation
 
-from factory.config import SceneConfig, parse_config
-from factory.domain.sampling import rng_for, sample_object_rotation, sample_rotation
-from factory.domain.textures import KINDS, background_fill, procedural_texture
 from factory.errors import ConfigError
+from factory.geometry.sampling import rng_for, sample_object_rotation, sample_rotation
+from factory.geometry.textures import KINDS, background_fill, procedural_texture
+from factory.scene.config import SceneConfig, parse_config
 
 
 def test_upright_rotations_keep_model_z_up_within_the_tilt():
@@ -63,7 +63,7 @@ def test_distractors_are_seeded_sized_and_unlabelled():
 
 
 def test_distractor_sizes_follow_size_m():
-    from factory.assets import prepare_asset
+    from factory.scene.meshes import prepare_asset
 
     cfg = parse_config(_with(distractors={"shapes": 5, "size_m": [0.05, 0.1]}))
     for spec in cfg.distractors.specs:
@@ -108,7 +108,7 @@ def test_background_fill_covers_the_image():
 
 
 def test_white_balance_augmentation_shifts_channels_and_is_off_by_default():
-    from workers.train.data import Augment, Sample, augment
+    from factory.backends.detector.data import Augment, Sample, augment
 
     img = np.full((40, 60, 3), 128, np.uint8)
     s = Sample(img, np.array([[5, 5, 20, 20]], np.float32), np.array([1]), ("r", 0, 0))

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from factory.assets import load_mesh, prepare_asset
-from factory.config import ObjectSpec, builtin_object
 from factory.errors import AssetError
+from factory.scene.config import ObjectSpec, builtin_object
+from factory.scene.meshes import load_mesh, prepare_asset
 
 
 def _spec(path: Path, scale: float = 1.0) -> ObjectSpec:
@@ -70,7 +70,7 @@ def test_builtins_load():
 def test_a_prepared_model_is_read_back_not_recomputed(tmp_path, monkeypatch):
     """The on-disk record of a prepared model gives what preparing it gives, is not used for
     other content or other mass settings, and a damaged record is prepared again."""
-    import factory.assets as assets
+    import factory.scene.meshes as assets
 
     monkeypatch.setenv("PHYSIM_CACHE", str(tmp_path / "cache"))
     p = tmp_path / "brick.stl"

@@ -2,7 +2,7 @@ import numpy as np
 import pybullet as pb
 from numpy.testing import assert_allclose
 
-from factory.domain.camera import (
+from factory.geometry.camera import (
     Intrinsics,
     from_gl_list,
     gl_projection,
@@ -12,7 +12,7 @@ from factory.domain.camera import (
     project_points,
     to_gl_list,
 )
-from factory.domain.transforms import invert, look_at, transform_points
+from factory.geometry.transforms import invert, look_at, transform_points
 
 
 def test_projection_round_trips_to_K():

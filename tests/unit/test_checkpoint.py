@@ -10,8 +10,8 @@ import zipfile
 import pytest
 
 from factory.errors import DecodeError
-from factory.jobs.table import JobRow
-from factory.pipeline import check_checkpoint
+from factory.pipelines.generate import check_checkpoint
+from factory.queue.jobs import JobRow
 
 ROW = JobRow("train-000000", "train", 0, 0, b"", "leased", 1, None, None)
 

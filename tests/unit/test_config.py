@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from conftest import ROOT, table_config
 
-from factory.config import SceneConfig, load_config, parse_config, read_apc_cam_info
 from factory.errors import ConfigError
+from factory.scene.config import SceneConfig, load_config, parse_config, read_apc_cam_info
 
 
 def test_round_trips_through_json():
@@ -90,7 +90,7 @@ def test_missing_config_file(tmp_path: Path):
 
 
 def test_table1_budgets_give_equal_images_whatever_the_rig():
-    from factory.experiment import BUDGETS
+    from factory.experiments.table1 import BUDGETS
 
     for name, views, scenes in (("lmo", 4, 150), ("apc_shelf", 15, 40)):
         cfg = load_config(ROOT / "examples" / f"{name}.toml")

@@ -1,12 +1,12 @@
-"""Detector boxes kept by agreement across views (workers.register.consensus), on depth images
+"""Detector boxes kept by agreement across views (factory.backends.register.consensus), on depth images
 of two flat patches seen by three cameras."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from workers.register.consensus import box_point, consistent_boxes
-from workers.register.labeler import View
+from factory.backends.register.consensus import box_point, consistent_boxes
+from factory.backends.register.estimate import View
 
 W, H, F = 320, 240, 300.0
 K = np.array([[F, 0, 159.5], [0, F, 119.5], [0, 0, 1.0]])

@@ -14,7 +14,6 @@ import pytest
 import zenoh
 from conftest import table_config
 
-from factory.config import parse_config
 from factory.coordinator import MAX_JOBS_PER_CLAIM, Coordinator, CoordinatorStats
 from factory.coordinator.admin import AdminService
 from factory.coordinator.assets import AssetHandler
@@ -25,12 +24,13 @@ from factory.coordinator.results import ResultService
 from factory.coordinator.status import StatusService
 from factory.coordinator.store_service import StoreReadService, serve_queries
 from factory.errors import ConfigError
-from factory.jobs.table import DONE, FAILED, LEASED, QUEUED, JobTable, NewJob
-from factory.pipeline import Accepted, NoopPipeline
+from factory.pipelines.generate import Accepted, NoopPipeline
+from factory.queue import keys
+from factory.queue.blobs import AssetService
+from factory.queue.jobs import DONE, FAILED, LEASED, QUEUED, JobTable, NewJob
+from factory.scene.config import parse_config
 from factory.store.reader import iter_messages
 from factory.store.writer import ShardWriter
-from factory.transport import keys
-from factory.transport.assets import AssetService
 from schemas import physim_pb2 as pbm
 
 RUN = "r"
@@ -608,8 +608,8 @@ def test_initial_jobs_are_made_and_queued_in_chunks(tmp_path: Path, monkeypatch:
 def test_a_restart_after_a_durable_but_unrecorded_scene_completes_it(tmp_path: Path) -> None:
     """A crash after a simulate result was fsynced and before the job table said done: the
     restart reads the stored scene back, marks the job done and queues its render job."""
-    from workers.scene.messages import scene_to_proto
-    from workers.simulate.physics import settle
+    from factory.backends.physics.settle import settle
+    from factory.store.messages import scene_to_proto
 
     cfg = parse_config(table_config(num_scenes=2))
     first = Coordinator(cfg, tmp_path, listen=[])

@@ -523,8 +523,8 @@ def test_commands_are_consistent_with_security_and_job_kinds(commands: dict[str,
     --secure over TLS (or explicitly --insecure), --secure is not combined with
     --zenoh-config, a TLS worker has a client config, kinds exist, and workers that read the
     store (train, register) log in as a user with the reader role."""
-    from factory.runner import BUILTIN_HANDLERS
-    from factory.transport.security import DEFAULT_USERS, is_loopback
+    from factory.queue.security import DEFAULT_USERS, is_loopback
+    from factory.queue.worker import BUILTIN_HANDLERS
 
     for c in _flat(commands):
         if not c.full or len(c.argv) < 2:
@@ -684,7 +684,7 @@ def test_k8s_coordinator_statefulset() -> None:
 
 
 def test_k8s_configmap_scene_configuration_is_valid(tmp_path: Path) -> None:
-    from factory.config import load_config
+    from factory.scene.config import load_config
 
     cm = _objects()[("ConfigMap", "physim-config")]
     (tmp_path / "run.toml").write_text(cm["data"]["run.toml"])

@@ -1,6 +1,6 @@
 import pytest
 
-from factory.evaluation import Detection, GroundTruth, coco_ap, match, success_rate
+from factory.metrics import Detection, GroundTruth, coco_ap, match, success_rate
 
 GTS = [GroundTruth(1, 1, (10, 10, 50, 50)), GroundTruth(1, 2, (100, 100, 160, 140)), GroundTruth(2, 1, (20, 30, 80, 90))]
 SIZES = {1: (320, 240), 2: (320, 240)}

@@ -10,7 +10,7 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from factory.jobs.table import FAILED, LEASED, QUEUED, STATES, JobTable, NewJob
+from factory.queue.jobs import FAILED, LEASED, QUEUED, STATES, JobTable, NewJob
 
 KINDS = ("simulate", "render")
 

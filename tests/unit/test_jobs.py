@@ -2,8 +2,8 @@ from pathlib import Path
 
 import pytest
 
-from factory.jobs.backoff import compute_backoff
-from factory.jobs.table import DONE, FAILED, LEASED, QUEUED, JobTable, NewJob
+from factory.queue.backoff import compute_backoff
+from factory.queue.jobs import DONE, FAILED, LEASED, QUEUED, JobTable, NewJob
 
 
 def _table(tmp_path: Path, **kw) -> JobTable:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from workers.scene.messages import decode_rgb, encode_png
+from factory.store.messages import decode_rgb, encode_png
 
 
 def test_png_round_trip_is_lossless():

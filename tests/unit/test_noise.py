@@ -1,7 +1,7 @@
 import numpy as np
 
-from factory.domain.noise import jitter_color, noisy_depth
-from factory.domain.sampling import color_temperature_rgb
+from factory.geometry.noise import jitter_color, noisy_depth
+from factory.geometry.sampling import color_temperature_rgb
 
 
 def test_depth_noise_grows_with_depth_and_drops_edges():

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from conftest import table_config
 
-from factory.config import RealitySettings, SceneConfig, parse_config
+from factory.backends.render.reality import apply_reality, depth_edge_band, motion_kernel
 from factory.errors import ConfigError
-from factory.pipeline import GENERATORS, generator_config
-from workers.render.reality import apply_reality, depth_edge_band, motion_kernel
+from factory.pipelines.generate import GENERATORS, generator_config
+from factory.scene.config import RealitySettings, SceneConfig, parse_config
 
 H, W = 96, 128
 # every effect off: the identity up to rounding, so one effect at a time can be switched on
@@ -174,7 +174,7 @@ def test_only_the_reality_generators_turn_the_gap_on():
 
 
 def test_make_pipeline_refuses_unknown_generators_and_takes_reality():
-    from factory.pipeline import make_pipeline
+    from factory.pipelines.generate import make_pipeline
 
     cfg = parse_config(table_config())
     with pytest.raises(ConfigError) as err:

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from factory.config import bop_camera_samples
-from factory.domain.reference import camera_for_reference, camera_is_plausible, matches_reference, solve_rig
-from factory.domain.transforms import invert, look_at, make_transform
 from factory.errors import ConfigError
-from factory.evaluation import bootstrap_difference
+from factory.geometry.reference import camera_for_reference, camera_is_plausible, matches_reference, solve_rig
+from factory.geometry.transforms import invert, look_at, make_transform
+from factory.metrics import bootstrap_difference
+from factory.scene.config import bop_camera_samples
 
 
 def _pose(rng: np.random.Generator, t: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The refusal counter (factory.transport.refusals): every refusal it reads reaches the counts
+"""The refusal counter (factory.queue.refusals): every refusal it reads reaches the counts
 file soon after, even when zenoh logs nothing more."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def read(path: Path) -> dict:
 
 def test_the_last_refusals_are_written_when_the_log_goes_quiet(tmp_path: Path) -> None:
     counts = tmp_path / "refusals.json"
-    child = subprocess.Popen([sys.executable, "-m", "factory.transport.refusals", str(counts)], cwd=ROOT,
+    child = subprocess.Popen([sys.executable, "-m", "factory.queue.refusals", str(counts)], cwd=ROOT,
                              stdin=subprocess.PIPE, stdout=subprocess.DEVNULL)
     try:
         assert child.stdin is not None

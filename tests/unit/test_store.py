@@ -99,7 +99,7 @@ def test_recovery_keeps_attachments_and_commit_fsyncs_them(tmp_path):
 
 
 def test_summary_lists_failed_jobs_with_and_without_a_failure_record(tmp_path):
-    from factory.jobs.table import JobTable, NewJob
+    from factory.queue.jobs import JobTable, NewJob
     from factory.store.dataset import summarize
 
     table = JobTable(tmp_path / "jobs.sqlite", max_attempts=1)

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from factory.backends.detector.engine import fuse_flipped, predict
 from factory.errors import ConfigError
-from workers.train.trainer import fuse_flipped, predict
 
 
 def dets(boxes: list[list[float]], labels: list[int], scores: list[float]) -> dict[str, np.ndarray]:

@@ -1,0 +1,317 @@
+"""Train a Faster R-CNN on runs; checkpoints are MCAP attachments of a training run; evaluate."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torchvision.ops import box_iou
+
+from factory.backends.detector.data import Augment, RunSource, Sample, augment, to_samples, to_tensor
+from factory.backends.detector.model import DEFAULT_ARCH, build_detector, check_arch, device, param_groups
+from factory.errors import ConfigError, Fatal
+from factory.metrics import Detection, GroundTruth, coco_ap, match, per_image_hits, success_rate
+from factory.store.reader import latest_checkpoint_bytes
+from factory.store.writer import ShardWriter
+from schemas import physim_pb2 as pbm
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    arch: str = DEFAULT_ARCH
+    pretrained: str = "imagenet"  # imagenet (weights shipped in a wheel) | none (from scratch)
+    steps: int = 200
+    batch: int = 4
+    lr: float = 4e-4  # FPN, RPN and box heads
+    backbone_lr: float = 1e-4  # the pretrained body (ignored from scratch: everything learns at lr)
+    trainable_from_block: int = 5  # stem and blocks before this one stay frozen (pretrained only)
+    weight_decay: float = 1e-4
+    warmup_steps: int = 20
+    clip_norm: float = 10.0
+    min_size: int = 480
+    max_size: int = 640
+    seed: int = 0
+    checkpoint_every: int = 100
+    log_every: int = 10
+    augment: bool = True
+    white_balance: float = 0.0  # probability of a per-channel gain in augmentation (see Augment)
+    min_visib_fract: float = 0.1
+    backbone_weights: str | None = None
+    loader_workers: int = -1  # DataLoader worker processes; -1: 0 on CPU, 4 on CUDA
+    amp: bool = True  # mixed precision where it runs (CUDA)
+
+
+Progress = Callable[[int, int, float, dict[str, float], float], None]
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up, then cosine decay to 5% of the base rate."""
+    if step < warmup:
+        return (step + 1) / warmup
+    t = (step - warmup) / max(1, total - warmup)
+    return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+
+
+def _checkpoint_bytes(obj: dict[str, Any]) -> bytes:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def latest_checkpoint(folder: Path) -> dict[str, Any] | None:
+    """The newest checkpoint attachment of a training run (None if there is none)."""
+    found = latest_checkpoint_bytes(folder)
+    return None if found is None else load_checkpoint_bytes(found[1], f"{folder}/{found[0]}")
+
+
+def load_checkpoint_bytes(data: bytes, name: str) -> dict[str, Any]:
+    """A checkpoint from bytes: tensors and plain data only, never unpickled objects."""
+    try:
+        ckpt = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - torch raises many kinds here
+        raise ConfigError(name, "checkpoint", f"not a loadable weights-only checkpoint: {exc}") from exc
+    if not isinstance(ckpt, dict) or not {"model", "args", "classes"} <= set(ckpt):
+        raise ConfigError(name, "checkpoint", "must be a dict with model, args and classes")
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict[str, Any]) -> tuple[torch.nn.Module, list[str]]:
+    """The detector (eval mode, CPU) and its class names from a loaded checkpoint."""
+    args = ckpt["args"]
+    model = build_detector(args["arch"], len(ckpt["classes"]) + 1, min_size=args["min_size"], max_size=args["max_size"],
+                           pretrained="none", trainable_from_block=int(args.get("trainable_from_block", 5)))
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), list(ckpt["classes"])
+
+
+def load_model(path: Path) -> tuple[torch.nn.Module, list[str], dict[str, Any]]:
+    """A model from a training run folder (its latest checkpoint) or a .pt file."""
+    path = Path(path)
+    ckpt = latest_checkpoint(path) if path.is_dir() else (load_checkpoint_bytes(path.read_bytes(), str(path)) if path.is_file() else None)
+    if ckpt is None:
+        raise ConfigError(str(path), "--model", "no checkpoint found (a training run folder or a .pt file)")
+    model, classes = model_from_checkpoint(ckpt)
+    return model, classes, ckpt
+
+
+class StepBatches(torch.utils.data.Dataset):
+    """Item k is the whole batch of step k: its images and augmentation come from
+    rng(seed, k), so a resumed or multi-worker run sees exactly the same batches."""
+
+    def __init__(self, samples: list[Sample], cfg: TrainConfig) -> None:
+        self.samples, self.cfg, self.aug = samples, cfg, Augment(white_balance=cfg.white_balance)
+
+    def __len__(self) -> int:
+        return self.cfg.steps
+
+    def __getitem__(self, step: int) -> tuple[list[torch.Tensor], list[dict[str, torch.Tensor]]]:
+        rng = np.random.default_rng([self.cfg.seed, step])
+        images, targets = [], []
+        for i in rng.integers(0, len(self.samples), self.cfg.batch):
+            s = self.samples[int(i)]
+            img, boxes = augment(s, rng, self.aug) if self.cfg.augment else (s.image, s.boxes)
+            images.append(to_tensor(img))
+            targets.append({"boxes": torch.from_numpy(boxes).float().reshape(-1, 4), "labels": torch.from_numpy(s.labels)})
+        return images, targets
+
+
+def _batches(samples: list[Sample], cfg: TrainConfig, start: int, dev: torch.device) -> torch.utils.data.DataLoader:
+    workers = cfg.loader_workers if cfg.loader_workers >= 0 else (4 if dev.type == "cuda" else 0)
+    return torch.utils.data.DataLoader(StepBatches(samples, cfg), batch_size=None, sampler=range(start, cfg.steps),
+                                       num_workers=workers, pin_memory=dev.type == "cuda",
+                                       persistent_workers=False, prefetch_factor=2 if workers else None,
+                                       # its own generator: making the iterator must not draw from the global
+                                       # RNG, whose state a resumed run restores from the checkpoint
+                                       generator=torch.Generator().manual_seed(cfg.seed + start))
+
+
+def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Progress | None = None) -> dict[str, Any]:
+    check_arch(cfg.arch, cfg.pretrained)
+    classes: list[str] = []
+    for s in sources:
+        classes += [c for c in s.class_names() if c not in classes]
+    samples: list[Sample] = [x for s in sources for x in to_samples(s, classes, min_visib_fract=cfg.min_visib_fract)]
+    if not samples:
+        raise Fatal("no training images in " + ", ".join(s.name for s in sources))
+    dev = device()
+    torch.manual_seed(cfg.seed)
+    model = build_detector(cfg.arch, len(classes) + 1, min_size=cfg.min_size, max_size=cfg.max_size,
+                           backbone_weights=cfg.backbone_weights, pretrained=cfg.pretrained,
+                           trainable_from_block=cfg.trainable_from_block).to(dev)
+    body_lr = cfg.backbone_lr if cfg.pretrained != "none" else cfg.lr
+    groups = param_groups(model, cfg.lr, body_lr)
+    params = [p for g in groups for p in g["params"]]
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.warmup_steps, cfg.steps))
+    start = 0
+    resumed = latest_checkpoint(out) if out.exists() else None
+    if resumed is not None:
+        if resumed["classes"] != classes or resumed["args"]["arch"] != cfg.arch:
+            raise ConfigError(str(out), "classes/arch", "the checkpoint here was trained on other classes or another arch")
+        model.load_state_dict(resumed["model"])
+        opt.load_state_dict(resumed["optimizer"])
+        sched.load_state_dict(resumed["lr_scheduler"])
+        torch.set_rng_state(resumed["torch_rng"])
+        start = int(resumed["step"])
+    writer = ShardWriter(out, metadata={"physim.train": {"args": json.dumps(asdict(cfg)), "classes": json.dumps(classes),
+                                                          "data": json.dumps([s.name for s in sources]), "device": str(dev)}})
+    amp = cfg.amp and dev.type == "cuda"
+    history: list[dict[str, float]] = []
+    model.train()
+    t0, last_loss = time.perf_counter(), float("nan")
+    try:
+        for step, (images, targets) in zip(range(start, cfg.steps), _batches(samples, cfg, start, dev)):
+            images = [im.to(dev, non_blocking=True) for im in images]
+            targets = [{k: v.to(dev, non_blocking=True) for k, v in t.items()} for t in targets]
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=amp):
+                losses = model(images, targets)
+            loss = sum(losses.values())
+            terms = {k: float(v.detach()) for k, v in losses.items()}
+            if not torch.isfinite(loss):
+                raise Fatal(f"non-finite loss at step {step}: {terms}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, cfg.clip_norm)
+            opt.step()
+            sched.step()
+            last_loss = float(loss.detach())
+            done = step + 1
+            ips = (done - start) * cfg.batch / (time.perf_counter() - t0)
+            eta = (cfg.steps - done) * cfg.batch / ips if ips > 0 else 0.0
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                msg = pbm.TrainMetrics(step=done, loss=last_loss, lr=float(sched.get_last_lr()[-1]), images_per_s=ips, eta_s=eta)
+                msg.terms.update(terms)
+                writer.write("/train/metrics", msg, done * 1_000_000)
+                history.append({"step": done, "loss": last_loss})
+            if progress:
+                progress(done, cfg.steps, last_loss, terms, ips)
+            if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+                ckpt = {"model": model.state_dict(), "optimizer": opt.state_dict(), "lr_scheduler": sched.state_dict(),
+                        "args": asdict(cfg), "step": done, "classes": classes, "loss": last_loss,
+                        "torch_rng": torch.get_rng_state()}
+                writer.attach(f"checkpoint-{done:07d}.pt", "application/x-pytorch", _checkpoint_bytes(ckpt))
+                writer.commit()
+    finally:
+        writer.finish()
+    seconds = time.perf_counter() - t0
+    trained = (cfg.steps - start) * cfg.batch
+    return {"classes": classes, "images": len(samples), "start_step": start, "steps": cfg.steps, "final_loss": last_loss,
+            "history": history, "seconds": round(seconds, 1), "device": str(dev),
+            "images_per_s": round(trained / seconds, 3) if seconds > 0 and trained else 0.0}
+
+
+TTA = ("none", "flip")
+
+
+@torch.inference_mode()
+def predict(model: torch.nn.Module, images: list[np.ndarray], batch: int = 4, tta: str = "none") -> list[dict[str, np.ndarray]]:
+    """Detections per image. `tta = "flip"`: the mirrored image too, its boxes mirrored back and
+    fused with the plain pass's (fuse_flipped)."""
+    if tta not in TTA:
+        raise ConfigError("<predict>", "tta", f"{tta!r}; known: {', '.join(TTA)}")
+    dev = next(model.parameters()).device
+    model.eval()
+    out = []
+    for i in range(0, len(images), batch):
+        for r in model([to_tensor(im).to(dev) for im in images[i:i + batch]]):
+            out.append({k: v.cpu().numpy() for k, v in r.items()})
+    if tta == "flip":
+        flipped = predict(model, [np.ascontiguousarray(im[:, ::-1]) for im in images], batch)
+        out = [fuse_flipped(a, b, im.shape[1]) for a, b, im in zip(out, flipped, images)]
+    return out
+
+
+def fuse_flipped(plain: dict[str, np.ndarray], flipped: dict[str, np.ndarray], width: int, iou: float = 0.55) -> dict[str, np.ndarray]:
+    """One image's detections from the plain and the mirrored pass: the mirrored boxes mapped
+    back; per class, a box of one pass that overlaps (IoU >= `iou`) one of the other is averaged
+    with it, weighted by score, and keeps the higher score; the others are kept as they are.
+    Ordered by score, as the model's own output."""
+    fb = flipped["boxes"].astype(np.float64).copy()
+    fb[:, [0, 2]] = width - fb[:, [2, 0]]
+    boxes = np.concatenate([plain["boxes"].astype(np.float64), fb])
+    labels = np.concatenate([plain["labels"], flipped["labels"]])
+    scores = np.concatenate([plain["scores"], flipped["scores"]]).astype(np.float64)
+    src = np.r_[np.zeros(len(plain["boxes"]), int), np.ones(len(fb), int)]
+    overlap = np.nan_to_num(box_iou(torch.from_numpy(boxes), torch.from_numpy(boxes)).numpy())
+    used = np.zeros(len(boxes), bool)
+    keep_b, keep_l, keep_s = [], [], []
+    for i in np.argsort(-scores, kind="stable"):
+        if used[i]:
+            continue
+        used[i] = True
+        b, s = boxes[i], scores[i]
+        cand = np.nonzero(~used & (labels == labels[i]) & (src != src[i]))[0]
+        if len(cand):
+            k = cand[int(np.argmax(overlap[i, cand]))]
+            if overlap[i, k] >= iou:
+                used[k] = True
+                b = (b * s + boxes[k] * scores[k]) / (s + scores[k])
+        keep_b.append(b)
+        keep_l.append(labels[i])
+        keep_s.append(s)
+    n = len(keep_b)
+    return {"boxes": np.array(keep_b, np.float32).reshape(n, 4), "labels": np.array(keep_l, plain["labels"].dtype),
+            "scores": np.array(keep_s, np.float32)}
+
+
+def evaluate(model: torch.nn.Module, classes: list[str], source: RunSource, *, score_threshold: float = 0.5,
+             min_visib_fract: float = 0.1, out_dir: Path | None = None, sample_images: int = 8, tta: str = "none") -> dict[str, Any]:
+    """The paper's success rate and COCO AP on a run; a JSON report and a PNG of detections."""
+    eval_classes = source.class_names()
+    common = [c for c in eval_classes if c in classes]
+    samples = to_samples(source, common, min_visib_fract=min_visib_fract)
+    t0 = time.perf_counter()
+    preds = predict(model, [s.image for s in samples], tta=tta)
+    infer_s = time.perf_counter() - t0
+    gts, dets, sizes = [], [], {}
+    for i, (s, p) in enumerate(zip(samples, preds)):
+        sizes[i] = (s.image.shape[1], s.image.shape[0])
+        gts += [GroundTruth(i, int(c), tuple(map(float, b))) for b, c in zip(s.boxes, s.labels)]
+        for b, lab, sc in zip(p["boxes"], p["labels"], p["scores"]):
+            name = classes[int(lab) - 1]
+            if name in common:
+                dets.append(Detection(i, common.index(name) + 1, tuple(map(float, b)), float(sc)))
+    succ = success_rate(gts, dets, score_threshold=score_threshold)
+    ap = coco_ap(gts, dets, list(range(1, len(common) + 1)), sizes)
+    per_image = per_image_hits(gts, dets, score_threshold=score_threshold)
+    report = {
+        "run": source.name, "images": len(samples), "objects": len(gts), "score_threshold": score_threshold, "tta": tta,
+        "success_rate": succ["success_rate"], "AP": ap["AP"], "AP50": ap["AP50"],
+        "hits": succ["hits"], "false_positives": succ["false_positives"],
+        "ms_per_image": round(1000 * infer_s / max(1, len(samples)), 1), "device": str(next(model.parameters()).device),
+        "per_image": {f"{s.key[1]}/{s.key[2]}": list(per_image.get(i, (0, 0))) for i, s in enumerate(samples)},
+        "per_class": {c: {"success_rate": succ["per_class"].get(k + 1, 0.0), **ap["per_class"].get(k + 1, {})}
+                      for k, c in enumerate(common)},
+    }
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "report.json").write_text(json.dumps(report, indent=2))
+        _detections_png(samples, gts, dets, common, score_threshold, out_dir / "detections.png", sample_images)
+        report["files"] = [str(out_dir / "report.json"), str(out_dir / "detections.png")]
+    return report
+
+
+def _detections_png(samples: list[Sample], gts: list[GroundTruth], dets: list[Detection], classes: list[str],
+                    thr: float, path: Path, n: int) -> None:
+    from factory.sheet import DrawBox, contact_sheet, draw_boxes, write_png
+
+    m = match(gts, dets, score_threshold=thr)
+    hits = {id(g) for g in m.hits}
+    images, titles = [], []
+    for i, s in enumerate(samples[:n]):
+        boxes = [DrawBox(g.box, classes[g.class_id - 1], (40, 200, 40) if id(g) in hits else (220, 40, 40))
+                 for g in gts if g.image_id == i]
+        boxes += [DrawBox(d.box, f"{classes[d.class_id - 1]} {d.score:.2f}", (240, 210, 30), dashed=True)
+                  for d in m.false_positives if d.image_id == i]
+        images.append(draw_boxes(s.image, boxes))
+        titles.append(f"{s.key[0]} scene {s.key[1]} view {s.key[2]}")
+    if images:
+        write_png(path, contact_sheet(images, titles, columns=4))

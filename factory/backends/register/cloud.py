@@ -1,0 +1,127 @@
+"""Per-object clouds from multi-view RGB-D: back-project the depth inside each kept box, fuse
+the views in the world frame, and clean the result with what is known of the environment."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from factory.geometry.registration import Box, ViewGeometry, box_consistency, box_depth_points
+from factory.geometry.transforms import invert, transform_points
+
+
+@dataclass(frozen=True)
+class Environment:
+    """Where objects can be, in the world frame of the capture."""
+
+    T_world_region: np.ndarray | None = None  # the resting surface's frame (z up from its top)
+    region_half_xy: tuple[float, float] | None = None  # objects lie over this part of the surface
+    region_height_m: float = 0.5  # and below this height above it
+    wall_inset_m: float = 0.005  # points this close to the region's sides are walls
+    open_front_m: float = 0.0  # a shelf bin opens towards -y: objects may stick out this far
+    floor_clearance_m: float = 0.008  # points this close above the surface are the surface
+    background_world: np.ndarray | None = None  # a scan of the empty surface (e.g. an APC bin)
+    background_tol_m: float = 0.01
+
+
+@dataclass(frozen=True)
+class CloudStats:
+    raw: int
+    box_consistent: int
+    in_region: int
+    off_background: int
+    final: int
+
+
+def view_points(depth_m: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, boxes: list[Box], depth_span_m: float) -> np.ndarray:
+    """World points of the depth-consistent segments inside `boxes` of one view."""
+    parts = [box_depth_points(depth_m, K, b, depth_span_m) for b in boxes]
+    pts = np.concatenate(parts) if parts else np.zeros((0, 3))
+    return transform_points(T_world_cam, pts) if len(pts) else pts
+
+
+def fuse(views: list[ViewGeometry], depth_span_m: float, *, stride: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """All views' box segments in the world frame (every `stride`-th point), and per point the
+    share of the views that see it that see it inside one of the boxes (its box consistency)."""
+    pts = [view_points(g.depth_m, g.K, g.T_world_cam, list(g.boxes), depth_span_m)[::stride] for g in views if g.boxes]
+    cloud = np.concatenate(pts) if pts else np.zeros((0, 3))
+    return cloud, consistency(cloud, views)
+
+
+def consistency(points_world: np.ndarray, views: list[ViewGeometry]) -> np.ndarray:
+    if not len(points_world):
+        return np.zeros(0)
+    inside, outside = box_consistency(points_world, views)
+    return inside / np.maximum(1, inside + outside)
+
+
+def exclusive(clouds: dict[str, tuple[np.ndarray, np.ndarray]], views: dict[str, list[ViewGeometry]],
+              min_consistency: float = 0.5) -> dict[str, np.ndarray]:
+    """Each class keeps the points that agree with its boxes at least `min_consistency` of the
+    time and at least as well as with any other class's boxes: where boxes overlap in every
+    view (an object leaning over another), the point goes to the object that explains it best."""
+    out = {}
+    for c, (pts, own) in clouds.items():
+        keep = own >= min_consistency
+        for d, geo in views.items():
+            if d != c and keep.any():
+                other = np.zeros(len(pts))
+                other[keep] = consistency(pts[keep], geo)
+                keep &= own >= other
+        out[c] = pts[keep]
+    return out
+
+
+def in_region(points_world: np.ndarray, env: Environment) -> np.ndarray:
+    keep = np.ones(len(points_world), bool)
+    if env.T_world_region is None:
+        return keep
+    p = transform_points(invert(env.T_world_region), points_world)
+    keep &= (p[:, 2] > env.floor_clearance_m) & (p[:, 2] < env.region_height_m)
+    if env.region_half_xy is not None:
+        hx, hy = env.region_half_xy
+        keep &= (np.abs(p[:, 0]) < hx - env.wall_inset_m) & (p[:, 1] < hy - env.wall_inset_m) & (p[:, 1] > -hy - env.open_front_m)
+    return keep
+
+
+def off_background(points_world: np.ndarray, env: Environment) -> np.ndarray:
+    if env.background_world is None or not len(points_world):
+        return np.ones(len(points_world), bool)
+    d, _ = cKDTree(env.background_world).query(points_world, distance_upper_bound=env.background_tol_m)
+    return ~np.isfinite(d)
+
+
+def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
+
+
+def clean(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Voxel grid, statistical k-NN outlier removal, and the largest cluster."""
+    if len(points) < 10:
+        return points
+    pcd = _pcd(points).voxel_down_sample(voxel_m)
+    if len(pcd.points) >= 20:
+        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=16, std_ratio=2.0)
+    pts = np.asarray(pcd.points)
+    if len(pts) < 10:
+        return pts
+    labels = np.asarray(pcd.cluster_dbscan(eps=2.5 * voxel_m, min_points=4))
+    if labels.max() < 0:
+        return pts
+    biggest = np.bincount(labels[labels >= 0]).argmax()
+    return pts[labels == biggest]
+
+
+def finish(cloud: np.ndarray, env: Environment, *, voxel_m: float, raw: int, seed: int = 0) -> tuple[np.ndarray, CloudStats]:
+    """An object's box-consistent points cleaned with the environment: surface bounds, the
+    empty-surface scan, a voxel grid, k-NN outliers, the largest cluster."""
+    n_consistent = len(cloud)
+    cloud = cloud[in_region(cloud, env)]
+    n_region = len(cloud)
+    cloud = cloud[off_background(cloud, env)]
+    n_bg = len(cloud)
+    cloud = clean(cloud, voxel_m)
+    return cloud, CloudStats(raw, n_consistent, n_region, n_bg, len(cloud))

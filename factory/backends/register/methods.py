@@ -1,0 +1,202 @@
+"""Model-to-cloud registration: PCA + ICP, open3d global registration (RANSAC on FPFH, FGR) +
+ICP, and many hypotheses scored by the largest common pointset. Every radius and threshold
+comes from one voxel size; the observed cloud is the source, the model the target, so a
+partial view is matched into the whole model."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from factory.geometry.registration import METHODS, pca_alignments
+from factory.geometry.transforms import invert, transform_points
+
+reg = o3d.pipelines.registration
+
+
+FreeSpace = Callable[[np.ndarray], float]  # posed model points (world) -> share seen through
+
+
+@dataclass(frozen=True)
+class Model:
+    """An object model prepared for registration and projection (model frame, metres)."""
+
+    class_name: str
+    points: np.ndarray  # dense surface samples
+    normals: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    diameter_m: float
+
+
+@dataclass(frozen=True)
+class Fit:
+    T_world_obj: np.ndarray
+    lcp: float  # share of cloud points within the inlier distance of the model surface
+    rmse_m: float  # of those inliers
+    hypotheses: int
+
+
+def model_from_mesh(mesh: Any, class_name: str, *, samples: int = 6000, seed: int = 0) -> Model:
+    """Surface samples (seeded) with face normals, plus the mesh for projection."""
+    import trimesh
+
+    pts, face_idx = trimesh.sample.sample_surface_even(mesh, samples, seed=seed)
+    if len(pts) < samples // 2:
+        pts, face_idx = trimesh.sample.sample_surface(mesh, samples, seed=seed)
+    ext = np.ptp(np.asarray(mesh.vertices), axis=0)
+    return Model(class_name, np.asarray(pts, float), np.asarray(mesh.face_normals[face_idx], float),
+                 np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64), float(np.linalg.norm(ext)))
+
+
+def _pcd(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, np.float64))
+    return pcd
+
+
+def preprocess(pcd: o3d.geometry.PointCloud, voxel_m: float) -> tuple[o3d.geometry.PointCloud, Any]:
+    """Downsample, normals (radius 2 voxels), FPFH (radius 5 voxels)."""
+    down = pcd.voxel_down_sample(voxel_m)
+    if not down.has_normals():
+        down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel_m, max_nn=30))
+    fpfh = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_m, max_nn=100))
+    return down, fpfh
+
+
+class Scorer:
+    """The largest-common-pointset fraction of a cloud under a transform into the model."""
+
+    def __init__(self, model: Model, inlier_m: float) -> None:
+        self.tree = cKDTree(model.points)
+        self.inlier_m = inlier_m
+
+    def __call__(self, cloud: np.ndarray, T_model_world: np.ndarray) -> tuple[float, float]:
+        d, _ = self.tree.query(transform_points(T_model_world, cloud), distance_upper_bound=self.inlier_m)
+        ok = np.isfinite(d)
+        if not ok.any():
+            return 0.0, float("inf")
+        return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2)))
+
+
+COARSE = ((6.0, 3.0, 20), (3.0, 2.0, 20))  # (max distance, Tukey k) in voxels, iterations
+FINE = ((1.5, 1.0, 40),)
+
+
+def icp(cloud: o3d.geometry.PointCloud, model: o3d.geometry.PointCloud, T_init: np.ndarray, voxel_m: float,
+        stages: tuple[tuple[float, float, int], ...] = COARSE + FINE) -> np.ndarray:
+    """Point-to-plane ICP with a Tukey kernel, from coarse (6 voxels) to fine (1.5 voxels)."""
+    T = T_init
+    for dist, k, iterations in stages:
+        res = reg.registration_icp(cloud, model, dist * voxel_m, T, reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=k * voxel_m)),
+                                   reg.ICPConvergenceCriteria(max_iteration=iterations))
+        T = res.transformation
+    return np.asarray(T)
+
+
+class Registration:
+    """One object's model, ready to be registered to clouds with any method."""
+
+    def __init__(self, model: Model, voxel_m: float) -> None:
+        self.model, self.voxel_m = model, voxel_m
+        self.model_pcd = _pcd(model.points, model.normals)
+        self.model_down, self.model_fpfh = preprocess(self.model_pcd, voxel_m)
+        self.score = Scorer(model, 2.0 * voxel_m)
+
+    def run(self, cloud_world: np.ndarray, method: str, seed: int, free_space: FreeSpace | None = None) -> Fit:
+        """Candidates from `method`, each refined by ICP; the best by LCP fraction, less the share
+        of model points that `free_space` says the sensors saw through (when given)."""
+        if method not in METHODS:
+            raise ValueError(f"registration method {method!r}; known: {', '.join(METHODS)}")
+        o3d.utility.random.seed(seed)
+        src = _pcd(cloud_world)
+        src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.voxel_m, max_nn=30))
+        if method == "pca-icp":
+            inits = pca_alignments(cloud_world, self.model.points)
+        elif method == "lcp-hypotheses":
+            inits = self._hypotheses(src, cloud_world, seed)
+        else:
+            inits = [self._global(src, method)]
+        probe = self.model.points[:: max(1, len(self.model.points) // 600)]
+
+        def ranked(Ts: list[np.ndarray], sub: np.ndarray) -> list[tuple[float, float, int]]:
+            out = []
+            for i, T in enumerate(Ts):
+                lcp, rmse = self.score(sub, T)
+                out.append((lcp - (free_space(transform_points(invert(T), probe)) if free_space else 0.0), -rmse, -i))
+            return sorted(out, reverse=True)
+
+        coarse = [icp(src, self.model_pcd, T0, self.voxel_m, COARSE) for T0 in inits]  # the best three go on to the fine stage
+        fine = [icp(src, self.model_pcd, coarse[-i], self.voxel_m, FINE) for _, _, i in ranked(coarse, cloud_world)[:3]]
+        _, _, i = ranked(fine, cloud_world)[0]
+        T = self.settle(cloud_world, fine[-i])
+        lcp, rmse = self.score(cloud_world, T)
+        return Fit(invert(T), lcp, rmse, len(inits))
+
+    def settle(self, cloud: np.ndarray, T_model_world: np.ndarray, iterations: int = 3) -> np.ndarray:
+        """A few point-to-point steps on the inliers: the pose then depends only on the final
+        correspondences, not on the last bits of open3d's parallel sums, so reruns agree exactly."""
+        T = T_model_world
+        for _ in range(iterations):
+            d, idx = self.score.tree.query(transform_points(T, cloud), distance_upper_bound=self.score.inlier_m)
+            ok = np.isfinite(d)
+            if ok.sum() < 3:
+                return T
+            T = _kabsch(cloud[ok], self.model.points[idx[ok]])
+        return T
+
+    def _global(self, src: o3d.geometry.PointCloud, method: str) -> np.ndarray:
+        down, fpfh = preprocess(src, self.voxel_m)
+        dist = 1.5 * self.voxel_m
+        if method == "fgr-icp":
+            res = reg.registration_fgr_based_on_feature_matching(
+                down, self.model_down, fpfh, self.model_fpfh, reg.FastGlobalRegistrationOption(maximum_correspondence_distance=dist))
+        else:
+            res = reg.registration_ransac_based_on_feature_matching(
+                down, self.model_down, fpfh, self.model_fpfh, True, dist, reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+                reg.RANSACConvergenceCriteria(100000, 0.999))
+        return np.asarray(res.transformation)
+
+    def _hypotheses(self, src: o3d.geometry.PointCloud, cloud: np.ndarray, seed: int, n: int = 3000, keep: int = 6) -> list[np.ndarray]:
+        """Many rigid hypotheses from triplets of FPFH correspondences (plus the PCA ones),
+        ranked by the LCP fraction of a subsample; the best few go on to ICP."""
+        rng = np.random.default_rng(seed)
+        down, fpfh = preprocess(src, self.voxel_m)
+        a = np.asarray(down.points)
+        b = np.asarray(self.model_down.points)
+        fa, fb = np.asarray(fpfh.data).T, np.asarray(self.model_fpfh.data).T
+        _, nn = cKDTree(fb).query(fa, k=3)
+        corr_a = np.repeat(np.arange(len(a)), 3)
+        corr_b = nn.reshape(-1)
+        hyps = list(pca_alignments(cloud, self.model.points))
+        if len(a) >= 3:
+            tri = rng.integers(0, len(corr_a), size=(n, 3))
+            pa, pb = a[corr_a[tri]], b[corr_b[tri]]
+            la = np.linalg.norm(pa - pa[:, [1, 2, 0]], axis=2)
+            lb = np.linalg.norm(pb - pb[:, [1, 2, 0]], axis=2)
+            ok = np.all((np.abs(la - lb) < 0.1 * np.maximum(la, lb) + 0.5 * self.voxel_m) & (la > 2 * self.voxel_m), axis=1)
+            hyps += [_kabsch(x, y) for x, y in zip(pa[ok], pb[ok])]
+        sub = cloud[rng.choice(len(cloud), size=min(300, len(cloud)), replace=False)]
+        scores = [self.score(sub, T)[0] for T in hyps]
+        order = np.argsort(scores)[::-1][:keep]
+        return [hyps[i] for i in sorted(order)]
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The rigid transform that maps `src` points onto `dst` (least squares)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    H = np.einsum("ni,nj->ij", src - cs, dst - cd)  # a fixed summation order (BLAS threads would vary it)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cd - R @ cs
+    return T

@@ -1,0 +1,224 @@
+"""The paper's Table III: pose labelling by registration, per segmentation source (ground-truth
+boxes, detector boxes) and registration method, against ground-truth 6D poses: mean rotation and
+translation errors, success (< 15 deg and < 5 cm), acceptance and time per object.
+
+No torch here: detector boxes come in through a callable (see `detector_source`)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from factory.geometry.registration import SUCCESS_ROT_DEG, SUCCESS_TRANS_M, Box, RegisterParams, pose_errors, pose_success
+from factory.scene.config import SceneConfig
+from schemas import physim_pb2 as pbm
+
+Boxes = dict[str, dict[int, list[Box]]]  # class -> view -> boxes (best first)
+BoxSource = Callable[["Capture"], Boxes]
+Symmetries = Mapping[str, Sequence[np.ndarray]]  # class -> T_model_model' that leave the model unchanged
+
+GROUND_TRUTH = "ground truth"
+DETECTOR = "detector"
+
+
+@dataclass(frozen=True)
+class Capture:
+    """One multi-view RGB-D scene with its ground truth: every instance's T_world_obj per class."""
+
+    cfg: SceneConfig
+    run: Path
+    scene_index: int
+    views: tuple[pbm.ViewImages, ...]
+    poses_world: Mapping[str, tuple[np.ndarray, ...]]
+
+
+def _T_cam_obj(o: pbm.ObjectLabel) -> np.ndarray | None:
+    if len(o.R_cam_obj) != 9 or len(o.t_cam_obj_mm) != 3:
+        return None
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(o.R_cam_obj, float).reshape(3, 3)
+    T[:3, 3] = np.asarray(o.t_cam_obj_mm, float) / 1000.0
+    return T
+
+
+def scene_poses(views: Sequence[pbm.ViewImages], classes: Sequence[str]) -> dict[str, tuple[np.ndarray, ...]]:
+    """T_world_obj = T_world_cam @ T_cam_obj of every modelled instance visible in some view, taken
+    from the view that sees most of it."""
+    best: dict[tuple[str, int], tuple[int, np.ndarray]] = {}
+    for v in views:
+        T_world_cam = np.asarray(v.labels.T_world_cam, float).reshape(4, 4)
+        for o in v.labels.objects:
+            T = _T_cam_obj(o)
+            key = (o.class_name, o.instance_id)
+            if o.class_name in classes and T is not None and o.px_count_visib > 0 and o.px_count_visib > best.get(key, (0, T))[0]:
+                best[key] = (o.px_count_visib, T_world_cam @ T)
+    out: dict[str, list[np.ndarray]] = {}
+    for (c, _), (_, T) in sorted(best.items(), key=lambda kv: kv[0]):
+        out.setdefault(c, []).append(T)
+    return {c: tuple(Ts) for c, Ts in out.items()}
+
+
+def captures_from_run(cfg: SceneConfig, run_folder: Path, scenes: Sequence[int] | None = None) -> list[Capture]:
+    """The scenes of a run whose labels carry 6D poses (imported BOP frames, factory runs, reality
+    runs), each with the poses of its modelled, visible instances; scenes without any are left out."""
+    from factory.store.dataset import read_views
+
+    by_scene: dict[int, list[pbm.ViewImages]] = {}
+    for (s, _), v in sorted(read_views(Path(run_folder)).items()):
+        if scenes is None or s in scenes:
+            by_scene.setdefault(s, []).append(v)
+    out = []
+    for s, views in sorted(by_scene.items()):
+        poses = scene_poses(views, cfg.class_names)
+        if poses:
+            out.append(Capture(cfg, Path(run_folder), s, tuple(views), poses))
+    return out
+
+
+def bop_symmetries(models_info: Path, names: Mapping[int, str], *, scale: float = 0.001, steps: int = 72) -> dict[str, list[np.ndarray]]:
+    """BOP `symmetries_discrete` (4x4, translation in model units) and `symmetries_continuous`
+    (axis, offset; sampled every 360/steps degrees) of the named models, in metres."""
+    from scipy.spatial.transform import Rotation
+
+    info = json.loads(Path(models_info).read_text())
+    out: dict[str, list[np.ndarray]] = {}
+    for oid, name in names.items():
+        m = info.get(str(oid), {})
+        syms = []
+        for s in m.get("symmetries_discrete", []):
+            T = np.asarray(s, float).reshape(4, 4)
+            T[:3, 3] *= scale
+            syms.append(T)
+        for s in m.get("symmetries_continuous", []):
+            axis = np.asarray(s["axis"], float) / np.linalg.norm(s["axis"])
+            offset = np.asarray(s.get("offset", [0, 0, 0]), float) * scale
+            for k in range(1, steps):
+                T = np.eye(4)
+                T[:3, :3] = Rotation.from_rotvec(axis * 2 * np.pi * k / steps).as_matrix()
+                T[:3, 3] = offset - T[:3, :3] @ offset
+                syms.append(T)
+        if syms:
+            out[name] = syms
+    return out
+
+
+def object_errors(T_est: np.ndarray, truths: Sequence[np.ndarray], symmetries: Sequence[np.ndarray] = ()) -> tuple[float, float]:
+    """(rotation deg, translation m) to the nearest instance of the class, modulo the model's
+    symmetries: the equivalent pose that best meets the success criterion."""
+    cands = [pose_errors(T_est, T @ S) for T in truths for S in (np.eye(4), *symmetries)]
+    return min(cands, key=lambda e: max(e[0] / SUCCESS_ROT_DEG, e[1] / SUCCESS_TRANS_M))
+
+
+def detector_source(detector: Any, classes: list[str], score_threshold: float) -> BoxSource:
+    """Box source from a trained detector (torch is imported only when it is called)."""
+    from factory.handlers.capture import detector_boxes
+
+    def boxes(cap: Capture) -> Boxes:
+        out, _ = detector_boxes(detector, classes, list(cap.views), cap.cfg.class_names, score_threshold)
+        return out
+
+    return boxes
+
+
+def _mean(xs: list[float]) -> float | None:
+    return float(np.mean(xs)) if xs else None
+
+
+def summarize_rows(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (source, method), in first-seen order."""
+    keys: list[tuple[str, str]] = []
+    for o in objects:
+        if (o["source"], o["method"]) not in keys:
+            keys.append((o["source"], o["method"]))
+    rows = []
+    for source, method in keys:
+        objs = [o for o in objects if o["source"] == source and o["method"] == method]
+        acc = [o for o in objs if o["accepted"]]
+        posed = [o for o in objs if o["rot_deg"] is not None]
+        rows.append({
+            "source": source, "method": method, "objects": len(objs),
+            "rot_deg_mean": _mean([o["rot_deg"] for o in acc]), "trans_m_mean": _mean([o["trans_m"] for o in acc]),
+            "success_rate": sum(o["success"] for o in objs) / len(objs),
+            "acceptance_rate": len(acc) / len(objs),
+            "precision": sum(o["success"] for o in acc) / len(acc) if acc else None,
+            "rot_deg_mean_all": _mean([o["rot_deg"] for o in posed]), "trans_m_mean_all": _mean([o["trans_m"] for o in posed]),
+            "success_rate_all": sum(o["pose_success"] for o in objs) / len(objs),
+            "seconds_per_object": float(np.mean([o["seconds"] for o in objs])),
+        })
+    return rows
+
+
+def _fmt(x: float | None, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    head = ("| Segmentation | Method | Objects | Rot. err. (deg) | Trans. err. (m) | Success | Accepted | Precision | s/object |\n"
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|\n")
+    body = "".join(
+        f"| {r['source']} | {r['method']} | {r['objects']} | {_fmt(r['rot_deg_mean'], '.1f')} | {_fmt(r['trans_m_mean'], '.3f')} "
+        f"| {r['success_rate']:.0%} | {r['acceptance_rate']:.0%} | {_fmt(r['precision'], '.0%')} | {r['seconds_per_object']:.2f} |\n"
+        for r in rows)
+    note = (f"\nErrors are means over accepted poses (modulo model symmetries where known); success: an accepted pose within "
+            f"{SUCCESS_ROT_DEG:g} deg and {SUCCESS_TRANS_M * 100:g} cm, over all objects; precision: successes among accepted poses.\n")
+    return head + body + note
+
+
+def _register(cap: Capture, models: Any, boxes: Boxes, params: RegisterParams, background: np.ndarray | None,
+              source: str, symmetries: Symmetries) -> list[dict[str, Any]]:
+    from factory.handlers.capture import label_views
+
+    results, _ = label_views(cap.cfg, models, cap.scene_index, list(cap.views), boxes, params, background)
+    out = []
+    for r in results:
+        if r.class_name not in cap.poses_world:
+            continue
+        rot = trans = None
+        if r.T_world_obj is not None:
+            rot, trans = object_errors(r.T_world_obj, cap.poses_world[r.class_name], symmetries.get(r.class_name, ()))
+        ok = rot is not None and trans is not None and pose_success(rot, trans)
+        out.append({"run": str(cap.run), "scene": cap.scene_index, "class_name": r.class_name, "source": source,
+                    "method": params.method, "accepted": r.accepted, "reason": r.reason, "rot_deg": rot, "trans_m": trans,
+                    "success": bool(ok and r.accepted), "pose_success": bool(ok), "seconds": r.seconds,
+                    "cloud_points": len(r.cloud), "lcp": r.lcp, "rmse_m": r.rmse_m if np.isfinite(r.rmse_m) else None,
+                    "box_agreement": r.box_agreement, "depth_violation": r.depth_violation})
+    return out
+
+
+def run_table3(captures: list[Capture], methods: Sequence[str], params: RegisterParams, out: Path, *,
+               detector_boxes: BoxSource | None = None, symmetries: Symmetries | None = None) -> dict[str, Any]:
+    """Register every capture's modelled classes with each method, from ground-truth visible boxes
+    and (when `detector_boxes` is given) from the detector's; write table3.md and table3.json to
+    `out`. Objects are the (capture, class) pairs with a ground-truth pose and a visible instance."""
+    from factory.handlers.capture import Models, gt_boxes, load_background
+
+    if not captures:
+        raise ValueError("run_table3: no captures (no scene whose labels carry 6D poses)")
+    models_by_cfg: dict[str, Any] = {}
+    background = load_background(params.background_cloud, params.background_T_world)
+    sources: list[tuple[str, BoxSource]] = [(GROUND_TRUTH, lambda c: gt_boxes(list(c.views), list(c.poses_world)))]
+    if detector_boxes is not None:
+        sources.append((DETECTOR, detector_boxes))
+    objects: list[dict[str, Any]] = []
+    for source, box_source in sources:
+        boxes = [box_source(c) for c in captures]
+        for method in methods:
+            p = replace(params, method=method)
+            for cap, b in zip(captures, boxes):
+                key = cap.cfg.to_json()
+                if key not in models_by_cfg:
+                    models_by_cfg[key] = Models(cap.cfg, p.voxel_m, p.seed)
+                objects += _register(cap, models_by_cfg[key], b, p, background, source, symmetries or {})
+    result = {"rows": summarize_rows(objects), "objects": objects, "params": json.loads(params.to_json()),
+              "captures": [{"run": str(c.run), "scene": c.scene_index, "views": len(c.views), "classes": sorted(c.poses_world)}
+                           for c in captures]}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table3.json").write_text(json.dumps(result, indent=1))
+    (out / "table3.md").write_text(markdown(result["rows"]))
+    return result

@@ -1,0 +1,176 @@
+"""Per-object labels of one rendered view: boxes, visibility, pose in the camera frame.
+
+Box convention (as COCO): pixel column i covers [i, i + 1); boxes are (x1, y1, x2, y2) in
+those continuous coordinates. A projected point at OpenCV pixel coordinate u lies at u + 0.5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from factory.geometry.camera import project_points
+from factory.geometry.transforms import invert, transform_points
+
+OCCLUSION_ERODE_PX = 2  # ignore raster/renderer disagreement along silhouettes
+
+
+@dataclass(frozen=True)
+class ObjectViewLabel:
+    instance_id: int
+    class_name: str
+    class_id: int
+    amodal_box: tuple[float, float, float, float] | None
+    visible_box: tuple[float, float, float, float] | None
+    visib_fract: float
+    px_count_visib: int
+    px_count_all: int
+    R_cam_obj: np.ndarray
+    t_cam_obj_mm: np.ndarray
+    low_visibility: bool
+    in_view: bool
+
+
+def mask_box(mask: np.ndarray) -> tuple[float, float, float, float] | None:
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return (float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1))
+
+
+def amodal_box(uv: np.ndarray, width: int, height: int) -> tuple[float, float, float, float] | None:
+    """Bounds of projected points, clipped to the image; None when they miss it."""
+    if len(uv) == 0:
+        return None
+    x1, y1 = uv.min(axis=0) + 0.5
+    x2, y2 = uv.max(axis=0) + 0.5
+    x1, x2 = np.clip([x1, x2], 0, width)
+    y1, y2 = np.clip([y1, y2], 0, height)
+    if x2 <= x1 or y2 <= y1:
+        return None
+    return (float(x1), float(y1), float(x2), float(y2))
+
+
+def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """Silhouette of a projected triangle mesh (faces whose vertices all project), as a
+    height x width mask whose top-left pixel is `origin` (x, y) of the image."""
+    mask = np.zeros((height, width), np.uint8)
+    if len(faces):
+        tris = np.round(uv[faces] * 16).astype(np.int32)  # 4 fractional bits
+        if origin != (0, 0):  # an integer shift of fixed-point vertices rasterises the same pixels
+            tris -= np.array(origin, np.int32) * 16
+        # Every silhouette pixel of a closed surface is covered by faces of both orientations:
+        # filling one orientation (the larger set, robust to flipped windings) is enough.
+        e1, e2 = tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]
+        area2 = e1[:, 0].astype(np.int64) * e2[:, 1] - e1[:, 1].astype(np.int64) * e2[:, 0]
+        front, back = tris[area2 > 0], tris[area2 < 0]
+        cv2.fillPoly(mask, front if len(front) >= len(back) else back, 1, lineType=cv2.LINE_8, shift=4)  # (N, 3, 2): N polygons
+    return mask.astype(bool)
+
+
+def raster_window(uv: np.ndarray, faces: np.ndarray, width: int, height: int, pad: int,
+                  points: np.ndarray | None = None) -> tuple[int, int, int, int] | None:
+    """The pixels (x0, y0, x1, y1) that can hold the silhouette of these faces, grown by pad and
+    clipped to the image: rasterising and eroding there gives the same pixels as the whole
+    image (outside it the silhouette is empty, and the image border stays the border).
+    `points`: projected points that include every vertex of `faces` (e.g. all those in front
+    of the camera), bounded instead of finding the faces' own vertices: a window at least as
+    large, so the same pixels."""
+    if not len(faces):
+        return None
+    pts = uv[np.unique(faces)] if points is None else points
+    lo = np.floor(pts.min(axis=0)).astype(int) - pad - 1
+    hi = np.ceil(pts.max(axis=0)).astype(int) + pad + 2
+    x0, y0 = max(0, int(lo[0])), max(0, int(lo[1]))
+    x1, y1 = min(width, int(hi[0])), min(height, int(hi[1]))
+    return None if x1 <= x0 or y1 <= y0 else (x0, y0, x1, y1)
+
+
+def project_mesh(vertices: np.ndarray, faces: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(uv of vertices in front of the camera, faces fully in front, all uv)."""
+    pc = transform_points(T_cam_obj, vertices)
+    front = pc[:, 2] > near
+    uv = np.full((len(pc), 2), np.nan)
+    uv[front] = project_points(K, pc[front])
+    ok_faces = faces[front[faces].all(axis=1)]
+    return uv[front], ok_faces, uv
+
+
+def label_object(
+    *,
+    instance_id: int,
+    class_name: str,
+    class_id: int,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    T_world_obj: np.ndarray,
+    T_world_cam: np.ndarray,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    near: float,
+    seg: np.ndarray,
+    body: int,
+    min_visible_fraction: float,
+    min_visible_px: int,
+    raster_mesh: tuple[np.ndarray, np.ndarray] | None = None,
+    extremes: np.ndarray | None = None,
+) -> ObjectViewLabel:
+    """Labels of one object, from its mesh and the renderer's segmentation (body ids, -1 = none).
+    `raster_mesh`: a decimated model (factory.scene.meshes.label_raster_mesh) whose silhouette stands
+    in for the model's when counting occluded pixels (the visible fraction); the amodal box and
+    the visible mask always come from the model and the segmentation. `extremes`: the model's
+    convex-hull vertices (factory.scene.meshes.extreme_vertices); the amodal box is taken from them
+    alone when they are all in front of the camera (the same box)."""
+    T_cam_obj = invert(T_world_cam) @ T_world_obj
+    decimated = raster_mesh is not None and raster_mesh[1] is not faces
+    # with a decimated raster the model's faces are never rasterised: only its vertices are projected
+    uv_front = None
+    if decimated and extremes is not None:
+        uv_hull, _, _ = project_mesh(extremes, faces[:0], T_cam_obj, K, near)
+        uv_front = uv_hull if len(uv_hull) == len(extremes) else None
+    if uv_front is None:
+        uv_front, ok_faces, uv_all = project_mesh(vertices, faces[:0] if decimated else faces, T_cam_obj, K, near)
+    if decimated:
+        r_front, r_faces, r_all = project_mesh(raster_mesh[0], raster_mesh[1], T_cam_obj, K, near)
+    else:
+        r_front, r_faces, r_all = uv_front, ok_faces, uv_all
+    box_a = amodal_box(uv_front, width, height)
+    visible = seg == body
+    n_vis = int(visible.sum())
+    occluded = 0
+    window = raster_window(r_all, r_faces, width, height, OCCLUSION_ERODE_PX, r_front) if box_a is not None else None
+    if window is not None:
+        x0, y0, x1, y1 = window
+        raster = rasterize(r_all, r_faces, x1 - x0, y1 - y0, (x0, y0))
+        kernel = np.ones((2 * OCCLUSION_ERODE_PX + 1,) * 2, np.uint8)
+        core = cv2.erode(raster.astype(np.uint8), kernel).astype(bool)
+        s = seg[y0:y1, x0:x1]
+        occluded = int((core & (s >= 0) & (s != body)).sum())
+    total = n_vis + occluded
+    fract = n_vis / total if total else 0.0
+    return ObjectViewLabel(
+        instance_id=instance_id,
+        class_name=class_name,
+        class_id=class_id,
+        amodal_box=box_a,
+        visible_box=mask_box(visible),
+        visib_fract=float(fract),
+        px_count_visib=n_vis,
+        px_count_all=total,
+        R_cam_obj=T_cam_obj[:3, :3].copy(),
+        t_cam_obj_mm=T_cam_obj[:3, 3] * 1000.0,
+        low_visibility=bool(fract < min_visible_fraction or n_vis < min_visible_px),
+        in_view=box_a is not None,
+    )
+
+
+def box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0

@@ -1,0 +1,229 @@
+"""Registration math that needs no point-cloud library: pose errors, PCA frames, depth
+segments inside boxes, and multi-view box consistency of fused points."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from factory.geometry.camera import project_points
+from factory.geometry.transforms import invert, make_transform, rotation_angle_deg, transform_points
+
+Box = tuple[float, float, float, float]
+
+@dataclass(frozen=True)
+class RegisterParams:
+    method: str = "lcp-hypotheses"
+    voxel_m: float = 0.005
+    score_threshold: float = 0.5  # detections kept at or above this confidence
+    min_points: int = 60  # a cloud smaller than this is not registered
+    min_lcp: float = 0.5  # share of cloud points on the posed model surface
+    max_rmse_m: float = 0.006
+    max_depth_violation: float = 0.25  # share of model pixels in front of the observed surface
+    min_box_agreement: float = 0.6  # mean IoU of projected visible boxes with the boxes used
+    visible_tol_m: float = 0.02  # z-buffer test tolerance
+    min_visible_px: int = 80  # smaller visible parts get no box
+    seed: int = 0
+    background_cloud: str = ""  # a scan of the empty surface, e.g. an APC bin
+    background_T_world: tuple[float, ...] = ()  # its pose in the capture's world frame (16, row-major); () = identity
+    crop: str = "auto"  # surface | plane | none | auto (surface when the capture has camera poses)
+    consensus: bool = True  # detector boxes: those that agree across views (False: the best per view)
+
+    def to_json(self) -> str:
+        return json.dumps({f.name: getattr(self, f.name) for f in fields(self)}, sort_keys=True)
+
+
+METHODS = ("pca-icp", "ransac-fpfh-icp", "fgr-icp", "lcp-hypotheses")
+CROPS = ("auto", "surface", "plane", "none")
+
+
+def params_from_json(text: str) -> RegisterParams:
+    """RegisterParams from JSON; ValueError names the field and value that are wrong."""
+    raw = json.loads(text or "{}")
+    if not isinstance(raw, dict):
+        raise ValueError(f"register params must be a JSON object; got {text!r}")
+    known = {f.name for f in fields(RegisterParams)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise ValueError(f"unknown register params {unknown}; known: {sorted(known)}")
+    if "background_T_world" in raw:
+        raw["background_T_world"] = tuple(float(x) for x in raw["background_T_world"])
+        if len(raw["background_T_world"]) not in (0, 16):
+            raise ValueError(f"background_T_world: {len(raw['background_T_world'])} numbers; expected 16 (4x4 row-major)")
+    p = RegisterParams(**raw)
+    if p.method not in METHODS:
+        raise ValueError(f"method: {p.method!r}; known: {', '.join(METHODS)}")
+    if p.crop not in CROPS:
+        raise ValueError(f"crop: {p.crop!r}; known: {', '.join(CROPS)}")
+    for name in ("voxel_m", "max_rmse_m", "visible_tol_m"):
+        if not getattr(p, name) > 0:
+            raise ValueError(f"{name}: {getattr(p, name)} must be > 0")
+    for name in ("score_threshold", "min_lcp", "max_depth_violation", "min_box_agreement"):
+        if not 0.0 <= getattr(p, name) <= 1.0:
+            raise ValueError(f"{name}: {getattr(p, name)} must lie in [0, 1]")
+    return p
+
+
+SUCCESS_ROT_DEG = 15.0
+
+
+SUCCESS_TRANS_M = 0.05
+
+
+def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error in metres) between two poses."""
+    return rotation_angle_deg(T_est[:3, :3], T_gt[:3, :3]), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
+
+
+def pose_success(rot_deg: float, trans_m: float) -> bool:
+    """The paper's criterion: under 15 degrees and 5 cm."""
+    return rot_deg < SUCCESS_ROT_DEG and trans_m < SUCCESS_TRANS_M
+
+
+def pca_frame(points: np.ndarray) -> np.ndarray:
+    """T_world_pca: the centroid and principal axes (largest variance first), right-handed."""
+    c = points.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((points - c).T))
+    R = vecs[:, ::-1].copy()
+    if np.linalg.det(R) < 0:
+        R[:, 2] *= -1
+    return make_transform(R, c)
+
+
+def pca_alignments(cloud: np.ndarray, model: np.ndarray) -> list[np.ndarray]:
+    """T_model_cloud candidates that align the principal axes of `cloud` with those of `model`:
+    the four proper sign choices (a PCA axis has no direction)."""
+    T_w_c, T_m_p = pca_frame(cloud), pca_frame(model)
+    out = []
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        flip = np.diag([sx, sy, sx * sy, 1.0])
+        out.append(T_m_p @ flip @ invert(T_w_c))
+    return out
+
+
+def box_depth_points(depth_m: np.ndarray, K: np.ndarray, box: Box, depth_span_m: float,
+                     mask: np.ndarray | None = None) -> np.ndarray:
+    """Camera-frame points inside `box` whose depth lies in the segment nearest the camera that
+    is consistent with an object `depth_span_m` deep: from the front of the box's central
+    region to `depth_span_m` behind it. `mask` (optional) restricts the pixels further."""
+    h, w = depth_m.shape
+    x1, y1 = max(0, int(np.floor(box[0]))), max(0, int(np.floor(box[1])))
+    x2, y2 = min(w, int(np.ceil(box[2]))), min(h, int(np.ceil(box[3])))
+    if x2 <= x1 or y2 <= y1:
+        return np.zeros((0, 3))
+    d = depth_m[y1:y2, x1:x2]
+    sel = d > 0
+    if mask is not None:
+        sel &= mask[y1:y2, x1:x2]
+    bh, bw = d.shape
+    core = sel[bh // 4: bh - bh // 4, bw // 4: bw - bw // 4]
+    core_d = d[bh // 4: bh - bh // 4, bw // 4: bw - bw // 4][core]
+    if core_d.size < 10:
+        core_d = d[sel]
+    if core_d.size < 10:
+        return np.zeros((0, 3))
+    front = float(np.percentile(core_d, 5))
+    sel &= (d >= front - 0.01) & (d <= front + depth_span_m)
+    v, u = np.nonzero(sel)
+    z = d[v, u]
+    u, v = u + x1, v + y1
+    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+
+
+@dataclass(frozen=True)
+class ViewGeometry:
+    """What a fused point is checked against in one view."""
+
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    depth_m: np.ndarray
+    boxes: tuple[Box, ...]  # this class's kept boxes in this view (may be empty)
+
+
+def observed_depth(points_world: np.ndarray, g: ViewGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Points in the camera frame, their pixels, whether they land in the image in front of the
+    camera, and the depth the view observed there (0 where not)."""
+    p = transform_points(invert(g.T_world_cam), points_world)
+    front = p[:, 2] > 1e-3
+    uv = np.full((len(p), 2), -1.0)
+    uv[front] = project_points(g.K, p[front])
+    h, w = g.depth_m.shape
+    u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    obs = np.zeros(len(p))
+    obs[ok] = g.depth_m[v[ok], u[ok]]
+    return p, uv, ok, obs
+
+
+def box_consistency(points_world: np.ndarray, views: list[ViewGeometry], depth_tol_m: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Per point: (views that see it inside one of its class's boxes, views that see it outside
+    every box). A view sees a point when it projects into the image and the observed depth
+    there matches its depth; views where the class has no box do not vote (a missed detection
+    is not evidence against)."""
+    inside = np.zeros(len(points_world), int)
+    outside = np.zeros(len(points_world), int)
+    for g in views:
+        if not g.boxes:
+            continue
+        p, uv, ok, obs = observed_depth(points_world, g)
+        seen = ok & (obs > 0) & (np.abs(obs - p[:, 2]) < depth_tol_m)
+        in_box = np.zeros(len(p), bool)
+        for b in g.boxes:
+            in_box |= (uv[:, 0] >= b[0]) & (uv[:, 0] < b[2]) & (uv[:, 1] >= b[1]) & (uv[:, 1] < b[3])
+        inside += seen & in_box
+        outside += seen & ~in_box
+    return inside, outside
+
+
+def depth_violation(model_depth_m: np.ndarray, observed_depth_m: np.ndarray, tol_m: float) -> float:
+    """Share of the model's rendered pixels (with an observed depth) where the model surface lies
+    more than `tol_m` in front of what the sensor saw: free space the model would fill."""
+    both = (model_depth_m > 0) & (observed_depth_m > 0)
+    n = int(both.sum())
+    if n == 0:
+        return 0.0
+    return float(((observed_depth_m[both] - model_depth_m[both]) > tol_m).sum() / n)
+
+
+def fit_plane(points: np.ndarray, threshold_m: float, rng: np.random.Generator, hypotheses: int = 1000,
+              sample: int = 20000) -> tuple[np.ndarray, float, int]:
+    """The dominant plane (unit normal n, offset d: n.x + d = 0) by seeded RANSAC on a subsample,
+    refined by least squares on its inliers; and how many points lie within `threshold_m`."""
+    pts = points[rng.choice(len(points), size=min(sample, len(points)), replace=False)] if len(points) > sample else points
+    tri = pts[rng.integers(0, len(pts), size=(hypotheses, 3))]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n, tri = n[ok] / norm[ok, None], tri[ok]
+    d = -np.einsum("hi,hi->h", n, tri[:, 0])
+    counts = (np.abs(pts @ n.T + d) < threshold_m).sum(axis=0)
+    best = int(np.argmax(counts))
+    normal, offset = n[best], float(d[best])
+    for tol in (threshold_m, threshold_m / 2, threshold_m / 2):  # least squares on ever tighter inliers
+        inl = pts[np.abs(pts @ normal + offset) < tol]
+        c = inl.mean(axis=0)
+        _, vecs = np.linalg.eigh(np.einsum("ni,nj->ij", inl - c, inl - c))
+        normal = vecs[:, 0]
+        offset = -float(normal @ c)
+    return normal, offset, int((np.abs(points @ normal + offset) < threshold_m).sum())
+
+
+def plane_frame(normal: np.ndarray, offset: float, towards: np.ndarray) -> np.ndarray:
+    """T_world_plane: z along the plane normal, pointing to the side of `towards` (the cameras)."""
+    if normal @ towards + offset < 0:
+        normal, offset = -normal, -offset
+    x = np.cross(normal, [1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.cross(normal, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    return make_transform(np.stack([x, np.cross(normal, x), normal], axis=1), -offset * normal)
+
+
+def free_space_violation(points_world: np.ndarray, views: list[ViewGeometry], tol_m: float) -> float:
+    """Share of (posed model) points that some view saw through: they project into its image
+    where the observed depth lies more than `tol_m` behind them."""
+    seen_through = np.zeros(len(points_world), bool)
+    for g in views:
+        p, _, ok, obs = observed_depth(points_world, g)
+        seen_through |= ok & (obs > 0) & (obs > p[:, 2] + tol_m)
+    return float(seen_through.mean()) if len(points_world) else 0.0

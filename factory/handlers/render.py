@@ -1,0 +1,62 @@
+"""`render` worker: render every view of a settled scene, return RenderOutput; for the `reality`
+generator, as captures with a domain gap (workers/render/reality.py), labelled source "reality"."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from factory.backends.render.renderer import Renderer
+from factory.errors import Fatal
+from factory.queue.blobs import resolve as resolve_assets
+from factory.scene.config import SceneConfig
+from factory.store.messages import objects_from_proto, view_to_proto
+from schemas import physim_pb2 as pbm
+
+
+def renderer_for(ctx: dict[str, Any], backend: str) -> Renderer:
+    """One renderer per worker process and backend (the EGL plugin is slow to load)."""
+    key = f"renderer:{backend}"
+    if key not in ctx:
+        ctx[key] = Renderer(backend)
+    return ctx[key]
+
+
+def warm_up(ctx: dict[str, Any]) -> None:
+    """Load the EGL plugin before the first job (about a second)."""
+    renderer_for(ctx, "auto")
+
+
+def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
+    req = pbm.RenderJob.FromString(job.payload)
+    try:
+        cfg = SceneConfig.from_json(req.config_json)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise Fatal(f"render job {job.job_id}: bad config_json: {exc}") from exc
+    cfg = resolve_assets(cfg, ctx, job.run)  # every mesh a verified copy, fetched by content
+    renderer = renderer_for(ctx, cfg.render.backend)
+    if req.mode == "paste":
+        from factory.backends.render.paste import render_pasted
+
+        return render_pasted(cfg, req.scene.scene_index, renderer).SerializeToString()
+    if req.mode:
+        raise Fatal(f"render job {job.job_id}: unknown mode {req.mode!r}")
+    cams = np.asarray(req.scene.T_world_cams, float)
+    if cams.size % 16:
+        raise Fatal(f"render job {job.job_id}: T_world_cams has {cams.size} numbers, not a multiple of 16")
+    poses = list(cams.reshape(-1, 4, 4)) if cams.size else None
+    objects = objects_from_proto(req.scene)
+    source = "synthetic"
+    if cfg.reality.enabled:
+        from factory.backends.render.reality import render_reality
+
+        other = cfg.reality.rgb_renderer == "tiny" and renderer.backend != "tiny"
+        views = render_reality(cfg, req.scene.scene_index, objects, renderer, renderer_for(ctx, "tiny") if other else None,
+                               camera_poses=poses)
+        source = "reality"
+    else:
+        views = renderer.render_scene(cfg, req.scene.scene_index, objects, camera_poses=poses)
+    out = pbm.RenderOutput(scene_index=req.scene.scene_index)
+    out.views.extend(view_to_proto(v, scene_index=req.scene.scene_index, K=cfg.intrinsics.K, source=source) for v in views)
+    return out.SerializeToString()

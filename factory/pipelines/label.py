@@ -1,0 +1,232 @@
+"""The label pipeline: one `register` job per scene of a capture run; each result becomes a run
+in the same layout as every other (views with auto labels, the capture's RGB and depth), plus
+the fused clouds (foxglove.PointCloud), the registered poses and their scores."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from factory.errors import ConfigError, DecodeError
+from factory.geometry.registration import params_from_json
+from factory.geometry.sampling import STAGE_REGISTER, job_seed
+from factory.pipelines.generate import Accepted, job_id
+from factory.queue.jobs import JobRow, JobTable, NewJob
+from factory.scene.config import SceneConfig
+from factory.store.channels import scene_log_time_ns, view_topics
+from schemas import physim_pb2 as pbm
+
+REGISTER = "register"
+BOX_SOURCES = ("gt", "model")
+
+
+@dataclass(frozen=True)
+class LabelSpec:
+    capture: Path  # the run folder of the captures
+    boxes: str = "gt"  # gt | model
+    model_run: Path | None = None  # boxes = model: a run holding a detector checkpoint
+    params: dict[str, Any] | None = None  # RegisterParams fields
+
+
+def label_config(cfg: SceneConfig, capture: Path, run_name: str) -> SceneConfig:
+    """The configuration restricted to the modelled classes the capture shows, named after the run."""
+    from factory.store.dataset import read_index
+    from factory.store.reader import read_metadata
+
+    names = json.loads(read_metadata(capture).get("physim.run", {}).get("class_names", "[]"))
+    objects = tuple(o for o in cfg.objects if not names or o.class_name in names)
+    if not objects:
+        raise ConfigError(cfg.source, "objects", f"none of the capture's classes {names} has a model here")
+    scenes = len(read_index(capture)["scenes"])
+    return replace(cfg, name=run_name, objects=objects, num_scenes=max(1, scenes))
+
+
+class LabelPipeline:
+    """register jobs over the scenes of a capture run."""
+
+    kinds: tuple[str, ...] = (REGISTER,)
+    generator = "label"
+    source = "auto"
+
+    def __init__(self, cfg: SceneConfig, spec: LabelSpec) -> None:
+        from factory.store.dataset import read_index
+        from factory.store.reader import read_metadata
+
+        if spec.boxes not in BOX_SOURCES:
+            raise ConfigError("<args>", "--boxes", f"must be gt or model:TRAIN_RUN; got {spec.boxes!r}")
+        if spec.boxes == "model" and spec.model_run is None:
+            raise ConfigError("<args>", "--boxes", "model needs a training run: model:TRAIN_RUN")
+        capture = Path(spec.capture)
+        if not any(capture.glob("shard-*.mcap")):
+            raise ConfigError(str(capture), "--on", "not a run folder (no shard-*.mcap)")
+        self.cfg, self.spec = cfg, spec
+        self.capture_name = capture.name
+        self.model_name = Path(spec.model_run).name if spec.model_run else ""
+        try:
+            self.params_json = params_from_json(json.dumps(spec.params or {})).to_json()
+        except (TypeError, ValueError) as exc:
+            raise ConfigError("<args>", "register params", str(exc)) from exc
+
+        self.scenes = {int(k): v for k, v in read_index(capture)["scenes"].items()}
+        if not self.scenes:
+            raise ConfigError(str(capture), "--on", "holds no views")
+        self.capture_meta = read_metadata(capture).get("physim.run", {})
+        self.config_json = json.dumps({"label": {"capture": self.capture_name, "boxes": spec.boxes, "model_run": self.model_name,
+                                                 "params": json.loads(self.params_json)}, "config": json.loads(cfg.to_json())},
+                                      sort_keys=True)
+        self._hulls: dict[str, np.ndarray] | None = None
+
+    def initial_jobs(self) -> list[NewJob]:
+        cfg_json = self.cfg.to_json()
+        return [NewJob(job_id(REGISTER, s), REGISTER, s, job_seed(self.cfg.seed, STAGE_REGISTER, s),
+                       pbm.RegisterJob(capture_run=self.capture_name, scene_index=s, view_indices=views, boxes=self.spec.boxes,
+                                       model_run=self.model_name, params_json=self.params_json, config_json=cfg_json).SerializeToString())
+                for s, views in sorted(self.scenes.items())]
+
+    def stage_jobs(self, table: JobTable) -> list[NewJob]:
+        return []
+
+    def total(self, kind: str) -> int:
+        return len(self.scenes)
+
+    def restart_spec(self) -> dict[str, Any]:
+        """What, besides the configuration, rebuilds this pipeline on a restart (stored with the run)."""
+        return {"pipeline": "label", "capture": str(Path(self.spec.capture).resolve()), "boxes": self.spec.boxes,
+                "model_run": str(Path(self.spec.model_run).resolve()) if self.spec.model_run else None,
+                "params": json.loads(self.params_json)}
+
+    def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:  # never called: no simulate stage
+        raise NotImplementedError
+
+    def render_job(self, scene: pbm.SceneState) -> NewJob:  # never called: no simulate stage
+        raise NotImplementedError
+
+    def accept(self, row: JobRow, payload: bytes) -> Accepted:
+        if row.kind != REGISTER:
+            raise DecodeError(f"no label pipeline stage for kind {row.kind!r}")
+        try:
+            out = pbm.RegisterOutput.FromString(payload)
+        except Exception as exc:  # protobuf raises its own DecodeError
+            raise DecodeError(f"register output of {row.job_id} does not decode: {exc}") from exc
+        return accept_register(row, out, Path(self.spec.capture), row.index, self.scenes.get(row.index, []), self.cfg.class_names)
+
+
+def accept_register(row: JobRow, out: pbm.RegisterOutput, capture: Path, capture_scene: int, want: list[int],
+                    class_names: list[str]) -> Accepted:
+    """A register result as store messages at scene `row.index`: each view with the capture's RGB
+    and depth and the auto labels and mask; the poses with their scores; each object's cloud."""
+    from factory.store.dataset import read_views
+
+    if out.scene_index != capture_scene or sorted(v.view_index for v in out.views) != sorted(want):
+        raise DecodeError(f"register output for scene {out.scene_index} views {[v.view_index for v in out.views]}; "
+                          f"expected scene {capture_scene} views {want}")
+    captured = read_views(capture, capture_scene)
+    ns = scene_log_time_ns(row.index)
+    topics: list[tuple[str, Any]] = []
+    for v in out.views:
+        src = captured.get((capture_scene, v.view_index))
+        if src is None:
+            raise DecodeError(f"capture {capture.name} has no scene {capture_scene} view {v.view_index}")
+        w, h = src.labels.width, src.labels.height
+        if len(v.mask) != 2 * w * h or v.labels.width != w or v.labels.height != h:
+            raise DecodeError(f"view {v.view_index}: label mask does not match the capture's {w}x{h}")
+        for o in v.labels.objects:
+            if o.class_name not in class_names:
+                raise DecodeError(f"view {v.view_index}: label of unknown class {o.class_name!r}")
+        labels = pbm.ViewLabels()
+        labels.CopyFrom(v.labels)
+        labels.source = "auto"
+        labels.scene_index = row.index
+        view = pbm.ViewImages(view_index=v.view_index, rgb_png=src.rgb_png, depth_mm=src.depth_mm, mask=v.mask, labels=labels)
+        topics.extend(view_topics(view, ns))
+    for o in out.objects:
+        if o.class_name not in class_names or len(o.cloud_xyz) % 12 or (o.T_world_obj and len(o.T_world_obj) != 16):
+            raise DecodeError(f"registered object {o.class_name!r} is malformed")
+        topics.append(("/register/objects", o))
+        topics.append((f"/register/{o.class_name}/cloud", point_cloud(np.frombuffer(o.cloud_xyz, "<f4").reshape(-1, 3), ns)))
+    for b in out.boxes:
+        topics.append(("/register/boxes", b))
+    return Accepted(topics, ns, [])
+
+
+def point_cloud(points: np.ndarray, ns: int, frame: str = "world") -> Any:
+    """A foxglove.PointCloud of float32 x, y, z."""
+    from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from google.protobuf.timestamp_pb2 import Timestamp
+
+    pc = PointCloud(frame_id=frame, point_stride=12, data=np.ascontiguousarray(points, "<f4").tobytes())
+    pc.timestamp.CopyFrom(Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000))
+    for i, name in enumerate("xyz"):
+        pc.fields.add(name=name, offset=4 * i, type=PackedElementField.FLOAT32)
+    pc.pose.orientation.w = 1.0
+    return pc
+
+
+def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou: float = 0.5) -> dict[str, Any]:
+    """Auto labels against the capture's own ground truth, where it has some: per (object, view)
+    pair with a visible ground-truth box, the IoU of the auto visible box; per registered object
+    its verdict and scores; and auto labels of classes without ground truth (false labels)."""
+    from factory.geometry.labels import box_iou
+    from factory.store.dataset import read_views
+    from factory.store.reader import iter_messages
+
+    real = read_views(capture)
+    auto = read_views(labelled)
+    pairs, hits, false_labels = [], 0, 0
+    per_class: dict[str, list[int]] = {}
+    for key, v in sorted(real.items()):
+        gt = {o.class_name: o for o in v.labels.objects if o.px_count_visib > 0}
+        got = {o.class_name: o for o in auto[key].labels.objects if o.px_count_visib > 0} if key in auto else {}
+        false_labels += sum(1 for c in got if c not in gt)
+        for c, g in sorted(gt.items()):
+            if c not in class_names:
+                continue
+            a = got.get(c)
+            iou = box_iou(_xyxy(a.visible_box), _xyxy(g.visible_box)) if a is not None else 0.0
+            pairs.append({"scene": key[0], "view": key[1], "class": c, "iou": round(iou, 3)})
+            hits += iou > min_iou
+            per_class.setdefault(c, [0, 0])
+            per_class[c][0] += iou > min_iou
+            per_class[c][1] += 1
+    objects = [{"scene": m.log_time_ns // 1_000_000_000 - 1, "class": o.class_name, "accepted": o.accepted, "reason": o.reason,
+                "lcp": round(o.lcp, 3), "rmse_mm": round(o.rmse_m * 1000, 2), "box_agreement": round(o.box_agreement, 3),
+                "depth_violation": round(o.depth_violation, 3), "views_with_box": o.views_with_box,
+                "cloud_points": o.cloud_points, "seconds": round(o.seconds, 3)}
+               for m in iter_messages(labelled, {"/register/objects"}) for o in [m.message]]
+    return {"capture": capture.name, "pairs": len(pairs), "iou_over_0.5": hits, "share": hits / len(pairs) if pairs else 0.0,
+            "per_class": {c: {"hits": h, "pairs": n, "share": h / n} for c, (h, n) in sorted(per_class.items())},
+            "false_labels": false_labels, "objects": objects, "pair_ious": pairs}
+
+
+def _xyxy(b: pbm.Box2D) -> tuple[float, float, float, float]:
+    return (b.x1, b.y1, b.x2, b.y2)
+
+
+def label_sheet_png(capture: Path, labelled: Path, path: Path, scene: int | None = None, max_views: int = 16) -> Path:
+    """The projected auto labels (tinted masks, solid boxes) over the real images, with the
+    capture's ground-truth boxes dashed."""
+    from factory.sheet import DrawBox, color_for, label_sheet, write_png
+    from factory.store.dataset import read_views
+    from factory.store.messages import decode_rgb
+
+    real = read_views(capture, scene)
+    auto = read_views(labelled, scene)
+    rgbs, masks, boxes, titles = [], [], [], []
+    for key in sorted(auto)[:max_views]:
+        a, r = auto[key], real.get(key)
+        w, h = a.labels.width, a.labels.height
+        rgbs.append(decode_rgb(a.rgb_png))
+        masks.append(np.frombuffer(a.mask, "<u2").reshape(h, w))
+        bs = [DrawBox(_xyxy(o.visible_box), "", (40, 220, 40), dashed=True) for o in (r.labels.objects if r else []) if o.px_count_visib > 0]
+        bs += [DrawBox(_xyxy(o.visible_box), f"{o.class_name[:14]} {o.visib_fract:.2f}", color_for(o.instance_id))
+               for o in a.labels.objects if o.px_count_visib > 0]
+        boxes.append(bs)
+        titles.append(f"scene {key[0]} view {key[1]}: {sum(1 for o in a.labels.objects if o.px_count_visib > 0)} auto labels")
+    if not rgbs:
+        raise ConfigError(str(labelled), "views", "no labelled views to draw")
+    return write_png(path, label_sheet(rgbs, masks, boxes, titles))
