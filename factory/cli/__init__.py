@@ -18,7 +18,7 @@ console = Console(stderr=True)
 
 def _cmd_preview(args: argparse.Namespace) -> int:
     from factory.experiments.preview import preview
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     cfg = load_config(args.config)
     with console.status(f"simulating and rendering scene {args.scene} of {cfg.name}"):
@@ -38,7 +38,7 @@ def _free_port() -> int:
 
 def _coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type: ignore[no-untyped-def]
     from factory.coordinator import Coordinator
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     if getattr(args, "resume", None):  # the configuration and pipeline stored with the run
         from factory.pipelines.registry import stored_pipeline
@@ -380,7 +380,7 @@ def _cmd_cancel(args: argparse.Namespace) -> int:
 
 
 def _run_folder(path: str) -> Path:
-    from factory.store.reader import shards
+    from factory.store.layout import shards
 
     p = Path(path)
     if shards(p):
@@ -556,7 +556,7 @@ DEFAULT_TABLE1_METHODS = "physics,uniform,physics_light,test_distribution"
 def _cmd_experiment(args: argparse.Namespace) -> int:
     from factory.coordinator import Coordinator
     from factory.experiments.table1 import BUDGETS, run_table1
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     cfg = load_config(args.config)
     real = Path(args.real)
@@ -598,7 +598,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
 def _cmd_label(args: argparse.Namespace) -> int:
     from factory.coordinator import Coordinator
     from factory.pipelines.label import LabelPipeline, LabelSpec, label_config, label_report, label_sheet_png
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
     from factory.store.reader import read_metadata
 
     capture = _run_folder(args.on)

@@ -10,6 +10,7 @@ from typing import Any
 import zenoh
 
 from factory.coordinator.common import MAX_CLAIM_BYTES, MAX_JOBS_PER_CLAIM, Reject, RunState, log
+from factory.pipelines.base import Pipeline
 from factory.queue import keys
 from factory.queue.jobs import JobTable
 from factory.queue.session import payload_bytes, payload_len
@@ -20,7 +21,7 @@ class ClaimService:
     """Hands jobs to live workers: first those still leased to the asker (granted in a reply it
     never received, same attempt), then queued ones in index order."""
 
-    def __init__(self, table: JobTable, pipeline: Any, run: str, *, lease_s: float, alive: set[tuple[str, str]],
+    def __init__(self, table: JobTable, pipeline: Pipeline, run: str, *, lease_s: float, alive: set[tuple[str, str]],
                  workers: dict[str, set[str]], state: RunState, reject: Reject) -> None:
         self.table = table
         self.pipeline = pipeline

@@ -23,14 +23,13 @@ from factory.coordinator.results import ResultService
 from factory.coordinator.status import StatusService
 from factory.coordinator.store_service import StoreReadService, serve_queries
 from factory.errors import ConfigError
-from factory.pipelines.generate import GeneratePipeline
+from factory.pipelines.base import Pipeline
 from factory.queue import keys
 from factory.queue.blobs import AssetService, asset_key
 from factory.queue.jobs import JobTable
 from factory.queue.session import make_config
-from factory.scene.config import SceneConfig
+from factory.scene.spec import SceneConfig
 from factory.store.writer import ShardWriter
-from schemas import physim_pb2 as pbm
 
 ENQUEUE_CHUNK = 10_000  # initial jobs made and queued at a time (their payloads carry the configuration)
 
@@ -40,8 +39,8 @@ class Coordinator:
 
     def __init__(self, cfg: SceneConfig, out: Path, *, listen: list[str], mode: str = "router", lease_s: float = 10.0,
                  max_attempts: int = 3, backoff_base_s: float = 0.5, shard_bytes: int = 256 * 1024 * 1024,
-                 max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Any = None, zenoh_config: str | None = None,
-                 train_args_json: str | None = None, serve_runs: dict[str, Path] | None = None,
+                 max_payload_bytes: int = MAX_PAYLOAD_BYTES, pipeline: Pipeline, zenoh_config: str | None = None,
+                 serve_runs: dict[str, Path] | None = None,
                  connect: list[str] | None = None, refusals_file: Path | None = None) -> None:
         self.cfg = cfg
         self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.queue.refusals)
@@ -51,7 +50,7 @@ class Coordinator:
         self.listen, self.mode = listen, mode
         self.connect = list(connect or [])  # join an existing zenoh router (its workers reach us through it)
         self.stats = CoordinatorStats()
-        self.pipeline = pipeline or GeneratePipeline(cfg, train_args_json)
+        self.pipeline = pipeline
         self.serve_runs = {n: Path(f) for n, f in (serve_runs or {}).items()}  # other runs read through our store API
         for name, folder in self.serve_runs.items():
             if name == self.run or not folder.is_dir():
@@ -154,9 +153,6 @@ class Coordinator:
             t.start()
             self._threads.append(t)
         return self
-
-    def _claim_for(self, worker_id: str, kind: str, max_jobs: int = 1) -> pbm.ClaimReply:
-        return self.claims.claim_for(worker_id, kind, max_jobs)
 
     # ---------------------------------------------------------------- status
     def status(self) -> dict[str, Any]:

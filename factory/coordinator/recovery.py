@@ -11,14 +11,15 @@ from typing import Any
 from factory import __version__
 from factory.coordinator.common import CoordinatorStats, log
 from factory.errors import ConfigError
-from factory.pipelines.generate import SIMULATE
-from factory.queue.jobs import DONE, JobTable
-from factory.scene.config import SceneConfig
-from factory.store.reader import is_complete, iter_messages, recover_shard, shards
+from factory.pipelines.base import Pipeline
+from factory.queue.jobs import DONE, SIMULATE, JobTable, job_id
+from factory.scene.spec import SceneConfig
+from factory.store.layout import is_complete, shards
+from factory.store.reader import iter_messages, recover_shard
 from schemas import physim_pb2 as pbm
 
 
-def check_same_config(table: JobTable, pipeline: Any, folder: Path) -> None:
+def check_same_config(table: JobTable, pipeline: Pipeline, folder: Path) -> None:
     stored = table.get_meta("config_json")
 
     def essence(text: str) -> dict[str, Any]:  # where the file lives does not change the run
@@ -43,7 +44,7 @@ def check_same_config(table: JobTable, pipeline: Any, folder: Path) -> None:
                           "this run folder was started with a different configuration; use another --out or run name")
 
 
-def recover_store(folder: Path, table: JobTable, pipeline: Any, stats: CoordinatorStats) -> None:
+def recover_store(folder: Path, table: JobTable, pipeline: Pipeline, stats: CoordinatorStats) -> None:
     """Repair shards cut short by a crash; mark jobs whose artifacts are stored as done."""
     for path in shards(folder):
         if not is_complete(path):
@@ -57,7 +58,7 @@ def recover_store(folder: Path, table: JobTable, pipeline: Any, stats: Coordinat
             done_ids.add(m.message.job_id)
         else:  # as our own class (the store's decoder makes a class of its own from the schema)
             scene = pbm.SceneState.FromString(m.data)
-            stored[f"{SIMULATE}-{scene.scene_index:06d}"] = scene
+            stored[job_id(SIMULATE, scene.scene_index)] = scene
     for jid in sorted(done_ids):
         row = table.get(jid)
         if row is None or row.state == DONE:
@@ -82,7 +83,7 @@ def versions() -> dict[str, str]:
     return out
 
 
-def run_metadata(cfg: SceneConfig, pipeline: Any, run: str) -> dict[str, dict[str, str]]:
+def run_metadata(cfg: SceneConfig, pipeline: Pipeline, run: str) -> dict[str, dict[str, str]]:
     """The MCAP metadata records of every shard of the run."""
     return {
         "physim.config": {"config_json": pipeline.config_json, "source": cfg.source},

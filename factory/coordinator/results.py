@@ -13,6 +13,7 @@ from typing import Any
 
 from factory.coordinator.common import MAX_JOBS_PER_CLAIM, CoordinatorStats, Reject, RunState, log
 from factory.errors import DecodeError
+from factory.pipelines.base import Pipeline
 from factory.queue import keys
 from factory.queue.jobs import DONE, FAILED, LEASED, JobTable
 from factory.queue.session import payload_bytes, payload_len
@@ -27,7 +28,7 @@ class ResultService:
     callable that marks the job done once its batch is durable, or, for a ResultBatch, a list
     of those."""
 
-    def __init__(self, table: JobTable, pipeline: Any, *, writer: ShardWriter, store_lock: threading.Lock,
+    def __init__(self, table: JobTable, pipeline: Pipeline, *, writer: ShardWriter, store_lock: threading.Lock,
                  stats: CoordinatorStats, state: RunState, reject: Reject,
                  next_jobs: Callable[[str, str, int], pbm.ClaimReply], max_payload_bytes: int) -> None:
         self.table = table

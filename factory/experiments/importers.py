@@ -19,8 +19,9 @@ import numpy as np
 
 from factory.errors import ConfigError
 from factory.geometry.labels import mask_box
-from factory.scene.config import read_apc_cam_info
-from factory.store.channels import scene_log_time_ns, view_topics
+from factory.scene.cameras import read_apc_cam_info
+from factory.store.channels import view_topics
+from factory.store.layout import scene_log_time_ns
 from factory.store.writer import ShardWriter
 from schemas import physim_pb2 as pbm
 

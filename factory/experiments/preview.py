@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from factory.scene.config import SceneConfig
+from factory.scene.spec import SceneConfig
 from factory.sheet import DrawBox, color_for, contact_sheet, draw_boxes, write_png
 
 

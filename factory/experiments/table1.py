@@ -26,7 +26,7 @@ from factory.errors import FactoryError
 from factory.geometry.reference import matches_reference  # noqa: F401 - re-exported for callers and tests
 from factory.metrics import bootstrap_difference
 from factory.pipelines.generate import GeneratePipeline, make_pipeline
-from factory.scene.config import SceneConfig
+from factory.scene.spec import SceneConfig
 
 METHODS = ("physics", "uniform", "physics_light", "test_distribution")
 TABLE_ORDER = ("uniform", "physics", "physics_light", "test_distribution")

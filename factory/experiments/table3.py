@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from factory.geometry.registration import SUCCESS_ROT_DEG, SUCCESS_TRANS_M, Box, RegisterParams, pose_errors, pose_success
-from factory.scene.config import SceneConfig
+from factory.scene.spec import SceneConfig
 from schemas import physim_pb2 as pbm
 
 Boxes = dict[str, dict[int, list[Box]]]  # class -> view -> boxes (best first)

@@ -20,6 +20,7 @@ STAGE_RECONFIGURE = 14
 STAGE_TEXTURES = 15
 STAGE_TEXTURE_POOL = 16
 STAGE_REGISTER = 21
+STAGE_TRAIN = 30
 
 
 def rng_for(seed: int, stage: int, *index: int) -> np.random.Generator:

@@ -15,7 +15,7 @@ from factory.backends.register.methods import Model, Registration, model_from_me
 from factory.backends.register.projection import Caster
 from factory.geometry.registration import Box
 from factory.geometry.surface import inner_height
-from factory.scene.config import SceneConfig
+from factory.scene.spec import SceneConfig
 from schemas import physim_pb2 as pbm
 
 Boxes = dict[str, dict[int, list[Box]]]  # class -> view -> boxes (best first)

@@ -9,7 +9,7 @@ from typing import Any
 from factory.errors import Fatal
 from factory.geometry.registration import RegisterParams, params_from_json
 from factory.handlers.capture import Models, detector_boxes, gt_boxes, label_views, load_background, to_view
-from factory.scene.config import SceneConfig
+from factory.scene.spec import SceneConfig
 from schemas import physim_pb2 as pbm
 
 

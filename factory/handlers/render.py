@@ -10,7 +10,7 @@ import numpy as np
 from factory.backends.render.renderer import Renderer
 from factory.errors import Fatal
 from factory.queue.blobs import resolve as resolve_assets
-from factory.scene.config import SceneConfig
+from factory.scene.spec import SceneConfig
 from factory.store.messages import objects_from_proto, view_to_proto
 from schemas import physim_pb2 as pbm
 

@@ -6,12 +6,14 @@ from typing import Any
 
 import numpy as np
 
-from factory.backends.physics.settle import SettledScene, settle
+from factory.backends.physics.settle import settle
 from factory.errors import Fatal
 from factory.geometry.reference import SolvedRig, solve_rig
 from factory.geometry.sampling import STAGE_REFERENCE_CAMERAS, rng_for
 from factory.queue.blobs import resolve as resolve_assets
-from factory.scene.config import SceneConfig, scene_camera_poses
+from factory.scene.cameras import scene_camera_poses
+from factory.scene.spec import SceneConfig
+from factory.scene.state import SettledScene
 from factory.store.messages import scene_to_proto
 from schemas import physim_pb2 as pbm
 

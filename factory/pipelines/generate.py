@@ -18,19 +18,19 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from factory.errors import DecodeError
 from factory.geometry.sampling import STAGE_RENDER, STAGE_SIMULATE, job_seed
-from factory.queue.jobs import JobRow, JobTable, NewJob
-from factory.scene.config import SceneConfig
-from factory.store.channels import scene_log_time_ns, scene_topics, view_topics
+from factory.pipelines.base import Accepted
+from factory.queue.jobs import RENDER, SIMULATE, TRAIN, JobRow, JobTable, NewJob, job_id
+from factory.scene.spec import SceneConfig
+from factory.store.channels import scene_topics, view_topics
+from factory.store.layout import after_scenes_ns, scene_log_time_ns
 from schemas import physim_pb2 as pbm
 
-SIMULATE, RENDER, TRAIN = "simulate", "render", "train"
 GENERATORS = ("generate", "physics", "physics_light", "test_distribution", "uniform", "reality", "reconfigure")
 
 
@@ -50,17 +50,6 @@ def reference_poses_proto(refs: dict[str, list[np.ndarray]]) -> list[pbm.Referen
     return [pbm.ReferencePose(class_name=c, T_cam_obj=T.reshape(-1).tolist()) for c in sorted(refs) for T in refs[c]]
 
 
-def job_id(kind: str, index: int) -> str:
-    return f"{kind}-{index:06d}"
-
-
-@dataclass
-class Accepted:
-    topics: list[tuple[str, Any]]
-    log_time_ns: int
-    followups: list[NewJob]
-    images: int = 0
-    attachments: list[tuple[str, str, bytes]] = field(default_factory=list)
 
 
 class GeneratePipeline:
@@ -173,7 +162,7 @@ class GeneratePipeline:
                 res = pbm.TrainResult.FromString(payload)
                 summary = json.loads(res.summary_json)
                 check_checkpoint(row, res.checkpoint)
-                ns = (self.cfg.num_scenes + 1) * 1_000_000_000
+                ns = after_scenes_ns(self.cfg.num_scenes)
                 metrics = [("/train/metrics", m) for m in res.metrics]
                 name = f"checkpoint-{int(summary['steps']):07d}.pt"
                 return Accepted(metrics, ns, [], attachments=[(name, "application/x-pytorch", res.checkpoint)])
@@ -255,11 +244,8 @@ class NoopPipeline:
     def restart_spec(self) -> dict[str, Any]:
         return {"pipeline": "noop", "n": self.n, "store": self.store}
 
-    def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:  # never called: no scenes
-        raise NotImplementedError
-
-    def render_job(self, scene: pbm.SceneState) -> NewJob:  # never called: no scenes
-        raise NotImplementedError
+    def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:
+        return []  # no scenes: nothing follows a scene
 
     def accept(self, row: JobRow, payload: bytes) -> Accepted:
         if not self.store:

@@ -14,13 +14,13 @@ import numpy as np
 from factory.errors import ConfigError, DecodeError
 from factory.geometry.registration import params_from_json
 from factory.geometry.sampling import STAGE_REGISTER, job_seed
-from factory.pipelines.generate import Accepted, job_id
-from factory.queue.jobs import JobRow, JobTable, NewJob
-from factory.scene.config import SceneConfig
-from factory.store.channels import scene_log_time_ns, view_topics
+from factory.pipelines.base import Accepted
+from factory.queue.jobs import REGISTER, JobRow, JobTable, NewJob, job_id
+from factory.scene.spec import SceneConfig
+from factory.store.channels import view_topics
+from factory.store.layout import SECOND, scene_log_time_ns, scene_of
 from schemas import physim_pb2 as pbm
 
-REGISTER = "register"
 BOX_SOURCES = ("gt", "model")
 
 
@@ -78,7 +78,6 @@ class LabelPipeline:
         self.config_json = json.dumps({"label": {"capture": self.capture_name, "boxes": spec.boxes, "model_run": self.model_name,
                                                  "params": json.loads(self.params_json)}, "config": json.loads(cfg.to_json())},
                                       sort_keys=True)
-        self._hulls: dict[str, np.ndarray] | None = None
 
     def initial_jobs(self) -> list[NewJob]:
         cfg_json = self.cfg.to_json()
@@ -99,11 +98,8 @@ class LabelPipeline:
                 "model_run": str(Path(self.spec.model_run).resolve()) if self.spec.model_run else None,
                 "params": json.loads(self.params_json)}
 
-    def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:  # never called: no simulate stage
-        raise NotImplementedError
-
-    def render_job(self, scene: pbm.SceneState) -> NewJob:  # never called: no simulate stage
-        raise NotImplementedError
+    def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:
+        return []  # no simulate stage: nothing follows a scene
 
     def accept(self, row: JobRow, payload: bytes) -> Accepted:
         if row.kind != REGISTER:
@@ -160,7 +156,7 @@ def point_cloud(points: np.ndarray, ns: int, frame: str = "world") -> Any:
     from google.protobuf.timestamp_pb2 import Timestamp
 
     pc = PointCloud(frame_id=frame, point_stride=12, data=np.ascontiguousarray(points, "<f4").tobytes())
-    pc.timestamp.CopyFrom(Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000))
+    pc.timestamp.CopyFrom(Timestamp(seconds=ns // SECOND, nanos=ns % SECOND))
     for i, name in enumerate("xyz"):
         pc.fields.add(name=name, offset=4 * i, type=PackedElementField.FLOAT32)
     pc.pose.orientation.w = 1.0
@@ -193,7 +189,7 @@ def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou:
             per_class.setdefault(c, [0, 0])
             per_class[c][0] += iou > min_iou
             per_class[c][1] += 1
-    objects = [{"scene": m.log_time_ns // 1_000_000_000 - 1, "class": o.class_name, "accepted": o.accepted, "reason": o.reason,
+    objects = [{"scene": scene_of(m.log_time_ns), "class": o.class_name, "accepted": o.accepted, "reason": o.reason,
                 "lcp": round(o.lcp, 3), "rmse_mm": round(o.rmse_m * 1000, 2), "box_agreement": round(o.box_agreement, 3),
                 "depth_violation": round(o.depth_violation, 3), "views_with_box": o.views_with_box,
                 "cloud_points": o.cloud_points, "seconds": round(o.seconds, 3)}

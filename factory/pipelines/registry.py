@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from factory.errors import ConfigError
-from factory.scene.config import SceneConfig
+from factory.scene.spec import SceneConfig
 
 
 def _meta(folder: Path) -> dict[str, str]:

@@ -19,11 +19,13 @@ from typing import Any
 
 from factory.errors import ConfigError, DecodeError
 from factory.geometry.registration import params_from_json
-from factory.geometry.sampling import STAGE_REGISTER, job_seed
-from factory.pipelines.generate import RENDER, SIMULATE, TRAIN, Accepted, GeneratePipeline, job_id
-from factory.pipelines.label import REGISTER, accept_register
-from factory.queue.jobs import JobRow, JobTable, NewJob
-from factory.scene.config import SceneConfig
+from factory.geometry.sampling import STAGE_REGISTER, STAGE_TRAIN, job_seed
+from factory.pipelines.base import Accepted
+from factory.pipelines.generate import GeneratePipeline
+from factory.pipelines.label import accept_register
+from factory.queue.jobs import REGISTER, RENDER, SIMULATE, TRAIN, JobRow, JobTable, NewJob, job_id
+from factory.scene.spec import SceneConfig
+from factory.store.layout import after_scenes_ns, scene_of
 from schemas import physim_pb2 as pbm
 
 ROUND_STRIDE = 100_000  # scene indices of round r's labels start at (r + 1) * ROUND_STRIDE
@@ -99,7 +101,7 @@ class SelfLearnPipeline:
         sel = [pbm.RunSelection(run=self.cfg.name, scenes=list(range(self.cfg.num_scenes))
                                 + [label_scene(k, s) for k in range(r) for s in sorted(self.capture_scenes)])]
         payload = pbm.TrainJob(args_json=self.train_args_json, selections=sel, evaluate_run=self.holdout_name)
-        return NewJob(job_id(TRAIN, r), TRAIN, r, job_seed(self.cfg.seed, 30, r), payload.SerializeToString())
+        return NewJob(job_id(TRAIN, r), TRAIN, r, job_seed(self.cfg.seed, STAGE_TRAIN, r), payload.SerializeToString())
 
     def _register_jobs(self, r: int) -> list[NewJob]:
         cfg_json = self.cfg.to_json()
@@ -137,7 +139,7 @@ class SelfLearnPipeline:
             if row.kind == TRAIN:
                 res = pbm.TrainResult.FromString(payload)
                 summary = json.loads(res.summary_json)
-                ns = (self.cfg.num_scenes + 1) * 1_000_000_000 + row.index
+                ns = after_scenes_ns(self.cfg.num_scenes, row.index)
                 topics: list[tuple[str, Any]] = [("/train/metrics", m) for m in res.metrics]
                 topics.append(("/selflearn/round", pbm.RoundReport(round=row.index, summary_json=json.dumps(summary))))
                 from factory.pipelines.generate import check_checkpoint
@@ -186,7 +188,7 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
     for r, row in rounds.items():
         kept = rejected = pose_ok = pose_n = tp = n_auto = n_gt = 0
         for m in iter_messages(folder, {"/register/objects"}):
-            scene = m.log_time_ns // 1_000_000_000 - 1
+            scene = scene_of(m.log_time_ns)
             if scene // ROUND_STRIDE - 1 != r or m.message.views_with_box == 0:
                 continue
             o = m.message

@@ -13,6 +13,14 @@ from factory.queue.backoff import compute_backoff
 QUEUED, LEASED, DONE, FAILED = "queued", "leased", "done", "failed"
 STATES = (QUEUED, LEASED, DONE, FAILED)
 
+SIMULATE, RENDER, TRAIN, REGISTER = "simulate", "render", "train", "register"  # the pipelines' job kinds
+
+
+def job_id(kind: str, index: int) -> str:
+    """A job's id: its kind and index (a scene, a round, a capture)."""
+    return f"{kind}-{index:06d}"
+
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
   job_id TEXT PRIMARY KEY, kind TEXT NOT NULL, idx INTEGER NOT NULL, seed INTEGER NOT NULL,

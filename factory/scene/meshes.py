@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 
 from factory.errors import AssetError
-from factory.scene.config import ObjectSpec
+from factory.scene.spec import ObjectSpec
 
 MIN_EXTENT_M = 0.002
 MAX_EXTENT_M = 3.0

@@ -24,11 +24,6 @@ from schemas import physim_pb2 as pbm
 Topic = tuple[str, Any]
 
 
-def scene_log_time_ns(scene_index: int) -> int:
-    """Each scene at its own second, so Foxglove steps through scenes."""
-    return (scene_index + 1) * 1_000_000_000
-
-
 def _stamp(ns: int) -> Timestamp:
     return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
 

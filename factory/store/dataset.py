@@ -10,8 +10,9 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from factory.store.index import open_index, scene_of
-from factory.store.reader import iter_messages, iter_shard, read_metadata, shards
+from factory.store.index import open_index
+from factory.store.layout import is_complete, scene_log_time_ns, scene_of, shards
+from factory.store.reader import iter_messages, iter_shard, read_metadata
 from schemas import physim_pb2 as pbm
 
 VIEW_TOPIC = re.compile(r"^/cam(\d+)/(rgb|depth|mask|labels)$")
@@ -94,7 +95,6 @@ def read_scene_range(folder: Path, first: int, last: int) -> Iterator[tuple[int,
 
 
 def _read_scenes(folder: Path, index: Any, scenes: Iterable[int]) -> Iterator[tuple[int, dict[tuple[int, int], pbm.ViewImages]]]:
-    from factory.store.channels import scene_log_time_ns
 
     for scene in scenes:
         ns = scene_log_time_ns(scene)
@@ -188,7 +188,6 @@ def shard_stats(path: Path) -> dict[str, Any]:
     """`_shard_stats` of a shard; a finished shard's are kept beside it (`.<shard>.summary.json`,
     keyed by its size and mtime), so `factory inspect` reads each finished shard once: a
     100,000-view run is summarised from small files. A shard still being written is read."""
-    from factory.store.reader import is_complete
 
     if not is_complete(path):
         return _shard_stats(path)

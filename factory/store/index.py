@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import io
 import logging
-import re
 import sqlite3
 import struct
 from collections.abc import Iterable, Iterator
@@ -32,12 +31,12 @@ from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import breakup_chunk
 
+from factory.store.layout import SECOND, SHARD_GLOB, is_complete, shards, view_key
+
 INDEX_NAME = "store-index.sqlite"
 INDEX_VERSION = 1  # of the tables below: an index of another version is made again from the shards
 log = logging.getLogger("physim.store")
 MAGIC_LEN = 8
-SECOND = 1_000_000_000
-VIEW_LABELS = re.compile(r"^/cam(\d+)/labels$")
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS shards(name TEXT PRIMARY KEY, bytes INTEGER NOT NULL, complete_size INTEGER, complete_mtime INTEGER);
 CREATE TABLE IF NOT EXISTS channels(shard TEXT NOT NULL, id INTEGER NOT NULL, topic TEXT NOT NULL, schema TEXT NOT NULL,
@@ -61,17 +60,6 @@ class ChunkEntry:
     seconds: set[int] = field(default_factory=set)
     views: set[tuple[int, int]] = field(default_factory=set)
     channels: dict[int, tuple[str, str]] = field(default_factory=dict)
-
-
-def scene_of(log_time: int) -> int:
-    """The scene a message belongs to by its log time (the inverse of `channels.scene_log_time_ns`)."""
-    return log_time // SECOND - 1
-
-
-def view_key(topic: str, log_time: int) -> tuple[int, int] | None:
-    """(scene, view) of a view's labels message; None for any other topic."""
-    hit = VIEW_LABELS.match(topic)
-    return (scene_of(log_time), int(hit.group(1))) if hit else None
 
 
 def _records(f: Any, start: int, end: int | None) -> Iterator[tuple[int, int, int]]:
@@ -247,7 +235,6 @@ class IndexWriter:
 
 def reindex_shard(path: Path) -> None:
     """Index a shard from scratch (after `recover_shard` rewrote it, or a finished shard changed)."""
-    from factory.store.reader import is_complete
 
     try:
         w = IndexWriter(path.parent)
@@ -276,7 +263,6 @@ class StoreIndex:
     current)."""
 
     def __init__(self, folder: Path) -> None:
-        from factory.store.reader import shards
 
         self.folder = folder
         self.con = _connect(folder)
@@ -295,7 +281,6 @@ class StoreIndex:
         """What the index says of a shard, and the chunks past the bytes it covers. A finished
         shard that changed since (rewritten: its offsets moved) is indexed again; a finished one
         the index does not wholly cover is indexed once, for good."""
-        from factory.store.reader import is_complete
 
         st = path.stat()
         b, cs, cm = self._row(path.name)
@@ -385,7 +370,6 @@ class StoreIndex:
 def open_index(folder: Path) -> StoreIndex | None:
     """The folder's index, or None where it cannot be opened or written (then scan) or the
     folder holds no shard (nothing to index: no index file is made in a folder that is no run)."""
-    from factory.store.writer import SHARD_GLOB
 
     if not folder.is_dir() or next(folder.glob(SHARD_GLOB), None) is None:
         return None

@@ -5,10 +5,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from factory.backends.physics.settle import PlacedObject, SettledScene
-from factory.backends.render.renderer import ViewRender
 from factory.geometry.labels import ObjectViewLabel
 from factory.geometry.sampling import Light
+from factory.scene.state import PlacedObject, SettledScene, ViewRender
 from schemas import physim_pb2 as pbm
 
 

@@ -14,7 +14,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 
-from factory.store.writer import SHARD_GLOB
+from factory.store.layout import SECOND, is_complete, shards
 
 
 @dataclass(frozen=True)
@@ -26,21 +26,7 @@ class StoredMessage:
     message: Any
 
 
-def shards(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.glob(SHARD_GLOB) if p.is_file())
-
-
-def is_complete(path: Path) -> bool:
-    """A finished MCAP file ends with the magic bytes after its footer."""
-    try:
-        with open(path, "rb") as f:
-            f.seek(-8, os.SEEK_END)
-            return f.read(8) == b"\x89MCAP0\r\n"
-    except OSError:
-        return False
-
-
-INDEXED_SPAN_NS = 1000 * 1_000_000_000  # ranges of up to 1,000 scenes go through the index
+INDEXED_SPAN_NS = 1000 * SECOND  # ranges of up to 1,000 scenes go through the index
 
 
 def iter_messages(folder: Path, topics: set[str] | None = None, *, decode: bool = True,

@@ -23,8 +23,8 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from factory.coordinator import Coordinator  # noqa: E402
-from factory.pipelines.generate import NoopPipeline  # noqa: E402
-from factory.scene.config import parse_config  # noqa: E402
+from factory.pipelines.generate import GeneratePipeline, NoopPipeline  # noqa: E402
+from factory.scene.load import parse_config  # noqa: E402
 
 BENCH_SCENE = {
     "name": "bench", "seed": 3, "num_scenes": 20,
@@ -74,7 +74,7 @@ def timed_run(cfg, n_workers: int, kinds: str, pipeline=None, batch_max: int = 3
 
 def up_config(path: str | None, scenes: int, name: str):  # type: ignore[no-untyped-def]
     """The benchmark scene (or a TOML configuration, e.g. examples/lmo.toml) with `scenes` scenes."""
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     if path:
         return load_config(path, overrides={"name": name, "num_scenes": scenes})
@@ -84,7 +84,7 @@ def up_config(path: str | None, scenes: int, name: str):  # type: ignore[no-unty
 def in_process_loop(cfg) -> float:  # type: ignore[no-untyped-def]
     """images/s of the same handlers called in a plain loop (no queue, no store)."""
     from factory.handlers import render, simulate
-    from factory.scene.config import SceneConfig
+    from factory.scene.spec import SceneConfig
     from schemas import physim_pb2 as pbm
 
     ctx: dict = {}
@@ -112,7 +112,7 @@ def bench_rss(scenes: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         ep = endpoint()
         me = psutil.Process()
-        with Coordinator(cfg, Path(tmp), listen=[ep], shard_bytes=64 * 1024 * 1024) as coord:
+        with Coordinator(cfg, Path(tmp), listen=[ep], shard_bytes=64 * 1024 * 1024, pipeline=GeneratePipeline(cfg)) as coord:
             procs = workers(ep, 2, "simulate,render")
             ps = [psutil.Process(p.pid) for p in procs]
             marks = {int(scenes * f) for f in (0.1, 0.25, 0.5, 0.75, 1.0)}

@@ -35,8 +35,8 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from factory.coordinator import Coordinator  # noqa: E402
-from factory.pipelines.generate import NoopPipeline  # noqa: E402
-from factory.scene.config import parse_config  # noqa: E402
+from factory.pipelines.generate import GeneratePipeline, NoopPipeline  # noqa: E402
+from factory.scene.load import parse_config  # noqa: E402
 
 CFG = {"name": "fleet", "seed": 1, "num_scenes": 1, "objects": [{"builtin": "duck"}],
        "surface": {"kind": "table", "size": [0.4, 0.4, 0.05]},
@@ -161,7 +161,7 @@ def child_churn(waves: int, n_workers: int, wave_s: float) -> dict:
     cfg = parse_config(dict(CFG, name="fleet-churn", num_scenes=1_000_000))
     me = psutil.Process()
     waves_out = []
-    with Coordinator(cfg, tmp, listen=[ep]) as coord:
+    with Coordinator(cfg, tmp, listen=[ep], pipeline=GeneratePipeline(cfg)) as coord:
         for wave in range(waves):
             procs = spawn_workers(ep, n_workers, None, f"churn{wave}", "simulate,render")
             time.sleep(wave_s)
@@ -186,7 +186,7 @@ def child_assets() -> dict:
 
     from factory.queue.blobs import resolve
     from factory.queue.session import make_config
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     lmo = ROOT / "examples" / "lmo.toml"
     cfg = load_config(lmo) if (ROOT.parent / "shared" / "data" / "lmo").is_dir() else parse_config(CFG)
@@ -195,7 +195,7 @@ def child_assets() -> dict:
     import os
 
     os.environ["PHYSIM_CACHE"] = str(tmp / "cache")
-    with Coordinator(cfg, tmp, listen=[ep]) as coord, zenoh.open(make_config(mode="client", connect=[ep])) as s:
+    with Coordinator(cfg, tmp, listen=[ep], pipeline=GeneratePipeline(cfg)) as coord, zenoh.open(make_config(mode="client", connect=[ep])) as s:
         t0 = time.perf_counter()
         resolve(cfg, {"session": s}, coord.run)
         dt = time.perf_counter() - t0
@@ -245,7 +245,8 @@ def child_inspect(n_views: int) -> dict:
         summ = json.loads([x for x in out.stdout.splitlines() if x.startswith("{")][-1])
         assert summ["images"] == n_views and summ["scenes_rendered"] == n_views, summ["images"]
     ep = f"tcp/127.0.0.1:{port()}"  # the same run read through a coordinator's store API (serve_runs)
-    with Coordinator(parse_config(dict(CFG, name="serving")), tmp.parent / "coord", listen=[ep], serve_runs={"big": tmp}):
+    serving = parse_config(dict(CFG, name="serving"))
+    with Coordinator(serving, tmp.parent / "coord", listen=[ep], serve_runs={"big": tmp}, pipeline=GeneratePipeline(serving)):
         reads = remote_reads(ep, "big", n_views, 1, 200, every=False)
     import shutil
 
@@ -261,7 +262,7 @@ def child_store_reads(n_scenes: int, samples: int) -> dict:
     ep = f"tcp/127.0.0.1:{port()}"
     cams = [{"eye": [0.5 * x, 0.5 * y, 0.5], "target": [0, 0, 0]} for x, y in ((1, 0), (0, 1), (-1, 0), (0, -1))]
     cfg = parse_config(dict(CFG, name="fleet-store", num_scenes=n_scenes, cameras={"look_at": cams}))
-    with Coordinator(cfg, tmp, listen=[ep]) as coord:
+    with Coordinator(cfg, tmp, listen=[ep], pipeline=GeneratePipeline(cfg)) as coord:
         procs = spawn_workers(ep, 2, None, "store", "simulate,render")
         coord.wait(poll_s=0.05)
         for p in procs:

@@ -30,7 +30,8 @@ from factory.experiments.importers import import_apc, import_bop  # noqa: E402
 from factory.experiments.table3 import bop_symmetries, captures_from_run, object_errors  # noqa: E402
 from factory.geometry.registration import METHODS, RegisterParams  # noqa: E402
 from factory.handlers.capture import Models, gt_boxes, label_views, load_background, to_view  # noqa: E402
-from factory.scene.config import SceneConfig, load_config  # noqa: E402
+from factory.scene.load import load_config  # noqa: E402
+from factory.scene.spec import SceneConfig  # noqa: E402
 from factory.store.dataset import read_views  # noqa: E402
 from factory.store.reader import read_metadata  # noqa: E402
 

@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 
 from factory.backends.physics.settle import settle  # noqa: E402
 from factory.backends.render.renderer import Renderer  # noqa: E402
-from factory.scene.config import load_config  # noqa: E402
+from factory.scene.load import load_config  # noqa: E402
 from factory.scene.meshes import label_raster_mesh, prepare_asset, render_visual_obj  # noqa: E402
 
 

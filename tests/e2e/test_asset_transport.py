@@ -18,9 +18,10 @@ from conftest import ROOT
 from factory_helpers import dataset, env, free_endpoint, mesh_folder_config
 
 from factory.coordinator import Coordinator
+from factory.pipelines.generate import GeneratePipeline
 from factory.queue.blobs import asset_key, resolve_spec
 from factory.queue.session import make_config
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 
 
 def _isolated_worker(endpoint: str, hidden: Path, cache: Path) -> subprocess.Popen:
@@ -42,7 +43,7 @@ def test_a_worker_without_the_files_fetches_them_and_makes_the_same_dataset(tmp_
     assert [len(o.files) for o in cfg.objects] == [4, 3]  # duck: obj, mtl, texture, collision
     endpoint = free_endpoint()
     cache = tmp_path / "worker-cache"
-    with Coordinator(cfg, tmp_path / "remote", listen=[endpoint]) as coord:
+    with Coordinator(cfg, tmp_path / "remote", listen=[endpoint], pipeline=GeneratePipeline(cfg)) as coord:
         probe = subprocess.run(["unshare", "-m", "sh", "-c", f"mount -t tmpfs none {meshes} && ls -A {meshes} | wc -l"],
                                capture_output=True, text=True, check=True)
         assert probe.stdout.strip() == "0"  # the isolated worker really sees no mesh
@@ -57,7 +58,7 @@ def test_a_worker_without_the_files_fetches_them_and_makes_the_same_dataset(tmp_
     assert fetched == sorted(p.name for p in meshes.iterdir())
     # the same dataset as a worker reading its own copy of the files
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "local", listen=[endpoint]) as coord:
+    with Coordinator(cfg, tmp_path / "local", listen=[endpoint], pipeline=GeneratePipeline(cfg)) as coord:
         e = env()
         e["PHYSIM_CACHE"] = str(tmp_path / "local-cache")
         w = subprocess.Popen([sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--exit-when-done", "--id", "local"],
@@ -72,7 +73,7 @@ def test_a_file_changed_after_the_start_never_mixes_into_the_run(tmp_path):
     meshes = mesh_folder_config(tmp_path)
     cfg = load_config(tmp_path / "fetched.toml")
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=2, backoff_base_s=0.05) as coord:
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=2, backoff_base_s=0.05, pipeline=GeneratePipeline(cfg)) as coord:
         with open(meshes / "soccerball.obj", "a") as f:
             f.write("# edited while the run was going\n")
         worker = _isolated_worker(endpoint, meshes, tmp_path / "cache")

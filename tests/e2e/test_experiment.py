@@ -90,7 +90,7 @@ def test_table1_reference_poses_come_from_another_run_when_asked(shared_data, tm
     from dataclasses import replace
 
     from factory.pipelines.generate import load_reference_poses, make_pipeline
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     poses = load_reference_poses(auto)
     assert {k: len(v) for k, v in poses.items()} == {"creativity_chenille_stems": 15, "kleenex_tissue_box": 15,

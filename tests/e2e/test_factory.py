@@ -18,10 +18,12 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from factory.coordinator import Coordinator
+from factory.pipelines.generate import GeneratePipeline
 from factory.queue import keys
 from factory.queue.session import make_config, payload_bytes
-from factory.scene.config import load_config
-from factory.store.reader import is_complete, iter_messages, shards
+from factory.scene.load import load_config
+from factory.store.layout import is_complete, shards
+from factory.store.reader import iter_messages
 from schemas import physim_pb2 as pbm
 
 pytestmark = pytest.mark.slow
@@ -81,7 +83,7 @@ def test_three_workers_give_the_same_dataset(tmp_path, reference):
 def test_kill_9_worker_mid_job_requeues_it(tmp_path, reference):
     cfg = load_config(write_config(tmp_path))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0) as coord:
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0, pipeline=GeneratePipeline(cfg)) as coord:
         victim = spawn_worker(endpoint, "victim")
         leased = wait_for(lambda: [r for r in (coord.table.get(f"{k}-{i:06d}") for k in ("simulate", "render") for i in range(4))
                                    if r is not None and r.state == "leased" and r.worker == "victim"], 60, "a job leased by victim",
@@ -135,7 +137,7 @@ def test_kill_9_coordinator_and_restart(tmp_path, reference):
 def test_malformed_payloads_are_rejected_and_counted(tmp_path):
     cfg = load_config(write_config(tmp_path, scenes=1))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint]) as coord, \
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], pipeline=GeneratePipeline(cfg)) as coord, \
             zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
         run = coord.run
 
@@ -187,7 +189,7 @@ def test_malformed_payloads_are_rejected_and_counted(tmp_path):
 def test_failing_handler_is_retried_then_failed_and_reported(tmp_path):
     cfg = load_config(write_config(tmp_path, scenes=2))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=3, backoff_base_s=0.2) as coord:
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=3, backoff_base_s=0.2, pipeline=GeneratePipeline(cfg)) as coord:
         worker = spawn_worker(endpoint, "flaky", "--handler", "simulate=e2e_handlers:always_fails")
         t0 = time.time()
         assert coord.wait(timeout_s=60)
@@ -215,7 +217,7 @@ def test_bad_config_fails_before_any_job(tmp_path):
 def test_sigterm_lets_a_worker_finish_cleanly(tmp_path):
     cfg = load_config(write_config(tmp_path, scenes=2))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint]) as coord:
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], pipeline=GeneratePipeline(cfg)) as coord:
         w = spawn_worker(endpoint, "term")
         wait_for(lambda: coord.table.counts().get("simulate", {}).get("done", 0) >= 1, 60, "a job done")
         w.send_signal(signal.SIGTERM)
@@ -247,7 +249,7 @@ def test_train_job_through_the_factory(tmp_path):
 def test_a_job_failed_by_a_lost_worker_is_recorded_and_inspected(tmp_path):
     cfg = load_config(write_config(tmp_path, scenes=1))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=1, lease_s=30.0) as coord:
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=1, lease_s=30.0, pipeline=GeneratePipeline(cfg)) as coord:
         victim = spawn_worker(endpoint, "victim", "--handler", "simulate=e2e_handlers:sleeps")
         wait_for(lambda: coord.table.get("simulate-000000").state == "leased", 60, "the job leased", poll_s=0.01)
         victim.send_signal(signal.SIGKILL)
@@ -300,8 +302,8 @@ def test_one_fleet_serves_two_runs_at_once(tmp_path):
     a = load_config(write_config(tmp_path, name="a", scenes=2))
     b = load_config(write_config(tmp_path, name="b", scenes=3, seed=22))
     ep = free_endpoint()
-    with Coordinator(a, tmp_path / "fleet", listen=[ep]) as ca, \
-            Coordinator(b, tmp_path / "fleet", listen=[], mode="peer", connect=[ep]) as cb:
+    with Coordinator(a, tmp_path / "fleet", listen=[ep], pipeline=GeneratePipeline(a)) as ca, \
+            Coordinator(b, tmp_path / "fleet", listen=[], mode="peer", connect=[ep], pipeline=GeneratePipeline(b)) as cb:
         worker = subprocess.run([sys.executable, "-m", "factory.cli", "worker", "--connect", ep, "--exit-when-done", "--id", "w"],
                                 cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=300)
         assert worker.returncode == 0, worker.stderr[-3000:]
@@ -309,7 +311,7 @@ def test_one_fleet_serves_two_runs_at_once(tmp_path):
         assert (ca.status()["images"], cb.status()["images"]) == (4, 6)
         assert ca.status()["rejected"] == {} and cb.status()["rejected"] == {}
     ep2 = free_endpoint()
-    with Coordinator(b, tmp_path / "alone-runs", listen=[ep2]) as c:
+    with Coordinator(b, tmp_path / "alone-runs", listen=[ep2], pipeline=GeneratePipeline(b)) as c:
         w = spawn_worker(ep2, "w2", "--exit-when-done")
         assert c.wait(timeout_s=300)
         w.wait(timeout=60)
@@ -373,7 +375,7 @@ def test_results_only_from_the_lease_holder(tmp_path):
     lease is the first completed one; the holder's own failure still counts."""
     cfg = load_config(write_config(tmp_path, scenes=2))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=0.5) as coord, \
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=0.5, pipeline=GeneratePipeline(cfg)) as coord, \
             zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
         run = coord.run
 
@@ -448,14 +450,14 @@ def test_a_full_disk_stops_the_coordinator_with_a_clear_error(tmp_path):
     try:
         cfg = load_config(write_config(tmp_path, scenes=12))
         endpoint = free_endpoint()
-        with Coordinator(cfg, disk, listen=[endpoint]) as coord:
+        with Coordinator(cfg, disk, listen=[endpoint], pipeline=GeneratePipeline(cfg)) as coord:
             worker = spawn_worker(endpoint, "w")
             try:
                 wait_for(lambda: coord.stopped, 120, "the coordinator to stop")
                 assert not coord.wait(timeout_s=1)
                 st = coord.status()
                 assert ("No space left on device" in st["stopped"] or "disk is full" in st["stopped"]) and not st["done"]
-                reply = coord._claim_for("w", "render")
+                reply = coord.claims.claim_for("w", "render")
                 assert not reply.has_job and reply.reason.startswith("stopped: ")
             finally:
                 worker.kill()
@@ -471,7 +473,7 @@ def test_a_spoofed_liveliness_token_releases_nothing(tmp_path):
     requeues none of its jobs; the worker's own death still does, at once."""
     cfg = load_config(write_config(tmp_path, scenes=1))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0) as coord, \
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0, pipeline=GeneratePipeline(cfg)) as coord, \
             zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
         victim = spawn_worker(endpoint, "victim", "--handler", "simulate=e2e_handlers:sleeps")
         wait_for(lambda: coord.table.get("simulate-000000").state == "leased", 60, "the job leased", poll_s=0.01)
@@ -526,7 +528,7 @@ def test_a_claim_whose_reply_was_lost_is_handed_again(tmp_path):
 
     cfg = load_config(write_config(tmp_path, scenes=4))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0) as coord, \
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0, pipeline=GeneratePipeline(cfg)) as coord, \
             zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
         run = coord.run
         tokens = [s.liveliness().declare_token(keys.alive(run, "simulate", w)) for w in ("a", "b")]
@@ -563,7 +565,7 @@ def test_batched_claims_and_results(tmp_path):
 
     cfg = load_config(write_config(tmp_path, scenes=5))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0) as coord, \
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=30.0, pipeline=GeneratePipeline(cfg)) as coord, \
             zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
         run = coord.run
 

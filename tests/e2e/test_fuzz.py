@@ -23,9 +23,10 @@ from hypothesis import HealthCheck, Phase, Verbosity, given, settings
 from hypothesis import strategies as st
 
 from factory.coordinator import MAX_CLAIM_BYTES, MAX_JOBS_PER_CLAIM, MAX_LEASE_BYTES, Coordinator
+from factory.pipelines.generate import GeneratePipeline
 from factory.queue import keys
 from factory.queue.session import make_config, payload_bytes
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from factory.store.reader import iter_messages
 from schemas import physim_pb2 as pbm
 
@@ -482,7 +483,7 @@ def test_fuzzed_messages_on_every_key_are_refused_counted_and_harmless(tmp_path,
     cfg = load_config(write_config(tmp_path, scenes=2))
     endpoint = free_endpoint()
     t_start = time.perf_counter()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=300.0, max_payload_bytes=MAX_RESULT_BYTES) as coord, \
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=300.0, max_payload_bytes=MAX_RESULT_BYTES, pipeline=GeneratePipeline(cfg)) as coord, \
             zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
         run = coord.run
         kinds = list(coord.pipeline.kinds)
@@ -617,7 +618,7 @@ def test_fuzzed_messages_on_every_key_are_refused_counted_and_harmless(tmp_path,
 def test_store_reads_of_odd_numbers_get_an_error_reply(tmp_path):
     cfg = load_config(write_config(tmp_path, scenes=2))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint]) as coord, \
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], pipeline=GeneratePipeline(cfg)) as coord, \
             zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
         run = coord.run
         odd = {"superscript scene": keys.store_read(run, "scene", "\u00b2"), "scene 2**32": keys.store_read(run, "scene", str(2**32)),
@@ -636,7 +637,7 @@ def test_store_reads_of_odd_numbers_get_an_error_reply(tmp_path):
 def test_a_result_with_an_unknown_status_is_refused_and_counted(tmp_path):
     cfg = load_config(write_config(tmp_path, scenes=2))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint]) as coord, \
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], pipeline=GeneratePipeline(cfg)) as coord, \
             zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
         forged = pbm.Result(job_id="simulate-000001", worker_id="mallory", status=7)  # type: ignore[arg-type]
         replies = [r for r in s.get(keys.result(coord.run, forged.job_id), payload=forged.SerializeToString(), timeout=5.0)
@@ -652,7 +653,7 @@ def test_a_batch_the_coordinator_fails_on_stores_nothing_twice(tmp_path):
 
     cfg = load_config(write_config(tmp_path, scenes=2))
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=60.0) as coord, \
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], lease_s=60.0, pipeline=GeneratePipeline(cfg)) as coord, \
             zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
         run = coord.run
 

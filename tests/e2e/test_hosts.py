@@ -19,7 +19,8 @@ from conftest import ROOT
 from factory_helpers import dataset, env, factory, free_endpoint, last_json, mesh_folder_config, wait_for
 
 from factory.coordinator import Coordinator
-from factory.scene.config import load_config
+from factory.pipelines.generate import GeneratePipeline
+from factory.scene.load import load_config
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or not shutil.which("ip") or not shutil.which("unshare"),
                                 reason="needs root, ip (netns, veth) and unshare")
@@ -69,7 +70,7 @@ def _in(ns: str, *cmd: str, cache: Path | None = None, hide: Path | None = None,
 def _reference(tmp_path: Path, cfg) -> dict:  # type: ignore[no-untyped-def]
     """The same configuration, one local worker on loopback, no security."""
     endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path / "reference", listen=[endpoint]) as coord:
+    with Coordinator(cfg, tmp_path / "reference", listen=[endpoint], pipeline=GeneratePipeline(cfg)) as coord:
         e = env()
         e["PHYSIM_CACHE"] = str(tmp_path / "ref-cache")
         w = subprocess.Popen([sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--exit-when-done"],

@@ -16,7 +16,7 @@ from factory_helpers import factory, free_endpoint, last_json, spawn_worker, wai
 from factory.coordinator import Coordinator
 from factory.experiments.importers import import_apc
 from factory.pipelines.label import LabelPipeline, LabelSpec, label_config
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages, read_metadata
 

@@ -13,7 +13,7 @@ from factory_helpers import dataset, factory, free_endpoint, last_json, spawn_wo
 from factory.coordinator import Coordinator
 from factory.errors import ConfigError
 from factory.pipelines.generate import make_pipeline
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages, read_metadata
 

@@ -12,7 +12,7 @@ from factory_helpers import dataset, free_endpoint, spawn_worker, write_config
 
 from factory.coordinator import Coordinator
 from factory.pipelines.generate import make_pipeline
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from factory.store.dataset import read_views
 from factory.store.messages import decode_rgb, decode_u16
 from factory.store.reader import iter_messages, read_metadata

@@ -11,7 +11,7 @@ from conftest import ROOT
 from factory_helpers import factory, last_json
 
 from factory.pipelines.generate import generator_config
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages
 from schemas import physim_pb2 as pbm

@@ -56,7 +56,7 @@ def test_self_learn_smoke_run(captures: tuple[Path, Path, Path], tmp_path: Path)
 def _attachments(run: Path) -> list[str]:
     from mcap.reader import NonSeekingReader
 
-    from factory.store.reader import shards
+    from factory.store.layout import shards
 
     names = []
     for p in shards(run):

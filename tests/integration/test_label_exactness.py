@@ -14,7 +14,7 @@ from conftest import ROOT
 from factory.backends.physics.settle import settle
 from factory.geometry.labels import OCCLUSION_ERODE_PX, amodal_box, mask_box, project_mesh
 from factory.geometry.transforms import invert
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from factory.scene.meshes import prepare_asset
 
 

@@ -30,7 +30,7 @@ from factory.errors import ConfigError
 from factory.geometry.camera import project_points
 from factory.geometry.surface import support_region
 from factory.geometry.transforms import invert, make_transform, matrix_to_pose, pose_to_matrix, transform_points
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from factory.scene.meshes import prepare_asset
 from factory.store.messages import objects_from_proto, scene_to_proto
 from schemas import physim_pb2 as pbm
@@ -162,7 +162,7 @@ def test_cameras_come_from_forward_kinematics_and_see_the_objects(cfg, steps):
 RERUN_SCRIPT = """
 import hashlib, sys
 sys.path.insert(0, {root!r})
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from schemas import physim_pb2 as pbm
 from factory.backends.physics.arm import reconfigure
 cfg = load_config({path!r}, overrides={overrides!r})

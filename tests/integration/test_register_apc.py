@@ -14,7 +14,7 @@ from conftest import ROOT
 from factory.experiments.importers import import_apc
 from factory.geometry.labels import box_iou
 from factory.geometry.registration import RegisterParams, params_from_json
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import read_metadata
 

@@ -31,7 +31,7 @@ from factory.experiments.table3 import (
 from factory.geometry.labels import box_iou
 from factory.geometry.registration import METHODS, RegisterParams, pose_success
 from factory.geometry.transforms import make_transform
-from factory.scene.config import load_config
+from factory.scene.load import load_config
 from schemas import physim_pb2 as pbm
 
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}

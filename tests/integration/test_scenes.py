@@ -15,13 +15,14 @@ import pytest
 import trimesh
 from conftest import ROOT, table_config
 
-from factory.backends.physics.settle import PlacedObject, build_world, settle
+from factory.backends.physics.settle import build_world, settle
 from factory.geometry.camera import backproject_depth
 from factory.geometry.labels import project_mesh
 from factory.geometry.sampling import LightingRanges, rng_for, sample_light
 from factory.geometry.transforms import make_transform, transform_points
-from factory.scene.config import parse_config
+from factory.scene.load import parse_config
 from factory.scene.meshes import prepare_asset
+from factory.scene.state import PlacedObject
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +181,7 @@ def test_tiny_renderer_fallback_labels_agree(cfg, scenes, renderer):
 DETERMINISM_SCRIPT = """
 import hashlib, json, sys
 sys.path.insert(0, {root!r})
-from factory.scene.config import parse_config
+from factory.scene.load import parse_config
 from factory.backends.render.renderer import Renderer
 from factory.backends.physics.settle import settle
 cfg = parse_config(json.loads({cfg!r}))
@@ -212,7 +213,7 @@ def test_same_seed_in_two_processes_is_byte_identical():
 
 
 def test_shelf_bin_scene_from_real_calibration(shared_data, renderer):
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     cfg = load_config(ROOT / "examples" / "apc_shelf.toml")
     scene = settle(cfg, 0)
@@ -255,7 +256,7 @@ def test_piles_touch_and_nothing_is_lost(shared_data, renderer):
     settle: objects that touch and occlude in most scenes, re-dropped when something falls off,
     so no object is lost. Every pile comes to rest before the step bound (the LM-O models'
     flickering contacts kept a quarter of them moving to it under an instantaneous-velocity test)."""
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     cfg = load_config(ROOT / "examples" / "lmo.toml")
     lost, touching, visib = 0, 0, []
@@ -304,7 +305,7 @@ def test_rest_is_judged_by_the_pose_change_over_a_window(cfg):
 
 
 def test_solver_iterations_reach_pybullet():
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     for name, want in (("tabletop", 10), ("apc_shelf", 50)):
         cfg = load_config(ROOT / "examples" / f"{name}.toml", validate_meshes=False)
@@ -338,7 +339,7 @@ def test_vhacd_collision_of_a_millimetre_model_has_its_real_size(shared_data):
     from dataclasses import replace as dc_replace
 
     from factory.backends.physics.bodies import create_object
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     cfg = load_config(ROOT / "examples" / "lmo.toml")
     duck = next(o for o in cfg.objects if o.name == "duck")

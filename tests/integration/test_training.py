@@ -17,7 +17,7 @@ from factory.backends.detector.data import LocalRun, RemoteRun  # noqa: E402
 from factory.backends.detector.engine import TrainConfig, evaluate, latest_checkpoint, load_model, train  # noqa: E402
 from factory.backends.detector.model import build_detector  # noqa: E402
 from factory.errors import Fatal  # noqa: E402
-from factory.scene.config import load_config  # noqa: E402
+from factory.scene.load import load_config  # noqa: E402
 from factory.store.dataset import read_views  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -99,11 +99,13 @@ def test_train_worker_reads_through_the_store_api(runs, tmp_path):
     import zenoh
 
     from factory.coordinator import Coordinator
+    from factory.pipelines.generate import GeneratePipeline
     from factory.queue.session import make_config
 
     cfg_path = train_config(tmp_path, "heldout", 202, 8)
     endpoint = free_endpoint()
-    with Coordinator(load_config(cfg_path), runs, listen=[endpoint]) as coord:
+    cfg = load_config(cfg_path)
+    with Coordinator(cfg, runs, listen=[endpoint], pipeline=GeneratePipeline(cfg)) as coord:
         assert coord.is_done()
         with zenoh.open(make_config(mode="client", connect=[endpoint])) as s:
             remote = RemoteRun(s, "heldout")

@@ -13,7 +13,8 @@ from scipy.spatial.transform import Rotation
 from factory.errors import ConfigError
 from factory.geometry.sampling import rng_for, sample_object_rotation, sample_rotation
 from factory.geometry.textures import KINDS, background_fill, procedural_texture
-from factory.scene.config import SceneConfig, parse_config
+from factory.scene.load import parse_config
+from factory.scene.spec import SceneConfig
 
 
 def test_upright_rotations_keep_model_z_up_within_the_tilt():

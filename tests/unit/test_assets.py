@@ -5,8 +5,9 @@ import pytest
 import trimesh
 
 from factory.errors import AssetError
-from factory.scene.config import ObjectSpec, builtin_object
+from factory.scene.builtins import builtin_object
 from factory.scene.meshes import load_mesh, prepare_asset
+from factory.scene.spec import ObjectSpec
 
 
 def _spec(path: Path, scale: float = 1.0) -> ObjectSpec:

@@ -6,7 +6,9 @@ import pytest
 from conftest import ROOT, table_config
 
 from factory.errors import ConfigError
-from factory.scene.config import SceneConfig, load_config, parse_config, read_apc_cam_info
+from factory.scene.cameras import read_apc_cam_info
+from factory.scene.load import load_config, parse_config
+from factory.scene.spec import SceneConfig
 
 
 def test_round_trips_through_json():

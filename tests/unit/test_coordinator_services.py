@@ -24,11 +24,12 @@ from factory.coordinator.results import ResultService
 from factory.coordinator.status import StatusService
 from factory.coordinator.store_service import StoreReadService, serve_queries
 from factory.errors import ConfigError
-from factory.pipelines.generate import Accepted, NoopPipeline
+from factory.pipelines.base import Accepted
+from factory.pipelines.generate import GeneratePipeline, NoopPipeline
 from factory.queue import keys
 from factory.queue.blobs import AssetService
 from factory.queue.jobs import DONE, FAILED, LEASED, QUEUED, JobTable, NewJob
-from factory.scene.config import parse_config
+from factory.scene.load import parse_config
 from factory.store.reader import iter_messages
 from factory.store.writer import ShardWriter
 from schemas import physim_pb2 as pbm
@@ -567,10 +568,10 @@ def test_the_coordinator_wires_one_table_and_shares_its_settings(tmp_path: Path)
         assert (coord.claims.lease_s, coord.liveness.lease_s, coord.results.max_payload_bytes) == (60.0, 60.0, 1000)
         coord.liveness.on_alive(Query(keys.alive("wired", KIND, "w"), kind=zenoh.SampleKind.PUT))
         assert coord.workers == {"w": {KIND}} and coord.unserved_kinds() == []
-        assert coord._claim_for("w", KIND).job.lease_s == 60.0
+        assert coord.claims.claim_for("w", KIND).job.lease_s == 60.0
         coord.results.state.halt("the store failed: test")
         assert coord.stopped == "the store failed: test" and coord.status()["stopped"] == coord.stopped
-        assert coord._claim_for("w", KIND).reason == "stopped: the store failed: test"
+        assert coord.claims.claim_for("w", KIND).reason == "stopped: the store failed: test"
         assert not coord.wait(timeout_s=1)
     finally:
         coord.close()
@@ -612,7 +613,7 @@ def test_a_restart_after_a_durable_but_unrecorded_scene_completes_it(tmp_path: P
     from factory.store.messages import scene_to_proto
 
     cfg = parse_config(table_config(num_scenes=2))
-    first = Coordinator(cfg, tmp_path, listen=[])
+    first = Coordinator(cfg, tmp_path, listen=[], pipeline=GeneratePipeline(cfg))
     row = first.table.claim("simulate", "w", 30.0)
     assert row is not None
     accepted = first.pipeline.accept(row, scene_to_proto(settle(cfg, row.index), seed=cfg.seed).SerializeToString())
@@ -622,7 +623,7 @@ def test_a_restart_after_a_durable_but_unrecorded_scene_completes_it(tmp_path: P
                                                      worker_id="w"), accepted.log_time_ns)
     first.writer.commit()  # durable; the process dies before table.complete (the shard is left unfinished)
     first.table.close()
-    again = Coordinator(cfg, tmp_path, listen=[])
+    again = Coordinator(cfg, tmp_path, listen=[], pipeline=GeneratePipeline(cfg))
     try:
         assert again.table.get(row.job_id).state == DONE
         assert again.table.get("render-000000").state == QUEUED

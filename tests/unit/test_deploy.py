@@ -684,7 +684,7 @@ def test_k8s_coordinator_statefulset() -> None:
 
 
 def test_k8s_configmap_scene_configuration_is_valid(tmp_path: Path) -> None:
-    from factory.scene.config import load_config
+    from factory.scene.load import load_config
 
     cm = _objects()[("ConfigMap", "physim-config")]
     (tmp_path / "run.toml").write_text(cm["data"]["run.toml"])

@@ -22,12 +22,14 @@ LAYERS: tuple[tuple[str, int], ...] = (
     ("factory.backends", 4),
     ("factory.handlers", 5), ("factory.pipelines", 5),
     ("factory.experiments", 6),
-    ("factory.cli", 7), ("factory", 7),
+    ("factory.cli", 7),
+    ("factory", 0),  # the package itself: its version
 )
 # heavy native libraries and the only layers that may import them
+# (open3d also decimates render meshes when a model is prepared, lazily, in scene.meshes)
 NATIVE = {"pybullet": ("factory.backends.physics", "factory.backends.render"),
           "torch": ("factory.backends.detector",), "torchvision": ("factory.backends.detector",),
-          "open3d": ("factory.backends.register",), "bpy": ("factory.backends.render",)}
+          "open3d": ("factory.backends.register", "factory.scene.meshes"), "bpy": ("factory.backends.render",)}
 
 
 def module_name(path: Path) -> str:
@@ -128,3 +130,29 @@ def test_every_module_says_what_it_is_for() -> None:
     missing = [name for name, path in modules().items()
                if path.stat().st_size and not ast.get_docstring(ast.parse(path.read_text()))]
     assert not missing, "modules without a docstring: " + ", ".join(missing)
+
+
+def closure(start: str, g: dict[str, set[str]]) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo.extend(g.get(m, ()))
+    return seen
+
+
+def test_workers_load_only_their_own_engines() -> None:
+    """A train or register worker never loads pybullet, nor a simulate or render worker torch;
+    the coordinator loads neither (lazy imports counted: an upper bound)."""
+    g = graph()
+    wrong = {
+        "factory.handlers.train": {"pybullet", "open3d"},
+        "factory.handlers.register": {"pybullet"},
+        "factory.handlers.simulate": {"torch", "torchvision"},
+        "factory.handlers.render": {"torch", "torchvision"},
+        "factory.coordinator.core": {"pybullet", "torch", "torchvision"},  # open3d: scene.meshes, see NATIVE
+        "factory.queue.worker": {"pybullet", "torch", "torchvision", "open3d"},
+    }
+    found = {m: sorted(closure(m, g) & libs) for m, libs in wrong.items() if closure(m, g) & libs}
+    assert not found, found

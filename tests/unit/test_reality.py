@@ -14,7 +14,8 @@ from conftest import table_config
 from factory.backends.render.reality import apply_reality, depth_edge_band, motion_kernel
 from factory.errors import ConfigError
 from factory.pipelines.generate import GENERATORS, generator_config
-from factory.scene.config import RealitySettings, SceneConfig, parse_config
+from factory.scene.load import parse_config
+from factory.scene.spec import RealitySettings, SceneConfig
 
 H, W = 96, 128
 # every effect off: the identity up to rounding, so one effect at a time can be switched on

@@ -10,7 +10,7 @@ from factory.errors import ConfigError
 from factory.geometry.reference import camera_for_reference, camera_is_plausible, matches_reference, solve_rig
 from factory.geometry.transforms import invert, look_at, make_transform
 from factory.metrics import bootstrap_difference
-from factory.scene.config import bop_camera_samples
+from factory.scene.cameras import bop_camera_samples
 
 
 def _pose(rng: np.random.Generator, t: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from factory.store.reader import is_complete, iter_messages, read_metadata, recover_shard, shards
+from factory.store.layout import is_complete, shards
+from factory.store.reader import iter_messages, read_metadata, recover_shard
 from factory.store.writer import ShardWriter
 from schemas import physim_pb2 as pbm
 

@@ -19,7 +19,8 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from factory.store import index
 from factory.store.dataset import read_index, read_scenes, read_view, read_views
 from factory.store.index import INDEX_NAME, open_index
-from factory.store.reader import is_complete, iter_messages, recover_shard, shards
+from factory.store.layout import is_complete, shards
+from factory.store.reader import iter_messages, recover_shard
 from factory.store.writer import ShardWriter
 from schemas import physim_pb2 as pbm
 

@@ -22,13 +22,15 @@ import pybullet_data
 from scipy.spatial.transform import Rotation, Slerp
 
 from factory.backends.physics.bodies import object_pose
-from factory.backends.physics.settle import PlacedObject, RestCheck, build_world
+from factory.backends.physics.settle import RestCheck, build_world
 from factory.errors import ConfigError, FactoryError
 from factory.geometry.sampling import STAGE_RECONFIGURE, rng_for
 from factory.geometry.surface import support_region
 from factory.geometry.transforms import invert, make_transform, matrix_to_pose, pose_to_matrix, transform_points
-from factory.scene.config import SceneConfig, check_cameras_see_surface
+from factory.scene.cameras import check_cameras_see_surface
 from factory.scene.meshes import PreparedAsset, prepare_asset
+from factory.scene.spec import SceneConfig
+from factory.scene.state import PlacedObject
 from factory.store.messages import objects_from_proto
 from schemas import physim_pb2 as pbm
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 import pybullet as pb
 
@@ -11,28 +9,9 @@ from factory.backends.physics.bodies import create_object, create_surface, objec
 from factory.geometry.sampling import STAGE_SIMULATE, rng_for, sample_drop_position, sample_object_rotation
 from factory.geometry.surface import inner_height, support_region
 from factory.geometry.transforms import invert, pose_to_matrix, transform_points
-from factory.scene.config import ObjectSpec, PhysicsSettings, SceneConfig
 from factory.scene.meshes import PreparedAsset, prepare_asset
-
-
-@dataclass(frozen=True)
-class PlacedObject:
-    instance_id: int
-    asset: str
-    class_name: str
-    class_id: int
-    T_world_obj: np.ndarray
-
-
-@dataclass(frozen=True)
-class SettledScene:
-    scene_index: int
-    objects: tuple[PlacedObject, ...]
-    dropped: tuple[tuple[str, str], ...]  # (asset, reason)
-    settle_steps: int
-    settled: bool
-    T_world_surface: np.ndarray
-    initial: tuple[np.ndarray, ...] = field(default=(), compare=False)
+from factory.scene.spec import ObjectSpec, PhysicsSettings, SceneConfig
+from factory.scene.state import PlacedObject, SettledScene
 
 
 def choose_objects(cfg: SceneConfig, rng: np.random.Generator) -> list[int]:

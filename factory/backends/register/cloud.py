@@ -115,7 +115,7 @@ def clean(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return pts[labels == biggest]
 
 
-def finish(cloud: np.ndarray, env: Environment, *, voxel_m: float, raw: int, seed: int = 0) -> tuple[np.ndarray, CloudStats]:
+def finish(cloud: np.ndarray, env: Environment, *, voxel_m: float, raw: int) -> tuple[np.ndarray, CloudStats]:
     """An object's box-consistent points cleaned with the environment: surface bounds, the
     empty-surface scan, a voxel grid, k-NN outliers, the largest cluster."""
     n_consistent = len(cloud)

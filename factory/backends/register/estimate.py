@@ -85,7 +85,7 @@ def object_clouds(regs: dict[str, Registration], views: dict[int, View], boxes: 
     kept = exclusive(fused, {c: geo[c] for c in fused})
     out: dict[str, tuple[np.ndarray, CloudStats | None]] = {c: (np.zeros((0, 3)), None) for c in regs}
     for c, pts in kept.items():
-        out[c] = finish(pts, env, voxel_m=params.voxel_m, raw=len(fused[c][0]), seed=params.seed)
+        out[c] = finish(pts, env, voxel_m=params.voxel_m, raw=len(fused[c][0]))
     return out
 
 

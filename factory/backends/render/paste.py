@@ -8,12 +8,13 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from factory.backends.physics.settle import PlacedObject
 from factory.backends.render.renderer import Renderer
 from factory.geometry.labels import mask_box
 from factory.geometry.sampling import STAGE_UNIFORM, LightingRanges, rng_for, sample_light, sample_rotation, sample_shell_poses
 from factory.geometry.transforms import pose_to_matrix
-from factory.scene.config import SceneConfig, scene_camera_poses
+from factory.scene.cameras import scene_camera_poses
+from factory.scene.spec import SceneConfig
+from factory.scene.state import PlacedObject
 from factory.store.messages import encode_png, light_to_proto
 from schemas import physim_pb2 as pbm
 

@@ -15,11 +15,12 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from factory.backends.physics.settle import PlacedObject
-from factory.backends.render.renderer import Renderer, ViewRender
+from factory.backends.render.renderer import Renderer
 from factory.geometry.noise import noisy_depth
 from factory.geometry.sampling import STAGE_REALITY, LightingRanges, rng_for, sample_light
-from factory.scene.config import RealitySettings, SceneConfig, scene_camera_poses
+from factory.scene.cameras import scene_camera_poses
+from factory.scene.spec import RealitySettings, SceneConfig
+from factory.scene.state import PlacedObject, ViewRender
 
 Look = tuple[float, float, float]  # hue shift deg, saturation gain, value gain
 

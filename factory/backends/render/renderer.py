@@ -7,7 +7,6 @@ import hashlib
 import logging
 import os
 import pkgutil
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -15,33 +14,20 @@ import numpy as np
 import pybullet as pb
 
 from factory.backends.physics.bodies import create_object, create_surface, quiet_native_stdout, set_object_pose
-from factory.backends.physics.settle import PlacedObject
 from factory.geometry.camera import gl_projection, gl_view, linearize_depth, to_gl_list
-from factory.geometry.labels import ObjectViewLabel, label_object
+from factory.geometry.labels import label_object
 from factory.geometry.noise import jitter_color, noisy_depth
 from factory.geometry.sampling import STAGE_RENDER, STAGE_TEXTURE_POOL, STAGE_TEXTURES, Light, rng_for, sample_light
 from factory.geometry.surface import SurfaceSpec, surface_boxes
 from factory.geometry.textures import background_fill, procedural_texture
-from factory.scene.config import SceneConfig, scene_camera_poses
+from factory.scene.cameras import scene_camera_poses
 from factory.scene.meshes import cache_dir, extreme_vertices, label_raster_mesh, prepare_asset, render_visual_obj
+from factory.scene.spec import SceneConfig
+from factory.scene.state import PlacedObject, ViewRender
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class ViewRender:
-    view_index: int
-    rgb: np.ndarray  # HxWx3 uint8
-    depth_mm: np.ndarray  # HxW uint16, 0 = no depth
-    mask: np.ndarray  # HxW uint16 instance ids, 0 = background or surface
-    labels: tuple[ObjectViewLabel, ...]
-    light: Light
-    T_world_cam: np.ndarray
-    renderer: str
-    # the renderer's segmentation (pybullet body per pixel, -1 = nothing) and the body of each
-    # object of the scene in order: for checks of the labels, not part of the output
-    seg: np.ndarray | None = field(default=None, compare=False, repr=False)
-    bodies: tuple[int, ...] = field(default=(), compare=False, repr=False)
 
 
 PARKED = [0.0, 0.0, -1000.0]  # far outside every view frustum

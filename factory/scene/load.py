@@ -7,266 +7,37 @@ it can travel inside jobs and be stored as run metadata.
 
 from __future__ import annotations
 
-import json
 import tomllib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from factory.errors import ConfigError
-from factory.geometry.camera import Intrinsics, project_points, validate_intrinsics
-from factory.geometry.sampling import STAGE_CAMERAS, LightingRanges, rng_for, sample_shell_poses
-from factory.geometry.surface import SURFACE_KINDS, SurfaceSpec, support_region
-from factory.geometry.transforms import invert, look_at, make_transform, transform_points
-
-MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb")
-
-
-@dataclass(frozen=True)
-class ObjectSpec:
-    name: str
-    path: str
-    class_name: str
-    scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    density_kg_m3: float = 400.0
-    mass_kg: float | None = None
-    collision: str = "auto"  # auto | hull | vhacd | a path to a convex decomposition OBJ
-    color: tuple[float, float, float, float] | None = None
-    # (name relative to the mesh's folder, sha256) of the mesh first, then what it references:
-    # how jobs name the files (factory.queue.blobs); filled when the config is loaded
-    files: tuple[tuple[str, str], ...] = ()
-
-
-@dataclass(frozen=True)
-class SceneSampling:
-    objects_min: int = 3
-    objects_max: int = 6
-    drop_height_m: float = 0.08
-    placement: str = "drop"  # drop: fixed z above the surface; place: resting height
-    margin_m: float = 0.03
-    min_visible_fraction: float = 0.1
-    min_visible_px: int = 100
-    drop_region_m: tuple[float, float] | None = None  # x, y size of a centred drop area (piles); None: whole surface
-    redrops: int = 0  # times an object that fell off the surface is dropped again onto the pile
-    # share of objects dropped standing on their model base (model z up, any yaw, tilted by at
-    # most upright_tilt_deg), as objects stand on a desk; the rest get uniform SO(3) rotations
-    upright_fraction: float = 0.0
-    upright_tilt_deg: float = 10.0
-
-
-@dataclass(frozen=True)
-class PhysicsSettings:
-    timestep_hz: float = 240.0
-    solver_iterations: int = 10  # Bullet's own default; pybullet's 50 doubled the settling time
-    max_steps: int = 2400
-    check_every: int = 12
-    settled_checks: int = 3
-    linear_tol_m_s: float = 0.005
-    angular_tol_rad_s: float = 0.05
-    damping: float = 0.3
-    friction: float = 0.8
-
-
-@dataclass(frozen=True)
-class RenderSettings:
-    backend: str = "auto"  # auto | egl | tiny
-    depth_noise: bool = False
-    color_jitter: bool = False
-    shadows: bool = True
-    # appearance randomisation: a procedural texture on the surface per scene and behind the
-    # scene per view, drawn from a pool of texture_pool textures made from the run's seed
-    textures: bool = False
-    texture_pool: int = 32
-    # labels: the visible fraction's silhouette raster uses a decimated model whose surface
-    # stays within this distance of the model's (0: always the full model); amodal boxes and
-    # visible masks never depend on it
-    label_mesh_tolerance_mm: float = 0.3
-    # pixels: a dense vertex-coloured model is drawn by a decimation whose surface stays within
-    # this distance of the model's (0: always the full model); labels' amodal boxes still come
-    # from the full model
-    render_mesh_tolerance_mm: float = 0.5
-
-
-@dataclass(frozen=True)
-class RealitySettings:
-    """The domain gap of the `reality` generator's captures: another lighting model, other object
-    colours, colour shifts, blur, sensor noise, depth noise and edge dropouts. Appearance only:
-    poses, boxes and masks stay the exact ground truth. `enabled` is set by the generator, not
-    by the `[reality]` table, which only tunes the gap."""
-
-    enabled: bool = False
-    rgb_renderer: str = "tiny"  # tiny: RGB by TinyRenderer (its own shading); same: the label renderer
-    light_elevation_deg: tuple[float, float] = (15.0, 60.0)
-    light_temperature_k: tuple[float, float] = (2700.0, 10000.0)
-    light_intensity: tuple[float, float] = (0.7, 1.5)
-    light_ambient: tuple[float, float] = (0.15, 0.5)
-    light_diffuse: tuple[float, float] = (0.5, 1.0)
-    light_specular: tuple[float, float] = (0.3, 0.9)
-    hue_shift_deg: float = 15.0  # per class: hue moved by U(-h, h) degrees (the real object's colour)
-    saturation_gain: tuple[float, float] = (0.7, 1.3)  # per class
-    value_gain: tuple[float, float] = (0.75, 1.25)  # per class
-    color_gain: tuple[float, float] = (0.85, 1.15)  # per image and channel (white balance)
-    gamma: tuple[float, float] = (0.8, 1.25)  # per image
-    blur_sigma_px: tuple[float, float] = (0.3, 1.0)  # Gaussian (defocus) per image
-    motion_blur_px: tuple[float, float] = (0.0, 3.0)  # length of a straight motion kernel, random angle
-    noise_std: float = 3.0  # sensor noise, grey levels of 255
-    depth_noise_mm: float = 1.5  # at 0 m, growing with depth squared by depth_noise_per_m2_mm
-    depth_noise_per_m2_mm: float = 2.5
-    edge_jump_mm: float = 20.0  # a depth step between neighbours above this is an edge
-    edge_dropout_px: int = 2  # pixels within this distance of an edge may lose their depth
-    edge_dropout: float = 0.6  # probability that they do
-
-
-@dataclass(frozen=True)
-class Distractors:
-    """Unlabelled clutter dropped with the objects: pybullet_data's random shapes, each with a
-    seeded size and colour. They take part in the physics and occlude, but get no labels (their
-    pixels are background in the masks)."""
-
-    count: tuple[int, int] = (0, 0)  # per scene
-    specs: tuple[ObjectSpec, ...] = ()
-
-    @property
-    def enabled(self) -> bool:
-        return self.count[1] > 0 and bool(self.specs)
-
-
-@dataclass(frozen=True)
-class CameraShell:
-    count: int
-    radius_m: tuple[float, float]
-    elevation_deg: tuple[float, float]
-    azimuth_deg: tuple[float, float]
-    target: tuple[float, float, float]
-    per_scene: bool = False
-    # (distance m, elevation deg) pairs measured on real frames: when given, each camera draws
-    # one pair (radius_m / elevation_deg are then only their bounds); see `from_bop_scene`.
-    samples: tuple[tuple[float, float], ...] = ()
-    target_jitter_m: float = 0.0
-
-
-@dataclass(frozen=True)
-class SceneConfig:
-    name: str
-    seed: int
-    num_scenes: int
-    objects: tuple[ObjectSpec, ...]
-    surface: SurfaceSpec
-    intrinsics: Intrinsics
-    cameras: tuple[tuple[float, ...], ...]  # T_world_cam, 4x4 row-major, OpenCV convention
-    scene: SceneSampling = field(default_factory=SceneSampling)
-    physics: PhysicsSettings = field(default_factory=PhysicsSettings)
-    lighting: LightingRanges = field(default_factory=LightingRanges)
-    render: RenderSettings = field(default_factory=RenderSettings)
-    reality: RealitySettings = field(default_factory=RealitySettings)
-    shell: CameraShell | None = None
-    source: str = "<memory>"
-    distractors: Distractors = field(default_factory=Distractors)
-
-    def spec(self, asset: str) -> ObjectSpec | None:
-        """The object or distractor spec of an asset name."""
-        for o in self.objects:
-            if o.name == asset:
-                return o
-        return next((o for o in self.distractors.specs if o.name == asset), None)
-
-    @property
-    def asset_names(self) -> set[str]:
-        return {o.name for o in self.objects} | {o.name for o in self.distractors.specs}
-
-    @property
-    def class_names(self) -> list[str]:
-        """Class names in id order (class id = index + 1)."""
-        names: list[str] = []
-        for obj in self.objects:
-            if obj.class_name not in names:
-                names.append(obj.class_name)
-        return names
-
-    def class_id(self, class_name: str) -> int:
-        return self.class_names.index(class_name) + 1
-
-    def camera_poses(self) -> list[np.ndarray]:
-        return [np.asarray(T, float).reshape(4, 4) for T in self.cameras]
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @staticmethod
-    def from_json(text: str) -> SceneConfig:
-        d = json.loads(text)
-        return SceneConfig(
-            name=d["name"],
-            seed=d["seed"],
-            num_scenes=d["num_scenes"],
-            objects=tuple(_object_spec(o) for o in d["objects"]),
-            surface=_tuplify(SurfaceSpec, d["surface"]),
-            intrinsics=Intrinsics(**d["intrinsics"]),
-            cameras=tuple(tuple(c) for c in d["cameras"]),
-            scene=SceneSampling(**d["scene"]),
-            physics=PhysicsSettings(**d["physics"]),
-            lighting=_tuplify(LightingRanges, d["lighting"]),
-            render=RenderSettings(**d["render"]),
-            reality=_tuplify(RealitySettings, d["reality"]) if "reality" in d else RealitySettings(),
-            shell=_tuplify(CameraShell, d["shell"]) if d.get("shell") else None,
-            source=d.get("source", "<json>"),
-            distractors=Distractors(count=tuple(d["distractors"]["count"]),
-                                    specs=tuple(_object_spec(o) for o in d["distractors"]["specs"]))
-            if "distractors" in d else Distractors(),
-        )
-
-
-def _object_spec(d: dict[str, Any]) -> ObjectSpec:
-    spec = _tuplify(ObjectSpec, d)
-    return replace(spec, files=tuple(tuple(f) for f in spec.files))
-
-
-def _tuplify(cls: Any, d: dict[str, Any]) -> Any:
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
+from factory.geometry.camera import Intrinsics, validate_intrinsics
+from factory.geometry.sampling import LightingRanges
+from factory.geometry.surface import SURFACE_KINDS, SurfaceSpec
+from factory.geometry.transforms import look_at, make_transform
+from factory.scene.builtins import RANDOM_SHAPES, builtin_object
+from factory.scene.cameras import bop_camera_samples, check_cameras_see_surface, read_apc_cam_info, read_json, shell_poses
+from factory.scene.spec import (
+    MESH_SUFFIXES,
+    CameraShell,
+    Distractors,
+    ObjectSpec,
+    PhysicsSettings,
+    RealitySettings,
+    RenderSettings,
+    SceneConfig,
+    SceneSampling,
+)
 
 # ---------------------------------------------------------------------------------------------
 # Built-in objects (pybullet_data): no files needed, for the embedded demo.
 
-BUILTINS: dict[str, dict[str, Any]] = {
-    "duck": {"file": "duck.obj", "scale": 0.05, "collision": "duck_vhacd.obj", "mass": 0.08},
-    "teddy": {"file": "teddy2_VHACD_CHs.obj", "scale": 0.1, "collision": "teddy2_VHACD_CHs.obj", "mass": 0.1,
-              "color": (0.62, 0.42, 0.25, 1.0)},
-    "mug": {"file": "objects/mug.obj", "scale": 0.8, "collision": "objects/mug_col.obj", "mass": 0.2},
-    "lego": {"file": "lego/lego.obj", "scale": 0.1, "collision": "hull", "mass": 0.05, "color": (0.85, 0.1, 0.1, 1.0)},
-    "jenga": {"file": "jenga/jenga.obj", "scale": (0.15, 0.05, 0.03), "collision": "hull", "mass": 0.05},
-    "soccerball": {"file": "soccerball.obj", "scale": 0.07, "collision": "hull", "mass": 0.1},
-    "random_000": {"file": "random_urdfs/000/000.obj", "scale": 0.012, "collision": "hull", "mass": 0.1,
-                   "color": (0.2, 0.5, 0.9, 1.0)},
-    "random_001": {"file": "random_urdfs/001/001.obj", "scale": 0.012, "collision": "hull", "mass": 0.1,
-                   "color": (0.2, 0.75, 0.3, 1.0)},
-    "random_002": {"file": "random_urdfs/002/002.obj", "scale": 0.012, "collision": "hull", "mass": 0.1,
-                   "color": (0.95, 0.75, 0.1, 1.0)},
-}
 
 
-def builtin_object(name: str, source: str = "<builtin>", fieldname: str = "builtin") -> ObjectSpec:
-    import pybullet_data  # a path only; does not load pybullet
-
-    if name not in BUILTINS:
-        raise ConfigError(source, fieldname, f"unknown built-in object {name!r}; known: {', '.join(BUILTINS)}")
-    b = BUILTINS[name]
-    root = Path(pybullet_data.getDataPath())
-    scale = b["scale"]
-    collision = b["collision"]
-    if collision not in ("hull", "vhacd", "auto"):
-        collision = str(root / collision)
-    return ObjectSpec(
-        name=name,
-        path=str(root / b["file"]),
-        class_name=name,
-        scale=tuple(scale) if isinstance(scale, tuple) else (scale, scale, scale),
-        mass_kg=b["mass"],
-        collision=collision,
-        color=b.get("color"),
-    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -479,12 +250,11 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         distractors=distractors,
     )
     check_cameras_see_surface(cfg)
-    from factory.queue.blobs import with_asset_files
+    from factory.scene.files import with_asset_files
 
     return with_asset_files(cfg)  # jobs name every file by content
 
 
-RANDOM_SHAPES = 1000  # pybullet_data/random_urdfs/000 .. 999
 
 
 def _parse_distractors(f: _Fields, seed: int) -> Distractors:
@@ -621,7 +391,7 @@ def _objects_from(src: _Fields, base_dir: Path) -> list[ObjectSpec]:
     if "bop" in src.table:
         root = _resolve_path(src.string("bop"), base_dir, src, "bop", directory=True)
         info_path = root / "models_info.json"
-        info = _read_json(root, "models_info.json", "a BOP models/ folder has one")
+        info = read_json(root, "models_info.json", "a BOP models/ folder has one")
         for key in sorted(info, key=int):
             mesh = root / f"obj_{int(key):06d}.ply"
             if not mesh.is_file():
@@ -744,103 +514,13 @@ def _parse_cameras(f: _Fields, seed: int, base_dir: Path) -> tuple[tuple[tuple[f
     return tuple(tuple(T.reshape(-1)) for T in poses), shell
 
 
-def shell_poses(shell: CameraShell, seed: int, scene_index: int) -> list[np.ndarray]:
-    """The rig of a shell: fixed per run, or re-sampled per scene when `per_scene`."""
-    rng = rng_for(seed, STAGE_CAMERAS, scene_index if shell.per_scene else 0)
-    return sample_shell_poses(rng, shell.count, shell.radius_m, shell.elevation_deg, shell.azimuth_deg, np.array(shell.target),
-                              samples=shell.samples, target_jitter_m=shell.target_jitter_m)
 
 
-def _read_json(folder: Path, name: str, why: str) -> Any:
-    path = folder / name
-    if not path.is_file():
-        raise ConfigError(str(folder), name, f"missing: {why}")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ConfigError(str(path), "<file>", f"not valid JSON: {exc}") from exc
 
 
-def bop_camera_samples(scene_dir: Path) -> tuple[tuple[float, float], ...]:
-    """(distance m, elevation deg) of the camera over the objects in every frame of a BOP scene.
-
-    The objects' centroid is the target; the resting plane's normal is the mean model z axis
-    (BOP models of table-top sets stand on their z = 0 plane, so z is up)."""
-    path = scene_dir / "scene_gt.json"
-    gt = _read_json(scene_dir, "scene_gt.json", "a BOP scene folder has one")
-    out = []
-    for frame, objs in sorted(gt.items(), key=lambda kv: int(kv[0])):
-        try:
-            t = np.array([o["cam_t_m2c"] for o in objs], float) / 1000.0
-            z = np.array([np.asarray(o["cam_R_m2c"], float).reshape(3, 3)[:, 2] for o in objs])
-        except (KeyError, ValueError) as exc:
-            raise ConfigError(str(path), frame, f"bad cam_R_m2c / cam_t_m2c: {exc}") from exc
-        if not len(objs):
-            continue
-        up = z.mean(axis=0)
-        up /= max(np.linalg.norm(up), 1e-9)
-        c = t.mean(axis=0)
-        dist = float(np.linalg.norm(c))
-        elev = float(np.degrees(np.arcsin(np.clip(-(c / dist) @ up, -1.0, 1.0))))
-        out.append((round(dist, 4), round(elev, 2)))
-    if not out:
-        raise ConfigError(str(path), "<file>", "no annotated frames")
-    return tuple(out)
 
 
-def scene_camera_poses(cfg: SceneConfig, scene_index: int) -> list[np.ndarray]:
-    if cfg.shell is not None and cfg.shell.per_scene:
-        fixed = len(cfg.cameras) - cfg.shell.count
-        return cfg.camera_poses()[:fixed] + shell_poses(cfg.shell, cfg.seed, scene_index)
-    return cfg.camera_poses()
 
 
-def check_cameras_see_surface(cfg: SceneConfig) -> None:
-    """Every camera must see some of the surface's support region."""
-    (x0, x1), (y0, y1) = support_region(cfg.surface)
-    gx, gy = np.meshgrid(np.linspace(x0, x1, 9), np.linspace(y0, y1, 9))
-    pts_surface = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
-    pts_world = transform_points(cfg.surface.T, pts_surface)
-    intr = cfg.intrinsics
-    for i, T in enumerate(cfg.camera_poses()):
-        pc = transform_points(invert(T), pts_world)
-        front = pc[:, 2] > intr.near
-        if front.any():
-            uv = project_points(intr.K, pc[front])
-            inside = (uv[:, 0] >= 0) & (uv[:, 0] < intr.width) & (uv[:, 1] >= 0) & (uv[:, 1] < intr.height)
-            if inside.any():
-                continue
-        eye = np.round(T[:3, 3], 3).tolist()
-        raise ConfigError(cfg.source, f"cameras[{i}]", f"camera at {eye} sees none of the {cfg.surface.kind} surface")
 
 
-def read_apc_cam_info(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Color intrinsics K and per-frame camera-to-world poses from an APC `cam.info.txt`."""
-    text = path.read_text().splitlines()
-    mats: dict[str, np.ndarray] = {}
-    frames: list[np.ndarray] = []
-    i = 0
-    while i < len(text):
-        line = text[i].strip()
-        if line.startswith("#"):
-            title = line.lstrip("# ").rstrip(":").strip()
-            rows = []
-            j = i + 1
-            while j < len(text) and text[j].strip() and not text[j].strip().startswith("#"):
-                rows.append([float(x) for x in text[j].split()])
-                j += 1
-            if rows:
-                m = np.asarray(rows, float)
-                if title.lower().startswith("camera-to-world"):
-                    frames.append(m)
-                else:
-                    mats[title] = m
-            i = j
-        else:
-            i += 1
-    K = next((m for t, m in mats.items() if "color" in t.lower() and "intrinsic" in t.lower()), None)
-    if K is None or K.shape != (3, 3):
-        raise ConfigError(str(path), "color intrinsics", "no 3x3 color camera intrinsics found")
-    if not frames or any(f.shape != (4, 4) for f in frames):
-        raise ConfigError(str(path), "camera-to-world", "no 4x4 per-frame camera-to-world poses found")
-    return K, frames
