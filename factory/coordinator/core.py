@@ -14,7 +14,7 @@ from typing import Any
 import zenoh
 
 from factory.coordinator.admin import AdminService
-from factory.coordinator.assets import AssetHandler
+from factory.coordinator.asset_service import AssetHandler
 from factory.coordinator.claims import ClaimService
 from factory.coordinator.common import MAX_PAYLOAD_BYTES, CoordinatorStats, Rejections, RunState, log
 from factory.coordinator.liveness import LivenessService

@@ -74,8 +74,10 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
     the evaluation (factory.backends.detector.engine.predict). `evaluate_only`: the training sets and
     detectors of an earlier Table I in `out` are evaluated again (e.g. with another `tta`); its
     generation and training rows and times are kept."""
+    from factory.backends.detector.checkpoint import load_model
     from factory.backends.detector.data import LocalRun
-    from factory.backends.detector.engine import TrainConfig, evaluate, load_model, train
+    from factory.backends.detector.engine import TrainConfig, train
+    from factory.backends.detector.evaluate import evaluate
     from factory.backends.detector.model import DEFAULT_ARCH
 
     out.mkdir(parents=True, exist_ok=True)

@@ -14,11 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from factory.geometry.registration import SUCCESS_ROT_DEG, SUCCESS_TRANS_M, Box, RegisterParams, pose_errors, pose_success
+from factory.geometry.registration import SUCCESS_ROT_DEG, SUCCESS_TRANS_M, Boxes, RegisterParams, pose_errors, pose_success
 from factory.scene.spec import SceneConfig
+from factory.store.messages import label_pose
 from schemas import physim_pb2 as pbm
 
-Boxes = dict[str, dict[int, list[Box]]]  # class -> view -> boxes (best first)
 BoxSource = Callable[["Capture"], Boxes]
 Symmetries = Mapping[str, Sequence[np.ndarray]]  # class -> T_model_model' that leave the model unchanged
 
@@ -37,15 +37,6 @@ class Capture:
     poses_world: Mapping[str, tuple[np.ndarray, ...]]
 
 
-def _T_cam_obj(o: pbm.ObjectLabel) -> np.ndarray | None:
-    if len(o.R_cam_obj) != 9 or len(o.t_cam_obj_mm) != 3:
-        return None
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(o.R_cam_obj, float).reshape(3, 3)
-    T[:3, 3] = np.asarray(o.t_cam_obj_mm, float) / 1000.0
-    return T
-
-
 def scene_poses(views: Sequence[pbm.ViewImages], classes: Sequence[str]) -> dict[str, tuple[np.ndarray, ...]]:
     """T_world_obj = T_world_cam @ T_cam_obj of every modelled instance visible in some view, taken
     from the view that sees most of it."""
@@ -53,7 +44,7 @@ def scene_poses(views: Sequence[pbm.ViewImages], classes: Sequence[str]) -> dict
     for v in views:
         T_world_cam = np.asarray(v.labels.T_world_cam, float).reshape(4, 4)
         for o in v.labels.objects:
-            T = _T_cam_obj(o)
+            T = label_pose(o)
             key = (o.class_name, o.instance_id)
             if o.class_name in classes and T is not None and o.px_count_visib > 0 and o.px_count_visib > best.get(key, (0, T))[0]:
                 best[key] = (o.px_count_visib, T_world_cam @ T)

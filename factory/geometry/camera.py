@@ -38,13 +38,15 @@ def project_points(K: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
     return (points_cam[:, :2] / z) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
 
 
+def backproject(K: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Camera-frame points (Nx3) of pixels (u, v) at depths z (the inverse of `project_points`)."""
+    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+
+
 def backproject_depth(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Camera-frame points (Nx3) of every pixel with depth > 0."""
     v, u = np.nonzero(depth_m > 0)
-    z = depth_m[v, u]
-    x = (u - K[0, 2]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    return np.stack([x, y, z], axis=1)
+    return backproject(K, u, v, depth_m[v, u])
 
 
 def gl_projection(intr: Intrinsics) -> np.ndarray:

@@ -8,10 +8,11 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from factory.geometry.camera import project_points
+from factory.geometry.camera import backproject, project_points
 from factory.geometry.transforms import invert, make_transform, rotation_angle_deg, transform_points
 
 Box = tuple[float, float, float, float]
+Boxes = dict[str, dict[int, list[Box]]]  # class -> view -> boxes (best first)
 
 @dataclass(frozen=True)
 class RegisterParams:
@@ -129,7 +130,7 @@ def box_depth_points(depth_m: np.ndarray, K: np.ndarray, box: Box, depth_span_m:
     v, u = np.nonzero(sel)
     z = d[v, u]
     u, v = u + x1, v + y1
-    return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+    return backproject(K, u, v, z)
 
 
 @dataclass(frozen=True)

@@ -13,12 +13,11 @@ from factory.backends.register.cloud import Environment
 from factory.backends.register.estimate import ObjectResult, RegisterParams, View, object_clouds, register_object, view_labels
 from factory.backends.register.methods import Model, Registration, model_from_mesh
 from factory.backends.register.projection import Caster
-from factory.geometry.registration import Box
+from factory.geometry.camera import backproject
+from factory.geometry.registration import Box, Boxes
 from factory.geometry.surface import inner_height
 from factory.scene.spec import SceneConfig
 from schemas import physim_pb2 as pbm
-
-Boxes = dict[str, dict[int, list[Box]]]  # class -> view -> boxes (best first)
 
 
 def to_view(v: pbm.ViewImages) -> View:
@@ -67,8 +66,7 @@ def support_plane(views: list[View], params: RegisterParams, stride: int = 4) ->
         d = v.depth_m[::stride, ::stride]
         r, c = np.nonzero(d > 0)
         z = d[r, c]
-        cam = np.stack([(c * stride - v.K[0, 2]) * z / v.K[0, 0], (r * stride - v.K[1, 2]) * z / v.K[1, 1], z], axis=1)
-        pts.append(transform_points(v.T_world_cam, cam))
+        pts.append(transform_points(v.T_world_cam, backproject(v.K, c * stride, r * stride, z)))
     normal, offset, _ = fit_plane(np.concatenate(pts), 2 * params.voxel_m, np.random.default_rng(params.seed))
     return plane_frame(normal, offset, np.mean([v.T_world_cam[:3, 3] for v in views], axis=0))
 

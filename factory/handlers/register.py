@@ -27,7 +27,7 @@ def _cached(ctx: dict[str, Any], key: str, make: Any) -> Any:
 
 
 def _detector(ctx: dict[str, Any], source: Any) -> tuple[Any, list[str]]:
-    from factory.backends.detector.engine import load_checkpoint_bytes, model_from_checkpoint
+    from factory.backends.detector.checkpoint import load_checkpoint_bytes, model_from_checkpoint
 
     data = source.checkpoint()
     key = "detector:" + hashlib.sha256(data).hexdigest()

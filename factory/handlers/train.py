@@ -10,8 +10,9 @@ from typing import Any
 
 import torch
 
+from factory.backends.detector.checkpoint import latest_checkpoint
 from factory.backends.detector.data import RemoteRun
-from factory.backends.detector.engine import TrainConfig, latest_checkpoint, train
+from factory.backends.detector.engine import TrainConfig, train
 from factory.errors import Fatal
 from factory.store.reader import iter_messages
 from schemas import physim_pb2 as pbm
@@ -39,7 +40,8 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
         torch.save(slim, buf)
         summary = {k: v for k, v in summary.items() if k != "history"}
         if req.evaluate_run:
-            from factory.backends.detector.engine import evaluate, model_from_checkpoint
+            from factory.backends.detector.checkpoint import model_from_checkpoint
+            from factory.backends.detector.evaluate import evaluate
 
             model, classes = model_from_checkpoint(slim)
             report = evaluate(model, classes, RemoteRun(session, req.evaluate_run), score_threshold=0.5)

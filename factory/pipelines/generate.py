@@ -17,7 +17,7 @@ Generators (Table I of the paper), all served to workers like any other run:
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -28,7 +28,7 @@ from factory.pipelines.base import Accepted
 from factory.queue.jobs import RENDER, SIMULATE, TRAIN, JobRow, JobTable, NewJob, job_id
 from factory.scene.spec import SceneConfig
 from factory.store.channels import scene_topics, view_topics
-from factory.store.layout import after_scenes_ns, scene_log_time_ns
+from factory.store.layout import after_scenes_ns, checkpoint_name, scene_log_time_ns
 from schemas import physim_pb2 as pbm
 
 GENERATORS = ("generate", "physics", "physics_light", "test_distribution", "uniform", "reality", "reconfigure")
@@ -159,13 +159,8 @@ class GeneratePipeline:
                     topics.extend(scene_topics(scene, list(out.views), self.hulls(), ns))
                 return Accepted(topics, ns, [], images=len(out.views))
             if row.kind == TRAIN:
-                res = pbm.TrainResult.FromString(payload)
-                summary = json.loads(res.summary_json)
-                check_checkpoint(row, res.checkpoint)
-                ns = after_scenes_ns(self.cfg.num_scenes)
-                metrics = [("/train/metrics", m) for m in res.metrics]
-                name = f"checkpoint-{int(summary['steps']):07d}.pt"
-                return Accepted(metrics, ns, [], attachments=[(name, "application/x-pytorch", res.checkpoint)])
+                res, summary = train_result(row, payload)
+                return train_accepted(res, after_scenes_ns(self.cfg.num_scenes), int(summary["steps"]))
         except DecodeError:
             raise
         except Exception as exc:  # protobuf raises its own DecodeError and others
@@ -182,6 +177,21 @@ class GeneratePipeline:
 
 
 ALLOWED_GLOBALS = ("torch.", "collections.OrderedDict", "builtins.set", "builtins.frozenset")
+
+
+def train_result(row: JobRow, payload: bytes) -> tuple[pbm.TrainResult, dict[str, Any]]:
+    """A train job's result and its summary, its checkpoint checked before anything is stored."""
+    res = pbm.TrainResult.FromString(payload)
+    summary = json.loads(res.summary_json)
+    check_checkpoint(row, res.checkpoint)
+    return res, summary
+
+
+def train_accepted(res: pbm.TrainResult, log_time_ns: int, number: int, topics: Sequence[tuple[str, Any]] = ()) -> Accepted:
+    """What a train result stores: its metrics (and `topics`), and its checkpoint as the attachment
+    `checkpoint_name(number)` (the step count of a training run, the round of self-learning)."""
+    metrics: list[tuple[str, Any]] = [("/train/metrics", m) for m in res.metrics]
+    return Accepted(metrics + list(topics), log_time_ns, [], attachments=[(checkpoint_name(number), "application/x-pytorch", res.checkpoint)])
 
 
 def check_checkpoint(row: JobRow, data: bytes) -> None:
@@ -262,14 +272,13 @@ def load_reference_poses(run: Any) -> dict[str, list[np.ndarray]]:
     from pathlib import Path
 
     from factory.errors import ConfigError
-    from factory.geometry.transforms import make_transform
     from factory.store.dataset import read_views
+    from factory.store.messages import label_pose
 
     out: dict[str, list[np.ndarray]] = {}
     for v in read_views(Path(run)).values():
         for o in v.labels.objects:
-            if len(o.R_cam_obj) == 9 and len(o.t_cam_obj_mm) == 3:
-                T = make_transform(np.asarray(o.R_cam_obj).reshape(3, 3), np.asarray(o.t_cam_obj_mm) / 1000.0)
+            if (T := label_pose(o)) is not None:
                 out.setdefault(o.class_name, []).append(T)
     if not out:
         raise ConfigError(str(run), "--reference", "no 6D object poses in this run (import a BOP scene)")

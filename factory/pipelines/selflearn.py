@@ -21,11 +21,12 @@ from factory.errors import ConfigError, DecodeError
 from factory.geometry.registration import params_from_json
 from factory.geometry.sampling import STAGE_REGISTER, STAGE_TRAIN, job_seed
 from factory.pipelines.base import Accepted
-from factory.pipelines.generate import GeneratePipeline
+from factory.pipelines.generate import GeneratePipeline, train_accepted, train_result
 from factory.pipelines.label import accept_register
 from factory.queue.jobs import REGISTER, RENDER, SIMULATE, TRAIN, JobRow, JobTable, NewJob, job_id
 from factory.scene.spec import SceneConfig
 from factory.store.layout import after_scenes_ns, scene_of
+from factory.store.messages import label_pose
 from schemas import physim_pb2 as pbm
 
 ROUND_STRIDE = 100_000  # scene indices of round r's labels start at (r + 1) * ROUND_STRIDE
@@ -137,15 +138,9 @@ class SelfLearnPipeline:
             return self.synthetic.accept(row, payload)
         try:
             if row.kind == TRAIN:
-                res = pbm.TrainResult.FromString(payload)
-                summary = json.loads(res.summary_json)
-                ns = after_scenes_ns(self.cfg.num_scenes, row.index)
-                topics: list[tuple[str, Any]] = [("/train/metrics", m) for m in res.metrics]
-                topics.append(("/selflearn/round", pbm.RoundReport(round=row.index, summary_json=json.dumps(summary))))
-                from factory.pipelines.generate import check_checkpoint
-
-                check_checkpoint(row, res.checkpoint)
-                return Accepted(topics, ns, [], attachments=[(f"checkpoint-{row.index:07d}.pt", "application/x-pytorch", res.checkpoint)])
+                res, summary = train_result(row, payload)
+                round_topic = ("/selflearn/round", pbm.RoundReport(round=row.index, summary_json=json.dumps(summary)))
+                return train_accepted(res, after_scenes_ns(self.cfg.num_scenes, row.index), row.index, [round_topic])
             if row.kind == REGISTER:
                 out = pbm.RegisterOutput.FromString(payload)
                 capture_scene = row.index % ROUND_STRIDE
@@ -166,7 +161,6 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
 
     from factory.geometry.labels import box_iou
     from factory.geometry.registration import pose_errors, pose_success
-    from factory.geometry.transforms import make_transform
     from factory.store.dataset import read_views
     from factory.store.reader import iter_messages
 
@@ -183,8 +177,8 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
     for (s, _), v in truth.items():
         T_wc = np.asarray(v.labels.T_world_cam).reshape(4, 4)
         for o in v.labels.objects:
-            if len(o.R_cam_obj) == 9:
-                gt_poses[(s, o.class_name)] = T_wc @ make_transform(np.asarray(o.R_cam_obj).reshape(3, 3), np.asarray(o.t_cam_obj_mm) / 1000)
+            if (T_cam_obj := label_pose(o)) is not None:
+                gt_poses[(s, o.class_name)] = T_wc @ T_cam_obj
     for r, row in rounds.items():
         kept = rejected = pose_ok = pose_n = tp = n_auto = n_gt = 0
         for m in iter_messages(folder, {"/register/objects"}):

@@ -1,5 +1,5 @@
 """The store's persistent index: `store-index.sqlite` in a run folder says, for every second of
-log time (a scene: `channels.scene_log_time_ns`), which chunks of which shards hold its
+log time (a scene: `layout.scene_log_time_ns`), which chunks of which shards hold its
 messages, and which views each scene has. A read of one scene or view seeks to those chunks
 and decompresses them alone, so it costs the same in a run of 10 or 100,000 scenes, while the
 run is being written as after.
@@ -15,28 +15,24 @@ opened (read-only, damaged) is read by scanning, as before.
 
 from __future__ import annotations
 
-import io
 import logging
 import sqlite3
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import zstandard
-from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Message, Schema
-from mcap.stream_reader import breakup_chunk
+from mcap.records import Channel, Message, Schema
 
 from factory.store.layout import SECOND, SHARD_GLOB, is_complete, shards, view_key
+from factory.store.mcap_records import MAGIC_LEN, StaleIndex, chunk_messages, read_chunk, records
 
 INDEX_NAME = "store-index.sqlite"
 INDEX_VERSION = 1  # of the tables below: an index of another version is made again from the shards
 log = logging.getLogger("physim.store")
-MAGIC_LEN = 8
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS shards(name TEXT PRIMARY KEY, bytes INTEGER NOT NULL, complete_size INTEGER, complete_mtime INTEGER);
 CREATE TABLE IF NOT EXISTS channels(shard TEXT NOT NULL, id INTEGER NOT NULL, topic TEXT NOT NULL, schema TEXT NOT NULL,
@@ -45,10 +41,6 @@ CREATE TABLE IF NOT EXISTS seconds(second INTEGER NOT NULL, shard TEXT NOT NULL,
                                    PRIMARY KEY(second, shard, offset));
 CREATE TABLE IF NOT EXISTS views(scene INTEGER NOT NULL, view INTEGER NOT NULL, shard TEXT NOT NULL, PRIMARY KEY(scene, view, shard));
 """
-
-
-class StaleIndex(Exception):
-    """The index names a chunk the shard does not hold there (the shard was rewritten)."""
 
 
 @dataclass
@@ -62,75 +54,6 @@ class ChunkEntry:
     channels: dict[int, tuple[str, str]] = field(default_factory=dict)
 
 
-def _records(f: Any, start: int, end: int | None) -> Iterator[tuple[int, int, int]]:
-    """(offset, opcode, record length) of the whole records in [start, end) of an MCAP file
-    (end None: to the end of the file); stops at a truncated record or the data section's end."""
-    f.seek(0, io.SEEK_END)
-    size = f.tell()
-    end = size if end is None else min(end, size)
-    pos = max(start, MAGIC_LEN)
-    while pos + 9 <= end:
-        f.seek(pos)
-        opcode, length = struct.unpack("<BQ", f.read(9))
-        if pos + 9 + length > end:
-            return
-        yield pos, opcode, 9 + length
-        if opcode in (Opcode.DATA_END, Opcode.FOOTER):
-            return
-        pos += 9 + length
-
-
-def chunk_offsets(path: Path, start: int, end: int) -> list[tuple[int, int]]:
-    """(offset, length) of the chunk records among the records of [start, end) of a shard."""
-    with open(path, "rb") as f:
-        return [(pos, n) for pos, op, n in _records(f, start, end) if op == Opcode.CHUNK]
-
-
-def read_chunk(f: Any, offset: int, length: int) -> list[Any]:
-    """The records inside the chunk at `offset` (Schema, Channel, Message)."""
-    f.seek(offset + 9)
-    chunk = Chunk.read(ReadDataStream(io.BytesIO(f.read(length - 9))))
-    return breakup_chunk(chunk)
-
-
-def chunk_messages(f: Any, offset: int, length: int, start_ns: int, end_ns: int,
-                   channels: dict[int, tuple[str, str]]) -> Iterator[tuple[int, int, bytes]]:
-    """(channel id, log time, data) of the messages in [start_ns, end_ns) of the chunk at
-    `offset`, without parsing the others (a commit's chunk may hold many scenes): the chunk is
-    decompressed, each record's header read, and only the messages in range copied. Channels the
-    chunk registers go into `channels`."""
-    f.seek(offset)
-    head = f.read(9)
-    if len(head) < 9 or struct.unpack("<BQ", head) != (Opcode.CHUNK, length - 9):
-        raise StaleIndex(f"{getattr(f, 'name', '?')}: no chunk of {length} bytes at offset {offset}")
-    body = f.read(length - 9)
-    (compression_len,) = struct.unpack_from("<I", body, 28)
-    compression = body[32:32 + compression_len].decode()
-    at = 32 + compression_len
-    (records_len,) = struct.unpack_from("<Q", body, at)
-    raw = body[at + 8:at + 8 + records_len]
-    if compression == "zstd":
-        (uncompressed,) = struct.unpack_from("<Q", body, 16)
-        raw = zstandard.decompress(raw, max_output_size=uncompressed)
-    elif compression:
-        yield from ((r.channel_id, r.log_time, r.data) for r in read_chunk(f, offset, length)
-                    if isinstance(r, Message) and start_ns <= r.log_time < end_ns)
-        return
-    view = memoryview(raw)
-    pos, end = 0, len(raw)
-    while pos + 9 <= end:
-        opcode, n = struct.unpack_from("<BQ", view, pos)
-        body_at = pos + 9
-        if opcode == Opcode.MESSAGE:
-            channel_id, _, log_time = struct.unpack_from("<HIQ", view, body_at)
-            if start_ns <= log_time < end_ns:
-                yield channel_id, log_time, bytes(view[body_at + 22:body_at + n])
-        elif opcode == Opcode.CHANNEL:
-            channel_id, _, topic_len = struct.unpack_from("<HHI", view, body_at)
-            channels.setdefault(channel_id, (bytes(view[body_at + 8:body_at + 8 + topic_len]).decode(), ""))
-        pos = body_at + n
-
-
 def scan_shard(path: Path, start: int = 0, known: dict[int, tuple[str, str]] | None = None) -> tuple[list[ChunkEntry], int]:
     """Index the chunks of a shard from byte `start` on (every chunk is decompressed once); the
     bytes covered. `known`: channels registered before `start`."""
@@ -140,7 +63,7 @@ def scan_shard(path: Path, start: int = 0, known: dict[int, tuple[str, str]] | N
     covered = max(start, MAGIC_LEN)
     with open(path, "rb") as f:
         try:
-            for pos, op, n in _records(f, start, None):
+            for pos, op, n in records(f, start, None):
                 if op == Opcode.CHUNK:
                     e = ChunkEntry(pos, n)
                     for r in read_chunk(f, pos, n):

@@ -48,3 +48,14 @@ def view_key(topic: str, log_time_ns: int) -> tuple[int, int] | None:
     """(scene, view) of a view's labels message; None for any other topic."""
     hit = VIEW_LABELS.match(topic)
     return (scene_of(log_time_ns), int(hit.group(1))) if hit else None
+
+
+def checkpoint_name(number: int) -> str:
+    """A checkpoint attachment's name: its step (a training run) or its round (self-learning)."""
+    return f"checkpoint-{number:07d}.pt"
+
+
+def checkpoint_number(name: str) -> int | None:
+    """The number in a checkpoint attachment's name; None for any other attachment."""
+    digits = name[len("checkpoint-"):-len(".pt")]
+    return int(digits) if name.startswith("checkpoint-") and name.endswith(".pt") and digits.isdigit() else None

@@ -7,6 +7,7 @@ import numpy as np
 
 from factory.geometry.labels import ObjectViewLabel
 from factory.geometry.sampling import Light
+from factory.geometry.transforms import make_transform
 from factory.scene.state import PlacedObject, SettledScene, ViewRender
 from schemas import physim_pb2 as pbm
 
@@ -89,3 +90,10 @@ def decode_rgb(png: bytes) -> np.ndarray:
 
 def decode_u16(data: bytes, width: int, height: int) -> np.ndarray:
     return np.frombuffer(data, "<u2").reshape(height, width).copy()
+
+
+def label_pose(o: pbm.ObjectLabel) -> np.ndarray | None:
+    """T_cam_obj (metres) of a stored object label; None where the label carries no 6D pose."""
+    if len(o.R_cam_obj) != 9 or len(o.t_cam_obj_mm) != 3:
+        return None
+    return make_transform(np.asarray(o.R_cam_obj, float).reshape(3, 3), np.asarray(o.t_cam_obj_mm, float) / 1000.0)

@@ -14,7 +14,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 
-from factory.store.layout import SECOND, is_complete, shards
+from factory.store.layout import SECOND, checkpoint_number, is_complete, shards
 
 
 @dataclass(frozen=True)
@@ -111,8 +111,8 @@ def latest_checkpoint_bytes(folder: Path) -> tuple[str, bytes] | None:
         with open(path, "rb") as f:
             try:
                 for att in NonSeekingReader(f, record_size_limit=None).iter_attachments():
-                    if att.name.startswith("checkpoint-") and att.name.endswith(".pt") and att.name[11:-3].isdigit():
-                        step = int(att.name[11:-3])
+                    step = checkpoint_number(att.name)
+                    if step is not None:
                         if best is None or step >= best[0]:
                             best = (step, att.name, att.data)
             except (McapError, EOFError, ValueError):

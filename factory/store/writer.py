@@ -12,8 +12,9 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
-from factory.store.index import ChunkEntry, IndexWriter, chunk_offsets
+from factory.store.index import ChunkEntry, IndexWriter
 from factory.store.layout import SECOND, SHARD_GLOB, view_key
+from factory.store.mcap_records import chunk_offsets
 
 log = logging.getLogger("physim.store")
 CHUNK_ONLY_AT_COMMIT = 1 << 40

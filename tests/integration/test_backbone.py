@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from factory.backends.detector.backbones import INPUT_MEAN, INPUT_STD, TAPS, Lite0Body, lite0_weights_path
-from factory.backends.detector.engine import load_model
+from factory.backends.detector.checkpoint import load_model
 from factory.backends.detector.model import build_detector, check_arch, param_groups
 from factory.errors import ConfigError
 

@@ -14,8 +14,7 @@ import pybullet as pb
 import pybullet_data
 import pytest
 from conftest import ROOT
-
-from factory.backends.physics.arm import (
+from factory.backends.physics.arm.reconfigure.reconfigure import (
     HAND_LINK,
     PANDA_URDF,
     T_HAND_CAM,
@@ -25,6 +24,7 @@ from factory.backends.physics.arm import (
     place_slots,
     reconfigure,
 )
+
 from factory.backends.physics.settle import build_world, settle
 from factory.errors import ConfigError
 from factory.geometry.camera import project_points
@@ -164,7 +164,7 @@ import hashlib, sys
 sys.path.insert(0, {root!r})
 from factory.scene.load import load_config
 from schemas import physim_pb2 as pbm
-from factory.backends.physics.arm import reconfigure
+from factory.backends.physics.arm.reconfigure import reconfigure
 cfg = load_config({path!r}, overrides={overrides!r})
 r = reconfigure(cfg, pbm.SceneState.FromString(bytes.fromhex({scene!r})), 0, {seed})
 print("RESULT", hashlib.sha256(r.scene.SerializeToString()).hexdigest())

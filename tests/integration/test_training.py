@@ -13,8 +13,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "e2e"))
 from factory_helpers import factory, free_endpoint, write_config  # noqa: E402
 
+from factory.backends.detector.checkpoint import latest_checkpoint, load_model  # noqa: E402
 from factory.backends.detector.data import LocalRun, RemoteRun  # noqa: E402
-from factory.backends.detector.engine import TrainConfig, evaluate, latest_checkpoint, load_model, train  # noqa: E402
+from factory.backends.detector.engine import TrainConfig, train
+from factory.backends.detector.evaluate import evaluate
 from factory.backends.detector.model import build_detector  # noqa: E402
 from factory.errors import Fatal  # noqa: E402
 from factory.scene.load import load_config  # noqa: E402

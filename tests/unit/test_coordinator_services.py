@@ -16,7 +16,7 @@ from conftest import table_config
 
 from factory.coordinator import MAX_JOBS_PER_CLAIM, Coordinator, CoordinatorStats
 from factory.coordinator.admin import AdminService
-from factory.coordinator.assets import AssetHandler
+from factory.coordinator.asset_service import AssetHandler
 from factory.coordinator.claims import ClaimService
 from factory.coordinator.common import Rejections, RunState
 from factory.coordinator.liveness import LivenessService

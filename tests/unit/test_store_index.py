@@ -232,3 +232,39 @@ def test_a_shard_rewritten_behind_the_index_is_indexed_again(tmp_path, monkeypat
     assert got == scanned(tmp_path, monkeypatch) and sorted(map(int, got[0]["scenes"])) == list(range(8))
     assert read_view(tmp_path, 7, 1) is not None
     assert ("does not match the shard" in caplog.text) is not finished  # the cut one is found stale at its chunks
+
+
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_a_flipped_bit_in_a_chunk_fails_its_crc(tmp_path: Path, compression: str) -> None:
+    """A chunk whose records no longer match its CRC is an error (CorruptChunk), never wrong
+    messages: for the index's fast message path and for the full record parse alike."""
+    from mcap.writer import CompressionType, Writer
+
+    from factory.store.mcap_records import CorruptChunk, chunk_messages, chunk_offsets, read_chunk
+
+    path = tmp_path / "shard-000000.mcap"
+    payload = bytes(range(256)) * 8
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.NONE)
+        w.start()
+        sid = w.register_schema("raw", "none", b"")
+        cid = w.register_channel("/raw", "none", sid)
+        for t in range(3):
+            w.add_message(cid, log_time=t, publish_time=t, data=payload)
+        w.finish()
+    ((offset, length),) = chunk_offsets(path, 0, path.stat().st_size)
+    with open(path, "rb") as f:
+        assert [d for _, _, d in chunk_messages(f, offset, length, 0, 10, {})] == [payload] * 3
+        assert sum(r.__class__.__name__ == "Message" for r in read_chunk(f, offset, length)) == 3
+    data = bytearray(path.read_bytes())
+    if compression == "none":
+        at = data.index(payload, offset) + 100  # a byte of a message, inside the chunk
+    else:  # a field the CRC covers but zstd does not: the stored CRC itself
+        at = offset + 9 + 24
+    data[at] ^= 0x01
+    path.write_bytes(bytes(data))
+    with open(path, "rb") as f:
+        with pytest.raises(CorruptChunk, match="CRC"):
+            list(chunk_messages(f, offset, length, 0, 10, {}))
+        with pytest.raises(CorruptChunk, match="CRC"):
+            read_chunk(f, offset, length)

@@ -1,8 +1,7 @@
-"""Train a Faster R-CNN on runs; checkpoints are MCAP attachments of a training run; evaluate."""
+"""Train a Faster R-CNN on runs (resumable, deterministic step batches) and predict with it (optionally with flip test-time augmentation)."""
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import time
@@ -15,11 +14,11 @@ import numpy as np
 import torch
 from torchvision.ops import box_iou
 
+from factory.backends.detector.checkpoint import checkpoint_bytes, latest_checkpoint
 from factory.backends.detector.data import Augment, RunSource, Sample, augment, to_samples, to_tensor
 from factory.backends.detector.model import DEFAULT_ARCH, build_detector, check_arch, device, param_groups
 from factory.errors import ConfigError, Fatal
-from factory.metrics import Detection, GroundTruth, coco_ap, match, per_image_hits, success_rate
-from factory.store.reader import latest_checkpoint_bytes
+from factory.store.layout import checkpoint_name
 from factory.store.writer import ShardWriter
 from schemas import physim_pb2 as pbm
 
@@ -60,46 +59,14 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
     return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
 
 
-def _checkpoint_bytes(obj: dict[str, Any]) -> bytes:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    return buf.getvalue()
 
 
-def latest_checkpoint(folder: Path) -> dict[str, Any] | None:
-    """The newest checkpoint attachment of a training run (None if there is none)."""
-    found = latest_checkpoint_bytes(folder)
-    return None if found is None else load_checkpoint_bytes(found[1], f"{folder}/{found[0]}")
 
 
-def load_checkpoint_bytes(data: bytes, name: str) -> dict[str, Any]:
-    """A checkpoint from bytes: tensors and plain data only, never unpickled objects."""
-    try:
-        ckpt = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - torch raises many kinds here
-        raise ConfigError(name, "checkpoint", f"not a loadable weights-only checkpoint: {exc}") from exc
-    if not isinstance(ckpt, dict) or not {"model", "args", "classes"} <= set(ckpt):
-        raise ConfigError(name, "checkpoint", "must be a dict with model, args and classes")
-    return ckpt
 
 
-def model_from_checkpoint(ckpt: dict[str, Any]) -> tuple[torch.nn.Module, list[str]]:
-    """The detector (eval mode, CPU) and its class names from a loaded checkpoint."""
-    args = ckpt["args"]
-    model = build_detector(args["arch"], len(ckpt["classes"]) + 1, min_size=args["min_size"], max_size=args["max_size"],
-                           pretrained="none", trainable_from_block=int(args.get("trainable_from_block", 5)))
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), list(ckpt["classes"])
 
 
-def load_model(path: Path) -> tuple[torch.nn.Module, list[str], dict[str, Any]]:
-    """A model from a training run folder (its latest checkpoint) or a .pt file."""
-    path = Path(path)
-    ckpt = latest_checkpoint(path) if path.is_dir() else (load_checkpoint_bytes(path.read_bytes(), str(path)) if path.is_file() else None)
-    if ckpt is None:
-        raise ConfigError(str(path), "--model", "no checkpoint found (a training run folder or a .pt file)")
-    model, classes = model_from_checkpoint(ckpt)
-    return model, classes, ckpt
 
 
 class StepBatches(torch.utils.data.Dataset):
@@ -197,7 +164,7 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
                 ckpt = {"model": model.state_dict(), "optimizer": opt.state_dict(), "lr_scheduler": sched.state_dict(),
                         "args": asdict(cfg), "step": done, "classes": classes, "loss": last_loss,
                         "torch_rng": torch.get_rng_state()}
-                writer.attach(f"checkpoint-{done:07d}.pt", "application/x-pytorch", _checkpoint_bytes(ckpt))
+                writer.attach(checkpoint_name(done), "application/x-pytorch", checkpoint_bytes(ckpt))
                 writer.commit()
     finally:
         writer.finish()
@@ -262,56 +229,5 @@ def fuse_flipped(plain: dict[str, np.ndarray], flipped: dict[str, np.ndarray], w
             "scores": np.array(keep_s, np.float32)}
 
 
-def evaluate(model: torch.nn.Module, classes: list[str], source: RunSource, *, score_threshold: float = 0.5,
-             min_visib_fract: float = 0.1, out_dir: Path | None = None, sample_images: int = 8, tta: str = "none") -> dict[str, Any]:
-    """The paper's success rate and COCO AP on a run; a JSON report and a PNG of detections."""
-    eval_classes = source.class_names()
-    common = [c for c in eval_classes if c in classes]
-    samples = to_samples(source, common, min_visib_fract=min_visib_fract)
-    t0 = time.perf_counter()
-    preds = predict(model, [s.image for s in samples], tta=tta)
-    infer_s = time.perf_counter() - t0
-    gts, dets, sizes = [], [], {}
-    for i, (s, p) in enumerate(zip(samples, preds)):
-        sizes[i] = (s.image.shape[1], s.image.shape[0])
-        gts += [GroundTruth(i, int(c), tuple(map(float, b))) for b, c in zip(s.boxes, s.labels)]
-        for b, lab, sc in zip(p["boxes"], p["labels"], p["scores"]):
-            name = classes[int(lab) - 1]
-            if name in common:
-                dets.append(Detection(i, common.index(name) + 1, tuple(map(float, b)), float(sc)))
-    succ = success_rate(gts, dets, score_threshold=score_threshold)
-    ap = coco_ap(gts, dets, list(range(1, len(common) + 1)), sizes)
-    per_image = per_image_hits(gts, dets, score_threshold=score_threshold)
-    report = {
-        "run": source.name, "images": len(samples), "objects": len(gts), "score_threshold": score_threshold, "tta": tta,
-        "success_rate": succ["success_rate"], "AP": ap["AP"], "AP50": ap["AP50"],
-        "hits": succ["hits"], "false_positives": succ["false_positives"],
-        "ms_per_image": round(1000 * infer_s / max(1, len(samples)), 1), "device": str(next(model.parameters()).device),
-        "per_image": {f"{s.key[1]}/{s.key[2]}": list(per_image.get(i, (0, 0))) for i, s in enumerate(samples)},
-        "per_class": {c: {"success_rate": succ["per_class"].get(k + 1, 0.0), **ap["per_class"].get(k + 1, {})}
-                      for k, c in enumerate(common)},
-    }
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "report.json").write_text(json.dumps(report, indent=2))
-        _detections_png(samples, gts, dets, common, score_threshold, out_dir / "detections.png", sample_images)
-        report["files"] = [str(out_dir / "report.json"), str(out_dir / "detections.png")]
-    return report
 
 
-def _detections_png(samples: list[Sample], gts: list[GroundTruth], dets: list[Detection], classes: list[str],
-                    thr: float, path: Path, n: int) -> None:
-    from factory.sheet import DrawBox, contact_sheet, draw_boxes, write_png
-
-    m = match(gts, dets, score_threshold=thr)
-    hits = {id(g) for g in m.hits}
-    images, titles = [], []
-    for i, s in enumerate(samples[:n]):
-        boxes = [DrawBox(g.box, classes[g.class_id - 1], (40, 200, 40) if id(g) in hits else (220, 40, 40))
-                 for g in gts if g.image_id == i]
-        boxes += [DrawBox(d.box, f"{classes[d.class_id - 1]} {d.score:.2f}", (240, 210, 30), dashed=True)
-                  for d in m.false_positives if d.image_id == i]
-        images.append(draw_boxes(s.image, boxes))
-        titles.append(f"{s.key[0]} scene {s.key[1]} view {s.key[2]}")
-    if images:
-        write_png(path, contact_sheet(images, titles, columns=4))

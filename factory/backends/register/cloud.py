@@ -6,9 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial import cKDTree
 
+from factory.backends.register.methods import to_pcd
 from factory.geometry.registration import Box, ViewGeometry, box_consistency, box_depth_points
 from factory.geometry.transforms import invert, transform_points
 
@@ -94,15 +94,11 @@ def off_background(points_world: np.ndarray, env: Environment) -> np.ndarray:
     return ~np.isfinite(d)
 
 
-def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
-
-
 def clean(points: np.ndarray, voxel_m: float) -> np.ndarray:
     """Voxel grid, statistical k-NN outlier removal, and the largest cluster."""
     if len(points) < 10:
         return points
-    pcd = _pcd(points).voxel_down_sample(voxel_m)
+    pcd = to_pcd(points).voxel_down_sample(voxel_m)
     if len(pcd.points) >= 20:
         pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=16, std_ratio=2.0)
     pts = np.asarray(pcd.points)

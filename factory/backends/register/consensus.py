@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from factory.backends.register.estimate import View
+from factory.geometry.camera import backproject
 from factory.geometry.registration import Box
 from factory.geometry.transforms import invert
 
@@ -37,8 +38,7 @@ def box_point(view: View, box: Box, depth_range_m: float) -> np.ndarray | None:
     near = np.percentile(z, 10)
     keep = z <= near + depth_range_m
     z, us, vs = z[keep], us[keep] + u0, vs[keep] + v0
-    K = view.K
-    pc = np.stack([(us - K[0, 2]) / K[0, 0] * z, (vs - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    pc = backproject(view.K, us, vs, z)
     p = np.median(pc, axis=0)
     return view.T_world_cam[:3, :3] @ p + view.T_world_cam[:3, 3]
 

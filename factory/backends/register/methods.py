@@ -54,7 +54,8 @@ def model_from_mesh(mesh: Any, class_name: str, *, samples: int = 6000, seed: in
                  np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64), float(np.linalg.norm(ext)))
 
 
-def _pcd(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+def to_pcd(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    """An open3d cloud of Nx3 points (and normals)."""
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
     if normals is not None:
         pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, np.float64))
@@ -105,7 +106,7 @@ class Registration:
 
     def __init__(self, model: Model, voxel_m: float) -> None:
         self.model, self.voxel_m = model, voxel_m
-        self.model_pcd = _pcd(model.points, model.normals)
+        self.model_pcd = to_pcd(model.points, model.normals)
         self.model_down, self.model_fpfh = preprocess(self.model_pcd, voxel_m)
         self.score = Scorer(model, 2.0 * voxel_m)
 
@@ -115,7 +116,7 @@ class Registration:
         if method not in METHODS:
             raise ValueError(f"registration method {method!r}; known: {', '.join(METHODS)}")
         o3d.utility.random.seed(seed)
-        src = _pcd(cloud_world)
+        src = to_pcd(cloud_world)
         src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.voxel_m, max_nn=30))
         if method == "pca-icp":
             inits = pca_alignments(cloud_world, self.model.points)

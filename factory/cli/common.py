@@ -1,0 +1,262 @@
+"""Helpers the command modules share: the console, coordinators served locally, progress, security options, run folders."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from rich.console import Console
+
+from factory.errors import FactoryError
+
+console = Console(stderr=True)
+
+ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")  # factory.backends.detector.model.ARCHS, without importing torch
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type: ignore[no-untyped-def]
+    from factory.coordinator import Coordinator
+    from factory.scene.load import load_config
+
+    if getattr(args, "resume", None):  # the configuration and pipeline stored with the run
+        from factory.pipelines.registry import stored_pipeline
+
+        folder = Path(args.resume).resolve()
+        cfg, pipe, serve = stored_pipeline(folder)
+        return cfg, Coordinator(cfg, folder.parent, listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
+                                zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe, serve_runs=serve,
+                                refusals_file=getattr(args, "refusals_file", None))
+    if not args.config:
+        raise FactoryError("--config is required (or --resume RUN_FOLDER to continue a run as it was started)")
+
+    overrides = {"num_scenes": args.scenes} if getattr(args, "scenes", None) else None
+    cfg = load_config(args.config, overrides=overrides)  # validates meshes before any job exists
+    train_json = None
+    if getattr(args, "train_steps", 0):
+        from dataclasses import asdict
+
+        from factory.backends.detector.engine import TrainConfig
+
+        tc = TrainConfig(steps=args.train_steps, min_size=min(480, cfg.intrinsics.height), max_size=max(cfg.intrinsics.width, cfg.intrinsics.height),
+                         checkpoint_every=args.train_steps, seed=cfg.seed)
+        train_json = json.dumps(asdict(tc))
+    from factory.pipelines.generate import make_pipeline
+
+    if args.pipeline == "self-learn":
+        from dataclasses import asdict, replace
+
+        from factory.backends.detector.engine import TrainConfig
+        from factory.pipelines.selflearn import SelfLearnPipeline, SelfLearnSpec
+
+        if not (args.captures and args.holdout):
+            raise FactoryError("--pipeline self-learn needs --captures RUN (training captures) and --holdout RUN (held-out split)")
+        tc = TrainConfig(steps=args.train_steps or 200, min_size=min(480, cfg.intrinsics.height),
+                         max_size=max(cfg.intrinsics.width, cfg.intrinsics.height), checkpoint_every=args.train_steps or 200, seed=cfg.seed)
+        cfg = replace(cfg, name=f"{cfg.name}-self-learn", lighting=replace(cfg.lighting, enabled=True))
+        pipe = SelfLearnPipeline(cfg, json.dumps(asdict(tc)), SelfLearnSpec(run_folder(args.captures), run_folder(args.holdout),
+                                                                             args.rounds, register_params(args)))
+        return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
+                                zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe, serve_runs=pipe.serve_runs,
+                                refusals_file=getattr(args, "refusals_file", None))
+    cfg, pipe = make_pipeline(cfg, args.pipeline, reference_run=args.reference, train_args_json=train_json)
+    return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
+                            zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe,
+                            refusals_file=getattr(args, "refusals_file", None))
+
+
+def register_params(args: argparse.Namespace) -> dict:
+    """Register parameters from --method, --param KEY=VALUE and --background."""
+    params: dict = {"method": args.method}
+    for kv in args.param:
+        key, eq, value = kv.partition("=")
+        if not eq:
+            raise FactoryError(f"--param {kv!r}: expected KEY=VALUE")
+        try:
+            params[key] = json.loads(value)
+        except json.JSONDecodeError:
+            params[key] = value
+    if args.background:
+        params["background_cloud"] = str(Path(args.background).resolve())
+    return params
+
+
+def progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
+    """Live progress per stage until the run is done (or every worker has died)."""
+    import time
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("{task.description:>9}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[extra]}"),
+                  TimeElapsedColumn(), console=console, transient=False) as progress:
+        tasks = {k: progress.add_task(k, total=coord.pipeline.total(k), extra="") for k in coord.pipeline.kinds}
+        while True:
+            st = coord.status()
+            if st["stopped"]:
+                raise FactoryError(f"coordinator of run {coord.run} stopped: {st['stopped']}")
+            for kind, task in tasks.items():
+                c = st["counts"].get(kind, {})
+                extra = f"leased {c.get('leased', 0)} failed {c.get('failed', 0)}"
+                if kind == "render":
+                    extra += f"  {st['images']} images  {st['images_per_s']:.1f}/s"
+                progress.update(task, completed=c.get("done", 0) + c.get("failed", 0), extra=extra)
+            if st["done"]:
+                break
+            if workers is not None and all(w.poll() is not None for w in workers):
+                raise RuntimeError("every worker process exited before the run was done")
+            time.sleep(0.2)
+
+
+def summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
+    from factory.store.dataset import summarize
+
+    st = coord.status()
+    summ = summarize(coord.folder)
+    out = {
+        "run": coord.run, "folder": str(coord.folder), "scenes": summ["scenes_rendered"], "images": summ["images"],
+        "labels": sum(summ["instances_per_class"].values()), "failures": st["failed"],
+        "dropped_objects": summ["dropped_objects"], "elapsed_s": round(elapsed_s, 2),
+        "images_per_s": round(summ["images"] / elapsed_s, 2) if elapsed_s > 0 else 0.0, "rejected": st["rejected"],
+        "refused": st["refused"], "assets": st["assets"], "cancelled": st["cancelled"],
+        "objects": summ["settled_objects"], "solved_cameras": summ["solved_cameras"],
+        "reference_matches": summ["reference_matches"], "visib_fract_histogram": summ["visib_fract_histogram"],
+        "mean_visib_fract": round(summ["mean_visib_fract"], 3), "settle_steps": summ["settle_steps"],
+    }
+    from rich.table import Table
+
+    t = Table(title=f"run {coord.run}")
+    for k in ("scenes", "images", "labels", "failures", "elapsed_s", "images_per_s"):
+        t.add_row(k, str(out[k]))
+    console.print(t)
+    if st["cancelled"]:
+        console.print(f"[red]run {coord.run} was {st['cancelled']}[/]")
+    for f in st["failures"][:10]:
+        console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {f['error'].strip().splitlines()[-1] if f['error'] else ''}")
+    if st["failed"] > 10:
+        console.print(f"[red]... {st['failed'] - 10} more failed jobs[/] (factory inspect {coord.folder})")
+    return out
+
+
+def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] = ()) -> dict:  # type: ignore[no-untyped-def]
+    """Run a coordinator until its run is done, with `n_workers` local worker processes (0: only
+    workers that connect from elsewhere; `worker_args`: e.g. their --zenoh-config); the run's summary."""
+    import subprocess
+    import time
+
+    workers = []
+    t0 = time.time()
+    with coord:
+        cmd = [sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--kinds", ",".join(coord.pipeline.kinds),
+               "--exit-when-done", "--run", coord.run, *worker_args]
+        for i in range(n_workers):
+            workers.append(subprocess.Popen(cmd + ["--id", f"local-{coord.run}-{i}"], stdin=subprocess.DEVNULL))
+        try:
+            progress(coord, workers or None)
+        finally:
+            for w in workers:
+                if w.poll() is None:
+                    w.terminate()
+            for w in workers:
+                try:
+                    w.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    w.kill()
+        return summary(coord, time.time() - t0)
+
+
+def secure_coordinator(args: argparse.Namespace) -> None:
+    """--secure DIR: the zenoh config (TLS, credentials, ACL) from DIR, refusals counted; any
+    coordinator: no endpoint reachable from other hosts without them unless --insecure."""
+    import tempfile
+
+    import zenoh
+
+    from factory.queue.security import check_exposure, config_getter, router_config
+
+    if not args.listen:
+        raise FactoryError("--listen ENDPOINT is required (e.g. tls/0.0.0.0:7447 with --secure DIR)")
+    if args.secure:
+        if args.zenoh_config:
+            raise FactoryError("--secure DIR makes the zenoh config; do not also give --zenoh-config")
+        private = Path(tempfile.mkdtemp(prefix="physim-secure-"))
+        conf = router_config(Path(args.secure), mtls=args.mtls)
+        (private / "coordinator.json5").write_text(json.dumps(conf))
+        args.zenoh_config = str(private / "coordinator.json5")
+        args.refusals_file = private / "refusals.json"
+    zconf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else None
+    check_exposure(args.listen, config_getter(zconf), insecure=args.insecure)
+    if args.secure:
+        from factory.queue.refusals import start_counting
+
+        start_counting(args.refusals_file)
+
+
+def security_opts(p: argparse.ArgumentParser) -> None:
+    """--secure/--mtls/--insecure of every command that serves a coordinator on --listen."""
+    p.add_argument("--secure", metavar="DIR", help="TLS, credentials and access control by role from DIR (made by `factory certs DIR`)")
+    p.add_argument("--mtls", action="store_true", help="with --secure: clients must also present a certificate of the CA")
+    p.add_argument("--insecure", action="store_true", help="serve a non-loopback endpoint without TLS, credentials and access control")
+
+
+def local_worker_args(args: argparse.Namespace) -> list[str]:
+    """What local worker processes need to reach a --secure coordinator: the worker's client config."""
+    if not getattr(args, "secure", None):
+        return []
+    conf = Path(args.secure) / "clients" / "worker.json5"
+    if not conf.is_file():
+        raise FactoryError(f"{conf}: missing; local workers of a --secure coordinator use the `worker` user of `factory certs`")
+    return ["--zenoh-config", str(conf)]
+
+
+def client_session(connect: str, zenoh_config: str | None):  # type: ignore[no-untyped-def]
+    """A zenoh client session to a coordinator, or a clear error when none can be opened."""
+    import zenoh
+
+    from factory.queue.session import make_config
+
+    try:
+        return zenoh.open(make_config(mode="client", connect=[connect], config_file=zenoh_config))
+    except zenoh.ZError as exc:
+        raise FactoryError(f"cannot reach a coordinator at {connect}: {str(exc).splitlines()[0][:300]}") from exc
+
+
+def run_folder(path: str) -> Path:
+    from factory.store.layout import shards
+
+    p = Path(path)
+    if shards(p):
+        return p
+    subs = [d for d in sorted(p.iterdir()) if d.is_dir() and shards(d)] if p.is_dir() else []
+    if len(subs) == 1:
+        return subs[0]
+    raise FactoryError(f"{p}: no MCAP shards here" + (f"; runs inside: {', '.join(d.name for d in subs)}" if subs else ""))
+
+
+def progress_bar(total: int, label: str):  # type: ignore[no-untyped-def]
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[extra]}"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=console)
+
+
+def sources(paths: list[str], connect: str | None, zenoh_config: str | None = None):  # type: ignore[no-untyped-def]
+    """Runs by folder, or by name from a coordinator's store API (--connect)."""
+    from factory.backends.detector.data import LocalRun, RemoteRun
+
+    if connect:
+        import zenoh
+
+        from factory.queue.session import make_config
+
+        session = zenoh.open(make_config(mode="client", connect=[connect], config_file=zenoh_config))
+        return [RemoteRun(session, p) for p in paths]
+    return [LocalRun(run_folder(p)) for p in paths]

@@ -1,0 +1,124 @@
+"""Commands on a run's data: preview, inspect, show, import, export."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from factory.cli.common import console, run_folder
+from factory.errors import FactoryError
+
+
+def _cmd_preview(args: argparse.Namespace) -> int:
+    from factory.experiments.preview import preview
+    from factory.scene.load import load_config
+
+    cfg = load_config(args.config)
+    with console.status(f"simulating and rendering scene {args.scene} of {cfg.name}"):
+        info = preview(cfg, Path(args.out), args.scene)
+    console.print(f"[green]wrote[/] {args.out}: {info['objects']} objects, {info['views']} views ({info['renderer']})")
+    print(json.dumps(info))
+    return 0
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from rich.table import Table
+
+    from factory.store.dataset import summarize
+
+    summ = summarize(run_folder(args.dir))
+    t = Table(title=f"{summ['folder']}: {len(summ['shards'])} shards")
+    t.add_column("channel")
+    t.add_column("schema")
+    t.add_column("messages", justify="right")
+    for topic, info in summ["channels"].items():
+        t.add_row(topic, info["schema"], str(info["messages"]))
+    console.print(t)
+    console.print(f"scenes settled {summ['scenes_settled']}, rendered {summ['scenes_rendered']}, images {summ['images']}, "
+                  f"mean visible fraction {summ['mean_visib_fract']:.2f}, low-visibility labels {summ['low_visibility_labels']}")
+    console.print(f"images per class: {summ['images_per_class']}")
+    st = summ["settle_steps"]
+    if st["scenes"]:
+        console.print(f"physics steps per scene: median {st['median']:.0f}, p90 {st['p90']:.0f}, max {st['max']}; "
+                      f"{st['at_bound_unsettled']} of {st['scenes']} piles ended at the step bound unsettled; "
+                      f"dropped objects {summ['dropped_objects'] or 'none'}")
+    for f in summ["failed_jobs"]:
+        console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {(f['error'] or '').strip()}")
+    if args.json:
+        print(json.dumps(summ))
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from factory.sheet import DrawBox, color_for, contact_sheet, draw_boxes, write_png
+    from factory.store.dataset import read_views
+    from factory.store.messages import decode_rgb
+
+    views = read_views(run_folder(args.dir), args.scene)
+    if not views:
+        raise FactoryError(f"{args.dir}: no rendered views for scene {args.scene}")
+    images, titles = [], []
+    for (scene, v), view in sorted(views.items()):
+        boxes = [DrawBox((o.visible_box.x1, o.visible_box.y1, o.visible_box.x2, o.visible_box.y2), o.class_name,
+                         color_for(o.class_id), o.low_visibility) for o in view.labels.objects if o.px_count_visib > 0]
+        images.append(draw_boxes(decode_rgb(view.rgb_png), boxes))
+        titles.append(f"scene {scene} view {v}")
+    write_png(args.out, contact_sheet(images, titles))
+    console.print(f"[green]wrote[/] {args.out} ({len(images)} views)")
+    return 0
+
+
+def _cmd_import(args: argparse.Namespace) -> int:
+    from factory.experiments.importers import import_apc, import_bop
+
+    src = Path(args.dir)
+    if args.format == "bop":
+        scene_dir = src / "test" / args.scene if (src / "test" / args.scene).is_dir() else src / args.scene if args.scene else src
+        if not (scene_dir / "scene_gt.json").is_file():
+            raise FactoryError(f"{scene_dir}: not a BOP scene folder (no scene_gt.json); give the dataset root and --scene")
+        rep = import_bop(scene_dir, Path(args.out))
+    else:
+        rep = import_apc(src, Path(args.out))
+    console.print(f"[green]imported[/] {rep.views} views of {rep.scenes} scenes, {rep.objects} labels, classes {rep.class_names} -> {rep.folder}")
+    print(json.dumps({"folder": str(rep.folder), "scenes": rep.scenes, "views": rep.views, "objects": rep.objects,
+                      "class_names": rep.class_names}))
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from factory.experiments.export import export_coco
+
+    res = export_coco(run_folder(args.run), Path(args.out))
+    console.print(f"[green]exported[/] {res['images']} images, {res['annotations']} annotations -> {res['path']}")
+    print(json.dumps(res))
+    return 0
+
+
+def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
+    """Add the subparsers of preview, inspect, import, export, show."""
+    pv = sub.add_parser("preview", help="simulate and render one scene, write a contact sheet")
+    pv.add_argument("--config", required=True)
+    pv.add_argument("--out", default="preview.png")
+    pv.add_argument("--scene", type=int, default=0)
+    pv.set_defaults(func=_cmd_preview)
+    ins = sub.add_parser("inspect", help="channels, counts, classes, label statistics, failures of a run")
+    ins.add_argument("dir")
+    ins.add_argument("--json", action="store_true", help="then the summary as one JSON line")
+    ins.set_defaults(func=_cmd_inspect)
+    im = sub.add_parser("import", help="real data into the MCAP layout (source=real)")
+    im.add_argument("format", choices=["bop", "apc"])
+    im.add_argument("dir")
+    im.add_argument("--scene", default="", help="BOP scene id, e.g. 000002")
+    im.add_argument("--out", required=True, help="run folder to create")
+    im.set_defaults(func=_cmd_import)
+    ex = sub.add_parser("export", help="export a run")
+    ex.add_argument("format", choices=["coco"])
+    ex.add_argument("run")
+    ex.add_argument("out")
+    ex.set_defaults(func=_cmd_export)
+    sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
+    sh.add_argument("dir")
+    sh.add_argument("--scene", type=int, default=0)
+    sh.add_argument("--out", default="sheet.png")
+    sh.set_defaults(func=_cmd_show)

@@ -1,0 +1,131 @@
+"""The experiment command: the paper's Table I (generators) and Table III (pose labelling)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from factory.cli.common import (
+    ARCHS,
+    console,
+    free_port,
+    local_worker_args,
+    register_params,
+    run_folder,
+    secure_coordinator,
+    security_opts,
+    serve_locally,
+)
+from factory.errors import FactoryError
+
+DEFAULT_TABLE1_METHODS = "physics,uniform,physics_light,test_distribution"
+
+
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from factory.coordinator import Coordinator
+    from factory.experiments.table1 import BUDGETS, run_table1
+    from factory.scene.load import load_config
+
+    cfg = load_config(args.config)
+    real = Path(args.real)
+    if not (real.is_dir() and any(real.glob("shard-*.mcap"))):
+        raise FactoryError(f"{real}: not an imported run; create one with `factory import bop ... --out {real}`")
+    if args.name == "table3":
+        return _cmd_table3(args, cfg, real)
+    from dataclasses import replace
+
+    budget = BUDGETS[args.budget].for_views(len(cfg.cameras))  # equal images whatever the rig (APC: 15 views)
+    budget = replace(budget, scenes=args.scenes or budget.scenes, steps=args.steps or budget.steps)
+    if args.workers == 0 and not args.listen:
+        raise FactoryError("--workers 0 needs --listen ENDPOINT for workers on other machines to connect to")
+    if args.listen or args.secure:  # an endpoint other hosts reach: TLS, credentials and ACL (or --insecure)
+        secure_coordinator(args)
+    listen = args.listen or [f"tcp/127.0.0.1:{free_port()}"]
+    worker_args = local_worker_args(args)
+
+    def generate(gcfg, pipe, data: Path) -> dict:  # type: ignore[no-untyped-def]
+        """Each training set is a run of the factory: a coordinator, local and remote workers."""
+        coord = Coordinator(gcfg, data, listen=listen, pipeline=pipe, zenoh_config=args.zenoh_config,
+                            refusals_file=getattr(args, "refusals_file", None))
+        summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"), worker_args)
+        if summary["failures"]:
+            raise FactoryError(f"run {gcfg.name}: {summary['failures']} jobs failed; see `factory inspect {data / gcfg.name}`")
+        return summary
+
+    methods = tuple(m for m in args.methods.split(",") if m)
+    report = run_table1(cfg, real, Path(args.out), budget, generate, score_threshold=args.score_threshold,
+                        arch=args.arch, pretrained=args.pretrained, methods=methods, white_balance=args.white_balance,
+                        reference_run=Path(args.reference) if args.reference else None, tta=args.tta,
+                        evaluate_only=args.evaluate_only,
+                        progress=lambda m: console.print(f"[bold]table1[/]: {m}"))
+    console.print((Path(args.out) / "table1.md").read_text())
+    print(json.dumps(report))
+    return 0
+
+
+def _cmd_table3(args: argparse.Namespace, cfg, real: Path) -> int:  # type: ignore[no-untyped-def]
+    import numpy as np
+
+    from factory.experiments.table3 import bop_symmetries, captures_from_run, detector_source, run_table3
+    from factory.geometry.registration import METHODS, params_from_json
+
+    captures = [c for c in captures_from_run(cfg, real) if any(np.frombuffer(v.depth_mm, "<u2").any() for v in c.views)]
+    if not captures:
+        raise FactoryError(f"{real}: no scene with depth and 6D ground-truth poses of {cfg.name}'s classes")
+    methods = tuple(m for m in args.methods.split(",") if m) if args.methods != DEFAULT_TABLE1_METHODS else METHODS
+    try:
+        params = params_from_json(json.dumps(register_params(argparse.Namespace(method=methods[0], param=args.param,
+                                                                                background=args.background))))
+    except ValueError as exc:
+        raise FactoryError(f"register params: {exc}") from exc
+    detector = None
+    if args.model:
+        from factory.backends.detector.checkpoint import load_model
+
+        model, classes, _ = load_model(run_folder(args.model))
+        detector = detector_source(model, classes, params.score_threshold)
+    sym = None
+    if args.symmetries:
+        from factory.experiments.importers import LM_NAMES
+
+        sym = bop_symmetries(Path(args.symmetries), LM_NAMES)
+    report = run_table3(captures, methods, params, Path(args.out), detector_boxes=detector, symmetries=sym)
+    console.print((Path(args.out) / "table3.md").read_text())
+    print(json.dumps(report["rows"]))
+    return 0
+
+
+def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
+    """Add the subparsers of experiment (table1, table3)."""
+    xp = sub.add_parser("experiment", help="the paper's Table I (generators) or Table III (pose labelling) comparison")
+    xp.add_argument("name", choices=["table1", "table3"])
+    xp.add_argument("--config", required=True, help="scene configuration whose classes match the real run (examples/lmo.toml)")
+    xp.add_argument("--real", required=True, help="imported real run to evaluate on")
+    xp.add_argument("--budget", default="smoke", choices=["smoke", "small", "cpu", "full"])
+    xp.add_argument("--workers", type=int, default=2, help="local worker processes per training set (0: remote workers only)")
+    xp.add_argument("--listen", action="append", default=None,
+                    help="coordinator endpoint for workers on other machines (default: a loopback port)")
+    xp.add_argument("--zenoh-config", help="zenoh JSON5 file of the training sets' coordinators (TLS, credentials, ACL)")
+    security_opts(xp)
+    xp.add_argument("--methods", default=DEFAULT_TABLE1_METHODS,
+                    help="table1: generators; table3: registration methods (default: all four)")
+    xp.add_argument("--model", help="table3: a training run whose detector gives the second segmentation source")
+    xp.add_argument("--symmetries", help="table3: BOP models_info.json (errors modulo the objects' symmetries)")
+    xp.add_argument("--param", action="append", default=[], help="table3: register parameter KEY=VALUE")
+    xp.add_argument("--background", default="", help="table3: scan of the empty surface (PLY)")
+    xp.add_argument("--arch", default=None, choices=list(ARCHS))
+    xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"])
+    xp.add_argument("--score-threshold", type=float, default=0.5)
+    xp.add_argument("--white-balance", type=float, default=0.0, help="table1: white-balance augmentation probability")
+    xp.add_argument("--tta", default="flip", choices=["none", "flip"],
+                    help="table1: test-time augmentation of the evaluation (flip: the mirrored image too, fused; default)")
+    xp.add_argument("--evaluate-only", action="store_true",
+                    help="table1: evaluate the detectors of a finished Table I in --out again (e.g. with another --tta); "
+                         "its training sets, detectors and their times are kept")
+    xp.add_argument("--reference", help="table1: a run whose 6D poses test_distribution aims at (default: --real's own; "
+                                        "for a real run without poses, a `factory label` run of it)")
+    xp.add_argument("--scenes", type=int, help="override the budget's scenes per training set")
+    xp.add_argument("--steps", type=int, help="override the budget's training steps")
+    xp.add_argument("--out", default="runs/experiment")
+    xp.set_defaults(func=_cmd_experiment)
