@@ -74,8 +74,8 @@ class JobTable:
         self._db.execute("PRAGMA synchronous=NORMAL")  # durable against process crashes
         self._db.executescript(SCHEMA)
         # jobs per kind and state, kept with every change under the lock: status, the reaper's
-        # progress events and `wait` read them in O(1) (a GROUP BY over 100,000 jobs took ~14 ms
-        # under the table's lock, twice per status and every 0.25 s, delaying claims)
+        # progress events and `wait` read them in O(1) (a GROUP BY over a large table, under its lock,
+        # twice per status and every 0.25 s, would delay claims)
         self._n: dict[str, dict[str, int]] = {}
         self._recount()
 

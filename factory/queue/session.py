@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import zenoh
 
 # zenoh's shared memory is off unless a config file sets it: with it, a router maps (and locks)
-# every local peer's 16 MiB pool for the rest of its life, so a coordinator grew 17 MB per worker
+# every local peer's 16 MiB pool for the rest of its life, so a coordinator grew with every worker
 # process that sent it results (eclipse-zenoh/zenoh#2787), and a killed process left its segments
 # in /dev/shm. Without it local payloads go over loopback TCP.
 SHARED_MEMORY = "transport/shared_memory"

@@ -60,7 +60,7 @@ PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWR
 
 def encode_png(image: np.ndarray) -> bytes:
     if image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8:
-        img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # RGB -> BGR for OpenCV (5x faster than a reversed copy)
+        img = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)  # RGB -> BGR for OpenCV (faster than a reversed copy)
     else:
         img = np.ascontiguousarray(image[..., ::-1] if image.ndim == 3 else image)
     ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
