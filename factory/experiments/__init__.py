@@ -1,0 +1,1 @@
+"""Experiments and tools over runs: the paper's Table I and Table III, export, importers of real data, preview."""

@@ -127,8 +127,7 @@ def test_the_check_sees_an_upward_import(tmp_path: Path) -> None:
 
 
 def test_every_module_says_what_it_is_for() -> None:
-    missing = [name for name, path in modules().items()
-               if path.stat().st_size and not ast.get_docstring(ast.parse(path.read_text()))]
+    missing = [name for name, path in modules().items() if not ast.get_docstring(ast.parse(path.read_text()))]
     assert not missing, "modules without a docstring: " + ", ".join(missing)
 
 

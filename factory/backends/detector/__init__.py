@@ -1,0 +1,1 @@
+"""The Faster R-CNN detector: backbones, model, training data, the train/predict engine, checkpoints, evaluation."""

@@ -1,0 +1,1 @@
+"""Rendering with pybullet: EGL or TinyRenderer views with exact labels, pasted uniform scenes, and the reality gap."""
