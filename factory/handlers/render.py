@@ -1,5 +1,5 @@
 """`render` worker: render every view of a settled scene, return RenderOutput; for the `reality`
-generator, as captures with a domain gap (workers/render/reality.py), labelled source "reality"."""
+generator, as captures with a domain gap (backends/render/reality.py), labelled source "reality"."""
 
 from __future__ import annotations
 

@@ -19,13 +19,14 @@ from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 from google.protobuf.timestamp_pb2 import Timestamp
 from scipy.spatial.transform import Rotation
 
+from factory.store.layout import SECOND
 from schemas import physim_pb2 as pbm
 
 Topic = tuple[str, Any]
 
 
 def _stamp(ns: int) -> Timestamp:
-    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
+    return Timestamp(seconds=ns // SECOND, nanos=ns % SECOND)
 
 
 def _transform(parent: str, child: str, T: np.ndarray, ns: int) -> FrameTransform:

@@ -275,7 +275,7 @@ def child_store_reads(n_scenes: int, samples: int) -> dict:
 
 
 def remote_reads(ep: str, run: str, n_scenes: int, n_views: int, samples: int, every: bool = True) -> dict:
-    """A remote reader over zenoh (workers/train/data.py's RemoteRun, as a trainer on another
+    """A remote reader over zenoh (factory/backends/detector/data.py's RemoteRun, as a trainer on another
     host reads): the index, single views and whole scenes at random, and every view."""
     import random
 

@@ -663,7 +663,7 @@ def test_k8s_coordinator_statefulset() -> None:
     m, vol = mounts[secure]
     assert m.get("readOnly") is True and "secret" in vol and vol["secret"]["secretName"]
     items = vol["secret"].get("items")
-    if items is not None:  # everything --secure reads (factory/transport/security.py router_config)
+    if items is not None:  # everything --secure reads (factory/queue/security.py router_config)
         assert {"ca.crt", "router.crt", "router.key", "users.txt", "roles.json", "coordinator-credentials.json"} <= {
             i["path"] for i in items}
         assert "ca.key" not in {i["path"] for i in items}

@@ -115,7 +115,7 @@ def object_pose(body: int, asset: PreparedAsset, client: int) -> np.ndarray:
 def create_surface(spec: SurfaceSpec, client: int, *, visual_meshes: Sequence[str] | None = None) -> list[int]:
     """Static boxes of the resting surface; returns their body ids. With `visual_meshes` (one
     OBJ per box, in the box's frame) they are drawn by those meshes and their materials, so a
-    texture reaches the renderer as every object's does (see workers/render/renderer.py)."""
+    texture reaches the renderer as every object's does (see backends/render/renderer.py)."""
     bodies = []
     for i, box in enumerate(surface_boxes(spec)):
         T = spec.T @ make_transform(np.eye(3), np.array(box.center))
