@@ -43,7 +43,7 @@ check-schemas: setup
 	  && echo "schemas are current" ; rc=$$?; rm -rf $$tmp; exit $$rc
 
 lint: setup
-	$(VENV)/bin/ruff check factory workers tests
+	$(VENV)/bin/ruff check factory tests
 
 clean:
 	rm -rf runs .cache

@@ -41,7 +41,7 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
 def rearranged(cfg: SceneConfig, req: pbm.SimulateJob) -> pbm.SceneState:
     """The next capture of a reconfigured scene: the arm moves one object of the previous one,
     the scene settles, and the cameras come from the arm's forward kinematics."""
-    from factory.backends.physics.arm.reconfigure.reconfigure import ReconfigureError, reconfigure
+    from factory.backends.physics.arm.reconfigure import ReconfigureError, reconfigure
 
     try:
         r = reconfigure(cfg, req.previous, req.scene_index, cfg.seed, n_views=len(cfg.cameras))

@@ -68,7 +68,7 @@ def test_captures_come_from_the_arm_cameras_with_the_reality_gap(run: tuple[Path
 
 
 def test_the_stored_scene_is_what_the_arm_makes_of_the_one_before(run: tuple[Path, Path, dict]) -> None:
-    from factory.backends.physics.arm.reconfigure.reconfigure import reconfigure
+    from factory.backends.physics.arm.reconfigure import reconfigure
 
     cfg_path, folder, _ = run
     cfg = generator_config(load_config(cfg_path), "reconfigure")

@@ -14,17 +14,10 @@ import pybullet as pb
 import pybullet_data
 import pytest
 from conftest import ROOT
-from factory.backends.physics.arm.reconfigure.reconfigure import (
-    HAND_LINK,
-    PANDA_URDF,
-    T_HAND_CAM,
-    VIEW_QS,
-    ReconfigureError,
-    arm_base,
-    place_slots,
-    reconfigure,
-)
 
+from factory.backends.physics.arm.planning import VIEW_QS, arm_base, place_slots
+from factory.backends.physics.arm.reconfigure import reconfigure
+from factory.backends.physics.arm.robot import HAND_LINK, PANDA_URDF, T_HAND_CAM, ReconfigureError
 from factory.backends.physics.settle import build_world, settle
 from factory.errors import ConfigError
 from factory.geometry.camera import project_points
