@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import logging
 
+from rich.markup import escape
+
 from factory.cli import data, detector, experiments, label, run
 from factory.cli.common import console
 from factory.errors import FactoryError
@@ -28,5 +30,5 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except FactoryError as exc:
-        console.print(f"[red]error:[/] {exc}")
+        console.print("[red]error:[/]", escape(str(exc)), soft_wrap=True)  # a path in the message stays one piece to copy
         return 2
