@@ -3,6 +3,8 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 PYTEST_ARGS ?=
+# two test processes (this machine kind has 2 cores), a module to each at a time: its fixtures made once
+TEST_JOBS ?= -n 2 --dist loadscope
 
 .PHONY: setup demo test bench schemas check-schemas lint clean
 
@@ -24,7 +26,7 @@ demo: setup
 	$(VENV)/bin/factory up --config examples/tabletop.toml --workers 2 --out runs/
 
 test: setup check-schemas
-	$(PY) -m pytest -q tests/unit tests/integration tests/e2e $(PYTEST_ARGS)
+	$(PY) -m pytest -q $(TEST_JOBS) tests/unit tests/integration tests/e2e $(PYTEST_ARGS)
 
 bench: setup
 	$(PY) tests/bench/bench_scenes.py

@@ -15,6 +15,23 @@ sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PHYSIM_CACHE", str(ROOT / ".cache"))
 
 
+# The modules whose tests take longest, longest first (docs/testing.md lists them). `make test`
+# runs the suite on two processes, a module to a process (pytest-xdist's loadscope: a module's
+# shared fixtures are made once); starting these first keeps one long module from running alone
+# at the end while the other process idles.
+LONG_FIRST = ("e2e/test_experiment.py", "integration/test_training.py", "e2e/test_pipelines.py", "e2e/test_fuzz.py",
+              "e2e/test_selflearn.py", "e2e/test_factory.py", "e2e/test_hosts.py", "e2e/test_label.py",
+              "integration/test_label_exactness.py", "e2e/test_reality_runs.py")
+
+
+def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        path = item.path.as_posix()
+        return next((i for i, m in enumerate(LONG_FIRST) if path.endswith(m)), len(LONG_FIRST))
+
+    items.sort(key=rank)  # stable: within a module, and among the rest, the order stays as written
+
+
 def table_config(**over: Any) -> dict[str, Any]:
     """A small table-top configuration as a TOML-shaped dict."""
     cfg: dict[str, Any] = {

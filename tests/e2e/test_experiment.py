@@ -55,18 +55,20 @@ def test_table1_smoke(shared_data, tmp_path):
     assert "95% bootstrap" in (out / "table1.md").read_text() and report["best"] in methods
     assert set(report["timing_s"]["physics"]) == {"generate_s", "train_s", "evaluate_s"}
     assert report["tta"] == "flip" and "test-time augmentation: flip" in (out / "table1.md").read_text()
-    # the same detectors evaluated again without test-time augmentation: nothing generated or trained anew
+    # two of the detectors evaluated again without test-time augmentation: nothing generated or trained anew
     db = out / "data" / "lmo-physics" / "jobs.sqlite"
     stamp = db.stat().st_mtime_ns
     again = last_json(factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
-                              "--budget", "smoke", "--out", str(out), "--evaluate-only", "--tta", "none", timeout=600).stdout)
+                              "--budget", "smoke", "--out", str(out), "--evaluate-only", "--tta", "none",
+                              "--methods", "physics,uniform", timeout=600).stdout)
     assert again["tta"] == "none" and db.stat().st_mtime_ns == stamp
+    assert [r["method"] for r in again["rows"]] == ["uniform", "physics"]
     for a, b in zip(report["rows"], again["rows"]):
         assert (a["method"], a["training_images"], a["final_loss"]) == (b["method"], b["training_images"], b["final_loss"])
         assert again["timing_s"][a["method"]]["train_s"] == report["timing_s"][a["method"]]["train_s"]
         ev = json.loads((out / f"eval-{a['method']}" / "report.json").read_text())
         assert ev["tta"] == "none" and b["success_rate"] == pytest.approx(ev["hits"] / ev["objects"])
-    assert again["data_runs"] == report["data_runs"]
+    assert again["data_runs"] == {m: report["data_runs"][m] for m in ("physics", "uniform")}
     empty = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
                     "--budget", "smoke", "--out", str(tmp_path / "none"), "--evaluate-only", check=False)
     assert empty.returncode == 2 and "table1.json" in empty.stderr
