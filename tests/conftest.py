@@ -13,10 +13,14 @@ ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PHYSIM_CACHE", str(ROOT / ".cache"))
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # several test processes share the cores: one OpenMP thread each (torch, open3d), inherited
+    # by the worker processes the tests start; busy-waiting thread pools would only contend
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 # The modules whose tests take longest, longest first (docs/testing.md lists them). `make test`
-# runs the suite on two processes, a module to a process (pytest-xdist's loadscope: a module's
+# runs the suite on three processes, a module to a process (pytest-xdist's loadscope: a module's
 # shared fixtures are made once); starting these first keeps one long module from running alone
 # at the end while the other process idles.
 LONG_FIRST = ("e2e/test_experiment.py", "integration/test_training.py", "e2e/test_pipelines.py", "e2e/test_fuzz.py",

@@ -36,6 +36,7 @@ PER_KEY = 10_000  # generated and mutated messages per key
 VARIANTS = 4  # messages per key in one hypothesis example: the generated one and three mutations of it
 WINDOW = 64  # queries in flight at once: replies are checked afterwards, not waited on one by one
 QUERY_TIMEOUT_S = 1.0  # only a query nothing answers waits this long: replies are not waited on one by one
+SERVED_TIMEOUT_S = 10.0  # a query the coordinator serves: its reply may be slow on a loaded machine, never missing
 MAX_RESULT_BYTES = 8 * 1024 * 1024  # the coordinator's result bound in this test (the real worker's results are far smaller)
 HOLDER = "fuzz-holder-7c1e9a4b02d3f5a6"  # the one fuzz worker that holds a lease; generated ids never name it
 FAMILIES = ("claim", "lease", "result", "batch", "status", "store", "asset")
@@ -381,7 +382,8 @@ class Fuzzer:
         self.sent: dict[str, list[Sent]] = {f: [] for f in FAMILIES}
         self.invalid_keys = 0
 
-    def query(self, family: str, selector: Any, payload: bytes, expect: int, raises_after: int | None = None) -> None:
+    def query(self, family: str, selector: Any, payload: bytes, expect: int, raises_after: int | None = None,
+              timeout_s: float = QUERY_TIMEOUT_S) -> None:
         key, params = selector if isinstance(selector, tuple) else (selector, "")
         rec = Sent(family, key, payload, expect, raises_after)
         self.sent[family].append(rec)
@@ -397,7 +399,7 @@ class Fuzzer:
         self.window.acquire()
         try:
             self.session.get(zenoh.Selector(key, params) if params else key, zenoh.handlers.Callback(on_reply, on_done, indirect=False),
-                             payload=payload, timeout=QUERY_TIMEOUT_S)
+                             payload=payload, timeout=timeout_s)
         except Exception:
             self.window.release()
             raise
@@ -423,7 +425,12 @@ class Fuzzer:
             expect = claim_rejections(key, payload)
         elif family in ("result", "batch") and reaches(key, "result"):
             expect, raises_after = result_rejections(key, payload, self.known_jobs)
-        self.query(family, (key, selector[1]) if isinstance(selector, tuple) else key, payload, expect, raises_after)
+        # a claim, result or status the coordinator serves is answered exactly once (store reads and
+        # assets may be answered by nothing, and wait the short timeout)
+        what = {"claim": "claim", "result": "result", "batch": "result", "status": None}.get(family, "")
+        served = what is None or (what != "" and reaches(key, what))
+        self.query(family, (key, selector[1]) if isinstance(selector, tuple) else key, payload, expect, raises_after,
+                   SERVED_TIMEOUT_S if served else QUERY_TIMEOUT_S)
 
 
 def reaches(key: str, what: str) -> bool:

@@ -14,7 +14,7 @@ from factory.backends.detector.checkpoint import load_model
 from factory.backends.detector.model import build_detector, check_arch, param_groups
 from factory.errors import ConfigError
 
-torch.set_num_threads(2)
+torch.set_num_threads(min(2, torch.get_num_threads()))  # one under xdist (conftest)
 BOOKSHOP = 454  # ImageNet class of the real APC shelf frame
 
 

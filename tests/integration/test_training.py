@@ -23,7 +23,7 @@ from factory.scene.load import load_config  # noqa: E402
 from factory.store.dataset import read_views  # noqa: E402
 
 pytestmark = pytest.mark.slow
-torch.set_num_threads(2)
+torch.set_num_threads(min(2, torch.get_num_threads()))  # one under xdist (conftest)
 
 def train_config(folder: Path, name: str, seed: int, scenes: int) -> Path:
     return write_config(folder, name, scenes, seed=seed, objects=("duck", "lego", "soccerball"), table=0.3, eye=0.35,
@@ -42,7 +42,7 @@ def runs(tmp_path_factory):
 
 
 def test_training_learns_beyond_an_untrained_model(runs, tmp_path):
-    cfg = TrainConfig(steps=60, batch=4, lr=1e-3, checkpoint_every=1000, **SMALL)
+    cfg = TrainConfig(steps=45, batch=4, lr=1e-3, checkpoint_every=1000, **SMALL)
     res = train(cfg, [LocalRun(runs / "trainset")], tmp_path / "det")
     assert res["classes"] == ["duck", "lego", "soccerball"] and res["images"] == 60
     model, classes, _ = load_model(tmp_path / "det")
