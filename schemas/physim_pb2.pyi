@@ -258,7 +258,7 @@ class ObjectLabel(_message.Message):
     def __init__(self, instance_id: _Optional[int] = ..., class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., amodal_box: _Optional[_Union[Box2D, _Mapping]] = ..., visible_box: _Optional[_Union[Box2D, _Mapping]] = ..., visib_fract: _Optional[float] = ..., px_count_visib: _Optional[int] = ..., px_count_all: _Optional[int] = ..., R_cam_obj: _Optional[_Iterable[float]] = ..., t_cam_obj_mm: _Optional[_Iterable[float]] = ..., low_visibility: _Optional[bool] = ..., in_view: _Optional[bool] = ...) -> None: ...
 
 class ViewLabels(_message.Message):
-    __slots__ = ("scene_index", "view_index", "width", "height", "K", "T_world_cam", "objects", "lighting", "renderer", "source")
+    __slots__ = ("scene_index", "view_index", "width", "height", "K", "T_world_cam", "objects", "lighting", "renderer", "source", "ignore")
     SCENE_INDEX_FIELD_NUMBER: _ClassVar[int]
     VIEW_INDEX_FIELD_NUMBER: _ClassVar[int]
     WIDTH_FIELD_NUMBER: _ClassVar[int]
@@ -269,6 +269,7 @@ class ViewLabels(_message.Message):
     LIGHTING_FIELD_NUMBER: _ClassVar[int]
     RENDERER_FIELD_NUMBER: _ClassVar[int]
     SOURCE_FIELD_NUMBER: _ClassVar[int]
+    IGNORE_FIELD_NUMBER: _ClassVar[int]
     scene_index: int
     view_index: int
     width: int
@@ -279,7 +280,8 @@ class ViewLabels(_message.Message):
     lighting: Lighting
     renderer: str
     source: str
-    def __init__(self, scene_index: _Optional[int] = ..., view_index: _Optional[int] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., K: _Optional[_Iterable[float]] = ..., T_world_cam: _Optional[_Iterable[float]] = ..., objects: _Optional[_Iterable[_Union[ObjectLabel, _Mapping]]] = ..., lighting: _Optional[_Union[Lighting, _Mapping]] = ..., renderer: _Optional[str] = ..., source: _Optional[str] = ...) -> None: ...
+    ignore: _containers.RepeatedCompositeFieldContainer[Box2D]
+    def __init__(self, scene_index: _Optional[int] = ..., view_index: _Optional[int] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., K: _Optional[_Iterable[float]] = ..., T_world_cam: _Optional[_Iterable[float]] = ..., objects: _Optional[_Iterable[_Union[ObjectLabel, _Mapping]]] = ..., lighting: _Optional[_Union[Lighting, _Mapping]] = ..., renderer: _Optional[str] = ..., source: _Optional[str] = ..., ignore: _Optional[_Iterable[_Union[Box2D, _Mapping]]] = ...) -> None: ...
 
 class ViewImages(_message.Message):
     __slots__ = ("view_index", "rgb_png", "depth_mm", "mask", "labels")
@@ -423,7 +425,7 @@ class RegisterJob(_message.Message):
     def __init__(self, capture_run: _Optional[str] = ..., scene_index: _Optional[int] = ..., view_indices: _Optional[_Iterable[int]] = ..., boxes: _Optional[str] = ..., model_run: _Optional[str] = ..., params_json: _Optional[str] = ..., config_json: _Optional[str] = ...) -> None: ...
 
 class RegisteredObject(_message.Message):
-    __slots__ = ("class_name", "class_id", "accepted", "reason", "T_world_obj", "lcp", "rmse_m", "box_agreement", "depth_violation", "views_with_box", "cloud_points", "seconds", "cloud_xyz")
+    __slots__ = ("class_name", "class_id", "accepted", "reason", "T_world_obj", "lcp", "rmse_m", "box_agreement", "depth_violation", "views_with_box", "cloud_points", "seconds", "cloud_xyz", "surface_agreement", "segment_points", "box_inside")
     CLASS_NAME_FIELD_NUMBER: _ClassVar[int]
     CLASS_ID_FIELD_NUMBER: _ClassVar[int]
     ACCEPTED_FIELD_NUMBER: _ClassVar[int]
@@ -437,6 +439,9 @@ class RegisteredObject(_message.Message):
     CLOUD_POINTS_FIELD_NUMBER: _ClassVar[int]
     SECONDS_FIELD_NUMBER: _ClassVar[int]
     CLOUD_XYZ_FIELD_NUMBER: _ClassVar[int]
+    SURFACE_AGREEMENT_FIELD_NUMBER: _ClassVar[int]
+    SEGMENT_POINTS_FIELD_NUMBER: _ClassVar[int]
+    BOX_INSIDE_FIELD_NUMBER: _ClassVar[int]
     class_name: str
     class_id: int
     accepted: bool
@@ -450,7 +455,10 @@ class RegisteredObject(_message.Message):
     cloud_points: int
     seconds: float
     cloud_xyz: bytes
-    def __init__(self, class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., T_world_obj: _Optional[_Iterable[float]] = ..., lcp: _Optional[float] = ..., rmse_m: _Optional[float] = ..., box_agreement: _Optional[float] = ..., depth_violation: _Optional[float] = ..., views_with_box: _Optional[int] = ..., cloud_points: _Optional[int] = ..., seconds: _Optional[float] = ..., cloud_xyz: _Optional[bytes] = ...) -> None: ...
+    surface_agreement: float
+    segment_points: int
+    box_inside: float
+    def __init__(self, class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., T_world_obj: _Optional[_Iterable[float]] = ..., lcp: _Optional[float] = ..., rmse_m: _Optional[float] = ..., box_agreement: _Optional[float] = ..., depth_violation: _Optional[float] = ..., views_with_box: _Optional[int] = ..., cloud_points: _Optional[int] = ..., seconds: _Optional[float] = ..., cloud_xyz: _Optional[bytes] = ..., surface_agreement: _Optional[float] = ..., segment_points: _Optional[int] = ..., box_inside: _Optional[float] = ...) -> None: ...
 
 class Detection2D(_message.Message):
     __slots__ = ("view_index", "class_name", "box", "score")

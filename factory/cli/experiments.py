@@ -84,7 +84,7 @@ def _cmd_table3(args: argparse.Namespace, cfg, real: Path) -> int:  # type: igno
         from factory.backends.detector.checkpoint import load_model
 
         model, classes, _ = load_model(run_folder(args.model))
-        detector = detector_source(model, classes, params.score_threshold)
+        detector = detector_source(model, classes, params.score_threshold, params.consensus)
     sym = None
     if args.symmetries:
         from factory.experiments.importers import LM_NAMES

@@ -56,11 +56,11 @@ def _cmd_label(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     t = Table(title=f"{out.name}: {boxes} boxes, {args.method}")
-    for col in ("scene", "object", "verdict", "lcp", "rmse mm", "box IoU", "depth viol.", "views", "points", "s"):
+    for col in ("scene", "object", "verdict", "lcp", "rmse mm", "in box", "depth viol.", "surface", "views", "points", "s"):
         t.add_column(col)
     for o in report["objects"]:
         t.add_row(str(o["scene"]), o["class"], "[green]accepted[/]" if o["accepted"] else f"[red]{o['reason']}[/]", f"{o['lcp']:.2f}",
-                  f"{o['rmse_mm']:.1f}", f"{o['box_agreement']:.2f}", f"{o['depth_violation']:.2f}", str(o["views_with_box"]),
+                  f"{o['rmse_mm']:.1f}", f"{o['box_agreement']:.2f}", f"{o['depth_violation']:.2f}", f"{o['surface_agreement']:.2f}", str(o["views_with_box"]),
                   str(o["cloud_points"]), f"{o['seconds']:.2f}")
     console.print(t)
     if report["pairs"]:

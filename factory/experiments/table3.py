@@ -105,15 +105,30 @@ def object_errors(T_est: np.ndarray, truths: Sequence[np.ndarray], symmetries: S
     return min(cands, key=lambda e: max(e[0] / SUCCESS_ROT_DEG, e[1] / SUCCESS_TRANS_M))
 
 
-def detector_source(detector: Any, classes: list[str], score_threshold: float) -> BoxSource:
-    """Box source from a trained detector (torch is imported only when it is called)."""
-    from factory.handlers.capture import detector_boxes
+def detector_source(detector: Any, classes: list[str], score_threshold: float, consensus: bool = True) -> BoxSource:
+    """Box source from a trained detector (torch is imported only when it is called): per class
+    and view the box a register job would keep, the one that agrees with the capture's other views
+    (factory.backends.register.consensus) unless `consensus` is off, then the best-scoring one."""
+    from factory.handlers.capture import detector_boxes, to_view
 
     def boxes(cap: Capture) -> Boxes:
-        out, _ = detector_boxes(detector, classes, list(cap.views), cap.cfg.class_names, score_threshold)
+        views = {v.view_index: to_view(v) for v in cap.views} if consensus else None
+        out, _ = detector_boxes(detector, classes, list(cap.views), cap.cfg.class_names, score_threshold, views,
+                                _diameters(cap.cfg) if consensus else None)
         return out
 
     return boxes
+
+
+def _diameters(cfg: SceneConfig) -> dict[str, float]:
+    """Each class's model diameter (its bounding box's diagonal, metres), as registration measures it."""
+    from factory.scene.meshes import load_mesh
+
+    out: dict[str, float] = {}
+    for o in cfg.objects:
+        if o.class_name not in out:
+            out[o.class_name] = float(np.linalg.norm(np.ptp(np.asarray(load_mesh(o).vertices), axis=0)))
+    return out
 
 
 def _mean(xs: list[float]) -> float | None:
@@ -177,7 +192,8 @@ def _register(cap: Capture, models: Any, boxes: Boxes, params: RegisterParams, b
                     "method": params.method, "accepted": r.accepted, "reason": r.reason, "rot_deg": rot, "trans_m": trans,
                     "success": bool(ok and r.accepted), "pose_success": bool(ok), "seconds": r.seconds,
                     "cloud_points": len(r.cloud), "lcp": r.lcp, "rmse_m": r.rmse_m if np.isfinite(r.rmse_m) else None,
-                    "box_agreement": r.box_agreement, "depth_violation": r.depth_violation})
+                    "box_agreement": r.box_agreement, "depth_violation": r.depth_violation,
+                    "surface_agreement": r.surface_agreement})
     return out
 
 

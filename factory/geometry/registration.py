@@ -24,7 +24,16 @@ class RegisterParams:
     max_rmse_m: float = 0.006
     max_depth_violation: float = 0.25  # share of model pixels in front of the observed surface
     min_box_agreement: float = 0.6  # mean IoU of projected visible boxes with the boxes used
+    # With two or more views of the object, the pose is fitted again to all the views' points near
+    # it and judged by them, its boxes only as loosely as a detector's allow (backends.register.estimate):
+    refine: bool = True
+    min_lcp_refined: float = 0.3  # share of the box cloud's points on the posed model (a loose box holds clutter)
+    min_surface_agreement: float = 0.35  # share of the model's visible pixels where the observed surface is the model's
+    min_box_inside: float = 0.5  # mean share of each projected visible box inside the box used
+    clusters: int = 3  # with refine: the cloud's largest clusters each registered, the best kept
+    core: float = 0.6  # with refine: the cloud of the boxes' central parts (this share of width and height) registered too
     visible_tol_m: float = 0.02  # z-buffer test tolerance
+    surface_tol_m: float = 0.01  # an observed depth this close to the model's is its surface
     min_visible_px: int = 80  # smaller visible parts get no box
     seed: int = 0
     background_cloud: str = ""  # a scan of the empty surface, e.g. an APC bin
@@ -58,10 +67,13 @@ def params_from_json(text: str) -> RegisterParams:
         raise ValueError(f"method: {p.method!r}; known: {', '.join(METHODS)}")
     if p.crop not in CROPS:
         raise ValueError(f"crop: {p.crop!r}; known: {', '.join(CROPS)}")
-    for name in ("voxel_m", "max_rmse_m", "visible_tol_m"):
+    if not isinstance(p.clusters, int) or p.clusters < 1:
+        raise ValueError(f"clusters: {p.clusters!r} must be an integer >= 1")
+    for name in ("voxel_m", "max_rmse_m", "visible_tol_m", "surface_tol_m"):
         if not getattr(p, name) > 0:
             raise ValueError(f"{name}: {getattr(p, name)} must be > 0")
-    for name in ("score_threshold", "min_lcp", "max_depth_violation", "min_box_agreement"):
+    for name in ("score_threshold", "min_lcp", "max_depth_violation", "min_box_agreement", "min_lcp_refined", "min_surface_agreement",
+                 "min_box_inside", "core"):
         if not 0.0 <= getattr(p, name) <= 1.0:
             raise ValueError(f"{name}: {getattr(p, name)} must lie in [0, 1]")
     return p

@@ -117,7 +117,7 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
     t0 = time.perf_counter()
     clouds = object_clouds(models.reg, views, boxes, env, params)
     fuse_s = (time.perf_counter() - t0) / max(1, len(clouds))
-    results = [register_object(c, cfg.class_id(c), models.reg[c], models.casters[c], views, boxes.get(c, {}), *clouds[c], params)
+    results = [register_object(c, cfg.class_id(c), models.reg[c], models.casters[c], views, boxes.get(c, {}), *clouds[c], params, env)
                for c in models.models]
     for r in results:
         r.seconds += fuse_s
@@ -125,7 +125,8 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
     for r in results:
         o = out.objects.add(class_name=r.class_name, class_id=r.class_id, accepted=r.accepted, reason=r.reason,
                             lcp=r.lcp, rmse_m=r.rmse_m if np.isfinite(r.rmse_m) else -1.0, box_agreement=r.box_agreement,
-                            depth_violation=r.depth_violation, views_with_box=r.views_with_box, cloud_points=len(r.cloud),
+                            depth_violation=r.depth_violation, surface_agreement=r.surface_agreement,
+                            segment_points=r.segment_points, box_inside=r.box_inside, views_with_box=r.views_with_box, cloud_points=len(r.cloud),
                             seconds=r.seconds, cloud_xyz=np.asarray(r.cloud, "<f4").tobytes())
         if r.T_world_obj is not None:
             o.T_world_obj.extend(r.T_world_obj.reshape(-1).tolist())

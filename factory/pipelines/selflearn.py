@@ -70,6 +70,12 @@ class SelfLearnPipeline:
         self.capture_scenes = {int(k): v for k, v in read_index(Path(spec.captures))["scenes"].items()}
         if not self.capture_scenes:
             raise ConfigError(str(spec.captures), "--captures", "holds no views")
+        # round r's labels are scenes (r + 1) * ROUND_STRIDE + s: synthetic scenes or capture scenes
+        # that reach the stride would be overwritten by (or overwrite) auto labels
+        if cfg.num_scenes > ROUND_STRIDE:
+            raise ConfigError(cfg.source, "num_scenes", f"{cfg.num_scenes}: self-learn runs hold at most {ROUND_STRIDE} synthetic scenes")
+        if max(self.capture_scenes) >= ROUND_STRIDE:
+            raise ConfigError(str(spec.captures), "--captures", f"scene index {max(self.capture_scenes)}: must be below {ROUND_STRIDE}")
         self.config_json = json.dumps({"self_learn": {"captures": self.capture_name, "holdout": self.holdout_name,
                                                       "rounds": spec.rounds, "params": json.loads(self.params_json),
                                                       "train": json.loads(train_args_json)},
@@ -123,7 +129,9 @@ class SelfLearnPipeline:
 
         if busy(SIMULATE) or busy(RENDER) or counts.get(RENDER, {}).get("done", 0) == 0 or busy(TRAIN) or busy(REGISTER):
             return []
-        trained = counts.get(TRAIN, {}).get("done", 0) + counts.get(TRAIN, {}).get("failed", 0)
+        if counts.get(TRAIN, {}).get("failed", 0):
+            return []  # a round without its detector: its register jobs would label with the round before's
+        trained = counts.get(TRAIN, {}).get("done", 0)
         labelled_rounds = (counts.get(REGISTER, {}).get("done", 0) + counts.get(REGISTER, {}).get("failed", 0)) // len(self.capture_scenes)
         if trained == 0:
             return [self._train_job(0)]

@@ -29,7 +29,7 @@ def test_table1_smoke(shared_data, tmp_path):
     factory("import", "bop", str(shared_data / "lmo"), "--scene", "000002", "--out", str(real))
     out = tmp_path / "table1"
     proc = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
-                   "--budget", "smoke", "--out", str(out), timeout=900)
+                   "--budget", "smoke", "--out", str(out), "--tta", "none", timeout=900)
     report = last_json(proc.stdout)
     methods = [r["method"] for r in report["rows"]]
     assert methods == ["uniform", "physics", "physics_light", "test_distribution"]
@@ -54,21 +54,21 @@ def test_table1_smoke(shared_data, tmp_path):
     assert d["low"] <= d["difference"] <= d["high"] and d["frames"] == 40
     assert "95% bootstrap" in (out / "table1.md").read_text() and report["best"] in methods
     assert set(report["timing_s"]["physics"]) == {"generate_s", "train_s", "evaluate_s"}
-    assert report["tta"] == "flip" and "test-time augmentation: flip" in (out / "table1.md").read_text()
-    # two of the detectors evaluated again without test-time augmentation: nothing generated or trained anew
+    assert report["tta"] == "none" and "test-time augmentation: none" in (out / "table1.md").read_text()
+    # one detector evaluated again with the default test-time augmentation (flip): nothing generated or trained anew
     db = out / "data" / "lmo-physics" / "jobs.sqlite"
     stamp = db.stat().st_mtime_ns
     again = last_json(factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
-                              "--budget", "smoke", "--out", str(out), "--evaluate-only", "--tta", "none",
-                              "--methods", "physics,uniform", timeout=600).stdout)
-    assert again["tta"] == "none" and db.stat().st_mtime_ns == stamp
-    assert [r["method"] for r in again["rows"]] == ["uniform", "physics"]
-    for a, b in zip(report["rows"], again["rows"]):
+                              "--budget", "smoke", "--out", str(out), "--evaluate-only", "--methods", "physics", timeout=600).stdout)
+    assert again["tta"] == "flip" and db.stat().st_mtime_ns == stamp
+    assert "test-time augmentation: flip" in (out / "table1.md").read_text()
+    assert [r["method"] for r in again["rows"]] == ["physics"]
+    for a, b in zip([r for r in report["rows"] if r["method"] == "physics"], again["rows"]):
         assert (a["method"], a["training_images"], a["final_loss"]) == (b["method"], b["training_images"], b["final_loss"])
         assert again["timing_s"][a["method"]]["train_s"] == report["timing_s"][a["method"]]["train_s"]
         ev = json.loads((out / f"eval-{a['method']}" / "report.json").read_text())
-        assert ev["tta"] == "none" and b["success_rate"] == pytest.approx(ev["hits"] / ev["objects"])
-    assert again["data_runs"] == {m: report["data_runs"][m] for m in ("physics", "uniform")}
+        assert ev["tta"] == "flip" and b["success_rate"] == pytest.approx(ev["hits"] / ev["objects"])
+    assert again["data_runs"] == {"physics": report["data_runs"]["physics"]}
     empty = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
                     "--budget", "smoke", "--out", str(tmp_path / "none"), "--evaluate-only", check=False)
     assert empty.returncode == 2 and "table1.json" in empty.stderr

@@ -73,3 +73,34 @@ def test_self_learn_refuses_bad_input_before_any_job(captures: tuple[Path, Path,
         bad = factory("up", "--config", str(cfg), "--pipeline", "self-learn", *extra, "--out", str(tmp_path / "runs"), check=False)
         assert bad.returncode != 0 and word in bad.stdout + bad.stderr, (extra, bad.stdout[-500:], bad.stderr[-500:])
     assert not any((tmp_path / "runs").glob("*/shard-*.mcap"))
+
+
+class _Counts:
+    def __init__(self, counts: dict[str, dict[str, int]]) -> None:
+        self._counts = counts
+
+    def counts(self) -> dict[str, dict[str, int]]:
+        return self._counts
+
+
+def test_a_failed_train_job_ends_the_rounds_and_scene_indices_stay_below_the_round_stride(captures: tuple[Path, Path, Path]) -> None:
+    """A round whose train job failed has no detector of its own: no register job may label with
+    the round before's, so the pipeline queues nothing more. A configuration whose synthetic
+    scenes would reach the auto labels' scene indices is refused, by field."""
+    from dataclasses import replace
+
+    from factory.errors import ConfigError
+    from factory.pipelines.selflearn import ROUND_STRIDE, SelfLearnPipeline, SelfLearnSpec
+    from factory.scene.load import load_config
+
+    caps, hold, cfg_path = captures
+    cfg = load_config(cfg_path)
+    pipe = SelfLearnPipeline(cfg, "{}", SelfLearnSpec(caps, hold, rounds=2))
+    rendered = {"simulate": {"done": 4}, "render": {"done": 4}}
+    first = pipe.stage_jobs(_Counts({**rendered, "train": {"done": 1}}))  # round 0 trained: its register jobs
+    assert first and {j.kind for j in first} == {"register"}
+    assert pipe.stage_jobs(_Counts({**rendered, "train": {"done": 1, "failed": 1}, "register": {"done": 2}})) == []
+    assert pipe.stage_jobs(_Counts({**rendered, "train": {"failed": 1}})) == []
+    with pytest.raises(ConfigError, match="num_scenes") as err:
+        SelfLearnPipeline(replace(cfg, num_scenes=ROUND_STRIDE + 1), "{}", SelfLearnSpec(caps, hold))
+    assert str(ROUND_STRIDE + 1) in str(err.value)

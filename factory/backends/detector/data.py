@@ -159,8 +159,28 @@ def to_samples(source: RunSource, classes: list[str], *, min_visib_fract: float 
             labels.append(classes.index(o.class_name) + 1)
         if not boxes and v.labels.source == "auto":
             continue  # nothing was registered there: not evidence of an empty image
-        out.append(Sample(decode_rgb(v.rgb_png), np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(labels, np.int64),
+        image = decode_rgb(v.rgb_png)
+        if len(v.labels.ignore):
+            image = paint_ignored(image, v)
+        out.append(Sample(image, np.asarray(boxes, np.float32).reshape(-1, 4), np.asarray(labels, np.int64),
                           (source.name, v.labels.scene_index, v.view_index)))
+    return out
+
+
+def paint_ignored(image: np.ndarray, v: pbm.ViewImages) -> np.ndarray:
+    """The view's ignored boxes (objects seen whose pose was rejected) painted over with the
+    image's mean colour, except where a labelled object shows (its instance mask): the detector
+    learns the rejected object neither as an object nor as background, and keeps the labels."""
+    h, w = image.shape[:2]
+    labelled = np.frombuffer(v.mask, "<u2").reshape(h, w) > 0 if len(v.mask) == 2 * h * w else np.zeros((h, w), bool)
+    region = np.zeros((h, w), bool)
+    for b in v.labels.ignore:
+        x1, y1 = max(0, int(np.floor(b.x1))), max(0, int(np.floor(b.y1)))
+        x2, y2 = min(w, int(np.ceil(b.x2))), min(h, int(np.ceil(b.y2)))
+        region[y1:y2, x1:x2] = True
+    region &= ~labelled
+    out = image.copy()
+    out[region] = image.reshape(-1, 3).mean(axis=0).astype(np.uint8)
     return out
 
 

@@ -94,30 +94,38 @@ def off_background(points_world: np.ndarray, env: Environment) -> np.ndarray:
     return ~np.isfinite(d)
 
 
-def clean(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """Voxel grid, statistical k-NN outlier removal, and the largest cluster."""
+def clusters(points: np.ndarray, voxel_m: float, keep: int = 1, min_share: float = 0.25) -> list[np.ndarray]:
+    """Voxel grid, statistical k-NN outlier removal, then the clusters (DBSCAN), largest first:
+    up to `keep` of them, each at least `min_share` of the largest. A loose box's cloud holds its
+    object and the clutter around it; the largest cluster need not be the object."""
     if len(points) < 10:
-        return points
+        return [points]
     pcd = to_pcd(points).voxel_down_sample(voxel_m)
     if len(pcd.points) >= 20:
         pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=16, std_ratio=2.0)
     pts = np.asarray(pcd.points)
     if len(pts) < 10:
-        return pts
+        return [pts]
     labels = np.asarray(pcd.cluster_dbscan(eps=2.5 * voxel_m, min_points=4))
     if labels.max() < 0:
-        return pts
-    biggest = np.bincount(labels[labels >= 0]).argmax()
-    return pts[labels == biggest]
+        return [pts]
+    sizes = np.bincount(labels[labels >= 0])
+    order = [int(k) for k in np.argsort(-sizes, kind="stable")[:keep] if sizes[k] >= min_share * sizes.max()]
+    return [pts[labels == k] for k in order]
 
 
-def finish(cloud: np.ndarray, env: Environment, *, voxel_m: float, raw: int) -> tuple[np.ndarray, CloudStats]:
+def clean(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Voxel grid, statistical k-NN outlier removal, and the largest cluster."""
+    return clusters(points, voxel_m)[0]
+
+
+def finish(cloud: np.ndarray, env: Environment, *, voxel_m: float, raw: int, keep: int = 1) -> tuple[list[np.ndarray], CloudStats]:
     """An object's box-consistent points cleaned with the environment: surface bounds, the
-    empty-surface scan, a voxel grid, k-NN outliers, the largest cluster."""
+    empty-surface scan, a voxel grid, k-NN outliers; its `keep` largest clusters, largest first."""
     n_consistent = len(cloud)
     cloud = cloud[in_region(cloud, env)]
     n_region = len(cloud)
     cloud = cloud[off_background(cloud, env)]
     n_bg = len(cloud)
-    cloud = clean(cloud, voxel_m)
-    return cloud, CloudStats(raw, n_consistent, n_region, n_bg, len(cloud))
+    parts = clusters(cloud, voxel_m, keep)
+    return parts, CloudStats(raw, n_consistent, n_region, n_bg, len(parts[0]))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -13,7 +14,7 @@ from factory.backends.register.cloud import CloudStats, Environment, exclusive, 
 from factory.backends.register.methods import Registration
 from factory.backends.register.projection import Caster, Projection, project
 from factory.geometry.labels import box_iou
-from factory.geometry.registration import Box, RegisterParams, ViewGeometry, depth_violation, free_space_violation
+from factory.geometry.registration import Box, RegisterParams, ViewGeometry, free_space_violation
 from factory.geometry.transforms import invert
 from schemas import physim_pb2 as pbm
 
@@ -39,35 +40,65 @@ class ObjectResult:
     rmse_m: float = float("inf")
     box_agreement: float = 0.0
     depth_violation: float = 1.0
+    surface_agreement: float = 0.0
+    box_inside: float = 0.0
+    refined: bool = False
+    segment_points: int = 0
     views_with_box: int = 0
     cloud: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     stats: CloudStats | None = None
     seconds: float = 0.0
     projections: dict[int, Projection] = field(default_factory=dict)
+    boxes: dict[int, list[Box]] = field(default_factory=dict)  # the boxes used, per view
 
 
 def _score(res: ObjectResult, projections: dict[int, Projection], views: dict[int, View],
            boxes: dict[int, list[Box]], params: RegisterParams) -> None:
-    ious, viol_px, both_px = [], 0.0, 0
+    """The pose against what the views saw: the share of the model's pixels that the sensor saw
+    through (depth violation), the share of its visible pixels where the observed surface is the
+    model's (surface agreement), the projected visible boxes' IoU with the boxes used (box
+    agreement) and how much of each lies inside the box used there (box inside: a detector's box
+    may be loose, but holds its object)."""
+    ious, inside, viol_px, both_px, agree_px, vis_px = [], [], 0, 0, 0, 0
     for vi, pr in projections.items():
         d = views[vi].depth_m
-        both = int(((pr.depth_m > 0) & (d > 0)).sum())
-        viol_px += depth_violation(pr.depth_m, d, params.visible_tol_m) * both
-        both_px += both
+        both = (pr.depth_m > 0) & (d > 0)
+        viol_px += int(((d[both] - pr.depth_m[both]) > params.visible_tol_m).sum())
+        both_px += int(both.sum())
+        seen = pr.visible & (d > 0)
+        agree_px += int((np.abs(d[seen] - pr.depth_m[seen]) < params.surface_tol_m).sum())
+        vis_px += int(seen.sum())
         for b in boxes.get(vi, [])[:1]:
-            ious.append(box_iou(pr.visible_box, b) if pr.visible_box and pr.px_visible >= params.min_visible_px else 0.0)
+            vb = pr.visible_box if pr.px_visible >= params.min_visible_px else None
+            inside.append(_share_inside(vb, b) if vb else 0.0)
+            ious.append(box_iou(vb, b) if vb else 0.0)
     res.box_agreement = float(np.mean(ious)) if ious else 0.0
+    res.box_inside = float(np.mean(inside)) if inside else 0.0
     res.depth_violation = viol_px / both_px if both_px else 1.0
+    res.surface_agreement = agree_px / vis_px if vis_px else 0.0
+
+
+def _share_inside(a: Box, b: Box) -> float:
+    """The share of box `a`'s area inside box `b`."""
+    w = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    h = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    area = (a[2] - a[0]) * (a[3] - a[1])
+    return w * h / area if area > 0 else 0.0
 
 
 def _verdict(res: ObjectResult, params: RegisterParams) -> str:
-    if res.lcp < params.min_lcp:
-        return f"lcp {res.lcp:.2f} < {params.min_lcp}"
+    min_lcp = params.min_lcp_refined if res.refined else params.min_lcp
+    if res.lcp < min_lcp:
+        return f"lcp {res.lcp:.2f} < {min_lcp}"
     if res.rmse_m > params.max_rmse_m:
         return f"inlier rmse {res.rmse_m * 1000:.1f} mm > {params.max_rmse_m * 1000:.1f} mm"
     if res.depth_violation > params.max_depth_violation:
         return f"depth violation {res.depth_violation:.2f} > {params.max_depth_violation}"
-    if res.box_agreement < params.min_box_agreement:
+    if res.refined and res.surface_agreement < params.min_surface_agreement:
+        return f"surface agreement {res.surface_agreement:.2f} < {params.min_surface_agreement}"
+    if res.refined and res.box_inside < params.min_box_inside:
+        return f"box inside {res.box_inside:.2f} < {params.min_box_inside}"
+    if not res.refined and res.box_agreement < params.min_box_agreement:
         return f"box agreement {res.box_agreement:.2f} < {params.min_box_agreement}"
     return "accepted"
 
@@ -77,23 +108,150 @@ def geometry(views: dict[int, View], boxes: dict[int, list[Box]]) -> list[ViewGe
 
 
 def object_clouds(regs: dict[str, Registration], views: dict[int, View], boxes: dict[str, dict[int, list[Box]]],
-                  env: Environment, params: RegisterParams) -> dict[str, tuple[np.ndarray, CloudStats | None]]:
-    """Every class's cleaned cloud: fused box segments, each point to the class whose boxes
-    explain it best, then the environment's cleaning."""
+                  env: Environment, params: RegisterParams) -> dict[str, tuple[list[np.ndarray], CloudStats | None]]:
+    """Every class's cleaned cloud as its largest clusters (largest first, `params.clusters` of
+    them): fused box segments, each point to the class whose boxes explain it best, then the
+    environment's cleaning."""
     geo = {c: geometry(views, boxes.get(c, {})) for c in regs}
     fused = {c: fuse(g, min(regs[c].model.diameter_m, 0.5)) for c, g in geo.items() if any(x.boxes for x in g)}
     kept = exclusive(fused, {c: geo[c] for c in fused})
-    out: dict[str, tuple[np.ndarray, CloudStats | None]] = {c: (np.zeros((0, 3)), None) for c in regs}
+    out: dict[str, tuple[list[np.ndarray], CloudStats | None]] = {c: ([np.zeros((0, 3))], None) for c in regs}
     for c, pts in kept.items():
-        out[c] = finish(pts, env, voxel_m=params.voxel_m, raw=len(fused[c][0]))
+        out[c] = finish(pts, env, voxel_m=params.voxel_m, raw=len(fused[c][0]), keep=params.clusters if params.refine else 1)
+    if params.refine and params.core < 1.0:  # the boxes' central parts: less of a loose box's clutter
+        cores = {c: {i: [_core(b, params.core) for b in bs] for i, bs in boxes.get(c, {}).items()} for c in fused}
+        geo_core = {c: geometry(views, cores[c]) for c in fused}
+        fused_core = {c: fuse(g, min(regs[c].model.diameter_m, 0.5)) for c, g in geo_core.items()}
+        for c, pts in exclusive(fused_core, geo_core).items():
+            parts, _ = finish(pts, env, voxel_m=params.voxel_m, raw=len(fused_core[c][0]))
+            out[c][0].extend(parts)
     return out
 
 
+def _core(b: Box, share: float) -> Box:
+    cx, cy, hw, hh = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2, (b[2] - b[0]) * share / 2, (b[3] - b[1]) * share / 2
+    return (cx - hw, cy - hh, cx + hw, cy + hh)
+
+
+def scene_near(views: dict[int, View], env: Environment, center: np.ndarray, radius_m: float, *, stride: int = 2,
+               voxel_m: float = 0.0) -> np.ndarray:
+    """Every view's depth points (world) within `radius_m` of `center`, inside the environment's
+    region and off its background scan: all that the sensors saw around a posed object, whatever
+    the boxes were."""
+    from factory.backends.register.cloud import in_region, off_background
+    from factory.geometry.camera import backproject
+
+    parts = []
+    for v in views.values():
+        c = invert(v.T_world_cam)[:3, :3] @ center + invert(v.T_world_cam)[:3, 3]
+        if c[2] <= radius_m * 0.5:
+            continue
+        r_px = max(v.K[0, 0], v.K[1, 1]) * radius_m / max(1e-3, c[2] - radius_m)
+        u0 = v.K[0, 0] * c[0] / c[2] + v.K[0, 2]
+        v0 = v.K[1, 1] * c[1] / c[2] + v.K[1, 2]
+        x1, x2 = max(0, int(u0 - r_px)), min(v.width, int(np.ceil(u0 + r_px)))
+        y1, y2 = max(0, int(v0 - r_px)), min(v.height, int(np.ceil(v0 + r_px)))
+        if x2 <= x1 or y2 <= y1:
+            continue
+        d = v.depth_m[y1:y2:stride, x1:x2:stride]
+        rr, cc = np.nonzero(d > 0)
+        if not len(rr):
+            continue
+        pts = backproject(v.K, cc * stride + x1, rr * stride + y1, d[rr, cc])
+        pts = pts @ v.T_world_cam[:3, :3].T + v.T_world_cam[:3, 3]
+        parts.append(pts[np.linalg.norm(pts - center, axis=1) < radius_m])
+    pts = np.concatenate(parts) if parts else np.zeros((0, 3))
+    pts = pts[in_region(pts, env)]
+    pts = pts[off_background(pts, env)]
+    if voxel_m > 0 and len(pts):  # one point a voxel: the views overlap, and ICP needs no more
+        _, first = np.unique(np.floor(pts / voxel_m).astype(np.int64), axis=0, return_index=True)
+        pts = pts[np.sort(first)]
+    return pts
+
+
+def refine(reg: Registration, T_world_obj: np.ndarray, scene: np.ndarray, radii_m: tuple[float, ...], min_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pose fitted again to the scene points near its posed model, nearer each round: the
+    object's points come from the pose, not from a box that may be loose. Returns the pose and
+    the last segment."""
+    from scipy.spatial import cKDTree
+
+    from factory.backends.register.methods import icp, to_pcd
+
+    T, seg = T_world_obj, np.zeros((0, 3))
+    for r in radii_m:
+        posed = reg.model.points @ T[:3, :3].T + T[:3, 3]
+        d, _ = cKDTree(posed).query(scene, distance_upper_bound=r)
+        near = scene[np.isfinite(d)]
+        if len(near) < min_points:
+            break
+        seg = near
+        T_mw = icp(to_pcd(seg), reg.model_pcd, invert(T), reg.voxel_m, ((r / reg.voxel_m, 1.0, 30),))  # point to plane: the model's normals
+        T = invert(reg.settle(seg, T_mw))
+    return T, seg
+
+
+REFINE_RADII_M = (0.02, 0.015, 0.01, 0.0075)  # the segment around the posed model, nearer each round
+
+
+def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, list[Box]], parts: list[np.ndarray],
+                    params: RegisterParams, env: Environment, projected: Any, free_space: Any) -> tuple[np.ndarray, int, dict[int, Projection], np.ndarray]:
+    """Each cloud part registered and its pose fitted again to the scene near it, then the best
+    pose turned half a turn about each model axis (a flat object's front/back mix-up) and fitted
+    again; the pose the views agree with most (surface agreement less depth violation) wins.
+    Returns the pose, its segment's size, its projections and the part it came from."""
+    from factory.backends.register.cloud import consistency
+
+    box_geo = geometry(views, boxes)
+    m = reg.model
+    c = m.points.mean(axis=0)
+
+    def near(T: np.ndarray) -> np.ndarray:
+        """The scene around a posed object; without a known surface (crop none) only what its boxes hold."""
+        scene = scene_near(views, env, T[:3, :3] @ c + T[:3, 3], m.diameter_m / 2 + REFINE_RADII_M[0] + 0.01, voxel_m=params.voxel_m / 2)
+        if env.T_world_region is None and len(scene):
+            scene = scene[consistency(scene, box_geo) >= 0.5]
+        return scene
+
+    best: tuple[tuple[float, int], np.ndarray, int, dict[int, Projection], np.ndarray] | None = None
+
+    def consider(T0: np.ndarray, part: np.ndarray, k: int) -> None:
+        nonlocal best
+        T, seg = refine(reg, T0, near(T0), REFINE_RADII_M, params.min_points)
+        prs = projected(T)
+        trial = ObjectResult("", 0, False, "")
+        _score(trial, prs, views, boxes, params)
+        key = (trial.surface_agreement - trial.depth_violation, -k)
+        if best is None or key > best[0]:
+            best = (key, T, len(seg), prs, part)
+
+    for k, part in enumerate(p for p in parts if len(p) >= params.min_points):
+        consider(reg.run(part, params.method, params.seed, free_space).T_world_obj, part, k)
+    assert best is not None
+    _, axes = np.linalg.eigh(np.cov((m.points - c).T))
+    T_best, part = best[1], best[4]
+    for j in range(3):
+        a = axes[:, j]
+        flip = np.eye(4)
+        flip[:3, :3] = 2 * np.outer(a, a) - np.eye(3)  # half a turn about axis a, through the model's centre
+        flip[:3, 3] = c - flip[:3, :3] @ c
+        consider(T_best @ flip, part, 10 + j)
+    _, T, n_seg, prs, part = best
+    return T, n_seg, prs, part
+
+
 def register_object(class_name: str, class_id: int, reg: Registration, caster: Caster, views: dict[int, View],
-                    boxes: dict[int, list[Box]], cloud: np.ndarray, stats: CloudStats | None, params: RegisterParams) -> ObjectResult:
-    """Register, score one object's cloud; projections only when the pose is accepted."""
+                    boxes: dict[int, list[Box]], parts: list[np.ndarray], stats: CloudStats | None, params: RegisterParams,
+                    env: Environment | None = None) -> ObjectResult:
+    """Register one object's cloud and judge the pose. `parts`: the cloud's clusters, largest
+    first (and the boxes' cores). With `params.refine` and two or more views with a box, the pose
+    is fitted again to every view's points near it (`env` crops them: surface bounds, background
+    scan), so that neither a loose box's clutter nor a neighbour's cluster holds it
+    (_refined_search), and judged by the views with its boxes taken as loose. Projections only
+    when the pose is accepted."""
+    cloud = parts[0]
     t0 = time.perf_counter()
-    res = ObjectResult(class_name, class_id, False, "", views_with_box=sum(1 for i in views if boxes.get(i)), cloud=cloud, stats=stats)
+    res = ObjectResult(class_name, class_id, False, "", views_with_box=sum(1 for i in views if boxes.get(i)), cloud=cloud, stats=stats,
+                       boxes={i: list(bs) for i, bs in boxes.items() if bs})
     if not res.views_with_box:
         res.reason = "no box in any view"
         return res
@@ -102,9 +260,21 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
         res.seconds = time.perf_counter() - t0
         return res
     geo = geometry(views, {})
-    fit = reg.run(res.cloud, params.method, params.seed, lambda pts: free_space_violation(pts, geo, params.visible_tol_m))
-    res.T_world_obj, res.lcp, res.rmse_m = fit.T_world_obj, fit.lcp, fit.rmse_m
-    projections = {i: project(caster, v.K, v.T_world_cam, fit.T_world_obj, v.depth_m, params.visible_tol_m) for i, v in views.items()}
+    free_space = lambda pts: free_space_violation(pts, geo, params.visible_tol_m)  # noqa: E731
+
+    def projected(T: np.ndarray) -> dict[int, Projection]:
+        return {i: project(caster, v.K, v.T_world_cam, T, v.depth_m, params.visible_tol_m) for i, v in views.items()}
+
+    res.refined = params.refine and res.views_with_box >= 2
+    if res.refined:
+        T, res.segment_points, projections, res.cloud = _refined_search(reg, views, boxes, parts, params, env or Environment(),
+                                                                         projected, free_space)
+        res.lcp, res.rmse_m = reg.score(res.cloud, invert(T))
+    else:  # one view: the pose of the box's cloud, judged with the box as it is
+        fit = reg.run(res.cloud, params.method, params.seed, free_space)
+        T, res.lcp, res.rmse_m = fit.T_world_obj, fit.lcp, fit.rmse_m
+        projections = projected(T)
+    res.T_world_obj = T
     _score(res, projections, views, boxes, params)
     res.reason = _verdict(res, params)
     res.accepted = res.reason == "accepted"
@@ -143,4 +313,8 @@ def view_labels(scene_index: int, view: View, results: list[ObjectResult], param
             o.visible_box.x1, o.visible_box.y1 = float(xs.min()), float(ys.min())
             o.visible_box.x2, o.visible_box.y2 = float(xs.max() + 1), float(ys.max() + 1)
         o.low_visibility = n_vis < params.min_visible_px
+    for r in results:  # seen but not labelled: neither an object nor background to a detector trained on this view
+        if not r.accepted:
+            for b in r.boxes.get(view.index, []):
+                lab.ignore.add(x1=b[0], y1=b[1], x2=b[2], y2=b[3])
     return lab, mask
