@@ -13,7 +13,7 @@ import random
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import pytest
@@ -425,9 +425,9 @@ class Fuzzer:
             expect = claim_rejections(key, payload)
         elif family in ("result", "batch") and reaches(key, "result"):
             expect, raises_after = result_rejections(key, payload, self.known_jobs)
-        # a claim, result or status the coordinator serves is answered exactly once (store reads and
-        # assets may be answered by nothing, and wait the short timeout)
-        what = {"claim": "claim", "result": "result", "batch": "result", "status": None}.get(family, "")
+        # a claim, result, status or asset query the coordinator serves is answered exactly once
+        # (a store read may be answered by nothing, and waits the short timeout)
+        what = {"claim": "claim", "result": "result", "batch": "result", "status": None, "asset": "asset"}.get(family, "")
         served = what is None or (what != "" and reaches(key, what))
         self.query(family, (key, selector[1]) if isinstance(selector, tuple) else key, payload, expect, raises_after,
                    SERVED_TIMEOUT_S if served else QUERY_TIMEOUT_S)
@@ -441,7 +441,9 @@ def reaches(key: str, what: str) -> bool:
 
 
 def wrong_reply(rec: Sent, run: str) -> str | None:
-    """What is wrong with the replies to one fuzzed query (None: nothing)."""
+    """What is wrong with the replies to one fuzzed query (None: nothing). zenoh's own "Timeout"
+    is not a reply: on a loaded machine the coordinator's reply can come after it."""
+    rec = replace(rec, replies=[r for r in rec.replies if r != (False, b"Timeout")])
     oks = [b for ok, b in rec.replies if ok]
     what = {"claim": "claim", "result": "result", "batch": "result", "status": "status", "store": "store/read", "asset": "asset"}[rec.family]
     if not rec.done:

@@ -185,12 +185,12 @@ def refine(reg: Registration, T_world_obj: np.ndarray, scene: np.ndarray, radii_
         if len(near) < min_points:
             break
         seg = near
-        T_mw = icp(to_pcd(seg), reg.model_pcd, invert(T), reg.voxel_m, ((r / reg.voxel_m, 1.0, 30),))  # point to plane: the model's normals
+        T_mw = icp(to_pcd(seg), reg.model_pcd, invert(T), reg.voxel_m, ((r / reg.voxel_m, 1.0, 20),))  # point to plane: the model's normals
         T = invert(reg.settle(seg, T_mw))
     return T, seg
 
 
-REFINE_RADII_M = (0.02, 0.015, 0.01, 0.0075)  # the segment around the posed model, nearer each round
+REFINE_RADII_M = (0.02, 0.01)  # the segment around the posed model, nearer each round
 
 
 def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, list[Box]], parts: list[np.ndarray],
