@@ -45,7 +45,7 @@ def coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type:
     if getattr(args, "train_steps", 0):
         from dataclasses import asdict
 
-        from factory.backends.detector.engine import TrainConfig
+        from factory.backends.detector.config import TrainConfig
 
         tc = TrainConfig(steps=args.train_steps, min_size=min(480, cfg.intrinsics.height), max_size=max(cfg.intrinsics.width, cfg.intrinsics.height),
                          checkpoint_every=args.train_steps, seed=cfg.seed)
@@ -55,7 +55,7 @@ def coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type:
     if args.pipeline == "self-learn":
         from dataclasses import asdict, replace
 
-        from factory.backends.detector.engine import TrainConfig
+        from factory.backends.detector.config import TrainConfig
         from factory.pipelines.selflearn import SelfLearnPipeline, SelfLearnSpec
 
         if not (args.captures and args.holdout):

@@ -6,7 +6,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -15,38 +15,13 @@ import torch
 from torchvision.ops import box_iou
 
 from factory.backends.detector.checkpoint import checkpoint_bytes, latest_checkpoint
+from factory.backends.detector.config import TrainConfig
 from factory.backends.detector.data import Augment, RunSource, Sample, augment, to_samples, to_tensor
-from factory.backends.detector.model import DEFAULT_ARCH, build_detector, check_arch, device, param_groups
+from factory.backends.detector.model import build_detector, check_arch, device, param_groups
 from factory.errors import ConfigError, Fatal
 from factory.store.layout import checkpoint_name
 from factory.store.writer import ShardWriter
 from schemas import physim_pb2 as pbm
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    arch: str = DEFAULT_ARCH
-    pretrained: str = "imagenet"  # imagenet (weights shipped in a wheel) | none (from scratch)
-    steps: int = 200
-    batch: int = 4
-    lr: float = 4e-4  # FPN, RPN and box heads
-    backbone_lr: float = 1e-4  # the pretrained body (ignored from scratch: everything learns at lr)
-    trainable_from_block: int = 5  # stem and blocks before this one stay frozen (pretrained only)
-    weight_decay: float = 1e-4
-    warmup_steps: int = 20
-    clip_norm: float = 10.0
-    min_size: int = 480
-    max_size: int = 640
-    seed: int = 0
-    checkpoint_every: int = 100
-    log_every: int = 10
-    augment: bool = True
-    white_balance: float = 0.0  # probability of a per-channel gain in augmentation (see Augment)
-    min_visib_fract: float = 0.1
-    backbone_weights: str | None = None
-    loader_workers: int = -1  # DataLoader worker processes; -1: 0 on CPU, 4 on CUDA
-    amp: bool = True  # mixed precision where it runs (CUDA)
-
 
 Progress = Callable[[int, int, float, dict[str, float], float], None]
 

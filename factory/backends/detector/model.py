@@ -17,7 +17,7 @@ from torchvision.ops import MultiScaleRoIAlign
 from factory.errors import ConfigError
 
 ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")
-DEFAULT_ARCH = "efficientnet_lite0_fpn"
+
 PRETRAINED = ("imagenet", "none")
 SHIPPED_WEIGHTS = {"efficientnet_lite0_fpn": "imagenet"}  # arch -> what a wheel ships for it
 
