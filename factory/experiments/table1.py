@@ -75,10 +75,10 @@ def run_table1(cfg: SceneConfig, real_run: Path, out: Path, budget: Budget, gene
     detectors of an earlier Table I in `out` are evaluated again (e.g. with another `tta`); its
     generation and training rows and times are kept."""
     from factory.backends.detector.checkpoint import load_model
+    from factory.backends.detector.config import DEFAULT_ARCH
     from factory.backends.detector.data import LocalRun
     from factory.backends.detector.engine import TrainConfig, train
     from factory.backends.detector.evaluate import evaluate
-    from factory.backends.detector.model import DEFAULT_ARCH
 
     out.mkdir(parents=True, exist_ok=True)
     base = replace(cfg, num_scenes=budget.scenes)

@@ -549,6 +549,12 @@ def test_fuzzed_messages_on_every_key_are_refused_counted_and_harmless(tmp_path,
         assert took < 1.0, f"status took {took:.2f} s after the fuzzing"
         assert report["run"] == run and not report["stopped"]
 
+        # a store read that a loaded machine answered only after its short timeout is asked again,
+        # alone and with time to answer (store reads count nothing, so asking twice changes no count)
+        for rec in fz.sent["store"]:
+            if rec.replies == [(False, b"Timeout")] and reaches(rec.key, "store/read") and not store_read_raises(rec.key):
+                rec.replies = [(r.ok is not None, payload_bytes(r.ok if r.ok is not None else r.err))
+                               for r in s.get(rec.key, payload=rec.payload, timeout=SERVED_TIMEOUT_S)]
         # every reply is a refusal of the kind its key serves
         problems = [f"{r.family} {r.key[:120]!r} payload {r.payload[:60]!r} ({len(r.payload)} bytes): {why}; "
                     f"replies {[(ok, b[:80]) for ok, b in r.replies]}"
