@@ -40,6 +40,8 @@ SERVED_TIMEOUT_S = 10.0  # a query the coordinator serves: its reply may be slow
 MAX_RESULT_BYTES = 8 * 1024 * 1024  # the coordinator's result bound in this test (the real worker's results are far smaller)
 HOLDER = "fuzz-holder-7c1e9a4b02d3f5a6"  # the one fuzz worker that holds a lease; generated ids never name it
 FAMILIES = ("claim", "lease", "result", "batch", "status", "store", "asset")
+# the coordinator queryable (`<what>/*`) each queried family's keys are meant for
+SERVES = {"claim": "claim", "result": "result", "batch": "result", "status": "status", "store": "store/read", "asset": "asset"}
 
 U32 = st.integers(0, 2**32 - 1)
 U64 = st.integers(0, 2**64 - 1)
@@ -427,8 +429,7 @@ class Fuzzer:
             expect, raises_after = result_rejections(key, payload, self.known_jobs)
         # a claim, result, status or asset query the coordinator serves is answered exactly once
         # (a store read may be answered by nothing, and waits the short timeout)
-        what = {"claim": "claim", "result": "result", "batch": "result", "status": None, "asset": "asset"}.get(family, "")
-        served = what is None or (what != "" and reaches(key, what))
+        served = family == "status" or (family != "store" and reaches(key, SERVES[family]))
         self.query(family, (key, selector[1]) if isinstance(selector, tuple) else key, payload, expect, raises_after,
                    SERVED_TIMEOUT_S if served else QUERY_TIMEOUT_S)
 
@@ -445,7 +446,7 @@ def wrong_reply(rec: Sent, run: str) -> str | None:
     is not a reply: on a loaded machine the coordinator's reply can come after it."""
     rec = replace(rec, replies=[r for r in rec.replies if r != (False, b"Timeout")])
     oks = [b for ok, b in rec.replies if ok]
-    what = {"claim": "claim", "result": "result", "batch": "result", "status": "status", "store": "store/read", "asset": "asset"}[rec.family]
+    what = SERVES[rec.family]
     if not rec.done:
         return "the query never finished"
     if rec.family != "status" and not reaches(rec.key, what):

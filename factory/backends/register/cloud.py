@@ -114,11 +114,6 @@ def clusters(points: np.ndarray, voxel_m: float, keep: int = 1, min_share: float
     return [pts[labels == k] for k in order]
 
 
-def clean(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """Voxel grid, statistical k-NN outlier removal, and the largest cluster."""
-    return clusters(points, voxel_m)[0]
-
-
 def finish(cloud: np.ndarray, env: Environment, *, voxel_m: float, raw: int, keep: int = 1) -> tuple[list[np.ndarray], CloudStats]:
     """An object's box-consistent points cleaned with the environment: surface bounds, the
     empty-surface scan, a voxel grid, k-NN outliers; its `keep` largest clusters, largest first."""
