@@ -18,7 +18,8 @@ $(STAMP): pyproject.toml
 	fi
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip >/dev/null
-	$(PY) -m pip install -q -e '.[dev,ml]'
+	@# --no-compile: Python compiles the modules it imports when it first imports them, not all of torch's files at install (set-up time: docs/results/benchmarks.md)
+	$(PY) -m pip install -q --no-compile -e '.[dev,ml]'
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 

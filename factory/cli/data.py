@@ -73,11 +73,14 @@ def _cmd_import(args: argparse.Namespace) -> int:
     from factory.experiments.importers import import_apc, import_bop
 
     src = Path(args.dir)
+    if args.frames is not None and (args.format != "bop" or args.frames < 1):
+        raise FactoryError(f"--frames {args.frames}: " + ("a whole number of at least 1" if args.format == "bop"
+                                                         else "bop scenes only (an APC scene is one scene of all its views)"))
     if args.format == "bop":
         scene_dir = src / "test" / args.scene if (src / "test" / args.scene).is_dir() else src / args.scene if args.scene else src
         if not (scene_dir / "scene_gt.json").is_file():
             raise FactoryError(f"{scene_dir}: not a BOP scene folder (no scene_gt.json); give the dataset root and --scene")
-        rep = import_bop(scene_dir, Path(args.out))
+        rep = import_bop(scene_dir, Path(args.out), frames=args.frames)
     else:
         rep = import_apc(src, Path(args.out))
     console.print(f"[green]imported[/] {rep.views} views of {rep.scenes} scenes, {rep.objects} labels, classes {rep.class_names} -> {rep.folder}")
@@ -111,6 +114,7 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     im.add_argument("dir")
     im.add_argument("--scene", default="", help="BOP scene id, e.g. 000002")
     im.add_argument("--out", required=True, help="run folder to create")
+    im.add_argument("--frames", type=int, default=None, help="bop: only the first N frames of the scene")
     im.set_defaults(func=_cmd_import)
     ex = sub.add_parser("export", help="export a run")
     ex.add_argument("format", choices=["coco"])

@@ -107,14 +107,18 @@ def _box(msg: pbm.Box2D, xywh: list[float]) -> bool:
 
 
 def import_bop(scene_dir: Path, out: Path, *, names: dict[int, str] | None = None,
-               min_visib_fract: float = 0.1) -> ImportReport:
-    """One BOP scene folder (e.g. lmo/test/000002) into the run folder `out`."""
+               min_visib_fract: float = 0.1, frames: int | None = None) -> ImportReport:
+    """One BOP scene folder (e.g. lmo/test/000002) into the run folder `out`; `frames`: only the
+    first that many frames (a quick trial of a long scene)."""
     scene_dir = Path(scene_dir)
+    if frames is not None and frames < 1:
+        raise ConfigError(str(scene_dir), "frames", f"must be at least 1, got {frames}")
     gt = _json(scene_dir / "scene_gt.json")
     info = _json(scene_dir / "scene_gt_info.json")
     cams = _json(scene_dir / "scene_camera.json")
     names = names or LM_NAMES
-    frames = sorted(gt, key=int)
+    limit = frames
+    frames = sorted(gt, key=int)[:limit]
     for f in frames:
         for where, table in (("scene_gt_info.json", info), ("scene_camera.json", cams)):
             if f not in table:

@@ -26,7 +26,10 @@ def test_pose_matching_thresholds():
 
 def test_table1_smoke(shared_data, tmp_path):
     real = tmp_path / "lmo-real"
-    factory("import", "bop", str(shared_data / "lmo"), "--scene", "000002", "--out", str(real))
+    # the first 12 of the 40 real frames: the machinery is the same, the evaluations a third as long
+    imported = last_json(factory("import", "bop", str(shared_data / "lmo"), "--scene", "000002", "--out", str(real),
+                                 "--frames", "12").stdout)
+    assert imported["views"] == 12
     out = tmp_path / "table1"
     proc = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
                    "--budget", "smoke", "--out", str(out), "--tta", "none", timeout=900)
@@ -36,10 +39,14 @@ def test_table1_smoke(shared_data, tmp_path):
     r = report["rows"][0]
     sizes = {r["training_images"] for r in report["rows"]}
     assert len(sizes) == 1 and sizes.pop() > 0  # equal-size training sets
+    evaluated = set()
     for r in report["rows"]:  # the table says what each detector's own evaluation measured
         ev = json.loads((out / f"eval-{r['method']}" / "report.json").read_text())
-        assert ev["objects"] == 293 and r["success_rate"] == pytest.approx(ev["hits"] / ev["objects"])
+        evaluated.add(ev["objects"])
+        assert r["success_rate"] == pytest.approx(ev["hits"] / ev["objects"])
         assert r["AP50"] == pytest.approx(ev["AP50"]) and np.isfinite(r["final_loss"])
+    # every detector is scored on the same real objects: the imported ones a detector can be asked for
+    assert len(evaluated) == 1 and 0.9 * imported["objects"] <= evaluated.pop() <= imported["objects"]
     assert json.loads((out / "table1.json").read_text())["rows"] == report["rows"]
     assert "| physics_light |" in (out / "table1.md").read_text()
     assert (out / "table1.png").stat().st_size > 5000
@@ -51,7 +58,7 @@ def test_table1_smoke(shared_data, tmp_path):
     assert report["data_runs"]["test_distribution"]["reference_matches"] > 0
     assert report["data_runs"]["test_distribution"]["solved_cameras"] > 0
     d = report["differences"]["physics - uniform"]
-    assert d["low"] <= d["difference"] <= d["high"] and d["frames"] == 40
+    assert d["low"] <= d["difference"] <= d["high"] and d["frames"] == 12
     assert "95% bootstrap" in (out / "table1.md").read_text() and report["best"] in methods
     assert set(report["timing_s"]["physics"]) == {"generate_s", "train_s", "evaluate_s"}
     assert report["tta"] == "none" and "test-time augmentation: none" in (out / "table1.md").read_text()

@@ -129,3 +129,18 @@ def test_imported_segmentation_labels_are_evaluation_targets(apc_run, lmo_run):
     kept = sum(len(s.boxes) for s in to_samples(lmo, lmo.class_names(), min_visib_fract=0.1, min_px=0))
     hidden = sum(1 for v in lmo.views() for o in v.labels.objects if o.visib_fract < 0.1)
     assert hidden > 0 and kept == sum(len(v.labels.objects) for v in lmo.views()) - hidden
+
+
+def test_bop_import_of_the_first_frames_only(shared_data, lmo_run, tmp_path):
+    """--frames N: the first N frames of the scene, exactly as the whole import has them."""
+    src = shared_data / "lmo" / "test" / "000002"
+    part = tmp_path / "first5"
+    rep = import_bop(src, part, frames=5)
+    whole = read_views(lmo_run)
+    views = read_views(part)
+    assert rep.views == len(views) == 5 and sorted(views) == sorted(whole)[:5]
+    for key, v in views.items():
+        assert v == whole[key]
+    with pytest.raises(ConfigError, match="frames: must be at least 1, got 0"):
+        import_bop(src, tmp_path / "none", frames=0)
+    assert not (tmp_path / "none").exists()
