@@ -176,9 +176,6 @@ class GeneratePipeline:
                 raise DecodeError(f"{row.job_id}: object {o.asset!r} is not a valid posed object")
 
 
-ALLOWED_GLOBALS = ("torch.", "collections.OrderedDict", "builtins.set", "builtins.frozenset")
-
-
 def train_result(row: JobRow, payload: bytes) -> tuple[pbm.TrainResult, dict[str, Any]]:
     """A train job's result and its summary, its checkpoint checked before anything is stored."""
     res = pbm.TrainResult.FromString(payload)
@@ -194,38 +191,73 @@ def train_accepted(res: pbm.TrainResult, log_time_ns: int, number: int, topics: 
     return Accepted(metrics + list(topics), log_time_ns, [], attachments=[(checkpoint_name(number), "application/x-pytorch", res.checkpoint)])
 
 
+# The check runs in a child Python: torch loads there, never in the coordinator, and the limits
+# below bound what a hostile archive can cost. The child sets them on itself before it reads the
+# archive (no preexec_fn: the coordinator has threads) and answers on stderr.
+CHECKPOINT_CHECK_TIMEOUT_S = 120.0
+CHECKPOINT_CHECK_CPU_S = 90
+CHECKPOINT_CHECK_MEMORY_BYTES = 2 << 30  # the child's heap (RLIMIT_DATA) beyond 4x the archive
+_CHECKPOINT_CHILD = r"""
+import re, resource, sys
+data_bytes, cpu_s = int(sys.argv[1]), int(sys.argv[2])
+resource.setrlimit(resource.RLIMIT_DATA, (data_bytes, data_bytes))
+resource.setrlimit(resource.RLIMIT_CPU, (cpu_s, cpu_s))
+resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
+try:
+    import io, torch
+except ImportError as exc:
+    sys.stderr.write(f"torch is not installed where the coordinator runs ({exc}): install the ml extra")
+    sys.exit(3)
+try:
+    ckpt = torch.load(io.BytesIO(sys.stdin.buffer.read()), weights_only=True, map_location="cpu")
+except BaseException as exc:
+    reason = " ".join(str(exc).replace("WeightsUnpickler error:", ".").split())
+    refusal = [s for s in re.split(r"(?<=\.) ", reason) if re.search(r"(?i)unsupported|blocked", s)]
+    sys.stderr.write(f"{type(exc).__name__}: {' '.join(refusal) or reason}".rstrip(": "))  # the refusal, not torch's advice
+    sys.exit(2)
+if not isinstance(ckpt, dict) or not {"model", "args", "classes"} <= set(ckpt):
+    sys.stderr.write("it loads, but is not a dict with model, args and classes")
+    sys.exit(2)
+"""
+
+
 def check_checkpoint(row: JobRow, data: bytes) -> None:
-    """A checkpoint is a torch zip archive whose pickle names only torch's tensor rebuilders and
-    plain containers (what torch.load(weights_only=True) accepts): anything else a peer sent,
-    e.g. a call into os or subprocess, is refused before it is stored. No torch needed here."""
+    """A checkpoint is stored only if torch's own weights-only unpickler loads it (tensors and
+    plain containers, no other global: a call into os, subprocess or `torch.hub` is refused) into
+    the dict a detector is built from ({model, args, classes}, what the train handler saves).
+
+    The load runs in a child process (`python -I -c`, stdin in, reason out) under limits on
+    heap, CPU time and wall time: the coordinator never imports torch (it starts light, and a
+    crafted archive that exhausts memory or spins kills only the child), and the tensors never
+    leave the check. A train result is rare, so the child's start (about the time of importing
+    torch) is paid once per training run or round. Without torch nothing can be checked, and
+    the checkpoint is refused."""
     import io
-    import pickletools
+    import os
+    import subprocess
+    import sys
     import zipfile
 
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             pkl = [n for n in z.namelist() if n.endswith("/data.pkl") or n == "data.pkl"]
-            if len(pkl) != 1:
-                raise DecodeError(f"{row.job_id}: checkpoint has {len(pkl)} data.pkl entries; expected 1")
-            code = z.read(pkl[0])
     except zipfile.BadZipFile as exc:
         raise DecodeError(f"{row.job_id}: checkpoint is not a torch archive: {exc}") from exc
-    strings: list[str] = []
+    if len(pkl) != 1:
+        raise DecodeError(f"{row.job_id}: checkpoint has {len(pkl)} data.pkl entries; expected 1")
+    limit = CHECKPOINT_CHECK_MEMORY_BYTES + 4 * len(data)
+    env = {**os.environ, "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1"}
     try:
-        for op, arg, _ in pickletools.genops(code):
-            if isinstance(arg, str):
-                strings.append(arg)
-            name = None
-            if op.name == "GLOBAL":
-                name = str(arg).replace(" ", ".")
-            elif op.name == "STACK_GLOBAL":
-                name = ".".join(strings[-2:])
-            if name is not None and not name.startswith(ALLOWED_GLOBALS):
-                raise DecodeError(f"{row.job_id}: checkpoint pickle names {name!r}; only tensors and plain data are accepted")
-            if op.name in ("REDUCE", "BUILD", "INST", "OBJ", "NEWOBJ", "NEWOBJ_EX") and name is None and not strings:
-                raise DecodeError(f"{row.job_id}: checkpoint pickle calls something it did not name")
-    except ValueError as exc:
-        raise DecodeError(f"{row.job_id}: checkpoint pickle does not parse: {exc}") from exc
+        done = subprocess.run([sys.executable, "-I", "-c", _CHECKPOINT_CHILD, str(limit), str(CHECKPOINT_CHECK_CPU_S)],
+                              input=data, capture_output=True, timeout=CHECKPOINT_CHECK_TIMEOUT_S, env=env, check=False)
+    except subprocess.TimeoutExpired as exc:
+        raise DecodeError(f"{row.job_id}: checkpoint check took over {CHECKPOINT_CHECK_TIMEOUT_S:g} s; refused") from exc
+    if done.returncode == 0:
+        return
+    reason = done.stderr.decode(errors="replace").strip()[:400]
+    if done.returncode < 0:
+        reason = f"the check was killed by signal {-done.returncode} (over its memory or CPU limit) {reason}".strip()
+    raise DecodeError(f"{row.job_id}: checkpoint refused by torch's weights-only loader: {reason or f'exit {done.returncode}'}")
 
 
 class NoopPipeline:
