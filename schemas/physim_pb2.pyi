@@ -8,7 +8,7 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class Job(_message.Message):
-    __slots__ = ("job_id", "run", "kind", "index", "seed", "attempt", "payload", "lease_s")
+    __slots__ = ("job_id", "run", "kind", "index", "seed", "attempt", "payload", "lease_s", "grant_token")
     JOB_ID_FIELD_NUMBER: _ClassVar[int]
     RUN_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
@@ -17,6 +17,7 @@ class Job(_message.Message):
     ATTEMPT_FIELD_NUMBER: _ClassVar[int]
     PAYLOAD_FIELD_NUMBER: _ClassVar[int]
     LEASE_S_FIELD_NUMBER: _ClassVar[int]
+    GRANT_TOKEN_FIELD_NUMBER: _ClassVar[int]
     job_id: str
     run: str
     kind: str
@@ -25,17 +26,20 @@ class Job(_message.Message):
     attempt: int
     payload: bytes
     lease_s: float
-    def __init__(self, job_id: _Optional[str] = ..., run: _Optional[str] = ..., kind: _Optional[str] = ..., index: _Optional[int] = ..., seed: _Optional[int] = ..., attempt: _Optional[int] = ..., payload: _Optional[bytes] = ..., lease_s: _Optional[float] = ...) -> None: ...
+    grant_token: bytes
+    def __init__(self, job_id: _Optional[str] = ..., run: _Optional[str] = ..., kind: _Optional[str] = ..., index: _Optional[int] = ..., seed: _Optional[int] = ..., attempt: _Optional[int] = ..., payload: _Optional[bytes] = ..., lease_s: _Optional[float] = ..., grant_token: _Optional[bytes] = ...) -> None: ...
 
 class ClaimRequest(_message.Message):
-    __slots__ = ("worker_id", "kind", "max_jobs")
+    __slots__ = ("worker_id", "kind", "max_jobs", "claimant")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
     MAX_JOBS_FIELD_NUMBER: _ClassVar[int]
+    CLAIMANT_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     kind: str
     max_jobs: int
-    def __init__(self, worker_id: _Optional[str] = ..., kind: _Optional[str] = ..., max_jobs: _Optional[int] = ...) -> None: ...
+    claimant: bytes
+    def __init__(self, worker_id: _Optional[str] = ..., kind: _Optional[str] = ..., max_jobs: _Optional[int] = ..., claimant: _Optional[bytes] = ...) -> None: ...
 
 class ClaimReply(_message.Message):
     __slots__ = ("has_job", "job", "reason", "run", "more")
@@ -52,27 +56,31 @@ class ClaimReply(_message.Message):
     def __init__(self, has_job: _Optional[bool] = ..., job: _Optional[_Union[Job, _Mapping]] = ..., reason: _Optional[str] = ..., run: _Optional[str] = ..., more: _Optional[_Iterable[_Union[Job, _Mapping]]] = ...) -> None: ...
 
 class Lease(_message.Message):
-    __slots__ = ("job_id", "worker_id", "attempt")
+    __slots__ = ("job_id", "worker_id", "attempt", "grant_token")
     JOB_ID_FIELD_NUMBER: _ClassVar[int]
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     ATTEMPT_FIELD_NUMBER: _ClassVar[int]
+    GRANT_TOKEN_FIELD_NUMBER: _ClassVar[int]
     job_id: str
     worker_id: str
     attempt: int
-    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ...) -> None: ...
+    grant_token: bytes
+    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ..., grant_token: _Optional[bytes] = ...) -> None: ...
 
 class Result(_message.Message):
-    __slots__ = ("job_id", "worker_id", "attempt", "status", "error", "retry_delay_s", "payload", "duration_s", "next_kind", "next_max_jobs")
+    __slots__ = ("job_id", "worker_id", "attempt", "status", "error", "retry_delay_s", "payload", "duration_s", "next_kind", "next_max_jobs", "grant_token")
     class Status(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
         __slots__ = ()
         OK: _ClassVar[Result.Status]
         RETRY: _ClassVar[Result.Status]
         FATAL: _ClassVar[Result.Status]
         ERROR: _ClassVar[Result.Status]
+        RELEASE: _ClassVar[Result.Status]
     OK: Result.Status
     RETRY: Result.Status
     FATAL: Result.Status
     ERROR: Result.Status
+    RELEASE: Result.Status
     JOB_ID_FIELD_NUMBER: _ClassVar[int]
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     ATTEMPT_FIELD_NUMBER: _ClassVar[int]
@@ -83,6 +91,7 @@ class Result(_message.Message):
     DURATION_S_FIELD_NUMBER: _ClassVar[int]
     NEXT_KIND_FIELD_NUMBER: _ClassVar[int]
     NEXT_MAX_JOBS_FIELD_NUMBER: _ClassVar[int]
+    GRANT_TOKEN_FIELD_NUMBER: _ClassVar[int]
     job_id: str
     worker_id: str
     attempt: int
@@ -93,7 +102,8 @@ class Result(_message.Message):
     duration_s: float
     next_kind: str
     next_max_jobs: int
-    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ..., status: _Optional[_Union[Result.Status, str]] = ..., error: _Optional[str] = ..., retry_delay_s: _Optional[float] = ..., payload: _Optional[bytes] = ..., duration_s: _Optional[float] = ..., next_kind: _Optional[str] = ..., next_max_jobs: _Optional[int] = ...) -> None: ...
+    grant_token: bytes
+    def __init__(self, job_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., attempt: _Optional[int] = ..., status: _Optional[_Union[Result.Status, str]] = ..., error: _Optional[str] = ..., retry_delay_s: _Optional[float] = ..., payload: _Optional[bytes] = ..., duration_s: _Optional[float] = ..., next_kind: _Optional[str] = ..., next_max_jobs: _Optional[int] = ..., grant_token: _Optional[bytes] = ...) -> None: ...
 
 class ResultAck(_message.Message):
     __slots__ = ("accepted", "duplicate", "reason", "next")

@@ -9,10 +9,19 @@ from typing import Any
 
 import zenoh
 
-from factory.coordinator.common import MAX_CLAIM_BYTES, MAX_JOBS_PER_CLAIM, Reject, RunState, log
+from factory.coordinator.common import (
+    MAX_CLAIM_BYTES,
+    MAX_CLAIMANT_BYTES,
+    MAX_JOBS_PER_CLAIM,
+    MIN_CLAIMANT_BYTES,
+    Fleet,
+    Reject,
+    RunState,
+    log,
+)
 from factory.pipelines.base import Pipeline
 from factory.queue import keys
-from factory.queue.jobs import JobTable
+from factory.queue.jobs import JobTable, digest
 from factory.queue.session import payload_bytes, payload_len
 from schemas import physim_pb2 as pbm
 
@@ -21,14 +30,13 @@ class ClaimService:
     """Hands jobs to live workers: first those still leased to the asker (granted in a reply it
     never received, same attempt), then queued ones in index order."""
 
-    def __init__(self, table: JobTable, pipeline: Pipeline, run: str, *, lease_s: float, alive: set[tuple[str, str]],
-                 workers: dict[str, set[str]], state: RunState, reject: Reject) -> None:
+    def __init__(self, table: JobTable, pipeline: Pipeline, run: str, *, lease_s: float, fleet: Fleet,
+                 state: RunState, reject: Reject) -> None:
         self.table = table
         self.pipeline = pipeline
         self.run = run
         self.lease_s = lease_s
-        self.alive = alive  # (worker, kind) whose liveliness token is up (kept by the liveness service)
-        self.workers = workers  # worker id -> kinds
+        self.fleet = fleet  # the live workers (kept by the liveness service)
         self.state = state
         self.reject = reject
 
@@ -65,25 +73,34 @@ class ClaimService:
         if not req.worker_id or not req.worker_id.isprintable() or req.kind != kind:
             self.reject("claim_malformed", f"worker_id={req.worker_id!r} kind={req.kind!r} key kind={kind!r}")
             return pbm.ClaimReply(reason="ClaimRequest needs worker_id and the kind of its key")
-        return self.claim_for(req.worker_id, kind, req.max_jobs)
+        if not MIN_CLAIMANT_BYTES <= len(req.claimant) <= MAX_CLAIMANT_BYTES:
+            self.reject("claim_no_claimant", f"worker_id={req.worker_id!r}: a claimant secret of {len(req.claimant)} bytes")
+            return pbm.ClaimReply(reason=f"ClaimRequest needs a claimant secret of {MIN_CLAIMANT_BYTES} to {MAX_CLAIMANT_BYTES} bytes")
+        return self.claim_for(req.worker_id, kind, req.max_jobs, digest(req.claimant))
 
-    def claim_for(self, worker_id: str, kind: str, max_jobs: int = 1) -> pbm.ClaimReply:
+    def claim_for(self, worker_id: str, kind: str, max_jobs: int = 1, claimant: bytes = b"") -> pbm.ClaimReply:
+        """Jobs for `worker_id`, each with a fresh grant token; `claimant` is the sha256 of the
+        asking session's secret (only the session that claimed a job is handed it again)."""
         if self.state.stopped is not None:
             return pbm.ClaimReply(reason=f"stopped: {self.state.stopped}", run=self.run)
         if kind not in self.pipeline.kinds:  # e.g. simulate for the uniform pipeline: done once the run is
             return pbm.ClaimReply(reason="done" if self.state.run_done() else f"no {kind} jobs in run {self.run}", run=self.run)
-        if (worker_id, kind) not in self.alive:
+        if not self.fleet.is_alive(worker_id, kind):
             # a worker gets jobs only once its liveliness token is seen, so its death requeues them at once
             return pbm.ClaimReply(reason="no-liveliness", run=self.run)
+        if not self.fleet.bind(worker_id, claimant):
+            self.reject("claim_foreign_session", f"worker_id={worker_id[:80]!r} is claimed as by another session")
+            return pbm.ClaimReply(reason=f"worker id {worker_id!r} belongs to another live session: start with another --id",
+                                  run=self.run)
         n = min(max(1, max_jobs), MAX_JOBS_PER_CLAIM)
-        rows = self.table.redeliver(kind, worker_id, self.lease_s, n)  # granted before, never received
+        rows = self.table.redeliver(kind, worker_id, self.lease_s, n, claimant=claimant)  # granted before, never received
         if rows:
             log.info("worker %s claims again while holding %s: handed again", worker_id, ", ".join(r.job_id for r in rows))
         else:
-            rows = self.table.claim_many(kind, worker_id, self.lease_s, n)
+            rows = self.table.claim_many(kind, worker_id, self.lease_s, n, claimant=claimant)
         if not rows:
             return pbm.ClaimReply(reason="done" if self.state.run_done() else "idle", run=self.run)
-        self.workers.setdefault(worker_id, set()).add(kind)
+        self.fleet.serves(worker_id, kind)
         jobs = [pbm.Job(job_id=row.job_id, run=self.run, kind=row.kind, index=row.index, seed=row.seed,
-                        attempt=row.attempts, payload=row.payload, lease_s=self.lease_s) for row in rows]
+                        attempt=row.attempts, payload=row.payload, lease_s=self.lease_s, grant_token=row.token) for row in rows]
         return pbm.ClaimReply(has_job=True, job=jobs[0], more=jobs[1:], run=self.run)

@@ -3,6 +3,7 @@ counted and logged, and the run's stop switch (the store failed: serve nothing m
 
 from __future__ import annotations
 
+import hmac
 import logging
 import sqlite3
 import threading
@@ -21,6 +22,7 @@ MAX_PAYLOAD_BYTES = 256 * 1024 * 1024
 MAX_CLAIM_BYTES = 4096
 MAX_LEASE_BYTES = 1024
 MAX_JOBS_PER_CLAIM = 64  # jobs one claim (or one ResultBatch) may carry
+MIN_CLAIMANT_BYTES, MAX_CLAIMANT_BYTES = 16, 64  # a claim's session secret (ClaimRequest.claimant)
 
 Reject = Callable[[str, str], None]  # reject(reason, detail): counted in stats.rejected, logged
 
@@ -36,6 +38,7 @@ class CoordinatorStats:
     reconciled_jobs: int = 0
     assets_served: int = 0
     asset_bytes: int = 0
+    reaper_errors: int = 0  # lease-reaper steps that raised (logged; the reaper goes on)
 
 
 class Rejections:
@@ -57,6 +60,65 @@ class Rejections:
                 self.stats.rejected[f"{what}_error"] += 1
                 log.exception("error in %s callback: %s", what, exc)
         return wrapped
+
+
+class Fleet:
+    """The live workers: the (worker, kind) pairs whose liveliness token is up, and the kinds
+    each worker serves. Changed from zenoh's callback threads and read by the claim, status and
+    reaper threads: every access is under one lock, and readers get copies."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._alive: set[tuple[str, str]] = set()
+        self._kinds: dict[str, set[str]] = {}
+        self._claimant: dict[str, bytes] = {}  # worker id -> the claimant hash of the session that claims as it
+
+    def up(self, worker: str, kind: str) -> None:
+        with self._lock:
+            self._alive.add((worker, kind))
+            self._kinds.setdefault(worker, set()).add(kind)
+
+    def down(self, worker: str, kind: str) -> None:
+        with self._lock:
+            self._alive.discard((worker, kind))
+            kinds = self._kinds.get(worker, set())
+            kinds.discard(kind)
+            if not kinds:
+                self._kinds.pop(worker, None)
+            if not any(w == worker for w, _ in self._alive):  # gone: its id is free for a new session
+                self._claimant.pop(worker, None)
+
+    def bind(self, worker: str, claimant: bytes) -> bool:
+        """The first session to claim as `worker` (while its liveliness is up) owns the id: a claim
+        from another session naming it is refused until every token of that worker is gone."""
+        with self._lock:
+            held = self._claimant.setdefault(worker, claimant)
+            return hmac.compare_digest(held, claimant)
+
+    def serves(self, worker: str, kind: str) -> None:
+        """A worker was handed jobs of `kind` (it is listed with that kind in status)."""
+        with self._lock:
+            self._kinds.setdefault(worker, set()).add(kind)
+
+    def is_alive(self, worker: str, kind: str) -> bool:
+        with self._lock:
+            return (worker, kind) in self._alive
+
+    def alive(self) -> set[tuple[str, str]]:
+        with self._lock:
+            return set(self._alive)
+
+    def workers(self) -> dict[str, set[str]]:
+        with self._lock:
+            return {w: set(k) for w, k in self._kinds.items()}
+
+    def served_kinds(self) -> set[str]:
+        with self._lock:
+            return {k for _, k in self._alive}
+
+    def __bool__(self) -> bool:
+        with self._lock:
+            return bool(self._alive)
 
 
 class RunState:

@@ -16,7 +16,7 @@ import zenoh
 from factory.coordinator.admin import AdminService
 from factory.coordinator.asset_service import AssetHandler
 from factory.coordinator.claims import ClaimService
-from factory.coordinator.common import MAX_PAYLOAD_BYTES, CoordinatorStats, Rejections, RunState, log
+from factory.coordinator.common import MAX_PAYLOAD_BYTES, CoordinatorStats, Fleet, Rejections, RunState, log
 from factory.coordinator.liveness import LivenessService
 from factory.coordinator.recovery import check_same_config, recover_store, run_metadata
 from factory.coordinator.results import ResultService
@@ -60,11 +60,12 @@ class Coordinator:
         self.assets = AssetService(cfg, *([pipe_cfg] if pipe_cfg is not None and pipe_cfg is not cfg else []))
         self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
         check_same_config(self.table, self.pipeline, self.folder)
-        self.workers: dict[str, set[str]] = {}  # worker id -> kinds
-        self._alive: set[tuple[str, str]] = set()  # (worker, kind) whose liveliness token is up
+        self.fleet = Fleet()  # the live workers and their kinds
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._store_queues: list[tuple[str, Any, Any]] = []  # (run, queryable, serve) of store reads
+        self._wake_keys: list[str] = []  # a key each queryable thread listens on: close() asks it once to wake it
+        self.unjoined: list[str] = []  # threads still running after close() waited for them (none, normally)
         self._store_lock = threading.Lock()
         self._state = RunState(self.table)  # `stopped` and the stage lock
         recover_store(self.folder, self.table, self.pipeline, self.stats)
@@ -79,15 +80,15 @@ class Coordinator:
         # The services, each given only what it uses.
         rejections = Rejections(self.stats)
         self._guard = rejections.guard
-        self.claims = ClaimService(self.table, self.pipeline, self.run, lease_s=lease_s, alive=self._alive,
-                                   workers=self.workers, state=self._state, reject=rejections.reject)
-        self.liveness = LivenessService(self.table, lease_s=lease_s, alive=self._alive, workers=self.workers,
+        self.claims = ClaimService(self.table, self.pipeline, self.run, lease_s=lease_s, fleet=self.fleet,
+                                   state=self._state, reject=rejections.reject)
+        self.liveness = LivenessService(self.table, lease_s=lease_s, fleet=self.fleet, stats=self.stats, state=self._state,
                                         writer=self.writer, store_lock=self._store_lock, reject=rejections.reject)
         self.results = ResultService(self.table, self.pipeline, writer=self.writer, store_lock=self._store_lock,
                                      stats=self.stats, state=self._state, reject=rejections.reject,
                                      next_jobs=self.claims.claim_for, max_payload_bytes=max_payload_bytes)
-        self.status_service = StatusService(self.run, self.table, self.stats, alive=self._alive, workers=self.workers,
-                                            assets=self.assets, refusals_file=refusals_file, state=self._state)
+        self.status_service = StatusService(self.run, self.table, self.stats, fleet=self.fleet, assets=self.assets,
+                                            refusals_file=refusals_file, state=self._state)
         self.store_reads = StoreReadService(self.run, self.folder, cfg.class_names, self.serve_runs)
         self.asset_handler = AssetHandler(self.assets, self.stats, rejections.reject)
         self.admin = AdminService(self.run, self.table, record_failed=self.liveness.record_failed, reject=rejections.reject)
@@ -100,6 +101,11 @@ class Coordinator:
     @lease_s.setter
     def lease_s(self, value: float) -> None:  # claims grant leases of this length, renewals extend by it
         self.claims.lease_s = self.liveness.lease_s = value
+
+    @property
+    def workers(self) -> dict[str, set[str]]:
+        """Each live worker's kinds (a copy)."""
+        return self.fleet.workers()
 
     @property
     def max_payload_bytes(self) -> int:
@@ -125,6 +131,7 @@ class Coordinator:
         # Served by our own threads from zenoh's FIFO channels (blocking recv is the fastest path).
         self._claims_q = s.declare_queryable(keys.claim(run, "*"))
         self._results_q = s.declare_queryable(keys.result(run, "*"))
+        self._wake_keys += [keys.claim(run, "_wake"), keys.result(run, "_wake")]
         self._decls += [self._claims_q, self._results_q]
         self._decls.append(s.declare_subscriber(keys.lease(run, "*"), self._guard("lease", self.liveness.on_lease)))
         self._decls.append(s.liveliness().declare_subscriber(keys.alive(run, "*", "*"), self._guard("alive", self.liveness.on_alive),
@@ -135,10 +142,12 @@ class Coordinator:
         for name, serve in self.store_reads.readers():
             q = s.declare_queryable(keys.store_read(name, "**"))
             self._decls.append(q)
+            self._wake_keys.append(keys.store_read(name, "_wake"))
             self._store_queues.append((name, q, self._guard("store", serve)))
         # assets (meshes, textures, collision files) by sha256, on a thread of their own
         self._assets_q = s.declare_queryable(asset_key(run, "*"))
         self._decls.append(self._assets_q)
+        self._wake_keys.append(asset_key(run, "_wake"))
         self._store_queues.append((f"{run}-assets", self._assets_q, self._guard("asset", self.asset_handler.on_asset)))
         self._decls.append(s.declare_queryable(keys.admin(run, "cancel"), self._guard("admin", self.admin.on_cancel)))
         self._events = s.declare_publisher(keys.events(run, "progress"))
@@ -179,16 +188,14 @@ class Coordinator:
         `--exit-when-done` leaves once its claims are answered "done"), at most `grace_s`, so
         no worker is left asking a coordinator that is gone. True when all have left."""
         deadline = time.time() + grace_s
-        while self._alive and time.time() < deadline:
+        while self.fleet and time.time() < deadline:
             time.sleep(poll_s)
-        return not self._alive
+        return not self.fleet
 
     def close(self) -> None:
         self._stop.set()
-        if self.session is not None:  # wake the threads blocked in recv()
-            wake = [keys.claim(self.run, "_wake"), keys.result(self.run, "_wake")]
-            wake += [keys.store_read(name, "_wake") for name, _, _ in self._store_queues]
-            for key in wake:
+        if self.session is not None:  # wake the threads blocked in recv(): one query on each one's own key
+            for key in self._wake_keys:
                 try:
                     for _ in self.session.get(key, timeout=1.0):
                         pass
@@ -196,6 +203,9 @@ class Coordinator:
                     pass
         for t in self._threads:
             t.join(timeout=5)
+        self.unjoined = [t.name for t in self._threads if t.is_alive()]
+        if self.unjoined:
+            log.warning("threads still running at close: %s", ", ".join(self.unjoined))
         for d in reversed(self._decls):
             try:
                 d.undeclare()

@@ -20,7 +20,7 @@ from factory.queue.session import payload_bytes, payload_len
 from factory.store.writer import ShardWriter
 from schemas import physim_pb2 as pbm
 
-Asker = tuple[str, str, int]  # (worker_id, next_kind, next_max_jobs) of a result that asks for more
+Asker = tuple[str, str, int, bytes]  # (worker_id, next_kind, next_max_jobs, claimant hash) of a result that asks for more
 
 
 class ResultService:
@@ -30,7 +30,7 @@ class ResultService:
 
     def __init__(self, table: JobTable, pipeline: Pipeline, *, writer: ShardWriter, store_lock: threading.Lock,
                  stats: CoordinatorStats, state: RunState, reject: Reject,
-                 next_jobs: Callable[[str, str, int], pbm.ClaimReply], max_payload_bytes: int) -> None:
+                 next_jobs: Callable[[str, str, int, bytes], pbm.ClaimReply], max_payload_bytes: int) -> None:
         self.table = table
         self.pipeline = pipeline
         self.writer = writer
@@ -169,34 +169,46 @@ class ResultService:
         if res.job_id != key_job_id or not res.worker_id:
             self.reject("result_malformed", f"job_id {res.job_id!r} on key {key_job_id!r}, worker {res.worker_id!r}")
             return pbm.ResultAck(reason="Result.job_id must match the key and name its worker")
-        if askers is not None:
-            askers.append((res.worker_id, res.next_kind, res.next_max_jobs))
         row = self.table.get(res.job_id)
         if row is None:
             self.reject("result_unknown_job", res.job_id)
             return pbm.ResultAck(reason="unknown job")
+        if res.status not in pbm.Result.Status.values():
+            self.reject("result_malformed", f"{res.job_id}: unknown status {res.status} from {res.worker_id!r}")
+            return pbm.ResultAck(reason=f"unknown Result.status {res.status}")
+        # Only the token of a claim reply that granted this attempt to this worker speaks for it:
+        # a worker id and an attempt number are known to every peer and prove nothing.
+        if not self.table.granted(row.job_id, res.worker_id, res.attempt, res.grant_token):
+            self.reject("result_bad_token", f"{res.job_id}: {pbm.Result.Status.Name(res.status)} from {res.worker_id[:80]!r} "
+                        f"attempt {res.attempt} without the token of its grant")
+            return pbm.ResultAck(reason="no grant of this attempt to this worker has this token")
+        if askers is not None:  # the next jobs go to the session that claimed this one
+            askers.append((res.worker_id, res.next_kind, res.next_max_jobs, self.table.claimant(row.job_id, res.attempt)))
         if row.state == DONE or res.job_id in in_batch:
             return pbm.ResultAck(accepted=True, duplicate=True, reason="already done")
         if row.state == FAILED:
             return pbm.ResultAck(accepted=False, reason="job already failed")
-        if res.status not in pbm.Result.Status.values():
-            self.reject("result_malformed", f"{res.job_id}: unknown status {res.status} from {res.worker_id!r}")
-            return pbm.ResultAck(reason=f"unknown Result.status {res.status}")
         holder = row.state == LEASED and row.worker == res.worker_id and row.attempts == res.attempt
+        if res.status == pbm.Result.RELEASE:  # never started: queued again, not an attempt
+            if not holder or not self.table.release(row.job_id, res.attempt):
+                self.reject("result_not_holder", f"{res.job_id}: RELEASE of attempt {res.attempt}, not the current lease")
+                return pbm.ResultAck(reason="only the current lease holder may release a job")
+            return pbm.ResultAck(accepted=True, reason="released")
         if res.status != pbm.Result.OK:
-            if not holder:  # a stale or foreign error must not fail or requeue the job under its holder
+            if not holder:  # a stale error (of a lapsed grant) must not fail or requeue the job under its holder
                 self.reject("result_not_holder", f"{res.job_id}: {pbm.Result.Status.Name(res.status)} from {res.worker_id!r} "
                             f"attempt {res.attempt}; the lease is {row.worker!r}'s attempt {row.attempts} ({row.state})")
                 return pbm.ResultAck(reason="only the current lease holder may report a failure")
             return self.record_failure(row, res)
-        if not holder and not self.table.granted(row.job_id, res.worker_id, res.attempt):
-            self.reject("result_not_holder", f"{res.job_id}: OK from {res.worker_id!r} attempt {res.attempt}, never granted")
-            return pbm.ResultAck(reason="this worker was never granted this attempt")
+        # an OK result of a lapsed grant is still the job's first completed result: kept
         try:
             accepted = self.pipeline.accept(row, res.payload)
         except DecodeError as exc:
             self.reject("result_malformed", str(exc))
-            self.table.fail_attempt(row.job_id, f"malformed result from {res.worker_id}: {exc}")
+            if not holder:  # a stale worker's bad output costs the holder's attempt nothing
+                return pbm.ResultAck(reason=f"malformed output: {exc}")
+            res.status, res.error = pbm.Result.ERROR, f"malformed result from {res.worker_id}: {exc}"
+            self.record_failure(row, res)
             return pbm.ResultAck(reason=f"malformed output: {exc}")
         prov = pbm.Provenance(job_id=row.job_id, kind=row.kind, index=row.index, attempt=res.attempt,
                               worker_id=res.worker_id, seed=row.seed, duration_s=res.duration_s)

@@ -10,7 +10,7 @@ from typing import Any
 
 import zenoh
 
-from factory.coordinator.common import CoordinatorStats, RunState
+from factory.coordinator.common import CoordinatorStats, Fleet, RunState
 from factory.queue import keys
 from factory.queue.blobs import AssetService
 from factory.queue.jobs import JobTable
@@ -20,13 +20,12 @@ MAX_LISTED = 50  # failed jobs listed in a status object (all are counted; `fact
 
 
 class StatusService:
-    def __init__(self, run: str, table: JobTable, stats: CoordinatorStats, *, alive: set[tuple[str, str]],
-                 workers: dict[str, set[str]], assets: AssetService, refusals_file: Path | None, state: RunState) -> None:
+    def __init__(self, run: str, table: JobTable, stats: CoordinatorStats, *, fleet: Fleet, assets: AssetService,
+                 refusals_file: Path | None, state: RunState) -> None:
         self.run = run
         self.table = table
         self.stats = stats
-        self.alive = alive
-        self.workers = workers
+        self.fleet = fleet
         self.assets = assets
         self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.queue.refusals)
         self.state = state
@@ -38,11 +37,12 @@ class StatusService:
         return {
             "run": self.run,
             "counts": self.table.counts(),
-            "workers": {w: sorted(k) for w, k in sorted(self.workers.items())},
+            "workers": {w: sorted(k) for w, k in sorted(self.fleet.workers().items())},
             "images": st.images,
             "images_per_s": st.images / elapsed if elapsed > 0 else 0.0,
             "images_per_s_steady": (st.images / span) if span > 0 else 0.0,
             "rejected": dict(st.rejected),
+            "reaper_errors": st.reaper_errors,
             "refused": read_counts(self.refusals_file),
             "assets": {"files": len(self.assets.paths), "served": st.assets_served, "bytes": st.asset_bytes},
             # the first MAX_LISTED failed jobs (a cancelled 100k-job run keeps status small), and how many
@@ -57,7 +57,7 @@ class StatusService:
 
     def unserved_kinds(self) -> list[str]:
         """Kinds with queued jobs that no live worker serves: the run waits for a worker of that kind."""
-        served = {k for _, k in self.alive}
+        served = self.fleet.served_kinds()
         return sorted(k for k, c in self.table.counts().items() if c.get("queued", 0) and k not in served)
 
     def on_status(self, query: zenoh.Query) -> None:

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
+import hmac
+import secrets
 import sqlite3
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from factory.queue.backoff import compute_backoff
@@ -36,9 +39,22 @@ CREATE INDEX IF NOT EXISTS jobs_claim_order ON jobs(kind, state, idx);
 CREATE INDEX IF NOT EXISTS jobs_lease ON jobs(state, lease_deadline);
 CREATE INDEX IF NOT EXISTS jobs_worker ON jobs(state, worker);
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+-- every attempt handed out: to whom, the sha256 of its grant token (the token itself is only in
+-- the claim reply) and of the claimant secret of the session that claimed it
 CREATE TABLE IF NOT EXISTS grants (job_id TEXT NOT NULL, attempt INTEGER NOT NULL, worker TEXT NOT NULL,
   PRIMARY KEY (job_id, attempt));
 """
+GRANT_COLUMNS = (("token_hash", "BLOB"), ("claimant_hash", "BLOB"))
+TOKEN_BYTES = 16  # 128 random bits a grant
+
+
+def digest(secret: bytes) -> bytes:
+    return hashlib.sha256(secret).digest()
+
+
+def same_secret(presented: bytes, stored_hash: bytes | None) -> bool:
+    """Whether `presented` is the secret whose sha256 is `stored_hash`, in constant time."""
+    return stored_hash is not None and hmac.compare_digest(digest(presented), bytes(stored_hash))
 
 
 @dataclass(frozen=True)
@@ -52,6 +68,7 @@ class JobRow:
     attempts: int
     worker: str | None
     error: str | None
+    token: bytes = b""  # the grant token, on the rows a claim or a redelivery hands out (else empty)
 
 
 @dataclass(frozen=True)
@@ -73,6 +90,10 @@ class JobTable:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=NORMAL")  # durable against process crashes
         self._db.executescript(SCHEMA)
+        have = {r[1] for r in self._db.execute("PRAGMA table_info(grants)")}
+        for name, kind in GRANT_COLUMNS:  # a table made before grants carried tokens
+            if name not in have:
+                self._db.execute(f"ALTER TABLE grants ADD COLUMN {name} {kind}")
         # jobs per kind and state, kept with every change under the lock: status, the reaper's
         # progress events and `wait` read them in O(1) (a GROUP BY over a large table, under its lock,
         # twice per status and every 0.25 s, would delay claims)
@@ -159,18 +180,20 @@ class JobTable:
             self._recount()  # (outside a transaction, a failed insert may have stored some rows)
             raise
 
-    def claim_many(self, kind: str, worker: str, lease_s: float, n: int, now: float | None = None) -> list[JobRow]:
+    def claim_many(self, kind: str, worker: str, lease_s: float, n: int, now: float | None = None,
+                   claimant: bytes = b"") -> list[JobRow]:
         """Up to n jobs for one worker in one transaction (the same jobs, in the same order, as
-        n claims one after another)."""
+        n claims one after another), each with a fresh grant token. `claimant`: the sha256 of
+        the claiming session's secret (`digest`), kept with each grant."""
         if n <= 1:
-            row = self.claim(kind, worker, lease_s, now)
+            row = self.claim(kind, worker, lease_s, now, claimant)
             return [] if row is None else [row]
         out = []
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 for _ in range(n):
-                    row = self._claim_locked(kind, worker, lease_s, time.time() if now is None else now)
+                    row = self._claim_locked(kind, worker, lease_s, time.time() if now is None else now, claimant)
                     if row is None:
                         break
                     out.append(row)
@@ -182,25 +205,40 @@ class JobTable:
                 raise
         return out
 
-    def redeliver(self, kind: str, worker: str, lease_s: float, n: int, now: float | None = None) -> list[JobRow]:
-        """Up to n jobs of this kind already leased to this worker, their leases renewed, the
-        attempt unchanged. A worker claims only when it holds no job of the kind, so such jobs
-        were granted in a reply it never received (a claim answered after it gave up waiting,
-        an ack lost in transit): handing them again keeps them from lapsing unworked."""
+    def redeliver(self, kind: str, worker: str, lease_s: float, n: int, now: float | None = None,
+                  claimant: bytes = b"") -> list[JobRow]:
+        """Up to n jobs of this kind leased to this worker by a claim of the same session (the
+        same claimant hash), their leases renewed, the attempt unchanged, each with a new grant
+        token (the old one was never received). A worker claims only when it holds no job of the
+        kind, so such jobs were granted in a reply it never received (a claim answered after it
+        gave up waiting, an ack lost in transit): handing them again keeps them from lapsing
+        unworked. Another session naming the same worker id gets none of them."""
         now = time.time() if now is None else now
         with self._lock:
-            ids = [r[0] for r in self._db.execute(
-                "SELECT job_id FROM jobs WHERE kind=? AND state=? AND worker=? ORDER BY idx LIMIT ?",
-                (kind, LEASED, worker, max(1, n)))]
+            found = self._db.execute(
+                "SELECT j.job_id, g.claimant_hash FROM jobs j JOIN grants g ON g.job_id=j.job_id AND g.attempt=j.attempts "
+                "WHERE j.kind=? AND j.state=? AND j.worker=? ORDER BY j.idx", (kind, LEASED, worker)).fetchall()
+            ids = [j for j, h in found if h is not None and hmac.compare_digest(bytes(h), claimant)][:max(1, n)]
+            out = []
             for j in ids:
                 self._db.execute("UPDATE jobs SET lease_deadline=? WHERE job_id=?", (now + lease_s, j))
-            return [row for row in (self._get(j) for j in ids) if row is not None]
+                row = self._get(j)
+                if row is not None:
+                    out.append(self._grant(row, worker, claimant))
+            return out
 
-    def claim(self, kind: str, worker: str, lease_s: float, now: float | None = None) -> JobRow | None:
+    def claim(self, kind: str, worker: str, lease_s: float, now: float | None = None, claimant: bytes = b"") -> JobRow | None:
         with self._lock:
-            return self._claim_locked(kind, worker, lease_s, time.time() if now is None else now)
+            return self._claim_locked(kind, worker, lease_s, time.time() if now is None else now, claimant)
 
-    def _claim_locked(self, kind: str, worker: str, lease_s: float, now: float) -> JobRow | None:
+    def _grant(self, row: JobRow, worker: str, claimant: bytes) -> JobRow:
+        """Record the grant of the row's current attempt with a new random token; the row with it."""
+        token = secrets.token_bytes(TOKEN_BYTES)
+        self._db.execute("INSERT OR REPLACE INTO grants(job_id, attempt, worker, token_hash, claimant_hash) VALUES (?, ?, ?, ?, ?)",
+                         (row.job_id, row.attempts, worker, digest(token), claimant))
+        return replace(row, token=token)
+
+    def _claim_locked(self, kind: str, worker: str, lease_s: float, now: float, claimant: bytes = b"") -> JobRow | None:
         row = self._db.execute(
             "SELECT job_id FROM jobs WHERE kind=? AND state=? AND not_before<=? ORDER BY idx LIMIT 1",
             (kind, QUEUED, now),
@@ -214,22 +252,36 @@ class JobTable:
         got = self._get(row[0])
         assert got is not None
         self._move(kind, QUEUED, LEASED)
-        self._db.execute("INSERT OR REPLACE INTO grants(job_id, attempt, worker) VALUES (?, ?, ?)", (got.job_id, got.attempts, worker))
-        return got
+        return self._grant(got, worker, claimant)
 
-    def granted(self, job_id: str, worker: str, attempt: int) -> bool:
-        """Whether `worker` was handed attempt `attempt` of the job (now or before its lease lapsed)."""
+    def granted(self, job_id: str, worker: str, attempt: int, token: bytes) -> bool:
+        """Whether attempt `attempt` of the job was handed to `worker` with this grant token (now,
+        or before its lease lapsed)."""
         with self._lock:
-            return self._db.execute("SELECT 1 FROM grants WHERE job_id=? AND attempt=? AND worker=?",
-                                    (job_id, attempt, worker)).fetchone() is not None
+            row = self._db.execute("SELECT token_hash FROM grants WHERE job_id=? AND attempt=? AND worker=?",
+                                   (job_id, attempt, worker)).fetchone()
+        return same_secret(token, row[0] if row else None)
 
-    def renew(self, job_id: str, worker: str, lease_s: float, now: float | None = None) -> bool:
+    def claimant(self, job_id: str, attempt: int) -> bytes:
+        """The claimant hash of the session that was granted this attempt (b"" if none)."""
+        with self._lock:
+            row = self._db.execute("SELECT claimant_hash FROM grants WHERE job_id=? AND attempt=?", (job_id, attempt)).fetchone()
+        return bytes(row[0]) if row and row[0] is not None else b""
+
+    def renew(self, job_id: str, worker: str, lease_s: float, now: float | None = None, *, attempt: int = 0,
+              token: bytes = b"") -> str:
+        """Extend the lease of the current grant. "ok", or why not: "bad_token" (no grant of
+        this attempt to this worker has the token), "stale" (the grant is not the current one:
+        done, requeued, handed again)."""
         now = time.time() if now is None else now
         with self._lock:
-            cur = self._db.execute(
-                "UPDATE jobs SET lease_deadline=? WHERE job_id=? AND state=? AND worker=?", (now + lease_s, job_id, LEASED, worker)
-            )
-            return cur.rowcount == 1
+            g = self._db.execute("SELECT token_hash FROM grants WHERE job_id=? AND attempt=? AND worker=?",
+                                 (job_id, attempt, worker)).fetchone()
+            if not same_secret(token, g[0] if g else None):
+                return "bad_token"
+            cur = self._db.execute("UPDATE jobs SET lease_deadline=? WHERE job_id=? AND state=? AND worker=? AND attempts=?",
+                                   (now + lease_s, job_id, LEASED, worker, attempt))
+            return "ok" if cur.rowcount == 1 else "stale"
 
     def get(self, job_id: str) -> JobRow | None:
         with self._lock:
@@ -284,6 +336,19 @@ class JobTable:
             )
             self._move(row.kind, row.state, QUEUED)
             return QUEUED
+
+    def release(self, job_id: str, attempt: int) -> bool:
+        """A leased job its worker never started (it is stopping): queued again at once, the
+        attempt not counted, the grant void. False when that attempt is not the current lease."""
+        with self._lock:
+            row = self._get(job_id)
+            if row is None or row.state != LEASED or row.attempts != attempt:
+                return False
+            self._db.execute("UPDATE jobs SET state=?, worker=NULL, lease_deadline=NULL, not_before=0, attempts=? WHERE job_id=?",
+                             (QUEUED, max(0, attempt - 1), job_id))
+            self._db.execute("DELETE FROM grants WHERE job_id=? AND attempt=?", (job_id, attempt))
+            self._move(row.kind, LEASED, QUEUED)
+            return True
 
     def requeue_expired(self, now: float | None = None) -> list[str]:
         now = time.time() if now is None else now

@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import logging
 import os
+import secrets
 import signal
 import socket
 import threading
@@ -59,6 +60,9 @@ class Worker:
         self.kinds = kinds
         self.run = run
         self.worker_id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        # this process's secret, sent only in claims: a job whose claim reply was lost is handed
+        # again only to the session that claimed it, never to another naming the same worker id
+        self.claimant = secrets.token_bytes(32)
         specs = {**BUILTIN_HANDLERS, **(handlers or {})}
         unknown = [k for k in kinds if k not in specs]
         if unknown:
@@ -191,7 +195,8 @@ class Worker:
         """Jobs of `kind` from every coordinator that answers (with `--run *`, each run of the
         fleet's router answers: the jobs of all of them are held and done), or why there are
         none: "done" only when every run that answered is done."""
-        req = pbm.ClaimRequest(worker_id=self.worker_id, kind=kind, max_jobs=self._batch_size()).SerializeToString()
+        req = pbm.ClaimRequest(worker_id=self.worker_id, kind=kind, max_jobs=self._batch_size(),
+                               claimant=self.claimant).SerializeToString()
         jobs: list[pbm.Job] = []
         reasons: list[str] = []
         declared = False
@@ -235,7 +240,8 @@ class Worker:
             self._tokens[(run, kind)] = session.liveliness().declare_token(keys.alive(run, kind, self.worker_id))
 
     def _hold(self, job: pbm.Job) -> None:
-        lease = pbm.Lease(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt).SerializeToString()
+        lease = pbm.Lease(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt,
+                          grant_token=job.grant_token).SerializeToString()
         with self._current_lock:
             self._held[job.job_id] = (keys.lease(job.run, job.job_id), lease, job.lease_s or 10.0, time.monotonic())
 
@@ -266,12 +272,12 @@ class Worker:
                 queue += self._ship_pending(session, pending, ask=more)
                 pending = []
             if self.stop.is_set() or not queue:
-                self._release(*(j.job_id for j in queue))  # unstarted: requeued when our token goes
+                self._give_back(session, queue)
                 return
 
     def _execute(self, job: pbm.Job) -> pbm.Result:
         t0 = time.perf_counter()
-        res = pbm.Result(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt)
+        res = pbm.Result(job_id=job.job_id, worker_id=self.worker_id, attempt=job.attempt, grant_token=job.grant_token)
         try:
             res.payload = self.handler(job.kind)(job, self.ctx)
             res.status = pbm.Result.OK
@@ -301,12 +307,34 @@ class Worker:
                 nxt = back.next if back is not None else None
         finally:
             self._release(*(j.job_id for j, _ in pending))
-        if nxt is None or not nxt.has_job or self.stop.is_set():
-            return []  # (jobs handed to us as we stop are not held: their leases go)
+        if nxt is None or not nxt.has_job:
+            return []
         jobs = [nxt.job, *nxt.more]
         for j in jobs:
             self._hold(j)
+        if self.stop.is_set():  # handed to us as we stop: given back at once
+            self._give_back(session, jobs)
+            return []
         return jobs
+
+    def _give_back(self, session: zenoh.Session, jobs: list[pbm.Job]) -> None:
+        """Jobs held but never started (the worker is stopping): released to their coordinators,
+        which queue them again without counting an attempt (a release is not a failure)."""
+        by_run: dict[str, list[pbm.Result]] = {}
+        for j in jobs:
+            by_run.setdefault(j.run, []).append(pbm.Result(job_id=j.job_id, worker_id=self.worker_id, attempt=j.attempt,
+                                                           status=pbm.Result.RELEASE, grant_token=j.grant_token))
+        try:
+            for run, results in by_run.items():
+                for i in range(0, len(results), 64):  # a ResultBatch holds up to 64 results
+                    part = pbm.ResultBatch(results=results[i:i + 64]).SerializeToString()
+                    try:
+                        for _ in session.get(keys.result(run, keys.RESULT_BATCH), payload=part, timeout=5.0):
+                            pass
+                    except Exception as exc:  # noqa: BLE001 - unreleased: requeued when our token goes
+                        log.warning("releasing %d unstarted jobs of run %s failed: %s", len(results), run, exc)
+        finally:
+            self._release(*(j.job_id for j in jobs))
 
     def _ship_batch(self, session: zenoh.Session, run: str, data: bytes, n: int) -> pbm.ResultBatchAck | None:
         """Like _ship, for a ResultBatch: an answer with one ack per result, or a refusal."""

@@ -161,13 +161,14 @@ def test_malformed_payloads_are_rejected_and_counted(tmp_path):
         coord.max_payload_bytes = 256 * 1024 * 1024
         # a well-formed claim, then an OK result whose payload is garbage: the attempt fails, the job is requeued
         no_token = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"),
-                                                 pbm.ClaimRequest(worker_id="w", kind="simulate").SerializeToString()))
+                                                 pbm.ClaimRequest(worker_id="w", kind="simulate", claimant=b"w" * 32).SerializeToString()))
         assert not no_token.has_job and no_token.reason == "no-liveliness"
         token = s.liveliness().declare_token(keys.alive(run, "simulate", "w"))
         wait_for(lambda: "w" in coord.workers, 5, "liveliness token seen")
         job = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"),
-                                            pbm.ClaimRequest(worker_id="w", kind="simulate").SerializeToString())).job
-        bad = pbm.Result(job_id=job.job_id, worker_id="w", attempt=job.attempt, payload=b"\xff" * 64).SerializeToString()
+                                            pbm.ClaimRequest(worker_id="w", kind="simulate", claimant=b"w" * 32).SerializeToString())).job
+        bad = pbm.Result(job_id=job.job_id, worker_id="w", attempt=job.attempt, payload=b"\xff" * 64,
+                         grant_token=job.grant_token).SerializeToString()
         assert not pbm.ResultAck.FromString(ask(keys.result(run, job.job_id), bad)).accepted
         assert coord.table.get(job.job_id).state == "queued"
         token.undeclare()
@@ -382,14 +383,19 @@ def test_results_only_from_the_lease_holder(tmp_path):
         def ask(key: str, msg) -> bytes:  # type: ignore[no-untyped-def]
             return _ask(s, key, msg)
 
+        grants: dict[tuple[str, int], bytes] = {}  # (job, attempt) -> the token its claim reply carried
+
         def claim(worker: str) -> pbm.Job:
-            reply = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), pbm.ClaimRequest(worker_id=worker, kind="simulate")))
+            reply = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), pbm.ClaimRequest(worker_id=worker, kind="simulate",
+                                                                                              claimant=worker.encode() * 16)))
             assert reply.has_job, reply.reason
+            grants[(reply.job.job_id, reply.job.attempt)] = reply.job.grant_token
             return reply.job
 
         def result(job_id: str, worker: str, attempt: int, status=pbm.Result.OK, payload: bytes = b"") -> pbm.ResultAck:  # type: ignore[no-untyped-def]
-            return pbm.ResultAck.FromString(ask(keys.result(run, job_id), pbm.Result(job_id=job_id, worker_id=worker, attempt=attempt,
-                                                                                     status=status, error="boom", payload=payload)))
+            return pbm.ResultAck.FromString(ask(keys.result(run, job_id), pbm.Result(
+                job_id=job_id, worker_id=worker, attempt=attempt, status=status, error="boom", payload=payload,
+                grant_token=grants.get((job_id, attempt), b""))))
 
         tokens = [s.liveliness().declare_token(keys.alive(run, "simulate", w)) for w in ("a", "b")]
         wait_for(lambda: {"a", "b"} <= set(coord.workers), 5, "liveliness tokens seen")
@@ -404,7 +410,7 @@ def test_results_only_from_the_lease_holder(tmp_path):
         assert again.job_id == job.job_id and again.attempt == 2
         assert not result(job.job_id, "a", 1, pbm.Result.FATAL).accepted
         assert coord.table.get(job.job_id).state == "leased" and coord.table.get(job.job_id).worker == "b"
-        assert coord.stats.rejected["result_not_holder"] == 2
+        assert coord.stats.rejected["result_bad_token"] == 1 and coord.stats.rejected["result_not_holder"] == 1
         # the holder's own error counts: attempt 2 is requeued with backoff
         assert result(job.job_id, "b", 2, pbm.Result.ERROR).accepted
         assert coord.table.get(job.job_id).state == "queued"
@@ -536,17 +542,22 @@ def test_a_claim_whose_reply_was_lost_is_handed_again(tmp_path):
 
         def claim(worker: str, n: int) -> list:  # type: ignore[type-arg]
             reply = pbm.ClaimReply.FromString(_ask(s, keys.claim(run, "simulate"),
-                                                   pbm.ClaimRequest(worker_id=worker, kind="simulate", max_jobs=n)))
+                                                   pbm.ClaimRequest(worker_id=worker, kind="simulate", max_jobs=n,
+                                                                    claimant=worker.encode() * 16)))
             return [reply.job, *reply.more] if reply.has_job else []
 
         lost = claim("a", 2)  # its reply "never arrived"
         assert [j.index for j in lost] == [0, 1]
         again = claim("a", 1)
         assert [(j.job_id, j.attempt) for j in again] == [(lost[0].job_id, lost[0].attempt)]
-        assert [(j.job_id, j.attempt) for j in claim("a", 4)] == [(j.job_id, j.attempt) for j in lost]
+        latest = claim("a", 4)
+        assert [(j.job_id, j.attempt) for j in latest] == [(j.job_id, j.attempt) for j in lost]
+        assert all(a.grant_token != b.grant_token for a, b in zip(latest, lost))
+        lost = latest  # handed again with new tokens: the lost replies' are void
         assert [j.index for j in claim("b", 1)] == [2]  # another worker gets fresh jobs
         # a result's ack that asks for more hands the still-leased one first
         res = pbm.Result(job_id=lost[0].job_id, worker_id="a", attempt=lost[0].attempt, next_kind="simulate", next_max_jobs=1,
+                         grant_token=lost[0].grant_token,
                          payload=scene_to_proto(settle(cfg, 0), seed=cfg.seed).SerializeToString())
         ack = pbm.ResultAck.FromString(_ask(s, keys.result(run, lost[0].job_id), res))
         assert ack.accepted and ack.next.has_job and ack.next.job.job_id == lost[1].job_id
@@ -574,17 +585,18 @@ def test_batched_claims_and_results(tmp_path):
 
         token = s.liveliness().declare_token(keys.alive(run, "simulate", "a"))
         wait_for(lambda: "a" in coord.workers, 5, "liveliness token seen")
-        reply = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), pbm.ClaimRequest(worker_id="a", kind="simulate", max_jobs=3)))
+        reply = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), pbm.ClaimRequest(worker_id="a", kind="simulate", max_jobs=3,
+                                                                                          claimant=b"a" * 32)))
         jobs = [reply.job, *reply.more]
         assert [j.index for j in jobs] == [0, 1, 2]
         assert all(coord.table.get(j.job_id).state == "leased" and coord.table.get(j.job_id).worker == "a" for j in jobs)
-        results = [pbm.Result(job_id=j.job_id, worker_id="a", attempt=j.attempt,
+        results = [pbm.Result(job_id=j.job_id, worker_id="a", attempt=j.attempt, grant_token=j.grant_token,
                               payload=scene_to_proto(settle(cfg, j.index), seed=cfg.seed).SerializeToString()) for j in jobs[:2]]
-        results.append(pbm.Result(job_id=jobs[2].job_id, worker_id="mallory", attempt=jobs[2].attempt, payload=b"\xff"))
+        results.append(pbm.Result(job_id=jobs[2].job_id, worker_id="a", attempt=jobs[2].attempt, payload=b"\xff"))  # no token
         results[-1].next_kind, results[-1].next_max_jobs = "simulate", 4
         back = pbm.ResultBatchAck.FromString(ask(keys.result(run, keys.RESULT_BATCH), pbm.ResultBatch(results=results)))
         assert [a.accepted for a in back.acks] == [True, True, False]
-        assert coord.stats.rejected["result_not_holder"] == 1
+        assert coord.stats.rejected["result_bad_token"] == 1
         assert [coord.table.get(j.job_id).state for j in jobs] == ["done", "done", "leased"]
         # the forged last result was refused, so no next jobs ride on its ack
         assert not back.next.has_job

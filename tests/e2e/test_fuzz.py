@@ -23,6 +23,7 @@ from hypothesis import HealthCheck, Phase, Verbosity, given, settings
 from hypothesis import strategies as st
 
 from factory.coordinator import MAX_CLAIM_BYTES, MAX_JOBS_PER_CLAIM, MAX_LEASE_BYTES, Coordinator
+from factory.coordinator.common import MAX_CLAIMANT_BYTES, MIN_CLAIMANT_BYTES
 from factory.pipelines.generate import GeneratePipeline
 from factory.queue import keys
 from factory.queue.session import make_config, payload_bytes
@@ -39,6 +40,7 @@ QUERY_TIMEOUT_S = 1.0  # only a query nothing answers waits this long: replies a
 SERVED_TIMEOUT_S = 10.0  # a query the coordinator serves: its reply may be slow on a loaded machine, never missing
 MAX_RESULT_BYTES = 8 * 1024 * 1024  # the coordinator's result bound in this test (the real worker's results are far smaller)
 HOLDER = "fuzz-holder-7c1e9a4b02d3f5a6"  # the one fuzz worker that holds a lease; generated ids never name it
+HOLDER_CLAIMANT = b"fuzz-holder-claimant-secret-0001"  # its session's claimant secret (32 bytes)
 FAMILIES = ("claim", "lease", "result", "batch", "status", "store", "asset")
 # the coordinator queryable (`<what>/*`) each queried family's keys are meant for
 SERVES = {"claim": "claim", "result": "result", "batch": "result", "status": "status", "store": "store/read", "asset": "asset"}
@@ -86,6 +88,10 @@ WORKERS = st.one_of(st.just(""), st.sampled_from(["w", "real", "mallory", "worke
     lambda w: "holder" not in w)
 LEASE_WORKERS = st.one_of(WORKERS, st.just(HOLDER))  # a lease only renews: the holder's own name may be fuzzed there
 ATTEMPTS = st.one_of(st.sampled_from([0, 1, 2, 3]), U32)
+# grant tokens a fuzzer can have: none, made up, of the wrong length (the held grant's own token
+# is used only where the rest of the message is not its grant's: forged_by_holder, leases)
+TOKENS = st.one_of(st.just(b""), st.binary(min_size=16, max_size=16), st.binary(max_size=40))
+CLAIMANTS = st.one_of(st.just(b""), st.binary(min_size=16, max_size=64), st.binary(max_size=80))
 STATUSES = st.one_of(st.sampled_from([0, 1, 2, 3]), st.integers(-2**31, 2**31 - 1))  # proto3 enums are open
 NUMBERS = st.one_of(st.integers(0, 3).map(str), st.integers(0, 2**80).map(str),
                     st.text(alphabet="0123456789\u00b2\u00b3\u00b9\u0660\u0661\u0662\u0966\u0967\uff11", min_size=1, max_size=6),
@@ -161,7 +167,8 @@ def mutate_chunk(rng: random.Random, chunk: str) -> str:
     return rng.choice(ODD_NUMBERS)
 
 
-def fuzz_strategies(run: str, job_ids: list[str], kinds: list[str], held: str, assets: list[str]) -> dict[str, Any]:
+def fuzz_strategies(run: str, job_ids: list[str], kinds: list[str], held: str, assets: list[str],
+                    held_token: bytes) -> dict[str, Any]:
     """One strategy per key; each draws VARIANTS (key, or (key, parameters) for a selector;
     payload): a generated message, then mutations of it."""
     any_job = st.one_of(st.sampled_from(job_ids + ["_batch", "_wake", "simulate-999999", "render-", "-1"]), CHUNKS)
@@ -171,7 +178,7 @@ def fuzz_strategies(run: str, job_ids: list[str], kinds: list[str], held: str, a
     key_kinds = st.one_of(st.sampled_from(kinds + ["train", "register", "noop", "_wake", "*", "**", "a$*", "x/y", "simulate/extra"]),
                           CHUNKS)
     other_messages = st.sampled_from([
-        pbm.Lease(job_id=held, worker_id="w", attempt=1), pbm.Job(job_id=held, run=run, kind="simulate", attempt=1),
+        pbm.Lease(job_id=held, worker_id="w", attempt=1), pbm.Job(job_id=held, run=run, kind="simulate", attempt=1, grant_token=b"t" * 16),
         pbm.ClaimReply(has_job=True, job=pbm.Job(job_id=held)), pbm.ResultAck(accepted=True), pbm.ClaimRequest(worker_id="w", kind="render"),
         pbm.SceneState(scene_index=0, settled=True), pbm.ResultBatch(results=[pbm.Result(job_id=held, worker_id="w")]),
     ]).map(lambda m: m.SerializeToString())
@@ -186,12 +193,18 @@ def fuzz_strategies(run: str, job_ids: list[str], kinds: list[str], held: str, a
     def a_result(draw: Any, job_id: str) -> pbm.Result:
         return pbm.Result(job_id=job_id, worker_id=draw(WORKERS), attempt=draw(ATTEMPTS), status=draw(STATUSES), error=draw(TEXTS),
                           retry_delay_s=draw(DOUBLES), payload=draw(PAYLOADS), duration_s=draw(DOUBLES), next_kind=draw(next_kinds),
-                          next_max_jobs=draw(U32))
+                          next_max_jobs=draw(U32), grant_token=draw(TOKENS))
 
     def forged_by_holder(rng: random.Random, payload: bytes) -> pbm.Result:
-        """The lease holder's name with an attempt it never got: sent as is, never mutated."""
+        """The lease holder's name and its real job: with its real attempt and a wrong or missing
+        token, or with its real token and an attempt it never got. Sent as is, never mutated."""
+        status = rng.choice([0, 0, 1, 2, 3, 4, rng.randint(5, 2**31 - 1)])
+        if rng.random() < 0.5:
+            wrong = rng.choice([b"", rng.randbytes(16), rng.randbytes(rng.randint(1, 40)), bytes(b ^ 0xFF for b in held_token)])
+            return pbm.Result(job_id=held, worker_id=HOLDER, attempt=1, status=status, payload=payload, next_kind=rng.choice(kinds),
+                              grant_token=wrong)
         return pbm.Result(job_id=held, worker_id=HOLDER, attempt=rng.choice([0, 2, 3, rng.randint(2, 2**32 - 1)]),
-                          status=rng.choice([0, 0, 1, 2, 3, rng.randint(4, 2**31 - 1)]), payload=payload, next_kind=rng.choice(kinds))
+                          status=status, payload=payload, next_kind=rng.choice(kinds), grant_token=held_token)
 
     @st.composite
     def claim(draw: Any) -> list[tuple[Any, bytes]]:
@@ -200,7 +213,8 @@ def fuzz_strategies(run: str, job_ids: list[str], kinds: list[str], held: str, a
             base = draw(other_messages)
         else:
             body_kind = kind if draw(st.booleans()) else draw(any_kind)
-            base = pbm.ClaimRequest(worker_id=draw(WORKERS), kind=body_kind, max_jobs=draw(U32)).SerializeToString()
+            base = pbm.ClaimRequest(worker_id=draw(WORKERS), kind=body_kind, max_jobs=draw(U32),
+                                    claimant=draw(CLAIMANTS)).SerializeToString()
         return variants(keys.claim(run, kind), base, random.Random(draw(SEEDS)))
 
     @st.composite
@@ -210,7 +224,9 @@ def fuzz_strategies(run: str, job_ids: list[str], kinds: list[str], held: str, a
             base = draw(other_messages)
         else:
             body_job = job if draw(st.booleans()) else draw(any_job)
-            base = pbm.Lease(job_id=body_job, worker_id=draw(LEASE_WORKERS), attempt=draw(U32)).SerializeToString()
+            token = draw(st.one_of(TOKENS, st.just(held_token)))  # the held grant's token, on any job, name and attempt
+            base = pbm.Lease(job_id=body_job, worker_id=draw(LEASE_WORKERS), attempt=draw(ATTEMPTS),
+                             grant_token=token).SerializeToString()
         return variants(keys.lease(run, _chunk(job)), base, random.Random(draw(SEEDS)))
 
     @st.composite
@@ -290,17 +306,21 @@ def claim_rejections(key: str, data: bytes) -> int:
         req = pbm.ClaimRequest.FromString(data)
     except Exception:  # noqa: BLE001
         return 1
-    return int(not req.worker_id or not req.worker_id.isprintable() or req.kind != keys.last_segment(key))
+    return int(not req.worker_id or not req.worker_id.isprintable() or req.kind != keys.last_segment(key)
+               or not MIN_CLAIMANT_BYTES <= len(req.claimant) <= MAX_CLAIMANT_BYTES)
 
 
-def lease_rejections(key: str, data: bytes) -> int:
+def lease_rejections(key: str, data: bytes, held: pbm.Job) -> int:
+    """Every lease is refused and counted but the held grant's own renewal (job, holder, attempt
+    and token all its own: a mutation may make one)."""
     if len(data) > MAX_LEASE_BYTES:
         return 1
     try:
         lease = pbm.Lease.FromString(data)
     except Exception:  # noqa: BLE001
         return 1
-    return int(lease.job_id != keys.last_segment(key))
+    own = (lease.job_id, lease.worker_id, lease.attempt, lease.grant_token) == (held.job_id, HOLDER, held.attempt, held.grant_token)
+    return int(lease.job_id != keys.last_segment(key) or not own)
 
 
 def batch_results(data: bytes) -> list[pbm.Result] | None:
@@ -377,9 +397,10 @@ class Fuzzer:
     """Queries in flight without waiting on each one (at most WINDOW open), puts with blocking
     congestion control (none dropped); every reply kept for the checks afterwards."""
 
-    def __init__(self, session: zenoh.Session, known_jobs: set[str]) -> None:
+    def __init__(self, session: zenoh.Session, known_jobs: set[str], held: pbm.Job) -> None:
         self.session = session
         self.known_jobs = known_jobs
+        self.held = held
         self.window = threading.Semaphore(WINDOW)
         self.sent: dict[str, list[Sent]] = {f: [] for f in FAMILIES}
         self.invalid_keys = 0
@@ -420,7 +441,7 @@ class Fuzzer:
         key, changed = _valid_key(selector[0] if isinstance(selector, tuple) else selector)
         self.invalid_keys += changed
         if family == "lease":
-            self.put(family, key, payload, lease_rejections(key, payload) if reaches(key, "lease") else 0)
+            self.put(family, key, payload, lease_rejections(key, payload, self.held) if reaches(key, "lease") else 0)
             return
         expect, raises_after = 0, None
         if family == "claim" and reaches(key, "claim"):
@@ -502,14 +523,15 @@ def test_fuzzed_messages_on_every_key_are_refused_counted_and_harmless(tmp_path,
         token = s.liveliness().declare_token(keys.alive(run, "simulate", HOLDER))
         wait_for(lambda: HOLDER in coord.workers, 10, "the holder's liveliness token seen")
         replies = [r for r in s.get(keys.claim(run, "simulate"), timeout=10.0,
-                                    payload=pbm.ClaimRequest(worker_id=HOLDER, kind="simulate").SerializeToString()) if r.ok is not None]
+                                    payload=pbm.ClaimRequest(worker_id=HOLDER, kind="simulate",
+                                                             claimant=HOLDER_CLAIMANT).SerializeToString()) if r.ok is not None]
         held_job = pbm.ClaimReply.FromString(payload_bytes(replies[0].ok)).job
-        assert held_job.job_id and held_job.attempt == 1
+        assert held_job.job_id and held_job.attempt == 1 and len(held_job.grant_token) == 16
         held = held_job.job_id
         assets = sorted(getattr(getattr(coord, "assets", None), "paths", {}) or [])  # served by newer coordinators
 
-        fz = Fuzzer(s, {j for j in job_ids if coord.table.get(j) is not None})
-        strategies = fuzz_strategies(run, job_ids, kinds, held, assets)
+        fz = Fuzzer(s, {j for j in job_ids if coord.table.get(j) is not None}, held_job)
+        strategies = fuzz_strategies(run, job_ids, kinds, held, assets, held_job.grant_token)
 
         @settings(derandomize=True, max_examples=PER_KEY // VARIANTS, deadline=None, database=None, phases=[Phase.generate],
                   suppress_health_check=list(HealthCheck), verbosity=Verbosity.quiet)
@@ -680,8 +702,9 @@ def test_a_batch_the_coordinator_fails_on_stores_nothing_twice(tmp_path):
 
         token = s.liveliness().declare_token(keys.alive(run, "simulate", "a"))
         wait_for(lambda: "a" in coord.workers, 5, "liveliness token seen")
-        job = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), pbm.ClaimRequest(worker_id="a", kind="simulate"))).job
-        good = pbm.Result(job_id=job.job_id, worker_id="a", attempt=job.attempt,
+        job = pbm.ClaimReply.FromString(ask(keys.claim(run, "simulate"), pbm.ClaimRequest(worker_id="a", kind="simulate",
+                                                                                          claimant=b"a" * 32))).job
+        good = pbm.Result(job_id=job.job_id, worker_id="a", attempt=job.attempt, grant_token=job.grant_token,
                           payload=scene_to_proto(settle(cfg, job.index), seed=cfg.seed).SerializeToString())
         forged = pbm.Result(job_id="simulate-000001", worker_id="mallory", status=7)  # type: ignore[arg-type]
         ask(keys.result(run, keys.RESULT_BATCH), pbm.ResultBatch(results=[good, forged]))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sqlite3
 import threading
 import time
 from pathlib import Path
@@ -18,7 +19,7 @@ from factory.coordinator import MAX_JOBS_PER_CLAIM, Coordinator, CoordinatorStat
 from factory.coordinator.admin import AdminService
 from factory.coordinator.asset_service import AssetHandler
 from factory.coordinator.claims import ClaimService
-from factory.coordinator.common import Rejections, RunState
+from factory.coordinator.common import Fleet, Rejections, RunState
 from factory.coordinator.liveness import LivenessService
 from factory.coordinator.results import ResultService
 from factory.coordinator.status import StatusService
@@ -87,19 +88,18 @@ class Services:
         self.writer = ShardWriter(folder, metadata={})
         self.stats = CoordinatorStats()
         self.state = RunState(self.table)
-        self.alive: set[tuple[str, str]] = set()
-        self.workers: dict[str, set[str]] = {}
+        self.fleet = Fleet()
         self.lock = threading.Lock()
         reject = Rejections(self.stats).reject
-        self.claims = ClaimService(self.table, self.pipeline, RUN, lease_s=lease_s, alive=self.alive, workers=self.workers,
-                                   state=self.state, reject=reject)
-        self.liveness = LivenessService(self.table, lease_s=lease_s, alive=self.alive, workers=self.workers,
+        self.claims = ClaimService(self.table, self.pipeline, RUN, lease_s=lease_s, fleet=self.fleet, state=self.state,
+                                   reject=reject)
+        self.liveness = LivenessService(self.table, lease_s=lease_s, fleet=self.fleet, stats=self.stats, state=self.state,
                                         writer=self.writer, store_lock=self.lock, reject=reject)
         self.results = ResultService(self.table, self.pipeline, writer=self.writer, store_lock=self.lock, stats=self.stats,
                                      state=self.state, reject=reject, next_jobs=self.claims.claim_for,
                                      max_payload_bytes=1 << 20)
-        self.status = StatusService(RUN, self.table, self.stats, alive=self.alive, workers=self.workers,
-                                    assets=AssetService(), refusals_file=None, state=self.state)
+        self.status = StatusService(RUN, self.table, self.stats, fleet=self.fleet, assets=AssetService(), refusals_file=None,
+                                    state=self.state)
         self.admin = AdminService(RUN, self.table, record_failed=self.liveness.record_failed, reject=reject)
 
     def live(self, worker: str, kind: str = KIND) -> None:
@@ -121,13 +121,18 @@ def sv(tmp_path: Path) -> Any:
     s.close()
 
 
-def claim_query(worker: str, kind: str = KIND, key_kind: str | None = None, max_jobs: int = 0) -> Query:
-    req = pbm.ClaimRequest(worker_id=worker, kind=kind, max_jobs=max_jobs)
+CLAIMANT = b"s" * 32  # the claimant secret of the tests' claim queries
+
+
+def claim_query(worker: str, kind: str = KIND, key_kind: str | None = None, max_jobs: int = 0, claimant: bytes = CLAIMANT) -> Query:
+    req = pbm.ClaimRequest(worker_id=worker, kind=kind, max_jobs=max_jobs, claimant=claimant)
     return Query(keys.claim(RUN, key_kind or kind), req.SerializeToString())
 
 
 def result_query(job: pbm.Job | str, worker: str, attempt: int = 1, status: Any = pbm.Result.OK, **kw: Any) -> Query:
+    """A Result for the job; with the job's own grant token unless `grant_token` says otherwise."""
     job_id = job if isinstance(job, str) else job.job_id
+    kw.setdefault("grant_token", b"" if isinstance(job, str) else job.grant_token)
     res = pbm.Result(job_id=job_id, worker_id=worker, attempt=attempt, status=status, **kw)
     return Query(keys.result(RUN, job_id), res.SerializeToString())
 
@@ -206,7 +211,7 @@ def test_claims_hand_jobs_in_index_order_up_to_the_bound(tmp_path: Path) -> None
     assert reply.has_job and reply.run == RUN
     assert [j.index for j in jobs] == [0, 2, 5] and [j.payload for j in jobs] == [b"p0", b"p2", b"p5"]
     assert all(j.attempt == 1 and j.lease_s == 10.0 and j.kind == KIND and j.run == RUN for j in jobs)
-    assert sv.workers == {"w": {KIND}, "v": {KIND}}
+    assert sv.fleet.workers() == {"w": {KIND}, "v": {KIND}}
     big = sv.claims.claim_for("v", KIND, 10_000)
     assert 1 + len(big.more) == MAX_JOBS_PER_CLAIM and big.job.index == 7
     assert sv.table.counts()[KIND][LEASED] == 3 + MAX_JOBS_PER_CLAIM
@@ -283,14 +288,22 @@ def test_the_claim_thread_answers_and_drops_every_query(sv: Services) -> None:
 
 
 # ---------------------------------------------------------------- liveness
-def test_only_the_holder_renews_a_lease(tmp_path: Path) -> None:
+def test_only_the_grant_token_renews_a_lease(tmp_path: Path) -> None:
     sv = Services(tmp_path / "run", lease_s=10.0)
     old = time.time() - 100
-    a, b = sv.table.claim_many(KIND, "w", 10.0, 2, now=old)  # both leases lapsed
-    for job_id, worker in ((a.job_id, "w"), (b.job_id, "mallory")):
-        sv.liveness.on_lease(Query(keys.lease(RUN, job_id), pbm.Lease(job_id=job_id, worker_id=worker).SerializeToString()))
-    assert sv.liveness.requeue_lapsed() == [b.job_id]
+    a, b, c = sv.table.claim_many(KIND, "w", 10.0, 3, now=old)  # three leases lapsed
+    forged = [pbm.Lease(job_id=b.job_id, worker_id="w", attempt=1),  # the holder's id and attempt, no token
+              pbm.Lease(job_id=b.job_id, worker_id="w", attempt=1, grant_token=a.token),  # another grant's token
+              pbm.Lease(job_id=c.job_id, worker_id="mallory", attempt=1, grant_token=c.token)]  # another name
+    for lease in [pbm.Lease(job_id=a.job_id, worker_id="w", attempt=1, grant_token=a.token), *forged]:
+        sv.liveness.on_lease(Query(keys.lease(RUN, lease.job_id), lease.SerializeToString()))
+    assert sv.liveness.requeue_lapsed() == [b.job_id, c.job_id]
     assert sv.table.get(a.job_id).state == LEASED and sv.table.get(b.job_id).state == QUEUED
+    assert sv.stats.rejected == {"lease_bad_token": 3}
+    # the lapsed grant's own token no longer renews anything: counted as stale
+    sv.liveness.on_lease(Query(keys.lease(RUN, b.job_id),
+                               pbm.Lease(job_id=b.job_id, worker_id="w", attempt=1, grant_token=b.token).SerializeToString()))
+    assert sv.stats.rejected == {"lease_bad_token": 3, "lease_stale": 1} and sv.table.get(b.job_id).state == QUEUED
     assert sv.stored({"/failures"}) == []  # requeued, not failed: nothing recorded
     sv.close()
 
@@ -320,16 +333,17 @@ def test_liveliness_tracks_workers_and_a_delete_requeues_only_that_kind(sv: Serv
     sv.live("w")
     sv.live("w", "render")
     sv.live("v")
-    assert sv.alive == {("w", KIND), ("w", "render"), ("v", KIND)} and sv.workers == {"w": {KIND, "render"}, "v": {KIND}}
+    assert sv.fleet.alive() == {("w", KIND), ("w", "render"), ("v", KIND)}
+    assert sv.fleet.workers() == {"w": {KIND, "render"}, "v": {KIND}}
     mine = sv.claims.claim_for("w", KIND).job.job_id
     theirs = sv.claims.claim_for("v", KIND).job.job_id
     render = sv.table.claim("render", "w", 10.0).job_id  # a kind this pipeline does not hand out
     sv.liveness.on_alive(Query(keys.alive(RUN, KIND, "w"), kind=zenoh.SampleKind.DELETE))
-    assert sv.alive == {("w", "render"), ("v", KIND)} and sv.workers == {"w": {"render"}, "v": {KIND}}
+    assert sv.fleet.alive() == {("w", "render"), ("v", KIND)} and sv.fleet.workers() == {"w": {"render"}, "v": {KIND}}
     assert sv.table.get(mine).state == QUEUED and sv.table.get(mine).attempts == 1
     assert sv.table.get(theirs).state == LEASED and sv.table.get(render).state == LEASED
     sv.liveness.on_alive(Query(keys.alive(RUN, "render", "w"), kind=zenoh.SampleKind.DELETE))
-    assert "w" not in sv.workers and sv.table.get(render).state == QUEUED
+    assert "w" not in sv.fleet.workers() and sv.table.get(render).state == QUEUED
 
 
 # ---------------------------------------------------------------- results
@@ -358,19 +372,128 @@ def test_malformed_results_are_refused_and_counted(sv: Services) -> None:
     assert sv.table.get(job.job_id).state == LEASED
 
 
-def test_a_result_from_a_non_holder_is_refused(sv: Services) -> None:
+def test_a_result_without_its_grant_token_is_refused_and_counted(sv: Services) -> None:
     sv.live("w")
     job = sv.claims.claim_for("w", KIND).job
-    queries = [result_query(job, "mallory"), result_query(job, "mallory", status=pbm.Result.FATAL, error="boom"),
-               result_query(job, "w", attempt=2, status=pbm.Result.ERROR, error="stale")]
+    forged = b"\x00" * 16
+    queries = [result_query(job, "mallory"),  # the token, another name
+               result_query(job, "w", grant_token=b""),  # the holder's name and attempt, no token
+               result_query(job, "w", grant_token=forged, status=pbm.Result.FATAL, error="boom"),
+               result_query(job, "w", attempt=2, status=pbm.Result.ERROR, error="stale"),  # an attempt never granted
+               result_query(job, "w", grant_token=forged, status=pbm.Result.RELEASE)]
     sv.results.answer(queries)
     acks = [ack_of(q) for q in queries]
-    assert [a.reason for a in acks] == ["this worker was never granted this attempt",
-                                        "only the current lease holder may report a failure",
-                                        "only the current lease holder may report a failure"]
-    assert not any(a.accepted for a in acks) and sv.stats.rejected == {"result_not_holder": 3}
+    assert {a.reason for a in acks} == {"no grant of this attempt to this worker has this token"}
+    assert not any(a.accepted for a in acks) and sv.stats.rejected == {"result_bad_token": 5}
     row = sv.table.get(job.job_id)
     assert (row.state, row.worker, row.attempts) == (LEASED, "w", 1)
+    ok = result_query(job, "w")
+    sv.results.answer([ok])
+    assert ack_of(ok).accepted and sv.table.get(job.job_id).state == DONE
+    # a forged result for a job that is done is counted too, and changes nothing
+    again = result_query(job, "w", grant_token=forged)
+    sv.results.answer([again])
+    assert not ack_of(again).accepted and sv.stats.rejected == {"result_bad_token": 6}
+
+
+def test_a_lapsed_grant_may_deliver_its_result_but_not_fail_the_new_holder(tmp_path: Path) -> None:
+    sv = Services(tmp_path / "run", StoringPipeline(2), lease_s=1.0)
+    sv.live("w")
+    sv.live("v")
+    first = _lapsed_grant(sv, "w")
+    assert sv.liveness.requeue_lapsed() == [first.job_id]
+    second = sv.claims.claim_for("v", KIND).job
+    assert (second.job_id, second.attempt) == (first.job_id, 2) and second.grant_token != first.grant_token
+    stale = result_query(first, "w", status=pbm.Result.ERROR, error="late")
+    sv.results.answer([stale])
+    assert ack_of(stale).reason == "only the current lease holder may report a failure"
+    assert sv.stats.rejected == {"result_not_holder": 1} and sv.table.get(first.job_id).state == LEASED
+    late = result_query(first, "w")  # the lapsed grant's OK result: the job's first completed one, kept
+    sv.results.answer([late])
+    assert ack_of(late).accepted and sv.table.get(first.job_id).state == DONE
+    dup = result_query(second, "v", attempt=2)
+    sv.results.answer([dup])
+    assert ack_of(dup).accepted and ack_of(dup).duplicate
+    assert [(p.worker_id, p.attempt) for p in sv.stored({"/provenance"})] == [("w", 1)]
+    sv.close()
+
+
+def _lapsed_grant(sv: Services, worker: str) -> pbm.Job:
+    """The first queued job granted to `worker` long ago (its lease has lapsed), as its Job."""
+    row = sv.table.claim(KIND, worker, 1.0, now=time.time() - 100)
+    return pbm.Job(job_id=row.job_id, run=RUN, kind=KIND, attempt=row.attempts, grant_token=row.token)
+
+
+class MalformedPipeline(NoopPipeline):
+    """Every output is malformed (a handler's bytes the pipeline cannot decode)."""
+
+    def accept(self, row: Any, payload: bytes) -> Accepted:
+        from factory.errors import DecodeError
+
+        raise DecodeError(f"{row.job_id}: not a SceneState")
+
+
+def test_a_stale_malformed_result_costs_the_holder_nothing_and_the_holders_last_is_recorded(tmp_path: Path) -> None:
+    sv = Services(tmp_path / "run", MalformedPipeline(1), lease_s=1.0, max_attempts=2)
+    sv.live("w")
+    sv.live("v")
+    first = _lapsed_grant(sv, "w")
+    sv.liveness.requeue_lapsed()
+    second = sv.claims.claim_for("v", KIND).job  # attempt 2 of 2, held by v
+    stale = result_query(first, "w")
+    sv.results.answer([stale])
+    assert not ack_of(stale).accepted and ack_of(stale).reason.startswith("malformed output")
+    row = sv.table.get(first.job_id)
+    assert (row.state, row.worker, row.attempts) == (LEASED, "v", 2)  # the holder's attempt untouched
+    mine = result_query(second, "v", attempt=2)  # the holder's own malformed result, on its last attempt
+    sv.results.answer([mine])
+    assert sv.table.get(first.job_id).state == FAILED
+    (failure,) = sv.stored({"/failures"})
+    assert failure.job_id == first.job_id and failure.attempts == 2 and "malformed result from v" in failure.error
+    sv.close()
+
+
+def test_a_released_job_is_queued_again_without_counting_an_attempt(tmp_path: Path) -> None:
+    """A worker that stops gives back its unstarted jobs: three scale-downs in a row do not fail
+    a job whose every attempt would otherwise be spent (max_attempts=3)."""
+    sv = Services(tmp_path / "run", n=1, max_attempts=3)
+    for k in range(4):
+        sv.live(f"w{k}")
+        job = sv.claims.claim_for(f"w{k}", KIND).job
+        assert job.attempt == 1
+        q = result_query(job, f"w{k}", status=pbm.Result.RELEASE)
+        sv.results.answer([q])
+        assert ack_of(q).accepted and ack_of(q).reason == "released"
+        row = sv.table.get(job.job_id)
+        assert (row.state, row.attempts, row.worker) == (QUEUED, 0, None)
+        again = result_query(job, f"w{k}", status=pbm.Result.RELEASE)  # the released grant is void
+        sv.results.answer([again])
+        assert not ack_of(again).accepted
+    last = sv.claims.claim_for("w0", KIND).job
+    ok = result_query(last, "w0")
+    sv.results.answer([ok])
+    assert ack_of(ok).accepted and sv.table.get(last.job_id).state == DONE and sv.stored({"/failures"}) == []
+    sv.close()
+
+
+def test_a_lost_claim_reply_is_handed_again_only_to_the_session_that_claimed(sv: Services) -> None:
+    sv.live("w")
+    mine = pbm.ClaimReply.FromString(_claim_reply(sv, claim_query("w", claimant=b"a" * 32))).job
+    # another session naming the same worker id (it read the id somewhere) gets none of them
+    other = pbm.ClaimReply.FromString(_claim_reply(sv, claim_query("w", claimant=b"b" * 32)))
+    assert not other.has_job and sv.stats.rejected == {"claim_foreign_session": 1}
+    again = pbm.ClaimReply.FromString(_claim_reply(sv, claim_query("w", claimant=b"a" * 32))).job
+    assert again.job_id == mine.job_id and again.attempt == 1 and again.grant_token != mine.grant_token
+    # the reply that was lost carried a token nobody may use now; the new one works
+    old, new = result_query(mine, "w"), result_query(again, "w")
+    sv.results.answer([old, new])
+    assert not ack_of(old).accepted and ack_of(new).accepted
+    short = sv.claims.claim(claim_query("w", claimant=b"x" * 8))
+    assert not short.has_job and "claimant secret" in short.reason and sv.stats.rejected["claim_no_claimant"] == 1
+
+
+def _claim_reply(sv: Services, q: Query) -> bytes:
+    return sv.claims.claim(q).SerializeToString()
 
 
 def test_results_are_stored_with_one_fsync_per_batch_and_ack_the_next_jobs(tmp_path: Path, monkeypatch: Any) -> None:
@@ -400,9 +523,9 @@ def test_a_result_batch_gets_one_ack_per_result_and_the_holders_failure_counts(s
     sv.live("w")
     reply = sv.claims.claim_for("w", KIND, 2)
     a, b = reply.job, reply.more[0]
-    batch = pbm.ResultBatch(results=[pbm.Result(job_id=a.job_id, worker_id="w", attempt=1),
+    batch = pbm.ResultBatch(results=[pbm.Result(job_id=a.job_id, worker_id="w", attempt=1, grant_token=a.grant_token),
                                      pbm.Result(job_id=b.job_id, worker_id="w", attempt=1, status=pbm.Result.FATAL, error="x\nboom",
-                                                next_kind=KIND)])
+                                                next_kind=KIND, grant_token=b.grant_token)])
     q = Query(keys.result(RUN, keys.RESULT_BATCH), batch.SerializeToString())
     sv.results.answer([q])
     back = pbm.ResultBatchAck.FromString(q.replies[0])
@@ -468,7 +591,8 @@ def test_status_counts_and_unserved_kinds(sv: Services) -> None:
     assert st["counts"][KIND] == {QUEUED: 3, LEASED: 2, DONE: 0, FAILED: 0}
     assert st["workers"] == {"v": ["render"], "w": [KIND]} and st["unserved_kinds"] == ["train"]
     assert (st["stopped"], st["done"], st["images"], st["rejected"], st["failures"]) == (None, False, 0, {}, [])
-    assert list(st) == ["run", "counts", "workers", "images", "images_per_s", "images_per_s_steady", "rejected", "refused",
+    assert list(st) == ["run", "counts", "workers", "images", "images_per_s", "images_per_s_steady", "rejected",
+                        "reaper_errors", "refused",
                         "assets", "failures", "failed", "unserved_kinds", "stopped", "cancelled", "done"]
     sv.state.halt("why")
     q = Query(keys.status(RUN))
@@ -631,3 +755,125 @@ def test_a_restart_after_a_durable_but_unrecorded_scene_completes_it(tmp_path: P
     finally:
         again.writer.finish()
         again.table.close()
+
+
+# ---------------------------------------------------------------- the reaper and the fleet
+class Events:
+    def __init__(self) -> None:
+        self.sent: list[str] = []
+
+    def put(self, data: str) -> None:
+        self.sent.append(data)
+
+
+def test_the_reaper_logs_counts_and_goes_on_after_an_error(sv: Services) -> None:
+    """A status that raises (or a put, or the requeue itself) costs one round, not the reaper:
+    a lease that lapses afterwards is still requeued."""
+    calls = {"n": 0}
+
+    def flaky_status() -> dict[str, Any]:
+        calls["n"] += 1
+        if calls["n"] <= 3:
+            raise RuntimeError("status failed")
+        return sv.status.status()
+
+    stop, events = threading.Event(), Events()
+    t = threading.Thread(target=sv.liveness.reap, args=(stop, events, flaky_status, 0.01), daemon=True)
+    t.start()
+    try:
+        deadline = time.time() + 10
+        while calls["n"] <= 3 and time.time() < deadline:
+            time.sleep(0.01)
+        row = sv.table.claim(KIND, "w", 0.05)  # lapses after the errors
+        while sv.table.get(row.job_id).state == LEASED and time.time() < deadline:
+            time.sleep(0.01)
+        assert sv.table.get(row.job_id).state == QUEUED and t.is_alive()
+        assert sv.stats.reaper_errors == 3 and events.sent and sv.state.stopped is None
+    finally:
+        stop.set()
+        t.join(5)
+
+
+def test_a_reaper_that_cannot_go_on_halts_the_coordinator_with_the_reason(sv: Services, monkeypatch: Any) -> None:
+    from factory.coordinator.liveness import REAPER_MAX_FAILURES
+
+    def broken(now: float | None = None) -> list[str]:
+        raise sqlite3.DatabaseError("database disk image is malformed")
+
+    monkeypatch.setattr(sv.table, "requeue_expired", broken)
+    stop = threading.Event()
+    t = threading.Thread(target=sv.liveness.reap, args=(stop, Events(), sv.status.status, 0.01), daemon=True)
+    t.start()
+    try:
+        deadline = time.time() + 10
+        while sv.state.stopped is None and time.time() < deadline:
+            time.sleep(0.01)
+        assert sv.state.stopped is not None and "lease reaper" in sv.state.stopped and "malformed" in sv.state.stopped
+        assert sv.stats.reaper_errors >= REAPER_MAX_FAILURES and sv.status.status()["stopped"] == sv.state.stopped
+        sv.live("w")
+        assert sv.claims.claim_for("w", KIND).reason.startswith("stopped: the lease reaper")
+    finally:
+        stop.set()
+        t.join(5)
+
+
+def test_status_reads_the_fleet_while_liveliness_changes_it(sv: Services) -> None:
+    """Tokens come and go on zenoh's threads while status() and claims read the fleet."""
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def churn() -> None:
+        k = 0
+        while not stop.is_set():
+            for kind in (zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE):
+                try:
+                    sv.liveness.on_alive(Query(keys.alive(RUN, KIND, f"w{k % 500}"), kind=kind))
+                except BaseException as exc:  # noqa: BLE001
+                    errors.append(exc)
+            k += 1
+
+    threads = [threading.Thread(target=churn, daemon=True) for _ in range(2)]
+    for t in threads:
+        t.start()
+    try:
+        for _ in range(2000):
+            st = sv.status.status()
+            assert isinstance(st["workers"], dict)
+            sv.status.unserved_kinds()
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(5)
+    assert errors == []
+
+
+def test_close_wakes_every_serving_thread(tmp_path: Path) -> None:
+    """Each queryable thread (claims, results, store reads of every served run, assets) is
+    woken by a query on its own key: none is left for the join's timeout."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    other = tmp_path / "other-run"
+    other.mkdir()
+    coord = Coordinator(parse_config(table_config(name="closing")), tmp_path, listen=[f"tcp/127.0.0.1:{port}"],
+                        pipeline=NoopPipeline(2), serve_runs={"other-run": other})
+    coord.start()
+    names = sorted(t.name for t in coord._threads)
+    assert names == ["coordinator-claims", "coordinator-reaper", "coordinator-results", "coordinator-store-closing",
+                     "coordinator-store-closing-assets", "coordinator-store-other-run"]
+    coord.close()
+    assert coord.unjoined == [] and not any(t.is_alive() for t in coord._threads)
+
+
+def test_a_live_worker_id_belongs_to_the_session_that_claims_as_it(sv: Services) -> None:
+    sv.live("w")
+    assert sv.claims.claim(claim_query("w", claimant=b"a" * 32)).has_job
+    taken = sv.claims.claim(claim_query("w", claimant=b"b" * 32))  # someone else naming w
+    assert not taken.has_job and "another live session" in taken.reason
+    assert sv.stats.rejected == {"claim_foreign_session": 1} and sv.table.counts()[KIND][LEASED] == 1
+    # once w's token is gone (its jobs requeued), a new session may claim as w
+    sv.liveness.on_alive(Query(keys.alive(RUN, KIND, "w"), kind=zenoh.SampleKind.DELETE))
+    sv.live("w")
+    assert sv.claims.claim(claim_query("w", claimant=b"b" * 32)).has_job

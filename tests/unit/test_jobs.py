@@ -30,11 +30,16 @@ def test_claim_in_index_order_and_complete_once(tmp_path):
 
 def test_lapsed_lease_requeues_and_renewal_prevents_it(tmp_path):
     t = _table(tmp_path)
-    t.claim("simulate", "w1", 5, now=0)
-    t.claim("simulate", "w2", 5, now=0)
-    assert t.renew("sim-1", "w2", 5, now=4)
-    assert not t.renew("sim-1", "someone-else", 5, now=4)
+    first = t.claim("simulate", "w1", 5, now=0)
+    second = t.claim("simulate", "w2", 5, now=0)
+    assert len(first.token) == len(second.token) == 16 and first.token != second.token
+    assert t.renew("sim-1", "w2", 5, now=4, attempt=1, token=second.token) == "ok"
+    # the worker id and attempt alone, another grant's token, or another worker's name: refused
+    assert t.renew("sim-0", "w1", 5, now=4, attempt=1) == "bad_token"
+    assert t.renew("sim-0", "w1", 5, now=4, attempt=1, token=second.token) == "bad_token"
+    assert t.renew("sim-1", "someone-else", 5, now=4, attempt=1, token=second.token) == "bad_token"
     assert t.requeue_expired(now=6) == ["sim-0"]
+    assert t.renew("sim-0", "w1", 5, now=6, attempt=1, token=first.token) == "stale"  # its grant lapsed
     assert t.get("sim-0").state == QUEUED and t.get("sim-1").state == LEASED
     again = t.claim("simulate", "w3", 5, now=6)
     assert again.job_id == "sim-0" and again.attempts == 2
@@ -128,6 +133,7 @@ def test_claim_many_equals_claims_one_by_one(tmp_path):
     many = a.claim_many("render", "w", 30.0, 3, now=100.0)
     ones = [b.claim("render", "w", 30.0, now=100.0) for _ in range(3)]
     assert [r.job_id for r in many] == [r.job_id for r in ones] == ["r-0", "r-1", "r-2"]
-    assert all(a.granted(r.job_id, "w", 1) and a.get(r.job_id).state == LEASED for r in many)
+    assert all(a.granted(r.job_id, "w", 1, r.token) and a.get(r.job_id).state == LEASED for r in many)
+    assert not any(a.granted(r.job_id, "w", 1, o.token) for r, o in zip(many, ones))  # a token is the grant's own
     assert [r.job_id for r in a.claim_many("render", "w", 30.0, 10, now=100.0)] == ["r-3", "r-4"]
     assert a.claim_many("render", "w", 30.0, 10, now=100.0) == []
