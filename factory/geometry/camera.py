@@ -2,10 +2,15 @@
 
 OpenCV: x right, y down, z forward; pixel (u, v) has its centre at integer coordinates, so
 pixel column i spans [i - 0.5, i + 0.5). OpenGL cameras look down -z with y up.
+
+Boxes (x1, y1, x2, y2) are in COCO's coordinates (`labels.mask_box`): pixel column i covers
+[i, i + 1), so a point at OpenCV coordinate u lies at u + 0.5 and x2, the right edge of a box's
+last pixel, is not in it. `in_box` and `pixel_index` are that convention, for every judge.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +41,19 @@ def project_points(K: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
     """Project Nx3 camera-frame points to Nx2 pixel coordinates (z must be > 0)."""
     z = points_cam[:, 2:3]
     return (points_cam[:, :2] / z) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
+
+
+def pixel_index(uv: np.ndarray) -> np.ndarray:
+    """The (column, row) of the pixel each OpenCV pixel coordinate (Nx2) falls in: floor(u + 0.5)."""
+    return np.floor(np.asarray(uv, float) + 0.5).astype(int)
+
+
+def in_box(uv: np.ndarray, box: Sequence[float]) -> np.ndarray:
+    """Per OpenCV pixel coordinate (Nx2): whether it lies in `box` (box coordinates, see the
+    module): x1 <= u + 0.5 < x2 and y1 <= v + 0.5 < y2, i.e. exactly when the pixel it falls in
+    is one of the box's pixels for a box made from a mask."""
+    b = np.asarray(uv, float) + 0.5
+    return (b[:, 0] >= box[0]) & (b[:, 0] < box[2]) & (b[:, 1] >= box[1]) & (b[:, 1] < box[3])
 
 
 def backproject(K: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:

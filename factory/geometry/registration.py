@@ -8,7 +8,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from factory.geometry.camera import backproject, project_points
+from factory.geometry.camera import backproject, in_box, pixel_index, project_points
 from factory.geometry.transforms import invert, make_transform, rotation_angle_deg, transform_points
 
 Box = tuple[float, float, float, float]
@@ -163,7 +163,7 @@ def observed_depth(points_world: np.ndarray, g: ViewGeometry) -> tuple[np.ndarra
     uv = np.full((len(p), 2), -1.0)
     uv[front] = project_points(g.K, p[front])
     h, w = g.depth_m.shape
-    u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    u, v = pixel_index(uv).T
     ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     obs = np.zeros(len(p))
     obs[ok] = g.depth_m[v[ok], u[ok]]
@@ -172,9 +172,9 @@ def observed_depth(points_world: np.ndarray, g: ViewGeometry) -> tuple[np.ndarra
 
 def box_consistency(points_world: np.ndarray, views: list[ViewGeometry], depth_tol_m: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
     """Per point: (views that see it inside one of its class's boxes, views that see it outside
-    every box). A view sees a point when it projects into the image and the observed depth
-    there matches its depth; views where the class has no box do not vote (a missed detection
-    is not evidence against)."""
+    every box, as `camera.in_box` judges). A view sees a point when it projects into the image
+    and the observed depth there matches its depth; views where the class has no box do not
+    vote (a missed detection is not evidence against)."""
     inside = np.zeros(len(points_world), int)
     outside = np.zeros(len(points_world), int)
     for g in views:
@@ -182,11 +182,11 @@ def box_consistency(points_world: np.ndarray, views: list[ViewGeometry], depth_t
             continue
         p, uv, ok, obs = observed_depth(points_world, g)
         seen = ok & (obs > 0) & (np.abs(obs - p[:, 2]) < depth_tol_m)
-        in_box = np.zeros(len(p), bool)
+        in_any = np.zeros(len(p), bool)
         for b in g.boxes:
-            in_box |= (uv[:, 0] >= b[0]) & (uv[:, 0] < b[2]) & (uv[:, 1] >= b[1]) & (uv[:, 1] < b[3])
-        inside += seen & in_box
-        outside += seen & ~in_box
+            in_any |= in_box(uv, b)
+        inside += seen & in_any
+        outside += seen & ~in_any
     return inside, outside
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from factory.backends.register.estimate import View
-from factory.geometry.camera import backproject
+from factory.geometry.camera import backproject, in_box, project_points
 from factory.geometry.registration import Box
 from factory.geometry.transforms import invert
 
@@ -44,12 +44,11 @@ def box_point(view: View, box: Box, depth_range_m: float) -> np.ndarray | None:
 
 
 def _inside(view: View, T_cam_world: np.ndarray, X: np.ndarray, box: Box) -> bool:
+    """Whether world point X, in front of the camera, projects into `box` (`camera.in_box`)."""
     pc = T_cam_world[:3, :3] @ X + T_cam_world[:3, 3]
     if pc[2] <= 0:
         return False
-    u = view.K[0, 0] * pc[0] / pc[2] + view.K[0, 2] + 0.5  # box coordinates: pixel i covers [i, i + 1)
-    v = view.K[1, 1] * pc[1] / pc[2] + view.K[1, 2] + 0.5
-    return bool(box[0] <= u <= box[2] and box[1] <= v <= box[3])
+    return bool(in_box(project_points(view.K, pc[None, :]), box)[0])
 
 
 def consistent_boxes(cands: Candidates, views: dict[int, View], diameters: dict[str, float]) -> dict[str, dict[int, list[Box]]]:
