@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from rich.console import Console
@@ -173,6 +174,18 @@ def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] =
         return summary(coord, time.time() - t0)
 
 
+def check_listen(args: argparse.Namespace) -> None:
+    """What every command that serves a coordinator checks before anything is made: an
+    endpoint it listens on (--listen) is reachable from other hosts only with TLS, credentials
+    and the ACL (--secure DIR, or a --zenoh-config that sets them) unless --insecure; one that
+    joins a router (--connect) is not the fleet's TLS router, so --secure is refused there."""
+    if getattr(args, "connect", None) and args.secure:
+        raise FactoryError("--secure DIR makes this coordinator the fleet's TLS router; to join one, give --connect "
+                           "with --zenoh-config (e.g. clients/admin.json5 of `factory certs`)")
+    if args.listen or args.secure:
+        secure_coordinator(args)
+
+
 def secure_coordinator(args: argparse.Namespace) -> None:
     """--secure DIR: the zenoh config (TLS, credentials, ACL) from DIR, refusals counted; any
     coordinator: no endpoint reachable from other hosts without them unless --insecure."""
@@ -207,14 +220,27 @@ def security_opts(p: argparse.ArgumentParser) -> None:
     p.add_argument("--insecure", action="store_true", help="serve a non-loopback endpoint without TLS, credentials and access control")
 
 
-def local_worker_args(args: argparse.Namespace) -> list[str]:
-    """What local worker processes need to reach a --secure coordinator: the worker's client config."""
+def local_worker_args(args: argparse.Namespace, kinds: Sequence[str]) -> list[str]:
+    """What local worker processes of `kinds` need to reach a --secure coordinator: the client
+    config of a `factory certs` user with the roles those kinds need: `worker`, and `reader`
+    too for train and register jobs, which read runs through the store API (the `trainer` user
+    of the default users); else the user with the fewest roles that has them."""
     if not getattr(args, "secure", None):
         return []
-    conf = Path(args.secure) / "clients" / "worker.json5"
-    if not conf.is_file():
-        raise FactoryError(f"{conf}: missing; local workers of a --secure coordinator use the `worker` user of `factory certs`")
-    return ["--zenoh-config", str(conf)]
+    from factory.queue.jobs import REGISTER, TRAIN
+    from factory.queue.security import read_roles
+
+    folder = Path(args.secure)
+    need = {"worker"} | ({"reader"} if set(kinds) & {TRAIN, REGISTER} else set())
+    roles = read_roles(folder)
+    fits = sorted((len(rs), u) for u, rs in roles.items() if need <= set(rs) and (folder / "clients" / f"{u}.json5").is_file())
+    if not fits:
+        raise FactoryError(f"{folder}: no user with the roles {'+'.join(sorted(need))} and its clients/<user>.json5; local "
+                           f"{', '.join(kinds)} workers of a --secure coordinator need one (`factory certs` makes `worker` "
+                           "and `trainer` (worker+reader); or --user NAME:worker+reader)")
+    preferred = "trainer" if "reader" in need else "worker"
+    user = preferred if any(u == preferred for _, u in fits) else fits[0][1]
+    return ["--zenoh-config", str(folder / "clients" / f"{user}.json5")]
 
 
 def client_session(connect: str, zenoh_config: str | None):  # type: ignore[no-untyped-def]

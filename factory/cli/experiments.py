@@ -8,12 +8,12 @@ from pathlib import Path
 
 from factory.cli.common import (
     ARCHS,
+    check_listen,
     console,
     free_port,
     local_worker_args,
     register_params,
     run_folder,
-    secure_coordinator,
     security_opts,
     serve_locally,
 )
@@ -39,13 +39,12 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     budget = replace(budget, scenes=args.scenes or budget.scenes, steps=args.steps or budget.steps)
     if args.workers == 0 and not args.listen:
         raise FactoryError("--workers 0 needs --listen ENDPOINT for workers on other machines to connect to")
-    if args.listen or args.secure:  # an endpoint other hosts reach: TLS, credentials and ACL (or --insecure)
-        secure_coordinator(args)
+    check_listen(args)  # an endpoint other hosts reach: TLS, credentials and ACL (or --insecure)
     listen = args.listen or [f"tcp/127.0.0.1:{free_port()}"]
-    worker_args = local_worker_args(args)
 
     def generate(gcfg, pipe, data: Path) -> dict:  # type: ignore[no-untyped-def]
         """Each training set is a run of the factory: a coordinator, local and remote workers."""
+        worker_args = local_worker_args(args, pipe.kinds)  # before any job exists
         coord = Coordinator(gcfg, data, listen=listen, pipeline=pipe, zenoh_config=args.zenoh_config,
                             refusals_file=getattr(args, "refusals_file", None))
         summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"), worker_args)

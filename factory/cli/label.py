@@ -7,12 +7,12 @@ import json
 from pathlib import Path
 
 from factory.cli.common import (
+    check_listen,
     console,
     free_port,
     local_worker_args,
     register_params,
     run_folder,
-    secure_coordinator,
     security_opts,
     serve_locally,
 )
@@ -39,17 +39,18 @@ def _cmd_label(args: argparse.Namespace) -> int:
     cfg = label_config(load_config(args.config), capture, out.name)
     pipe = LabelPipeline(cfg, LabelSpec(capture, boxes, model_run, params))
     serve = {capture.name: capture, **({model_run.name: model_run} if model_run else {})}
+    # local register workers read the capture through the store API: a user with the reader role too
+    worker_args = [] if args.connect else local_worker_args(args, pipe.kinds)
+    check_listen(args)  # an endpoint other hosts reach: TLS, credentials and ACL (or --insecure), before anything is made
     if args.connect:  # a peer of an existing router: its workers (on any host) serve the jobs
         coord = Coordinator(cfg, out.parent, listen=args.listen or [], mode="peer", connect=[args.connect], pipeline=pipe,
                             serve_runs=serve, lease_s=args.lease_s, zenoh_config=args.zenoh_config)
         summary = serve_locally(coord, args.workers, args.connect)
     else:
-        if args.listen or args.secure:  # an endpoint other hosts reach: TLS, credentials and ACL (or --insecure)
-            secure_coordinator(args)
         listen = args.listen or [f"tcp/127.0.0.1:{free_port()}"]
         coord = Coordinator(cfg, out.parent, listen=listen, pipeline=pipe, serve_runs=serve, lease_s=args.lease_s,
                             zenoh_config=args.zenoh_config, refusals_file=getattr(args, "refusals_file", None))
-        summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"), local_worker_args(args))
+        summary = serve_locally(coord, args.workers, listen[0].replace("0.0.0.0", "127.0.0.1"), worker_args)
     report = label_report(capture, out, cfg.class_names)
     (out / "label_report.json").write_text(json.dumps(report, indent=2))
     sheet = label_sheet_png(capture, out, out / "labels.png")

@@ -8,17 +8,16 @@ import os
 from pathlib import Path
 
 from factory.cli.common import (
+    check_listen,
     client_session,
     console,
     coordinator_from_args,
     free_port,
     progress,
-    secure_coordinator,
     security_opts,
     serve_locally,
     summary,
 )
-from factory.errors import FactoryError
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
@@ -54,11 +53,7 @@ def _cmd_certs(args: argparse.Namespace) -> int:
 def _cmd_coordinator(args: argparse.Namespace) -> int:
     import time
 
-    if args.connect and args.secure:  # --connect submits the run to a fleet: a peer of its router
-        raise FactoryError("--secure DIR makes this coordinator the fleet's TLS router; to join one, give --connect "
-                           "with --zenoh-config (e.g. clients/admin.json5 of `factory certs`)")
-    if args.listen or not args.connect:
-        secure_coordinator(args)
+    check_listen(args)  # (--connect submits the run to a fleet: a peer of its router)
     cfg, coord = coordinator_from_args(args, args.listen or [])
     if args.connect:
         coord.mode, coord.connect = "peer", [args.connect]
