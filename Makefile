@@ -37,12 +37,13 @@ bench: setup
 	$(PY) tests/bench/bench_train.py
 
 schemas: setup
-	$(PY) -m grpc_tools.protoc -Ischemas --python_out=schemas --pyi_out=schemas schemas/physim.proto
+	$(PY) -m grpc_tools.protoc -Ischemas --python_out=schemas --pyi_out=schemas schemas/physim.proto schemas/store.proto
 
 # The generated Python must match the .proto files.
 check-schemas: setup
-	@tmp=$$(mktemp -d) && $(PY) -m grpc_tools.protoc -Ischemas --python_out=$$tmp --pyi_out=$$tmp schemas/physim.proto \
+	@tmp=$$(mktemp -d) && $(PY) -m grpc_tools.protoc -Ischemas --python_out=$$tmp --pyi_out=$$tmp schemas/physim.proto schemas/store.proto \
 	  && diff -q $$tmp/physim_pb2.py schemas/physim_pb2.py && diff -q $$tmp/physim_pb2.pyi schemas/physim_pb2.pyi \
+	  && diff -q $$tmp/store_pb2.py schemas/store_pb2.py && diff -q $$tmp/store_pb2.pyi schemas/store_pb2.pyi \
 	  && echo "schemas are current" ; rc=$$?; rm -rf $$tmp; exit $$rc
 
 lint: setup

@@ -12,6 +12,7 @@ SHARD_GLOB = "shard-*.mcap"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SECOND = 1_000_000_000
 VIEW_LABELS = re.compile(r"^/cam(\d+)/labels$")
+ATTACHMENTS_TOPIC = "/attachments"  # a StoredAttachment per attachment, in the chunk of its result
 
 
 def shards(folder: Path) -> list[Path]:

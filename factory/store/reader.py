@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import logging
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -10,11 +12,15 @@ from typing import Any
 
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 
-from factory.store.layout import SECOND, checkpoint_number, is_complete, shards
+from factory.store.layout import ATTACHMENTS_TOPIC, SECOND, checkpoint_number, is_complete, shards
+from schemas import store_pb2
+
+log = logging.getLogger("physim.store")
 
 
 @dataclass(frozen=True)
@@ -56,6 +62,7 @@ def _decode(schema: str, data: bytes) -> Any:
     from google.protobuf import descriptor_pool, message_factory
 
     import schemas.physim_pb2  # noqa: F401 - registers the project's types
+    import schemas.store_pb2  # noqa: F401
     from factory.store import channels  # noqa: F401 - and the foxglove ones the store writes
 
     pool = descriptor_pool.Default()
@@ -104,19 +111,61 @@ def iter_shard(path: Path, topics: set[str] | None = None, *, decode: bool = Tru
             return  # truncated tail: everything before it was returned
 
 
+def _attachment_key(name: str, data: bytes) -> tuple[str, int, bytes]:
+    return name, len(data), hashlib.sha256(data).digest()
+
+
+def _stored_key(data: bytes) -> tuple[str, int, bytes] | None:
+    """What a `StoredAttachment` record names (None: not one)."""
+    try:
+        r = store_pb2.StoredAttachment.FromString(data)
+    except Exception:  # noqa: BLE001 - protobuf raises its own DecodeError
+        return None
+    return r.name, r.size, r.sha256
+
+
+def _acknowledge(records: Iterator[Any], dropped: list[str] | None = None) -> Iterator[Any]:
+    """The records of one shard in file order, up to a truncated tail, with each attachment held
+    back until the record that names it (in the chunk of its result, after it) is read, and
+    never passed on where none does (its name then goes into `dropped`)."""
+    topics: dict[int, str] = {}
+    held: dict[tuple[str, int, bytes], Attachment] = {}
+    try:
+        for record in records:
+            if isinstance(record, Attachment):
+                held[_attachment_key(record.name, record.data)] = record
+                continue
+            if isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, Message) and held and topics.get(record.channel_id) == ATTACHMENTS_TOPIC:
+                key = _stored_key(record.data)
+                if key is not None and key in held:
+                    yield held.pop(key)
+            yield record
+    except (McapError, EOFError, ValueError):
+        pass  # truncated tail: everything before it was passed on
+    if dropped is not None:
+        dropped.extend(k[0] for k in held)
+
+
+def acknowledged_attachments(path: Path) -> Iterator[Attachment]:
+    """The attachments of one shard that were committed with their result: each named by a
+    `StoredAttachment` record (name, size, SHA-256) in a chunk after it. The bytes of one whose
+    chunk never became durable (a crash in between) are no attachment for any reader."""
+    with open(path, "rb") as f:
+        for record in _acknowledge(StreamReader(f, skip_magic=False, record_size_limit=None).records):
+            if isinstance(record, Attachment):
+                yield record
+
+
 def latest_checkpoint_bytes(folder: Path) -> tuple[str, bytes] | None:
-    """The newest `checkpoint-<step>.pt` attachment of a run (name, bytes), unparsed."""
+    """The newest acknowledged `checkpoint-<step>.pt` attachment of a run (name, bytes), unparsed."""
     best: tuple[int, str, bytes] | None = None
     for path in shards(folder):
-        with open(path, "rb") as f:
-            try:
-                for att in NonSeekingReader(f, record_size_limit=None).iter_attachments():
-                    step = checkpoint_number(att.name)
-                    if step is not None:
-                        if best is None or step >= best[0]:
-                            best = (step, att.name, att.data)
-            except (McapError, EOFError, ValueError):
-                continue  # truncated tail
+        for att in acknowledged_attachments(path):
+            step = checkpoint_number(att.name)
+            if step is not None and (best is None or step >= best[0]):
+                best = (step, att.name, att.data)
     return None if best is None else (best[1], best[2])
 
 
@@ -132,7 +181,9 @@ def read_metadata(folder: Path) -> dict[str, dict[str, str]]:
 
 
 def recover_shard(path: Path) -> int:
-    """Rewrite a shard cut short by a crash into a complete, indexed file; returns messages kept."""
+    """Rewrite a shard cut short by a crash into a complete, indexed file; returns messages kept.
+    Attachments are kept with their records (`acknowledged_attachments`); one whose result was
+    lost is dropped, so the job that made it runs again and its attachment is stored once."""
     tmp = path.with_suffix(".recovering")
     kept = 0
     with open(path, "rb") as src, open(tmp, "wb") as dst:
@@ -140,10 +191,9 @@ def recover_shard(path: Path) -> int:
         writer.start(profile="", library="physim-factory (recovered)")
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}
-        from mcap.records import Attachment, Channel, Message, Metadata, Schema
-
+        dropped: list[str] = []
         try:
-            for record in StreamReader(src, skip_magic=False, record_size_limit=None).records:
+            for record in _acknowledge(StreamReader(src, skip_magic=False, record_size_limit=None).records, dropped):
                 if isinstance(record, Schema):
                     schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
                 elif isinstance(record, Channel):
@@ -153,10 +203,12 @@ def recover_shard(path: Path) -> int:
                     kept += 1
                 elif isinstance(record, Metadata):
                     writer.add_metadata(record.name, record.metadata)
-                elif isinstance(record, Attachment):  # checkpoints: a train job's only artifact
+                elif isinstance(record, Attachment):  # (before its record, which goes into a chunk written later)
                     writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
         except (McapError, EOFError, ValueError):
             pass
+        if dropped:
+            log.warning("%s: dropped %d attachments whose results were lost (%s)", path.name, len(dropped), ", ".join(dropped)[:300])
         writer.finish()
         dst.flush()
         os.fsync(dst.fileno())

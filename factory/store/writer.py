@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import sqlite3
@@ -13,8 +14,9 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 from factory.store.index import ChunkEntry, IndexWriter
-from factory.store.layout import SECOND, SHARD_GLOB, view_key
+from factory.store.layout import ATTACHMENTS_TOPIC, SECOND, SHARD_GLOB, view_key
 from factory.store.mcap_records import chunk_offsets
+from schemas import store_pb2
 
 log = logging.getLogger("physim.store")
 CHUNK_ONLY_AT_COMMIT = 1 << 40
@@ -24,7 +26,13 @@ class ShardWriter:
     """Append-only writer over a folder of shards. `commit()` makes everything written so far
     durable (chunk closed, flushed, fsynced): only then is a result acknowledged. Each commit's
     chunk then goes into the folder's persistent index (`factory.store.index`), which reads of
-    one scene use; an index that cannot be written is given up (reads then scan)."""
+    one scene use; an index that cannot be written is given up (reads then scan).
+
+    An attachment (a checkpoint) is atomic with the messages it is committed with: mcap writes
+    attachments straight to the file, outside any chunk, so `attach` holds its bytes and puts a
+    `StoredAttachment` naming them (name, size, SHA-256) into the open chunk; `commit` writes the
+    held bytes just before that chunk. A crash between the two leaves bytes that no durable
+    record names, which readers ignore (`reader.acknowledged_attachments`) and recovery drops."""
 
     def __init__(self, folder: Path, *, metadata: dict[str, dict[str, str]], max_bytes: int = 256 * 1024 * 1024,
                  index: bool = True) -> None:
@@ -43,6 +51,8 @@ class ShardWriter:
         self._index: Any = None  # an IndexWriter while a shard is open
         self._pending: Any = None  # the index entry of the chunk being built
         self._indexed_end = 0
+        self._held: list[tuple[int, str, str, bytes]] = []  # attachments of the open chunk, until commit
+        self._last_log_time_ns = 0
 
     @property
     def current_path(self) -> Path | None:
@@ -81,16 +91,23 @@ class ShardWriter:
                 view = view_key(topic, log_time_ns)
                 if view:
                     e.views.add(view)
+        self._last_log_time_ns = log_time_ns
         self._writer.add_message(self._channels[topic], log_time=log_time_ns, data=message.SerializeToString(),
                                  publish_time=publish_time_ns if publish_time_ns is not None else log_time_ns)
 
-    def attach(self, name: str, media_type: str, data: bytes) -> None:
-        if self._writer is None:
-            self._open()
+    def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int | None = None) -> None:
+        """An attachment, stored with the next commit: its record goes into the open chunk now
+        (logged at `log_time_ns`, by default that of the last message written: its result's)."""
+        record = store_pb2.StoredAttachment(name=name, media_type=media_type, size=len(data), sha256=hashlib.sha256(data).digest())
+        self.write(ATTACHMENTS_TOPIC, record, self._last_log_time_ns if log_time_ns is None else log_time_ns)
+        self._held.append((time.time_ns(), name, media_type, data))
+
+    def _write_held(self) -> None:
+        """The held attachments, into the file before the chunk that names them."""
         assert self._writer is not None
-        now = time.time_ns()
-        self.dirty = True  # commit() must fsync it
-        self._writer.add_attachment(now, now, name, media_type, data)
+        held, self._held = self._held, []
+        for now, name, media_type, data in held:
+            self._writer.add_attachment(now, now, name, media_type, data)
 
     def _entry(self) -> ChunkEntry:
         if self._pending is None:
@@ -101,6 +118,7 @@ class ShardWriter:
         if self._writer is None or not self.dirty:
             return
         start = self._file.tell()
+        self._write_held()
         self._writer.flush()
         os.fsync(self._file.fileno())
         self.dirty = False
@@ -135,6 +153,7 @@ class ShardWriter:
 
     def finish(self) -> None:
         if self._writer is not None:
+            self._write_held()  # finish() writes the open chunk, and with it their records
             self._writer.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
