@@ -41,15 +41,39 @@ class CoordinatorStats:
     reaper_errors: int = 0  # lease-reaper steps that raised (logged; the reaper goes on)
 
 
+MAX_LOGGED_PER_S = 20  # refusals logged one by one each second; the rest are counted and summed up
+
+
 class Rejections:
-    """A refused message is counted by reason and logged; an error in a zenoh callback too."""
+    """A refused message is counted by reason and logged (at most MAX_LOGGED_PER_S a second,
+    then one line with how many more: a flood of forged messages must not flood the log, nor
+    block the serving threads on a slow log reader); an error in a zenoh callback too."""
 
     def __init__(self, stats: CoordinatorStats) -> None:
         self.stats = stats
+        self._lock = threading.Lock()
+        self._second = 0
+        self._logged = 0
+        self._unlogged: Counter[str] = Counter()
 
     def reject(self, reason: str, detail: str) -> None:
         self.stats.rejected[reason] += 1
-        log.warning("rejected (%s): %s", reason, detail)
+        now = int(time.monotonic())
+        with self._lock:
+            if now != self._second:
+                skipped, self._unlogged = self._unlogged, Counter()
+                self._second, self._logged = now, 0
+            else:
+                skipped = Counter()
+            quiet = self._logged >= MAX_LOGGED_PER_S
+            if quiet:
+                self._unlogged[reason] += 1
+            else:
+                self._logged += 1
+        if skipped:
+            log.warning("rejected, not logged one by one: %s", ", ".join(f"{n} {r}" for r, n in sorted(skipped.items())))
+        if not quiet:
+            log.warning("rejected (%s): %s", reason, detail)
 
     def guard(self, what: str, fn: Callable[[Any], None]) -> Callable[[Any], None]:
         """zenoh swallows exceptions raised in callbacks: log and count them instead."""

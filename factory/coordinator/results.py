@@ -217,7 +217,7 @@ class ResultService:
                 for topic, msg in accepted.topics:
                     self.writer.write(topic, msg, accepted.log_time_ns)
                 for name, media_type, blob in accepted.attachments:
-                    self.writer.attach(name, media_type, blob)
+                    self.writer.attach(name, media_type, blob, accepted.log_time_ns)
                 self.writer.write("/provenance", prov, accepted.log_time_ns)
         in_batch.add(row.job_id)
 

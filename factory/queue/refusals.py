@@ -35,6 +35,12 @@ PATTERNS = (
 _ACL = re.compile(rb" is unauthorized to (.+?) \((ingress|egress)\) on (\S+)")
 _USER = re.compile(rb"Username\(([^)]*)\)")
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
+# zenoh checks a liveliness token's own key for liveliness queries and subscribers whenever a
+# token is declared; the worker role may do neither, so every worker's token logs these two
+# denials on its exact key. They are zenoh's checks, not a client's attempts: not counted (a
+# spy's query or subscriber on the fleet names a wildcard, `alive/**`, and is).
+_TOKEN_CHECKS = {"liveliness_query", "declare_liveliness_subscriber"}
+_TOKEN_KEY = re.compile(r"factory/v1/[^/*$]+/alive/[^/*$]+/[^/*$]+")
 MAX_LOGGED_PER_S = 20
 
 
@@ -51,6 +57,8 @@ def classify(line: bytes) -> tuple[str, str] | None:
         parts = key.split("/")
         what = parts[3] if len(parts) > 3 and key.startswith("factory/v1/") else "other"
         verb = re.sub(r"[^a-z]+", "_", action.lower()).strip("_")
+        if verb in _TOKEN_CHECKS and _TOKEN_KEY.fullmatch(key):
+            return None
         return f"acl_denied_{verb}_{what}", f"user {user} {action} ({flow}) on {key}"
     for name, pat in PATTERNS:
         if pat in plain:

@@ -14,7 +14,8 @@ of its clients.
 
 Roles (the ACL is default-deny; a user may hold several roles):
 
-- `worker`: claim jobs, renew leases, submit results, fetch assets, hold liveliness tokens;
+- `worker`: claim jobs, renew leases, submit results, fetch assets, declare liveliness tokens
+  (never query or subscribe to them: a worker cannot list the fleet);
 - `reader`: read status, progress events and the store;
 - `admin`: everything under `factory/v1/` (status, store, cancelling a run).
 """
@@ -46,9 +47,11 @@ ROLE_RULES: dict[str, list[tuple[list[str], list[str], list[str]]]] = {
         (["query"], ["ingress"], [f"{_R}/claim/*", f"{_R}/result/*", f"{_R}/asset/*"]),
         (["reply"], ["egress"], [f"{_R}/claim/*", f"{_R}/result/*", f"{_R}/asset/*"]),
         (["put"], ["ingress"], [f"{_R}/lease/*"]),
-        # its liveliness tokens: zenoh checks every message type on a token's key when it is
-        # declared, so all are allowed there (the coordinator only watches liveliness on it)
-        (ALL_MESSAGES, ["ingress", "egress"], [f"{_R}/alive/*/*"]),
+        # its liveliness tokens: zenoh checks the plain message types on a token's key when it
+        # is declared, so those are allowed there; liveliness queries and subscribers are not,
+        # so a worker cannot list the fleet's worker ids
+        ([m for m in ALL_MESSAGES if m not in ("declare_liveliness_subscriber", "liveliness_query")], ["ingress", "egress"],
+         [f"{_R}/alive/*/*"]),
     ],
     "reader": [
         (["query"], ["ingress"], [f"{_R}/status", f"{_R}/store/read/**"]),

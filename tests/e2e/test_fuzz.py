@@ -625,8 +625,11 @@ def test_fuzzed_messages_on_every_key_are_refused_counted_and_harmless(tmp_path,
                 for r in s.get(sel, payload=payload, timeout=QUERY_TIMEOUT_S):
                     if r.ok is not None and sel.endswith("/result/**"):
                         assert not pbm.ResultAck.FromString(payload_bytes(r.ok)).accepted
+        leases_refused = counted(coord.stats.rejected, "lease")
         s.put(f"{keys.PREFIX}/{run}/lease/*", pbm.Lease(job_id="*", worker_id=HOLDER).SerializeToString())
         s.put(f"{keys.PREFIX}/{run}/**", b"\xff")
+        # both reach the lease handler (job "*" on key "*": no token; b"\xff": malformed), and are counted
+        wait_for(lambda: counted(coord.stats.rejected, "lease") == leases_refused + 2, 10, "the wildcard leases counted")
         assert all(t.is_alive() for t in coord._threads) and coord.stopped is None
         assert _status_over_zenoh(s, run)[1] < 1.0
         assert not list(iter_messages(coord.folder, decode=False))

@@ -29,8 +29,8 @@ def _client(folder, endpoint: str, user: str | None = None, password: str | None
     return zenoh.open(zenoh.Config.from_json5(json.dumps(conf)))
 
 
-def _answers(session, key: str, payload: bytes = b"") -> list[bytes]:  # type: ignore[no-untyped-def]
-    return [r.ok.payload.to_bytes() for r in session.get(key, payload=payload, timeout=1.5) if r.ok is not None]
+def _answers(session, key: str, payload: bytes = b"", timeout: float = 1.5) -> list[bytes]:  # type: ignore[no-untyped-def]
+    return [r.ok.payload.to_bytes() for r in session.get(key, payload=payload, timeout=timeout) if r.ok is not None]
 
 
 def test_certs_folder(tmp_path):
@@ -222,3 +222,139 @@ def test_mutual_tls_needs_a_client_certificate_from_the_ca(tmp_path):
             coord.communicate()
     assert coord.returncode == 0, err[-3000:]
     assert last_json(out)["images"] == 2 and last_json(out)["failures"] == 0
+
+
+@pytest.mark.slow
+def test_forged_grants_in_live_workers_names_change_nothing(tmp_path):
+    """An attacker holding the worker credential (every worker host has it) reads what it can and,
+    for the whole run, forges results (OK, FATAL, ERROR, RETRY, RELEASE), lease renewals and claims
+    in the live workers' names, with their real job ids and attempts: none carries a grant's
+    token, so the run completes with every scene, the dataset equals an undisturbed run's, and
+    every forgery is counted by reason."""
+    import os
+    import random
+
+    from factory_helpers import dataset
+
+    folder = tmp_path / "sec"
+    factory("certs", str(folder))
+    users = dict(line.split(":") for line in (folder / "users.txt").read_text().split())
+    scenes = 16  # long enough for the attack to span most of the run
+    cfg = write_config(tmp_path, scenes=scenes)
+    factory("up", "--config", str(cfg), "--workers", "2", "--out", str(tmp_path / "reference"))
+    endpoint = free_endpoint().replace("tcp/", "tls/")
+    log = (tmp_path / "coordinator.log").open("w")  # read at the end: a pipe nobody reads would fill and block it
+    coord = subprocess.Popen([sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg), "--out", str(tmp_path / "runs"),
+                              "--listen", endpoint, "--secure", str(folder), "--keep-serving"],
+                             cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, text=True)
+    workers: list[subprocess.Popen] = []
+    forged = {"result": 0, "lease": 0, "claim": 0}
+    sessions: list = []
+    try:
+        admin = _client(folder, endpoint, "admin", users["admin"]) if wait_for(
+            lambda: coord.poll() is not None or _try_client(folder, endpoint), 30, "the secure coordinator listening") else None
+        assert coord.poll() is None and admin is not None
+        sessions.append(admin)
+
+        def status() -> dict:
+            got = _answers(admin, keys.status("small"), timeout=10.0)
+            return json.loads(got[0]) if got else {}
+
+        wait_for(status, 30, "status")
+        attacker = _client(folder, endpoint, "worker", users["worker"])
+        reader = _client(folder, endpoint, "worker", users["worker"])  # a second session of it, that only listens
+        sessions += [attacker, reader]
+        # what the worker role lets it read: no status, no store, no liveliness, no one's leases,
+        # and it may not serve the coordinator's keys in its place
+        seen: list[bytes] = []
+        spy = reader.declare_subscriber(f"{keys.PREFIX}/small/lease/**", lambda sample: seen.append(sample.payload.to_bytes()))
+        alive_seen: list[str] = []
+        alive_spy = reader.liveliness().declare_subscriber(f"{keys.PREFIX}/small/alive/**",
+                                                             lambda sample: alive_seen.append(str(sample.key_expr)))
+        asked: list[str] = []
+        fake = reader.declare_queryable(f"{keys.PREFIX}/small/claim/*", lambda query: asked.append(str(query.key_expr)) or query.reply(
+            query.key_expr, pbm.ClaimReply(has_job=True, job=pbm.Job(job_id="simulate-000000", kind="simulate")).SerializeToString()))
+        workers = [subprocess.Popen([sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--exit-when-done",
+                                     "--id", f"victim-{i}", "--zenoh-config", str(folder / "clients" / "worker.json5")],
+                                    cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                    text=True) for i in range(2)]
+        assert _answers(attacker, keys.status("small")) == [] and _answers(attacker, keys.store_read("small", "index")) == []
+        assert [r for r in reader.liveliness().get(f"{keys.PREFIX}/small/alive/**", timeout=2.0) if r.ok is not None] == []
+        # the victims' ids as an attacker might learn them elsewhere (here: from the admin's status),
+        # acted on once each has claimed (seen for a second: a worker claims within a fraction of
+        # one once its token is seen; an id squatted before its worker's first claim would lock
+        # that worker out, see docs/security.md)
+        first_seen: dict[str, float] = {}
+        spoofed = []
+        rng = random.Random(7)
+        job_ids = [f"{k}-{i:06d}" for k in ("simulate", "render") for i in range(scenes)]
+        while True:
+            st = status()
+            if st.get("done"):
+                break
+            now = time.time()
+            for w in st.get("workers", {}):
+                first_seen.setdefault(w, now)
+            victims = [w for w, t in first_seen.items() if now - t > 1.0]
+            for w in victims:
+                if w not in {v for v, _ in spoofed}:  # keep their liveliness up as well, after they leave
+                    spoofed += [(w, attacker.liveliness().declare_token(keys.alive("small", k, w))) for k in ("simulate", "render")]
+                for job in rng.sample(job_ids, 4):
+                    for attempt in (1, 2):
+                        token = rng.choice([b"", os.urandom(16)])
+                        for status_ in (pbm.Result.OK, pbm.Result.FATAL, pbm.Result.ERROR, pbm.Result.RETRY, pbm.Result.RELEASE):
+                            res = pbm.Result(job_id=job, worker_id=w, attempt=attempt, status=status_, error="forged",
+                                             payload=b"\xff" * 8, grant_token=token, next_kind="simulate")
+                            acks = _answers(attacker, keys.result("small", job), res.SerializeToString(), timeout=30.0)
+                            forged["result"] += 1
+                            assert acks and not pbm.ResultAck.FromString(acks[0]).accepted, (res, status())
+                        lease = pbm.Lease(job_id=job, worker_id=w, attempt=attempt, grant_token=token).SerializeToString()
+                        attacker.put(keys.lease("small", job), lease)
+                        forged["lease"] += 1
+                for kind in ("simulate", "render"):
+                    req = pbm.ClaimRequest(worker_id=w, kind=kind, max_jobs=4, claimant=os.urandom(32))
+                    replies = [pbm.ClaimReply.FromString(b)
+                               for b in _answers(attacker, keys.claim("small", kind), req.SerializeToString(), timeout=30.0)]
+                    forged["claim"] += 1
+                    assert replies and not any(r.has_job for r in replies), replies
+            time.sleep(0.05)
+        for w in workers:
+            _, err = w.communicate(timeout=120)
+            assert w.returncode == 0, err[-3000:]
+        assert forged["result"] > 0 and forged["claim"] > 0, forged
+        want = {"result_bad_token": forged["result"], "lease_bad_token": forged["lease"], "claim_foreign_session": forged["claim"]}
+        try:
+            wait_for(lambda: all(status()["rejected"].get(k, 0) >= n for k, n in want.items()), 10, "forgeries counted")
+        finally:
+            st = status()
+        assert {k: st["rejected"].get(k, 0) for k in want} == want, st["rejected"]
+        assert {k: st["rejected"].get(k, 0) for k in want} == want, st["rejected"]
+        assert set(st["rejected"]) <= set(want) | {"lease_stale"}, st["rejected"]  # (a renewal crossing its own result)
+        assert st["done"] and st["failed"] == 0 and st["images"] == 2 * scenes, st
+        assert seen == [] and alive_seen == [] and asked == []  # no lease (with its token), no worker id, no claim reached it
+        for _, tok in spoofed:
+            tok.undeclare()
+        spy.undeclare()
+        alive_spy.undeclare()
+        fake.undeclare()
+    finally:
+        for session in sessions:
+            session.close()
+        for w in workers:
+            if w.poll() is None:
+                w.kill()
+                w.communicate()
+        coord.terminate()
+        coord.wait(timeout=30)
+        log.close()
+        print((tmp_path / "coordinator.log").read_text()[-6000:])  # shown when the test fails
+    assert dataset(tmp_path / "runs" / "small") == dataset(tmp_path / "reference" / "small")
+
+
+def _try_client(folder, endpoint: str) -> bool:  # type: ignore[no-untyped-def]
+    users = dict(line.split(":") for line in (folder / "users.txt").read_text().split())
+    try:
+        _client(folder, endpoint, "admin", users["admin"]).close()
+        return True
+    except zenoh.ZError:
+        return False
