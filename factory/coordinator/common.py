@@ -39,6 +39,7 @@ class CoordinatorStats:
     assets_served: int = 0
     asset_bytes: int = 0
     reaper_errors: int = 0  # lease-reaper steps that raised (logged; the reaper goes on)
+    released: int = 0  # jobs given back unstarted by stopping workers (queued again, no attempt spent)
 
 
 MAX_LOGGED_PER_S = 20  # refusals logged one by one each second; the rest are counted and summed up

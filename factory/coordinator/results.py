@@ -193,6 +193,7 @@ class ResultService:
             if not holder or not self.table.release(row.job_id, res.attempt):
                 self.reject("result_not_holder", f"{res.job_id}: RELEASE of attempt {res.attempt}, not the current lease")
                 return pbm.ResultAck(reason="only the current lease holder may release a job")
+            self.stats.released += 1
             return pbm.ResultAck(accepted=True, reason="released")
         if res.status != pbm.Result.OK:
             if not holder:  # a stale error (of a lapsed grant) must not fail or requeue the job under its holder

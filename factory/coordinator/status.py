@@ -43,6 +43,7 @@ class StatusService:
             "images_per_s_steady": (st.images / span) if span > 0 else 0.0,
             "rejected": dict(st.rejected),
             "reaper_errors": st.reaper_errors,
+            "released": st.released,
             "refused": read_counts(self.refusals_file),
             "assets": {"files": len(self.assets.paths), "served": st.assets_served, "bytes": st.asset_bytes},
             # the first MAX_LISTED failed jobs (a cancelled 100k-job run keeps status small), and how many

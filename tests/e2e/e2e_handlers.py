@@ -17,3 +17,9 @@ def naps(job: Any, ctx: dict[str, Any]) -> bytes:
 def sleeps(job: Any, ctx: dict[str, Any]) -> bytes:
     time.sleep(120)
     return b""
+
+
+def blinks(job: Any, ctx: dict[str, Any]) -> bytes:
+    """A 2 ms job: short enough to be claimed in batches, so a stopping worker holds unstarted ones."""
+    time.sleep(0.002)
+    return b""

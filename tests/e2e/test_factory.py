@@ -215,6 +215,32 @@ def test_bad_config_fails_before_any_job(tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
+def test_scale_downs_release_unstarted_jobs_without_spending_attempts(tmp_path):
+    """A worker stopped with SIGTERM gives back the batch jobs it holds but never started: they
+    are queued again without counting an attempt, so with one attempt per job, three scale-downs
+    in a row fail nothing and the run completes."""
+    from factory.pipelines.generate import NoopPipeline
+
+    cfg = load_config(write_config(tmp_path, scenes=1))
+    endpoint = free_endpoint()
+    n = 4000
+    with Coordinator(cfg, tmp_path / "runs", listen=[endpoint], max_attempts=1, pipeline=NoopPipeline(n)) as coord:
+        for k in range(3):
+            w = spawn_worker(endpoint, f"scaled-{k}", "--kinds", "noop", "--handler", "noop=e2e_handlers:blinks")
+            before = coord.table.counts()["noop"]["done"]
+            wait_for(lambda: coord.table.counts()["noop"]["done"] >= before + 100, 60, "a hundred jobs done")  # noqa: B023
+            w.send_signal(signal.SIGTERM)
+            assert w.wait(timeout=30) == 0
+            c = coord.table.counts()["noop"]
+            assert c["failed"] == 0 and c["leased"] == 0 and c["done"] < n, c  # released, not failed, none left leased
+        assert coord.stats.released > 0  # (a batch of 2 ms jobs is held at every moment of the run)
+        last = spawn_worker(endpoint, "last", "--kinds", "noop", "--handler", "noop=e2e_handlers:blinks")
+        assert coord.wait(timeout_s=120)
+        last.wait(timeout=30)
+        assert coord.table.counts()["noop"] == {"queued": 0, "leased": 0, "done": n, "failed": 0}
+        assert "result_not_holder" not in coord.stats.rejected and "result_bad_token" not in coord.stats.rejected
+
+
 def test_sigterm_lets_a_worker_finish_cleanly(tmp_path):
     cfg = load_config(write_config(tmp_path, scenes=2))
     endpoint = free_endpoint()

@@ -473,6 +473,7 @@ def test_a_released_job_is_queued_again_without_counting_an_attempt(tmp_path: Pa
     ok = result_query(last, "w0")
     sv.results.answer([ok])
     assert ack_of(ok).accepted and sv.table.get(last.job_id).state == DONE and sv.stored({"/failures"}) == []
+    assert sv.stats.released == 4 and sv.status.status()["released"] == 4
     sv.close()
 
 
@@ -592,7 +593,7 @@ def test_status_counts_and_unserved_kinds(sv: Services) -> None:
     assert st["workers"] == {"v": ["render"], "w": [KIND]} and st["unserved_kinds"] == ["train"]
     assert (st["stopped"], st["done"], st["images"], st["rejected"], st["failures"]) == (None, False, 0, {}, [])
     assert list(st) == ["run", "counts", "workers", "images", "images_per_s", "images_per_s_steady", "rejected",
-                        "reaper_errors", "refused",
+                        "reaper_errors", "released", "refused",
                         "assets", "failures", "failed", "unserved_kinds", "stopped", "cancelled", "done"]
     sv.state.halt("why")
     q = Query(keys.status(RUN))
@@ -877,3 +878,21 @@ def test_a_live_worker_id_belongs_to_the_session_that_claims_as_it(sv: Services)
     sv.liveness.on_alive(Query(keys.alive(RUN, KIND, "w"), kind=zenoh.SampleKind.DELETE))
     sv.live("w")
     assert sv.claims.claim(claim_query("w", claimant=b"b" * 32)).has_job
+
+
+def test_a_dead_workers_kept_alive_key_delays_its_job_one_lease_at_most(tmp_path: Path) -> None:
+    """A peer keeps a dead worker's liveliness key up (no DELETE comes) and renews its lease in
+    its name, every way it can without the token: the job is requeued once the lease lapses."""
+    sv = Services(tmp_path / "run", lease_s=1.0)
+    sv.live("dead")
+    job = sv.claims.claim_for("dead", KIND).job
+    t0 = time.time()
+    for attempt in (0, 1, 2):
+        for token in (b"", b"\x00" * 16, job.grant_token[::-1]):
+            lease = pbm.Lease(job_id=job.job_id, worker_id="dead", attempt=attempt, grant_token=token)
+            sv.liveness.on_lease(Query(keys.lease(RUN, job.job_id), lease.SerializeToString()))
+    assert sv.fleet.is_alive("dead", KIND)  # the key stays up
+    assert sv.liveness.requeue_lapsed(now=t0 + 0.5) == []
+    assert sv.liveness.requeue_lapsed(now=t0 + 1.5) == [job.job_id]
+    assert sv.stats.rejected == {"lease_bad_token": 9}
+    sv.close()
