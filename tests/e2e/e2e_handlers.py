@@ -9,8 +9,9 @@ def always_fails(job: Any, ctx: dict[str, Any]) -> bytes:
 
 
 def naps(job: Any, ctx: dict[str, Any]) -> bytes:
-    """Holds its job for 3 s (long enough to cancel the run under it), then returns nothing."""
-    time.sleep(3)
+    """Holds its job for 8 s (long enough to cancel the run under it, with `factory cancel` starting
+    on a loaded machine), then returns nothing."""
+    time.sleep(8)
     return b""
 
 
