@@ -30,6 +30,7 @@ class RegisterParams:
     min_lcp_refined: float = 0.3  # share of the box cloud's points on the posed model (a loose box holds clutter)
     min_surface_agreement: float = 0.35  # share of the model's visible pixels where the observed surface is the model's
     min_box_inside: float = 0.5  # mean share of each projected visible box inside the box used
+    min_segment_inside: float = 0.75  # share of the object's cloud inside the posed model's extent (2 cm margin)
     clusters: int = 3  # with refine: the cloud's largest clusters each registered, the best kept
     core: float = 0.6  # with refine: the cloud of the boxes' central parts (this share of width and height) registered too
     visible_tol_m: float = 0.02  # z-buffer test tolerance
@@ -73,7 +74,7 @@ def params_from_json(text: str) -> RegisterParams:
         if not getattr(p, name) > 0:
             raise ValueError(f"{name}: {getattr(p, name)} must be > 0")
     for name in ("score_threshold", "min_lcp", "max_depth_violation", "min_box_agreement", "min_lcp_refined", "min_surface_agreement",
-                 "min_box_inside", "core"):
+                 "min_box_inside", "min_segment_inside", "core"):
         if not 0.0 <= getattr(p, name) <= 1.0:
             raise ValueError(f"{name}: {getattr(p, name)} must lie in [0, 1]")
     return p
@@ -198,6 +199,24 @@ def depth_violation(model_depth_m: np.ndarray, observed_depth_m: np.ndarray, tol
     if n == 0:
         return 0.0
     return float(((observed_depth_m[both] - model_depth_m[both]) > tol_m).sum() / n)
+
+
+def extent_share(points_world: np.ndarray, model_points: np.ndarray, T_world_obj: np.ndarray, margin_m: float) -> float:
+    """Share of an object's observed points (world) inside the posed model's extent: its
+    bounding box in the model's principal frame, grown by `margin_m` on every side. A model of
+    another shape explains a face of the object (LCP) but not where the rest of it was seen: a
+    flat book on one face of a box leaves the box's top and sides outside its 1 cm thickness.
+    Judged against the model, not the boxes; a loose box's clutter lowers it only as far as the
+    clutter clusters with the object."""
+    if not len(points_world) or not len(model_points):
+        return 0.0
+    c = model_points.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov((model_points - c).T))
+    q_model = (model_points - c) @ axes
+    lo, hi = q_model.min(axis=0) - margin_m, q_model.max(axis=0) + margin_m
+    R, t = T_world_obj[:3, :3], T_world_obj[:3, 3]
+    q = ((points_world - t) @ R - c) @ axes  # model frame, then its principal frame
+    return float(np.all((q >= lo) & (q <= hi), axis=1).mean())
 
 
 def fit_plane(points: np.ndarray, threshold_m: float, rng: np.random.Generator, hypotheses: int = 1000,

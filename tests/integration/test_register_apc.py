@@ -74,7 +74,8 @@ def test_ground_truth_boxes_give_accepted_poses_whose_projections_match_the_segm
     assert out.objects[0].cloud_xyz and len(out.objects[0].cloud_xyz) == 12 * out.objects[0].cloud_points
 
 
-def test_a_wrong_model_is_rejected_and_labels_nothing(apc) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("seed", range(5))  # before the segment check, seeds 0-3 accepted it (lcp ~0.6)
+def test_a_wrong_model_is_rejected_and_labels_nothing(apc, seed: int) -> None:  # type: ignore[no-untyped-def]
     from factory.handlers.capture import Models
 
     cfg, views, params, models, background, boxes = apc
@@ -84,9 +85,10 @@ def test_a_wrong_model_is_rejected_and_labels_nothing(apc) -> None:  # type: ign
     wrong.casters = {"kleenex_tissue_box": models.casters["laugh_out_loud_joke_book"]}
     from factory.handlers.capture import label_views
 
-    results, out = label_views(cfg, wrong, 0, views, boxes, params, background)
+    results, out = label_views(cfg, wrong, 0, views, boxes, replace(params, seed=seed), background)
     (r,) = results
     assert not r.accepted and r.reason != "accepted"
+    assert r.segment_inside < params.min_segment_inside, r.reason  # the box's top and sides lie outside the flat book
     assert all(not v.labels.objects for v in out.views)
 
 
@@ -111,7 +113,7 @@ def test_the_same_job_gives_the_same_poses(apc) -> None:  # type: ignore[no-unty
 
 def test_register_params_are_validated_with_the_field_named() -> None:
     assert params_from_json('{"method": "fgr-icp"}').method == "fgr-icp"
-    for bad, field in (('{"method": "icp"}', "method"), ('{"voxel_m": 0}', "voxel_m"), ('{"min_lcp": 2}', "min_lcp"),
+    for bad, field in (('{"method": "icp"}', "method"), ('{"voxel_m": 0}', "voxel_m"), ('{"min_lcp": 2}', "min_lcp"), ('{"min_segment_inside": 2}', "min_segment_inside"),
                        ('{"crop": "x"}', "crop"), ('{"voxl_m": 1}', "voxl_m"), ('{"background_T_world": [1, 2]}', "background_T_world")):
         with pytest.raises(ValueError, match=field):
             params_from_json(bad)

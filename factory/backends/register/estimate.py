@@ -14,7 +14,7 @@ from factory.backends.register.cloud import CloudStats, Environment, exclusive, 
 from factory.backends.register.methods import Registration
 from factory.backends.register.projection import Caster, Projection, project
 from factory.geometry.labels import box_iou
-from factory.geometry.registration import Box, RegisterParams, ViewGeometry, free_space_violation
+from factory.geometry.registration import Box, RegisterParams, ViewGeometry, extent_share, free_space_violation
 from factory.geometry.transforms import invert
 from schemas import physim_pb2 as pbm
 
@@ -42,6 +42,7 @@ class ObjectResult:
     depth_violation: float = 1.0
     surface_agreement: float = 0.0
     box_inside: float = 0.0
+    segment_inside: float = 0.0  # share of the cloud inside the posed model's extent (refined only)
     refined: bool = False
     segment_points: int = 0
     views_with_box: int = 0
@@ -98,6 +99,8 @@ def _verdict(res: ObjectResult, params: RegisterParams) -> str:
         return f"surface agreement {res.surface_agreement:.2f} < {params.min_surface_agreement}"
     if res.refined and res.box_inside < params.min_box_inside:
         return f"box inside {res.box_inside:.2f} < {params.min_box_inside}"
+    if res.refined and res.segment_inside < params.min_segment_inside:
+        return f"segment inside model extent {res.segment_inside:.2f} < {params.min_segment_inside}"
     if not res.refined and res.box_agreement < params.min_box_agreement:
         return f"box agreement {res.box_agreement:.2f} < {params.min_box_agreement}"
     return "accepted"
@@ -191,6 +194,7 @@ def refine(reg: Registration, T_world_obj: np.ndarray, scene: np.ndarray, radii_
 
 
 REFINE_RADII_M = (0.02, 0.01)  # the segment around the posed model, nearer each round
+SEGMENT_MARGIN_M = 0.02  # the object's cloud may lie this far outside the posed model's extent (noise, parts the mesh lacks)
 
 
 def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, list[Box]], parts: list[np.ndarray],
@@ -270,6 +274,7 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
         T, res.segment_points, projections, res.cloud = _refined_search(reg, views, boxes, parts, params, env or Environment(),
                                                                          projected, free_space)
         res.lcp, res.rmse_m = reg.score(res.cloud, invert(T))
+        res.segment_inside = extent_share(res.cloud, reg.model.points, T, SEGMENT_MARGIN_M)
     else:  # one view: the pose of the box's cloud, judged with the box as it is
         fit = reg.run(res.cloud, params.method, params.seed, free_space)
         T, res.lcp, res.rmse_m = fit.T_world_obj, fit.lcp, fit.rmse_m
