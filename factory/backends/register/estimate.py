@@ -194,6 +194,7 @@ def refine(reg: Registration, T_world_obj: np.ndarray, scene: np.ndarray, radii_
 
 
 REFINE_RADII_M = (0.02, 0.01)  # the segment around the posed model, nearer each round
+SEARCH_SEEDS = 2  # global-registration draws per cloud part (seed, seed + 1, ...)
 SEGMENT_MARGIN_M = 0.02  # the object's cloud may lie this far outside the posed model's extent (noise, parts the mesh lacks)
 
 
@@ -229,7 +230,8 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
             best = (key, T, len(seg), prs, part)
 
     for k, part in enumerate(p for p in parts if len(p) >= params.min_points):
-        consider(reg.run(part, params.method, params.seed, free_space).T_world_obj, part, k)
+        for i in range(SEARCH_SEEDS):  # global registration is a random search: more than one draw, the views decide
+            consider(reg.run(part, params.method, params.seed + i, free_space).T_world_obj, part, k)
     assert best is not None
     _, axes = np.linalg.eigh(np.cov((m.points - c).T))
     T_best, part = best[1], best[4]
