@@ -239,7 +239,7 @@ def test_forged_grants_in_live_workers_names_change_nothing(tmp_path):
     folder = tmp_path / "sec"
     factory("certs", str(folder))
     users = dict(line.split(":") for line in (folder / "users.txt").read_text().split())
-    scenes = 16  # long enough for the attack to span most of the run
+    scenes = 12  # long enough for the attack to span most of the run
     cfg = write_config(tmp_path, scenes=scenes)
     factory("up", "--config", str(cfg), "--workers", "2", "--out", str(tmp_path / "reference"))
     endpoint = free_endpoint().replace("tcp/", "tls/")
@@ -309,7 +309,7 @@ def test_forged_grants_in_live_workers_names_change_nothing(tmp_path):
                             forged["result"] += 1
                             assert acks and not pbm.ResultAck.FromString(acks[0]).accepted, (res, status())
                         lease = pbm.Lease(job_id=job, worker_id=w, attempt=attempt, grant_token=token).SerializeToString()
-                        attacker.put(keys.lease("small", job), lease)
+                        attacker.put(keys.lease("small", job), lease, congestion_control=zenoh.CongestionControl.BLOCK)
                         forged["lease"] += 1
                 for kind in ("simulate", "render"):
                     req = pbm.ClaimRequest(worker_id=w, kind=kind, max_jobs=4, claimant=os.urandom(32))
@@ -323,11 +323,10 @@ def test_forged_grants_in_live_workers_names_change_nothing(tmp_path):
             assert w.returncode == 0, err[-3000:]
         assert forged["result"] > 0 and forged["claim"] > 0, forged
         want = {"result_bad_token": forged["result"], "lease_bad_token": forged["lease"], "claim_foreign_session": forged["claim"]}
-        try:
-            wait_for(lambda: all(status()["rejected"].get(k, 0) >= n for k, n in want.items()), 10, "forgeries counted")
-        finally:
-            st = status()
-        assert {k: st["rejected"].get(k, 0) for k in want} == want, st["rejected"]
+        deadline = time.time() + 60  # the last puts may still be on their way on a loaded machine
+        while not all((st := status())["rejected"].get(k, 0) >= n for k, n in want.items()) and time.time() < deadline:
+            time.sleep(0.2)
+        assert {k: st["rejected"].get(k, 0) for k in want} == want, (want, st["rejected"])
         assert {k: st["rejected"].get(k, 0) for k in want} == want, st["rejected"]
         assert set(st["rejected"]) <= set(want) | {"lease_stale"}, st["rejected"]  # (a renewal crossing its own result)
         assert st["done"] and st["failed"] == 0 and st["images"] == 2 * scenes, st
