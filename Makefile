@@ -3,8 +3,8 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 PYTEST_ARGS ?=
-# three test processes on this 2-core kind (tests wait on sockets and subprocesses a third of the time), a module to each at a time: its fixtures made once
-TEST_JOBS ?= -n 3 --dist loadscope
+# four test processes on this 2-core kind (tests wait on sockets, subprocesses and leases much of the time), a module to each at a time: its fixtures made once
+TEST_JOBS ?= -n 4 --dist loadscope
 
 .PHONY: setup demo test bench schemas check-schemas lint clean
 

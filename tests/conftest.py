@@ -20,7 +20,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 
 # The modules whose tests take longest, longest first (docs/testing.md lists them). `make test`
-# runs the suite on three processes, a module to a process (pytest-xdist's loadscope: a module's
+# runs the suite on four processes, a module to a process (pytest-xdist's loadscope: a module's
 # shared fixtures are made once); starting these first keeps one long module from running alone
 # at the end while the other process idles.
 LONG_FIRST = ("e2e/test_experiment.py", "integration/test_training.py", "e2e/test_pipelines.py", "e2e/test_fuzz.py",

@@ -260,7 +260,7 @@ def test_piles_touch_and_nothing_is_lost(shared_data, renderer):
 
     cfg = load_config(ROOT / "examples" / "lmo.toml")
     lost, touching, visib = 0, 0, []
-    for i in range(6):
+    for i in range(8):
         s = settle(cfg, i)
         assert s.settled and s.settle_steps < cfg.physics.max_steps // 2, (i, s.settle_steps)
         lost += len(s.dropped)
@@ -270,7 +270,7 @@ def test_piles_touch_and_nothing_is_lost(shared_data, renderer):
         d = np.linalg.norm(centres[:, None] - centres[None], axis=2)
         touching += int(np.any((d < (r[:, None] + r[None])) & ~np.eye(len(r), dtype=bool)))
         visib += [lab.visib_fract for v in renderer.render_scene(cfg, i, s.objects)[:2] for lab in v.labels if lab.in_view]
-    assert lost == 0 and touching >= 5
+    assert lost == 0 and touching >= 6
     # objects occlude each other (a flat layout would be ~1.0 everywhere)
     assert np.mean(visib) < 0.95 and min(visib) < 0.5
 
