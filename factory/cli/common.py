@@ -17,6 +17,20 @@ console = Console(stderr=True)
 ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")  # factory.backends.detector.model.ARCHS, without importing torch
 
 
+def at_least(least: int):  # type: ignore[no-untyped-def]
+    """An argparse type: a whole number of at least `least` (argparse names the flag and exits 2)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number of at least {least}, got {text!r}") from None
+        if value < least:
+            raise argparse.ArgumentTypeError(f"must be a whole number of at least {least}, got {value}")
+        return value
+    parse.__name__ = f"at least {least}"
+    return parse
+
+
 def free_port() -> int:
     import socket
 

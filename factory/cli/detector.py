@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from factory.cli.common import ARCHS, console, progress_bar, sources
+from factory.cli.common import ARCHS, at_least, console, progress_bar, sources
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -53,7 +53,7 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     tr.add_argument("--arch", default="efficientnet_lite0_fpn", choices=list(ARCHS))
     tr.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"],
                     help="imagenet: weights shipped in a PyPI wheel (efficientnet_lite0_fpn); none: from scratch")
-    tr.add_argument("--steps", type=int, default=2000)
+    tr.add_argument("--steps", type=at_least(1), default=2000)
     tr.add_argument("--batch", type=int, default=4)
     tr.add_argument("--lr", type=float, default=4e-4, help="heads (FPN, RPN, box head)")
     tr.add_argument("--backbone-lr", type=float, default=1e-4, help="the pretrained backbone body")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from factory.cli.common import (
     ARCHS,
+    at_least,
     check_listen,
     console,
     free_port,
@@ -102,7 +103,7 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     xp.add_argument("--config", required=True, help="scene configuration whose classes match the real run (examples/lmo.toml)")
     xp.add_argument("--real", required=True, help="imported real run to evaluate on")
     xp.add_argument("--budget", default="smoke", choices=["smoke", "small", "cpu", "full"])
-    xp.add_argument("--workers", type=int, default=2, help="local worker processes per training set (0: remote workers only)")
+    xp.add_argument("--workers", type=at_least(0), default=2, help="local worker processes per training set (0: remote workers only)")
     xp.add_argument("--listen", action="append", default=None,
                     help="coordinator endpoint for workers on other machines (default: a loopback port)")
     xp.add_argument("--zenoh-config", help="zenoh JSON5 file of the training sets' coordinators (TLS, credentials, ACL)")
@@ -124,7 +125,7 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
                          "its training sets, detectors and their times are kept")
     xp.add_argument("--reference", help="table1: a run whose 6D poses test_distribution aims at (default: --real's own; "
                                         "for a real run without poses, a `factory label` run of it)")
-    xp.add_argument("--scenes", type=int, help="override the budget's scenes per training set")
-    xp.add_argument("--steps", type=int, help="override the budget's training steps")
+    xp.add_argument("--scenes", type=at_least(1), help="override the budget's scenes per training set")
+    xp.add_argument("--steps", type=at_least(1), help="override the budget's training steps")
     xp.add_argument("--out", default="runs/experiment")
     xp.set_defaults(func=_cmd_experiment)

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from factory.cli.common import (
+    at_least,
     check_listen,
     console,
     free_port,
@@ -82,7 +83,7 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     lb.add_argument("--out", required=True, help="the labelled run's folder")
     lb.add_argument("--background", default="", help="scan of the empty surface (PLY), e.g. ../shared/data/apc/bins/binB.ply")
     lb.add_argument("--param", action="append", default=[], help="register parameter KEY=VALUE (voxel_m, min_lcp, crop, ...)")
-    lb.add_argument("--workers", type=int, default=1, help="local register workers (0: remote workers only, with --listen)")
+    lb.add_argument("--workers", type=at_least(0), default=1, help="local register workers (0: remote workers only, with --listen)")
     lb.add_argument("--listen", action="append", default=None, help="coordinator endpoint (default: a loopback port)")
     lb.add_argument("--lease-s", type=float, default=30.0)
     lb.add_argument("--connect", help="join the zenoh router at this endpoint (workers connected to it do the jobs)")

@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 
 from factory.cli.common import (
+    at_least,
     check_listen,
     client_session,
     console,
@@ -177,17 +178,17 @@ def run_opts(sp: argparse.ArgumentParser) -> None:
 
     sp.add_argument("--config", help="scene configuration (TOML)")
     sp.add_argument("--out", default="runs", help="data folder; the run goes to OUT/<name>")
-    sp.add_argument("--scenes", type=int, help="override num_scenes")
+    sp.add_argument("--scenes", type=at_least(1), help="override num_scenes")
     sp.add_argument("--lease-s", type=float, default=30.0,
                     help="a job whose lease is not renewed for this long is requeued (a dead worker's jobs are requeued at once by liveliness)")
-    sp.add_argument("--max-attempts", type=int, default=3)
-    sp.add_argument("--train-steps", type=int, default=0, help="then train a detector on the run as a train job")
+    sp.add_argument("--max-attempts", type=at_least(1), default=3)
+    sp.add_argument("--train-steps", type=at_least(0), default=0, help="then train a detector on the run as a train job")
     sp.add_argument("--pipeline", default="generate", choices=[*GENERATORS, "self-learn"],
                     help="generator: the config as written, or one of Table I's (the run is named <name>-<pipeline>); "
                          "self-learn: synthetic -> train -> label --captures -> retrain, --rounds times")
     sp.add_argument("--captures", help="self-learn: the training captures (an imported real or a reality run)")
     sp.add_argument("--holdout", help="self-learn: the held-out split each round's detector is evaluated on")
-    sp.add_argument("--rounds", type=int, default=1, help="self-learn: label-and-retrain rounds")
+    sp.add_argument("--rounds", type=at_least(1), default=1, help="self-learn: label-and-retrain rounds")
     sp.add_argument("--method", default="lcp-hypotheses", help="self-learn: registration method")
     sp.add_argument("--param", action="append", default=[], help="self-learn: register parameter KEY=VALUE")
     sp.add_argument("--background", default="", help="self-learn: scan of the empty surface (PLY)")
@@ -198,7 +199,8 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     """Add the subparsers of up, coordinator, certs, worker, status, cancel."""
     up = sub.add_parser("up", help="coordinator + N local workers: the embedded default")
     run_opts(up)
-    up.add_argument("--workers", type=int, default=2)
+    up.add_argument("--workers", type=at_least(1), default=2,
+                    help="local worker processes (for remote workers: factory coordinator --listen E, factory worker --connect E)")
     up.add_argument("--port", type=int, default=0, help="loopback port (default: a free one)")
     up.set_defaults(func=_cmd_up)
     co = sub.add_parser("coordinator", help="serve a run to workers on other machines")
