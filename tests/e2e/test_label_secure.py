@@ -7,23 +7,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
-from conftest import ROOT
 from factory_helpers import factory, free_endpoint, last_json
-
-from factory.experiments.importers import import_apc
-
-CONFIG = ROOT / "examples" / "apc_shelf.toml"
+from test_label import CONFIG, capture  # noqa: F401 - the imported APC capture fixture, made once per module
 
 
-@pytest.fixture(scope="module")
-def capture(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    run = tmp_path_factory.mktemp("capture") / "apc-real"
-    import_apc(shared_data / "apc" / "shelf-scene-0000", run)
-    return run
-
-
-def test_secure_label_workers_read_the_capture_and_label_it(capture: Path, shared_data: Path, tmp_path: Path) -> None:
+def test_secure_label_workers_read_the_capture_and_label_it(capture: Path, shared_data: Path, tmp_path: Path) -> None:  # noqa: F811 (the fixture imported above)
     certs = tmp_path / "certs"
     factory("certs", str(certs))
     out = tmp_path / "apc-auto"
@@ -38,7 +26,7 @@ def test_secure_label_workers_read_the_capture_and_label_it(capture: Path, share
     assert accepted and report["pairs"] > 0, report["objects"]
 
 
-def test_label_refuses_an_exposed_listener_as_the_coordinator_does(capture: Path, tmp_path: Path) -> None:
+def test_label_refuses_an_exposed_listener_as_the_coordinator_does(capture: Path, tmp_path: Path) -> None:  # noqa: F811
     router = free_endpoint()  # nothing listens there: the refusal comes before any session
     exposed = free_endpoint().replace("127.0.0.1", "0.0.0.0")
     for extra in (["--connect", router, "--listen", exposed], ["--listen", exposed]):
