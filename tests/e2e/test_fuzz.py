@@ -575,7 +575,7 @@ def test_fuzzed_messages_on_every_key_are_refused_counted_and_harmless(tmp_path,
         # a store read that a loaded machine answered only after its short timeout is asked again,
         # alone and with time to answer (store reads count nothing, so asking twice changes no count)
         for rec in fz.sent["store"]:
-            if rec.replies == [(False, b"Timeout")] and reaches(rec.key, "store/read") and not store_read_raises(rec.key):
+            if rec.replies and all(r == (False, b"Timeout") for r in rec.replies) and reaches(rec.key, "store/read") and not store_read_raises(rec.key):
                 rec.replies = [(r.ok is not None, payload_bytes(r.ok if r.ok is not None else r.err))
                                for r in s.get(rec.key, payload=rec.payload, timeout=SERVED_TIMEOUT_S)]
         # every reply is a refusal of the kind its key serves

@@ -323,12 +323,18 @@ def test_forged_grants_in_live_workers_names_change_nothing(tmp_path):
             assert w.returncode == 0, err[-3000:]
         assert forged["result"] > 0 and forged["claim"] > 0, forged
         want = {"result_bad_token": forged["result"], "lease_bad_token": forged["lease"], "claim_foreign_session": forged["claim"]}
+
+        def got(st: dict) -> dict:
+            # a forged result for a render job its scene has not yet added is refused as unknown
+            rej = st["rejected"]
+            return {"result_bad_token": rej.get("result_bad_token", 0) + rej.get("result_unknown_job", 0),
+                    "lease_bad_token": rej.get("lease_bad_token", 0), "claim_foreign_session": rej.get("claim_foreign_session", 0)}
+
         deadline = time.time() + 60  # the last puts may still be on their way on a loaded machine
-        while not all((st := status())["rejected"].get(k, 0) >= n for k, n in want.items()) and time.time() < deadline:
+        while not all(got(st := status())[k] >= n for k, n in want.items()) and time.time() < deadline:
             time.sleep(0.2)
-        assert {k: st["rejected"].get(k, 0) for k in want} == want, (want, st["rejected"])
-        assert {k: st["rejected"].get(k, 0) for k in want} == want, st["rejected"]
-        assert set(st["rejected"]) <= set(want) | {"lease_stale"}, st["rejected"]  # (a renewal crossing its own result)
+        assert got(st) == want, (want, st["rejected"])
+        assert set(st["rejected"]) <= set(want) | {"lease_stale", "result_unknown_job"}, st["rejected"]  # (a renewal crossing its own result)
         assert st["done"] and st["failed"] == 0 and st["images"] == 2 * scenes, st
         assert seen == [] and alive_seen == [] and asked == []  # no lease (with its token), no worker id, no claim reached it
         for _, tok in spoofed:
