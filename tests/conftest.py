@@ -21,11 +21,15 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 # The modules whose tests take longest, longest first (docs/testing.md lists them). `make test`
 # runs the suite on four processes, a module to a process (pytest-xdist's loadscope: a module's
-# shared fixtures are made once); starting these first keeps one long module from running alone
-# at the end while the other process idles.
-LONG_FIRST = ("e2e/test_experiment.py", "integration/test_training.py", "e2e/test_pipelines.py", "e2e/test_fuzz.py",
-              "e2e/test_selflearn.py", "e2e/test_factory.py", "e2e/test_hosts.py", "e2e/test_label.py",
-              "integration/test_label_exactness.py", "e2e/test_reality_runs.py")
+# shared fixtures are made once). xdist's own loadscope reorders modules by their number of tests
+# and hands a process its next module while two of its tests are still to run, which stacked the
+# long modules (few tests each) behind one another on one process; `LongFirstScheduling` keeps
+# this order and hands a module out only when a process is on its last test.
+LONG_FIRST = ("e2e/test_factory.py", "e2e/test_experiment.py", "integration/test_training.py", "e2e/test_label.py",
+              "e2e/test_pipelines.py", "integration/test_label_robustness.py", "integration/test_scenes.py",
+              "e2e/test_hosts.py", "e2e/test_security.py", "integration/test_register_apc.py", "e2e/test_fuzz.py",
+              "e2e/test_label_secure.py", "e2e/test_selflearn.py", "e2e/test_reality_runs.py",
+              "integration/test_register_lmo.py", "integration/test_label_exactness.py")
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -34,6 +38,56 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
         return next((i for i, m in enumerate(LONG_FIRST) if path.endswith(m)), len(LONG_FIRST))
 
     items.sort(key=rank)  # stable: within a module, and among the rest, the order stays as written
+
+
+def pytest_xdist_make_scheduler(config: pytest.Config, log: Any) -> Any:
+    if config.getvalue("dist") != "loadscope":
+        return None
+    from xdist.scheduler.loadscope import LoadScopeScheduling
+
+    class LongFirstScheduling(LoadScopeScheduling):
+        """loadscope in collection order, a module handed out only when a process has one test left
+        (a process needs its next test before it starts the current one)."""
+
+        def __init__(self, config: pytest.Config, log: Any = None) -> None:
+            config.option.loadscopereorder = False
+            super().__init__(config, log)
+
+        def _reschedule(self, node: Any) -> None:
+            if node.shutting_down or node not in self.registered_collections:
+                return
+            if not self.workqueue:
+                node.shutdown()
+                return
+            if self._pending_of(self.assigned_work[node]) > 1:
+                return
+            self._assign_work_unit(node)
+
+    return LongFirstScheduling(config, log)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Any:
+    """With PHYSIM_TEST_CPU=FILE, each test's CPU seconds (its process and the subprocesses it
+    waited for; the set-up and teardown of the shared fixtures it was first or last to use
+    included) are appended to FILE as JSON lines: where the suite's time goes."""
+    out = os.environ.get("PHYSIM_TEST_CPU")
+    if not out:
+        return (yield)
+    import json
+    import resource
+
+    def cpu() -> float:
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+    t0, w0 = cpu(), time.perf_counter()
+    try:
+        return (yield)
+    finally:
+        with open(out, "a") as f:
+            f.write(json.dumps({"test": item.nodeid, "cpu_s": round(cpu() - t0, 2),
+                                "wall_s": round(time.perf_counter() - w0, 2)}) + "\n")
 
 
 def table_config(**over: Any) -> dict[str, Any]:
