@@ -240,7 +240,7 @@ class Lighting(_message.Message):
     def __init__(self, direction: _Optional[_Iterable[float]] = ..., color: _Optional[_Iterable[float]] = ..., temperature_k: _Optional[float] = ..., intensity: _Optional[float] = ..., ambient: _Optional[float] = ..., diffuse: _Optional[float] = ..., specular: _Optional[float] = ...) -> None: ...
 
 class ObjectLabel(_message.Message):
-    __slots__ = ("instance_id", "class_name", "class_id", "amodal_box", "visible_box", "visib_fract", "px_count_visib", "px_count_all", "R_cam_obj", "t_cam_obj_mm", "low_visibility", "in_view")
+    __slots__ = ("instance_id", "class_name", "class_id", "amodal_box", "visible_box", "visib_fract", "px_count_visib", "px_count_all", "R_cam_obj", "t_cam_obj_mm", "low_visibility", "in_view", "amodal_box_unclipped", "px_count_full", "truncation", "visib_fract_full")
     INSTANCE_ID_FIELD_NUMBER: _ClassVar[int]
     CLASS_NAME_FIELD_NUMBER: _ClassVar[int]
     CLASS_ID_FIELD_NUMBER: _ClassVar[int]
@@ -253,6 +253,10 @@ class ObjectLabel(_message.Message):
     T_CAM_OBJ_MM_FIELD_NUMBER: _ClassVar[int]
     LOW_VISIBILITY_FIELD_NUMBER: _ClassVar[int]
     IN_VIEW_FIELD_NUMBER: _ClassVar[int]
+    AMODAL_BOX_UNCLIPPED_FIELD_NUMBER: _ClassVar[int]
+    PX_COUNT_FULL_FIELD_NUMBER: _ClassVar[int]
+    TRUNCATION_FIELD_NUMBER: _ClassVar[int]
+    VISIB_FRACT_FULL_FIELD_NUMBER: _ClassVar[int]
     instance_id: int
     class_name: str
     class_id: int
@@ -265,7 +269,11 @@ class ObjectLabel(_message.Message):
     t_cam_obj_mm: _containers.RepeatedScalarFieldContainer[float]
     low_visibility: bool
     in_view: bool
-    def __init__(self, instance_id: _Optional[int] = ..., class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., amodal_box: _Optional[_Union[Box2D, _Mapping]] = ..., visible_box: _Optional[_Union[Box2D, _Mapping]] = ..., visib_fract: _Optional[float] = ..., px_count_visib: _Optional[int] = ..., px_count_all: _Optional[int] = ..., R_cam_obj: _Optional[_Iterable[float]] = ..., t_cam_obj_mm: _Optional[_Iterable[float]] = ..., low_visibility: _Optional[bool] = ..., in_view: _Optional[bool] = ...) -> None: ...
+    amodal_box_unclipped: Box2D
+    px_count_full: int
+    truncation: float
+    visib_fract_full: float
+    def __init__(self, instance_id: _Optional[int] = ..., class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., amodal_box: _Optional[_Union[Box2D, _Mapping]] = ..., visible_box: _Optional[_Union[Box2D, _Mapping]] = ..., visib_fract: _Optional[float] = ..., px_count_visib: _Optional[int] = ..., px_count_all: _Optional[int] = ..., R_cam_obj: _Optional[_Iterable[float]] = ..., t_cam_obj_mm: _Optional[_Iterable[float]] = ..., low_visibility: _Optional[bool] = ..., in_view: _Optional[bool] = ..., amodal_box_unclipped: _Optional[_Union[Box2D, _Mapping]] = ..., px_count_full: _Optional[int] = ..., truncation: _Optional[float] = ..., visib_fract_full: _Optional[float] = ...) -> None: ...
 
 class ViewLabels(_message.Message):
     __slots__ = ("scene_index", "view_index", "width", "height", "K", "T_world_cam", "objects", "lighting", "renderer", "source", "ignore")

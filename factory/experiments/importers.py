@@ -146,6 +146,7 @@ def import_bop(scene_dir: Path, out: Path, *, names: dict[int, str] | None = Non
                                          px_count_visib=int(inf.get("px_count_visib", 0)), px_count_all=int(inf.get("px_count_all", 0)),
                                          R_cam_obj=[float(x) for x in o["cam_R_m2c"]], t_cam_obj_mm=[float(x) for x in o["cam_t_m2c"]])
                 lab.in_view = _box(lab.amodal_box, inf["bbox_obj"])
+                _box(lab.amodal_box_unclipped, inf["bbox_obj"])  # BOP's bbox_obj is not clipped to the image
                 if not _box(lab.visible_box, inf["bbox_visib"]):
                     lab.px_count_visib = 0
                 lab.low_visibility = lab.visib_fract < min_visib_fract

@@ -2,6 +2,11 @@
 
 Box convention (as COCO): pixel column i covers [i, i + 1); boxes are (x1, y1, x2, y2) in
 those continuous coordinates. A projected point at OpenCV pixel coordinate u lies at u + 0.5.
+
+Occlusion and truncation are counted apart: `visib_fract` (as BOP's) is the visible share of the
+silhouette's pixels inside the image (occlusion alone); `truncation` is the share of the whole
+silhouette (`px_count_full`, its pixels outside the image included) that falls outside the
+image; `visib_fract_full` is the visible share of the whole silhouette (both together).
 """
 
 from __future__ import annotations
@@ -15,6 +20,10 @@ from factory.geometry.camera import project_points
 from factory.geometry.transforms import invert, transform_points
 
 OCCLUSION_ERODE_PX = 2  # ignore raster/renderer disagreement along silhouettes
+# The silhouette outside the image is rasterised on at most this many images' worth of pixels
+# (BOP renders a 3 x 3 canvas); a larger one (an object close to the camera) is rasterised
+# coarser, every coarse pixel counting the image pixels it stands for.
+FULL_SILHOUETTE_MAX_IMAGES = 9
 
 
 @dataclass(frozen=True)
@@ -31,6 +40,11 @@ class ObjectViewLabel:
     t_cam_obj_mm: np.ndarray
     low_visibility: bool
     in_view: bool
+    # the amodal box unclipped (BOP's bbox_obj): may extend past the image; None behind the camera
+    amodal_box_unclipped: tuple[float, float, float, float] | None = None
+    px_count_full: int = 0  # the silhouette's pixels, those outside the image included
+    truncation: float = 0.0  # share of px_count_full outside the image (1.0: none of it inside)
+    visib_fract_full: float = 0.0  # px_count_visib / px_count_full: occlusion and truncation together
 
 
 def mask_box(mask: np.ndarray) -> tuple[float, float, float, float] | None:
@@ -39,6 +53,15 @@ def mask_box(mask: np.ndarray) -> tuple[float, float, float, float] | None:
         return None
     cols = np.flatnonzero(mask.any(axis=0))
     return (float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1))
+
+
+def unclipped_box(uv: np.ndarray) -> tuple[float, float, float, float] | None:
+    """Bounds of projected points in box coordinates, wherever they fall; None for no points."""
+    if len(uv) == 0:
+        return None
+    x1, y1 = uv.min(axis=0) + 0.5
+    x2, y2 = uv.max(axis=0) + 0.5
+    return (float(x1), float(y1), float(x2), float(y2))
 
 
 def amodal_box(uv: np.ndarray, width: int, height: int) -> tuple[float, float, float, float] | None:
@@ -87,6 +110,36 @@ def raster_window(uv: np.ndarray, faces: np.ndarray, width: int, height: int, pa
     x0, y0 = max(0, int(lo[0])), max(0, int(lo[1]))
     x1, y1 = min(width, int(hi[0])), min(height, int(hi[1]))
     return None if x1 <= x0 or y1 <= y0 else (x0, y0, x1, y1)
+
+
+def outside_px(uv: np.ndarray, faces: np.ndarray, points: np.ndarray, width: int, height: int,
+               max_px: int | None = None) -> int:
+    """Pixels of the silhouette of these faces that fall outside the width x height image: the
+    silhouette rasterised over its own bounds (`points`, as in `raster_window`), in steps of
+    s x s image pixels where those bounds hold more than `max_px` pixels (default
+    FULL_SILHOUETTE_MAX_IMAGES images), each coarse pixel counting its image pixels outside."""
+    if not len(faces) or not len(points):
+        return 0
+    lo = np.floor(points.min(axis=0)).astype(int) - 1
+    hi = np.ceil(points.max(axis=0)).astype(int) + 2
+    if lo[0] >= 0 and lo[1] >= 0 and hi[0] <= width and hi[1] <= height:
+        return 0  # bounds inside the image: nothing outside
+    limit = max_px if max_px is not None else FULL_SILHOUETTE_MAX_IMAGES * width * height
+    span = (hi - lo).astype(float)
+    step = max(1, int(np.ceil(np.sqrt(span[0] * span[1] / limit))))
+    lo = (lo // step) * step  # coarse pixels aligned with the image's pixels
+    n = (hi - lo + step - 1) // step
+    uv_step = uv if step == 1 else (uv + 0.5) / step - 0.5  # coarse pixel g spans image pixels [g * step, (g + 1) * step)
+    raster = rasterize(uv_step, faces, int(n[0]), int(n[1]), (int(lo[0] // step), int(lo[1] // step)))
+    start_x, start_y = lo[0] + step * np.arange(n[0]), lo[1] + step * np.arange(n[1])
+    in_x = np.clip(np.minimum(start_x + step, width) - np.maximum(start_x, 0), 0, None)  # image columns per coarse column
+    in_y = np.clip(np.minimum(start_y + step, height) - np.maximum(start_y, 0), 0, None)
+    cols, rows = np.flatnonzero(in_x), np.flatnonzero(in_y)  # the coarse pixels over the image
+    inside = 0
+    if len(cols) and len(rows):
+        over = raster[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].astype(np.int64)
+        inside = int(in_y[rows[0]:rows[-1] + 1] @ over @ in_x[cols[0]:cols[-1] + 1])
+    return step * step * int(np.count_nonzero(raster)) - inside
 
 
 def project_mesh(vertices: np.ndarray, faces: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, near: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -141,17 +194,23 @@ def label_object(
     box_a = amodal_box(uv_front, width, height)
     visible = seg == body
     n_vis = int(visible.sum())
-    occluded = 0
+    occluded = inside = 0
     window = raster_window(r_all, r_faces, width, height, OCCLUSION_ERODE_PX, r_front) if box_a is not None else None
     if window is not None:
         x0, y0, x1, y1 = window
         raster = rasterize(r_all, r_faces, x1 - x0, y1 - y0, (x0, y0))
+        inside = int(raster.sum())
         kernel = np.ones((2 * OCCLUSION_ERODE_PX + 1,) * 2, np.uint8)
         core = cv2.erode(raster.astype(np.uint8), kernel).astype(bool)
         s = seg[y0:y1, x0:x1]
         occluded = int((core & (s >= 0) & (s != body)).sum())
     total = n_vis + occluded
     fract = n_vis / total if total else 0.0
+    # truncation from the silhouette alone (occluders leave it as it is); px_count_full adds the
+    # pixels outside to those counted inside, so that it holds every visible pixel
+    outside = outside_px(r_all, r_faces, r_front, width, height)
+    full = total + outside
+    truncation = outside / (inside + outside) if inside + outside else (0.0 if box_a is not None else 1.0)
     return ObjectViewLabel(
         instance_id=instance_id,
         class_name=class_name,
@@ -165,6 +224,10 @@ def label_object(
         t_cam_obj_mm=T_cam_obj[:3, 3] * 1000.0,
         low_visibility=bool(fract < min_visible_fraction or n_vis < min_visible_px),
         in_view=box_a is not None,
+        amodal_box_unclipped=unclipped_box(uv_front),
+        px_count_full=full,
+        truncation=float(truncation),
+        visib_fract_full=n_vis / full if full else 0.0,
     )
 
 

@@ -46,9 +46,11 @@ def label_to_proto(label: ObjectViewLabel) -> pbm.ObjectLabel:
         visib_fract=label.visib_fract, px_count_visib=label.px_count_visib, px_count_all=label.px_count_all,
         R_cam_obj=label.R_cam_obj.reshape(-1).tolist(), t_cam_obj_mm=label.t_cam_obj_mm.tolist(),
         low_visibility=label.low_visibility, in_view=label.in_view,
+        px_count_full=label.px_count_full, truncation=label.truncation, visib_fract_full=label.visib_fract_full,
     )
     _box(msg.amodal_box, label.amodal_box)
     _box(msg.visible_box, label.visible_box)
+    _box(msg.amodal_box_unclipped, label.amodal_box_unclipped)
     return msg
 
 

@@ -49,6 +49,8 @@ def test_bop_import_round_trip(shared_data, lmo_run):
             x, y, w, h = inf["bbox_obj"]
             if w > 0:
                 assert (o.amodal_box.x1, o.amodal_box.y1, o.amodal_box.x2, o.amodal_box.y2) == (x, y, x + w, y + h)
+                b = o.amodal_box_unclipped  # BOP's bbox_obj is the unclipped box; truncation unknown
+                assert (b.x1, b.y1, b.x2, b.y2) == (x, y, x + w, y + h) and o.px_count_full == 0
             assert o.in_view == (w > 0)
             np.testing.assert_allclose(o.t_cam_obj_mm, g["cam_t_m2c"])
             np.testing.assert_allclose(o.R_cam_obj, g["cam_R_m2c"])

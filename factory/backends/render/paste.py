@@ -80,11 +80,13 @@ def render_pasted(cfg: SceneConfig, index: int, renderer: Renderer) -> pbm.Rende
             o = labels.objects.add(instance_id=j + 1, class_name=spec.class_name, class_id=cfg.class_id(spec.class_name),
                                    px_count_visib=int(sel.sum()), px_count_all=total,
                                    visib_fract=float(sel.sum()) / max(1, total), in_view=True,
-                                   low_visibility=float(sel.sum()) / max(1, total) < cfg.scene.min_visible_fraction)
+                                   low_visibility=float(sel.sum()) / max(1, total) < cfg.scene.min_visible_fraction,
+                                   px_count_full=total, visib_fract_full=float(sel.sum()) / max(1, total))  # pasted whole: never truncated
             b = mask_box(sel)
             if b is not None:
                 o.visible_box.x1, o.visible_box.y1, o.visible_box.x2, o.visible_box.y2 = b
                 o.amodal_box.CopyFrom(o.visible_box)
+                o.amodal_box_unclipped.CopyFrom(o.visible_box)
         out.views.add(view_index=vi, rgb_png=encode_png(img), depth_mm=np.zeros(inst.shape, "<u2").tobytes(),
                       mask=inst.astype("<u2").tobytes(), labels=labels)
     return out

@@ -1,0 +1,52 @@
+"""Truncation through the real renderer: the duck rendered half out of frame, against the same
+camera with an image three times as wide (the same rays, the original image its middle third),
+where the whole silhouette is in view and the renderer's own mask counts it."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from conftest import table_config
+
+from factory.geometry.camera import Intrinsics
+from factory.geometry.transforms import make_transform
+from factory.scene.load import parse_config
+from factory.scene.meshes import prepare_asset
+from factory.scene.state import PlacedObject
+
+W, H, F = 200, 150, 220.0
+DOWN = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # an OpenCV camera looking down the world's -z
+
+
+def test_the_truncation_of_a_rendered_object_is_the_share_a_wider_image_shows_outside(renderer) -> None:  # type: ignore[no-untyped-def]
+    cfg = parse_config(table_config(objects=[{"builtin": "duck"}], scene={"objects": [1, 1]},
+                                    camera={"fx": F, "fy": F, "cx": (W - 1) / 2, "cy": (H - 1) / 2, "width": W, "height": H,
+                                            "near": 0.05, "far": 3.0}))
+    spec = cfg.objects[0]
+    v = prepare_asset(spec).vertices
+    centre = (v.min(axis=0) + v.max(axis=0)) / 2
+    obj = PlacedObject(1, spec.name, spec.class_name, cfg.class_id(spec.class_name), make_transform(np.eye(3), -centre))
+    d = 0.5
+    cam_x = -(W - 0.5 - cfg.intrinsics.cx) * d / F  # the object's centre on the right border
+    T_world_cam = make_transform(DOWN, np.array([cam_x, 0.0, d]))
+    (narrow,) = renderer.render_scene(cfg, 0, (obj,), camera_poses=[T_world_cam], with_surface=False)
+    i = cfg.intrinsics
+    wide_cfg = replace(cfg, intrinsics=Intrinsics(i.fx, i.fy, i.cx + W, i.cy, 3 * W, H, i.near, i.far))
+    (wide,) = renderer.render_scene(wide_cfg, 0, (obj,), camera_poses=[T_world_cam], with_surface=False)
+    (a,), (b,) = narrow.labels, wide.labels
+
+    silhouette = wide.mask == 1  # the renderer's whole silhouette
+    n_all, n_middle = int(silhouette.sum()), int(silhouette[:, W:2 * W].sum())
+    assert n_all > 300 and 0.3 < 1 - n_middle / n_all < 0.7  # about half out of the narrow image
+    assert b.truncation == 0.0 and b.amodal_box_unclipped == b.amodal_box  # the wide image holds it all
+
+    assert a.in_view and a.visib_fract == 1.0  # nothing occludes it
+    assert a.truncation == pytest.approx(1 - n_middle / n_all, abs=0.03)  # the model's raster against the renderer's mask
+    assert a.px_count_full == pytest.approx(n_all, rel=0.05)
+    assert a.px_count_all == a.px_count_visib == pytest.approx(n_middle, rel=0.01)  # the same rays, to a few edge pixels
+    assert a.visib_fract_full == pytest.approx(n_middle / n_all, abs=0.03)
+    assert a.amodal_box is not None and a.amodal_box[2] == W  # clipped, as every consumer uses it
+    assert a.amodal_box_unclipped is not None and b.amodal_box is not None
+    np.testing.assert_allclose(np.add(a.amodal_box_unclipped, (W, 0, W, 0)), b.amodal_box, atol=1e-6)
