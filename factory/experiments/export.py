@@ -1,4 +1,6 @@
-"""Exports of a run: a COCO detection dataset (images + visible boxes + RLE masks)."""
+"""Exports of a run: a COCO detection dataset (images + visible boxes + RLE masks), with what
+the labels know beyond COCO as extra fields: each image's camera, each annotation's 6D pose,
+unclipped amodal box (BOP's `bbox_obj`), visible fraction and truncation."""
 
 from __future__ import annotations
 
@@ -9,7 +11,39 @@ from typing import Any
 import numpy as np
 
 from factory.store.dataset import read_views
+from factory.store.messages import label_pose
 from factory.store.reader import read_metadata
+from schemas import physim_pb2 as pbm
+
+SUPERCATEGORY = "object"
+
+
+def _xywh(b: pbm.Box2D) -> list[float]:
+    return [b.x1, b.y1, b.x2 - b.x1, b.y2 - b.y1]
+
+
+def _camera(lab: pbm.ViewLabels) -> dict[str, Any] | None:
+    """The view's pinhole intrinsics (OpenCV, pixels) and camera pose (metres, T_world_cam)."""
+    if len(lab.K) != 9:
+        return None
+    K = np.asarray(lab.K, float).reshape(3, 3)
+    cam: dict[str, Any] = {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]), "width": lab.width,
+                           "height": lab.height, "K": K.tolist()}
+    if len(lab.T_world_cam) == 16:
+        cam["T_world_cam"] = np.asarray(lab.T_world_cam, float).reshape(4, 4).tolist()
+    return cam
+
+
+def _extra_fields(o: pbm.ObjectLabel) -> dict[str, Any]:
+    """Beyond COCO: pose (camera frame, metres), amodal boxes, visibility and truncation; None
+    where the label does not know (imported and auto labels record no truncation)."""
+    T = label_pose(o)
+    known = o.px_count_full > 0
+    return {"visib_fract": o.visib_fract,
+            "bbox_obj": _xywh(o.amodal_box_unclipped) if o.HasField("amodal_box_unclipped") else None,
+            "truncation": o.truncation if known else None, "visib_fract_full": o.visib_fract_full if known else None,
+            "px_count_visib": o.px_count_visib, "px_count_all": o.px_count_all, "px_count_full": o.px_count_full if known else None,
+            "pose": None if T is None else {"R_cam_obj": T[:3, :3].tolist(), "t_cam_obj_m": T[:3, 3].tolist()}}
 
 
 def export_coco(run: Path, out: Path, *, min_visib_fract: float = 0.0) -> dict[str, Any]:
@@ -27,8 +61,8 @@ def export_coco(run: Path, out: Path, *, min_visib_fract: float = 0.0) -> dict[s
         lab = v.labels
         file_name = f"scene{scene:06d}_view{view:02d}.png"
         (images_dir / file_name).write_bytes(v.rgb_png)
-        images.append({"id": image_id, "file_name": f"images/{file_name}", "width": lab.width, "height": lab.height,
-                       "scene": scene, "view": view, "source": lab.source or "synthetic"})
+        images.append({"id": image_id, "file_name": file_name, "width": lab.width, "height": lab.height,  # in images/
+                       "scene": scene, "view": view, "source": lab.source or "synthetic", "camera": _camera(lab)})
         mask = np.frombuffer(v.mask, "<u2").reshape(lab.height, lab.width)
         for o in lab.objects:
             if o.px_count_visib == 0 or o.visib_fract < min_visib_fract:
@@ -37,8 +71,7 @@ def export_coco(run: Path, out: Path, *, min_visib_fract: float = 0.0) -> dict[s
                 names.append(o.class_name)
             b = o.visible_box
             ann = {"id": len(annotations) + 1, "image_id": image_id, "category_id": names.index(o.class_name) + 1,
-                   "bbox": [b.x1, b.y1, b.x2 - b.x1, b.y2 - b.y1], "area": float((b.x2 - b.x1) * (b.y2 - b.y1)),
-                   "iscrowd": 0, "visib_fract": o.visib_fract}
+                   "bbox": _xywh(b), "area": float((b.x2 - b.x1) * (b.y2 - b.y1)), "iscrowd": 0, **_extra_fields(o)}
             inst = mask == o.instance_id
             if inst.any():
                 rle = mask_utils.encode(np.asfortranarray(inst.astype(np.uint8)))
@@ -46,6 +79,7 @@ def export_coco(run: Path, out: Path, *, min_visib_fract: float = 0.0) -> dict[s
                 ann["area"] = float(inst.sum())
             annotations.append(ann)
     doc = {"info": {"description": f"physim factory export of {run.name}"}, "images": images, "annotations": annotations,
-           "categories": [{"id": i + 1, "name": n} for i, n in enumerate(names)]}
+           "categories": [{"id": i + 1, "name": n, "supercategory": SUPERCATEGORY} for i, n in enumerate(names)]}
     (out / "annotations.json").write_text(json.dumps(doc))
-    return {"images": len(images), "annotations": len(annotations), "categories": len(names), "path": str(out / "annotations.json")}
+    return {"images": len(images), "annotations": len(annotations), "categories": len(names), "path": str(out / "annotations.json"),
+            "images_dir": str(images_dir)}

@@ -93,7 +93,7 @@ def test_coco_export_loads_in_pycocotools(runs, tmp_path):
         assert got == want
         for a in anns:
             m = coco.annToMask(a)
-            assert m.sum() == a["area"] and (tmp_path / "coco" / img["file_name"]).is_file()
+            assert m.sum() == a["area"] and (tmp_path / "coco" / "images" / img["file_name"]).is_file()
 
 
 def test_train_worker_reads_through_the_store_api(runs, tmp_path):
