@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -20,6 +20,9 @@ from factory.scene.spec import SceneConfig
 from factory.store.channels import view_topics
 from factory.store.layout import SECOND, scene_log_time_ns, scene_of
 from schemas import physim_pb2 as pbm
+
+if TYPE_CHECKING:
+    from factory.sheet import DrawBox, LegendEntry
 
 BOX_SOURCES = ("gt", "model")
 
@@ -204,26 +207,59 @@ def _xyxy(b: pbm.Box2D) -> tuple[float, float, float, float]:
     return (b.x1, b.y1, b.x2, b.y2)
 
 
-def label_sheet_png(capture: Path, labelled: Path, path: Path, scene: int | None = None, max_views: int = 16) -> Path:
+CAPTURE_BOX_COLOR = (40, 220, 40)
+UNMODELLED_BOX_COLOR = (185, 185, 185)
+
+
+def label_sheet_boxes(auto: pbm.ViewLabels, real: pbm.ViewLabels | None, modelled: set[str]) -> list[DrawBox]:
+    """One view's boxes for labels.png: the capture's own boxes dashed (green, or grey and
+    captioned "not modelled" for a class without a model: it never gets a label), then the auto
+    labels' solid boxes captioned with class and visible fraction."""
+    from factory.sheet import DrawBox, color_for
+
+    bs = [DrawBox(_xyxy(o.visible_box), "" if o.class_name in modelled else f"{o.class_name[:14]}: not modelled",
+                  CAPTURE_BOX_COLOR if o.class_name in modelled else UNMODELLED_BOX_COLOR, dashed=True)
+          for o in (real.objects if real else []) if o.px_count_visib > 0]
+    bs += [DrawBox(_xyxy(o.visible_box), f"{o.class_name[:14]} {o.visib_fract:.2f}", color_for(o.instance_id))
+           for o in auto.objects if o.px_count_visib > 0]
+    return bs
+
+
+def label_sheet_legend(unmodelled: bool) -> list[LegendEntry]:
+    from factory.sheet import LegendEntry, color_for
+
+    legend = [LegendEntry("auto label (a colour per object, its mask tinted): class, visible fraction", color_for(1)),
+              LegendEntry("the capture's own box of a modelled object", CAPTURE_BOX_COLOR, dashed=True)]
+    if unmodelled:
+        legend.append(LegendEntry("the capture's own box of an object with no model (never labelled)", UNMODELLED_BOX_COLOR, dashed=True))
+    return legend
+
+
+def label_sheet_png(capture: Path, labelled: Path, path: Path, scene: int | None = None, max_views: int = 16,
+                    class_names: list[str] | None = None) -> Path:
     """The projected auto labels (tinted masks, solid boxes) over the real images, with the
-    capture's ground-truth boxes dashed."""
-    from factory.sheet import DrawBox, color_for, label_sheet, write_png
+    capture's ground-truth boxes dashed and a legend. `class_names`: the modelled classes (by
+    default the labelled run's)."""
+    from factory.sheet import label_sheet, write_png
     from factory.store.dataset import read_views
     from factory.store.messages import decode_rgb
+    from factory.store.reader import read_metadata
 
+    if class_names is None:
+        class_names = json.loads(read_metadata(labelled).get("physim.run", {}).get("class_names", "[]"))
     real = read_views(capture, scene)
     auto = read_views(labelled, scene)
     rgbs, masks, boxes, titles = [], [], [], []
+    modelled = set(class_names) or {o.class_name for v in real.values() for o in v.labels.objects}  # unknown: all
+    unmodelled = False
     for key in sorted(auto)[:max_views]:
         a, r = auto[key], real.get(key)
         w, h = a.labels.width, a.labels.height
         rgbs.append(decode_rgb(a.rgb_png))
         masks.append(np.frombuffer(a.mask, "<u2").reshape(h, w))
-        bs = [DrawBox(_xyxy(o.visible_box), "", (40, 220, 40), dashed=True) for o in (r.labels.objects if r else []) if o.px_count_visib > 0]
-        bs += [DrawBox(_xyxy(o.visible_box), f"{o.class_name[:14]} {o.visib_fract:.2f}", color_for(o.instance_id))
-               for o in a.labels.objects if o.px_count_visib > 0]
-        boxes.append(bs)
+        boxes.append(label_sheet_boxes(a.labels, r.labels if r else None, modelled))
+        unmodelled |= any(o.class_name not in modelled and o.px_count_visib > 0 for o in (r.labels.objects if r else []))
         titles.append(f"scene {key[0]} view {key[1]}: {sum(1 for o in a.labels.objects if o.px_count_visib > 0)} auto labels")
     if not rgbs:
         raise ConfigError(str(labelled), "views", "no labelled views to draw")
-    return write_png(path, label_sheet(rgbs, masks, boxes, titles))
+    return write_png(path, label_sheet(rgbs, masks, boxes, titles, legend=label_sheet_legend(unmodelled)))
