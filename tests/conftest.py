@@ -40,30 +40,39 @@ def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config
     items.sort(key=rank)  # stable: within a module, and among the rest, the order stays as written
 
 
-def pytest_xdist_make_scheduler(config: pytest.Config, log: Any) -> Any:
-    if config.getvalue("dist") != "loadscope":
-        return None
-    from xdist.scheduler.loadscope import LoadScopeScheduling
+class _LongFirst:
+    """The xdist hook, registered only where xdist is loaded (`-p no:xdist` would call it unknown)."""
 
-    class LongFirstScheduling(LoadScopeScheduling):
-        """loadscope in collection order, a module handed out only when a process has one test left
-        (a process needs its next test before it starts the current one)."""
+    @staticmethod
+    def pytest_xdist_make_scheduler(config: pytest.Config, log: Any) -> Any:
+        if config.getvalue("dist") != "loadscope":
+            return None
+        from xdist.scheduler.loadscope import LoadScopeScheduling
 
-        def __init__(self, config: pytest.Config, log: Any = None) -> None:
-            config.option.loadscopereorder = False
-            super().__init__(config, log)
+        class LongFirstScheduling(LoadScopeScheduling):
+            """loadscope in collection order, a module handed out only when a process has one test
+            left (a process needs its next test before it starts the current one)."""
 
-        def _reschedule(self, node: Any) -> None:
-            if node.shutting_down or node not in self.registered_collections:
-                return
-            if not self.workqueue:
-                node.shutdown()
-                return
-            if self._pending_of(self.assigned_work[node]) > 1:
-                return
-            self._assign_work_unit(node)
+            def __init__(self, config: pytest.Config, log: Any = None) -> None:
+                config.option.loadscopereorder = False
+                super().__init__(config, log)
 
-    return LongFirstScheduling(config, log)
+            def _reschedule(self, node: Any) -> None:
+                if node.shutting_down or node not in self.registered_collections:
+                    return
+                if not self.workqueue:
+                    node.shutdown()
+                    return
+                if self._pending_of(self.assigned_work[node]) > 1:
+                    return
+                self._assign_work_unit(node)
+
+        return LongFirstScheduling(config, log)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if config.pluginmanager.hasplugin("xdist"):
+        config.pluginmanager.register(_LongFirst(), "long-first-scheduling")
 
 
 @pytest.hookimpl(wrapper=True)
