@@ -4,17 +4,95 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 
 from factory.errors import FactoryError
 
-console = Console(stderr=True)
+# Off a terminal (a pipe, a log file, CI) nothing is wrapped at 80 columns nor cut to fit: a
+# table row or a path stays one line to grep and copy.
+console = Console(stderr=True, width=None if sys.stderr.isatty() else 10_000)
 
 ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")  # factory.backends.detector.model.ARCHS, without importing torch
+REGISTER_METHODS = ("pca-icp", "ransac-fpfh-icp", "fgr-icp", "lcp-hypotheses")  # factory.geometry.registration.METHODS
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """--help shows each option's default, unless it has none worth saying (None, False, an
+    empty list or text) or the help already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if ("default" in text or action.default is None or action.default is False or action.default in ("", [], argparse.SUPPRESS)
+                or not action.option_strings):
+            return text
+        return super()._get_help_string(action) or text
+
+
+def tidy(value: Any) -> Any:
+    """A result as people and JSON parsers want it: floats rounded to 3 decimals (3 significant
+    digits below 0.1), NaN and infinities as null (strict JSON, e.g. jq)."""
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return None
+        return value if value == 0 else round(value, max(3, 2 - math.floor(math.log10(abs(value)))))
+    if isinstance(value, dict):
+        return {k: tidy(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [tidy(v) for v in value]
+    return value
+
+
+def print_json(result: Any, *, rounded: bool = True) -> None:
+    """A command's result: one JSON line on stdout, the only thing a command writes there;
+    `rounded=False` where it repeats a report file's numbers (evaluate, experiment, label),
+    which it must equal (non-finite numbers are null either way: strict JSON)."""
+    print(json.dumps(tidy(result) if rounded else _finite(result), allow_nan=False), flush=True)
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def print_table(table: Any) -> None:
+    """A rich Table with its title on a line of its own: rich wraps a title to the table's
+    width, which cuts a long run folder's path in two."""
+    if table.title:
+        console.print(f"[bold]{escape(str(table.title))}[/]", soft_wrap=True)
+        table.title = None
+    console.print(table)
+
+
+def plural(n: int, word: str, words: str | None = None) -> str:
+    """`1 scene`, `2 scenes`."""
+    return f"{n} {word if n == 1 else (words or word + 's')}"
+
+
+def log_level(args: argparse.Namespace) -> int:
+    """-q: errors only; default: warnings; -v: info; -vv: debug."""
+    if getattr(args, "quiet", False):
+        return logging.ERROR
+    verbose = getattr(args, "verbose", 0)
+    return (logging.WARNING, logging.INFO)[verbose] if verbose < 2 else logging.DEBUG
+
+
+def verbosity_flags() -> list[str]:
+    """The -q/-v flags that give a child process this process's log level."""
+    level = logging.getLogger().getEffectiveLevel()
+    return ["-q"] if level >= logging.ERROR else [] if level >= logging.WARNING else ["-v"] if level >= logging.INFO else ["-vv"]
 
 
 def at_least(least: int):  # type: ignore[no-untyped-def]
@@ -131,7 +209,9 @@ def progress(coord, workers=None) -> None:  # type: ignore[no-untyped-def]
             time.sleep(0.2)
 
 
-def summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
+def summary(coord, elapsed_s: float, *, already_complete: bool = False) -> dict:  # type: ignore[no-untyped-def]
+    """The run's counts, printed as a table and returned for the JSON result; a run that was
+    complete before this command (a rerun) says so instead of timing nothing."""
     from factory.store.dataset import summarize
 
     st = coord.status()
@@ -145,13 +225,21 @@ def summary(coord, elapsed_s: float) -> dict:  # type: ignore[no-untyped-def]
         "objects": summ["settled_objects"], "solved_cameras": summ["solved_cameras"],
         "reference_matches": summ["reference_matches"], "visib_fract_histogram": summ["visib_fract_histogram"],
         "mean_visib_fract": round(summ["mean_visib_fract"], 3), "settle_steps": summ["settle_steps"],
+        "already_complete": already_complete,
     }
-    from rich.table import Table
+    if already_complete:
+        out["images_per_s"] = None  # nothing was made now
+        console.print(f"run [bold]{coord.run}[/] is already complete: {plural(out['scenes'], 'scene')}, "
+                      f"{plural(out['images'], 'image')}, {plural(out['labels'], 'label')}, "
+                      f"{plural(out['failures'], 'failed job')} in {coord.folder}; nothing to do "
+                      "(another --out or run name makes a new run)")
+    else:
+        from rich.table import Table
 
-    t = Table(title=f"run {coord.run}")
-    for k in ("scenes", "images", "labels", "failures", "elapsed_s", "images_per_s"):
-        t.add_row(k, str(out[k]))
-    console.print(t)
+        t = Table(title=f"run {coord.run}")
+        for k in ("scenes", "images", "labels", "failures", "elapsed_s", "images_per_s"):
+            t.add_row(k, str(tidy(out[k])))
+        print_table(t)
     if st["cancelled"]:
         console.print(f"[red]run {coord.run} was {st['cancelled']}[/]")
     for f in st["failures"][:10]:
@@ -169,9 +257,14 @@ def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] =
 
     workers = []
     t0 = time.time()
+    if coord.is_done():  # a rerun of a finished run: nothing to serve
+        try:
+            return summary(coord, 0.0, already_complete=True)
+        finally:
+            coord.close()
     with coord:
-        cmd = [sys.executable, "-m", "factory.cli", "worker", "--connect", endpoint, "--kinds", ",".join(coord.pipeline.kinds),
-               "--exit-when-done", "--run", coord.run, *worker_args]
+        cmd = [sys.executable, "-m", "factory.cli", *verbosity_flags(), "worker", "--connect", endpoint,
+               "--kinds", ",".join(coord.pipeline.kinds), "--exit-when-done", "--run", coord.run, *worker_args]
         for i in range(n_workers):
             workers.append(subprocess.Popen(cmd + ["--id", f"local-{coord.run}-{i}"], stdin=subprocess.DEVNULL))
         try:

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from factory.cli.common import console, run_folder
+from factory.cli.common import console, plural, print_json, print_table, run_folder
 from factory.errors import FactoryError
 
 
@@ -17,8 +16,8 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     with console.status(f"simulating and rendering scene {args.scene} of {cfg.name}"):
         info = preview(cfg, Path(args.out), args.scene)
-    console.print(f"[green]wrote[/] {args.out}: {info['objects']} objects, {info['views']} views ({info['renderer']})")
-    print(json.dumps(info))
+    console.print(f"[green]wrote[/] {args.out}: {plural(info['objects'], 'object')}, {plural(info['views'], 'view')} ({info['renderer']})")
+    print_json(info)
     return 0
 
 
@@ -28,16 +27,22 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     from factory.store.dataset import summarize
 
     summ = summarize(run_folder(args.dir))
-    t = Table(title=f"{summ['folder']}: {len(summ['shards'])} shards")
+    t = Table(title=f"{summ['folder']}: {plural(len(summ['shards']), 'shard')}")
     t.add_column("channel")
     t.add_column("schema")
     t.add_column("messages", justify="right")
     for topic, info in summ["channels"].items():
         t.add_row(topic, info["schema"], str(info["messages"]))
-    console.print(t)
+    print_table(t)
     console.print(f"scenes settled {summ['scenes_settled']}, rendered {summ['scenes_rendered']}, images {summ['images']}, "
                   f"mean visible fraction {summ['mean_visib_fract']:.2f}, low-visibility labels {summ['low_visibility_labels']}")
-    console.print(f"images per class: {summ['images_per_class']}")
+    if summ["images_per_class"]:
+        per_class = Table(title="images per class")
+        for col in ("class", "images", "labels"):
+            per_class.add_column(col, justify="left" if col == "class" else "right")
+        for name, n in summ["images_per_class"].items():
+            per_class.add_row(name, str(n), str(summ["instances_per_class"].get(name, 0)))
+        print_table(per_class)
     st = summ["settle_steps"]
     if st["scenes"]:
         console.print(f"physics steps per scene: median {st['median']:.0f}, p90 {st['p90']:.0f}, max {st['max']}; "
@@ -46,7 +51,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     for f in summ["failed_jobs"]:
         console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {(f['error'] or '').strip()}")
     if args.json:
-        print(json.dumps(summ))
+        print_json(summ)
     return 0
 
 
@@ -65,7 +70,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
         images.append(draw_boxes(decode_rgb(view.rgb_png), boxes))
         titles.append(f"scene {scene} view {v}")
     write_png(args.out, contact_sheet(images, titles))
-    console.print(f"[green]wrote[/] {args.out} ({len(images)} views)")
+    console.print(f"[green]wrote[/] {args.out} ({plural(len(images), 'view')})")
     return 0
 
 
@@ -83,9 +88,10 @@ def _cmd_import(args: argparse.Namespace) -> int:
         rep = import_bop(scene_dir, Path(args.out), frames=args.frames)
     else:
         rep = import_apc(src, Path(args.out))
-    console.print(f"[green]imported[/] {rep.views} views of {rep.scenes} scenes, {rep.objects} labels, classes {rep.class_names} -> {rep.folder}")
-    print(json.dumps({"folder": str(rep.folder), "scenes": rep.scenes, "views": rep.views, "objects": rep.objects,
-                      "class_names": rep.class_names}))
+    console.print(f"[green]imported[/] {plural(rep.views, 'view')} of {plural(rep.scenes, 'scene')}, {plural(rep.objects, 'label')}, "
+                  f"classes {', '.join(rep.class_names)} -> {rep.folder}")
+    print_json({"folder": str(rep.folder), "scenes": rep.scenes, "views": rep.views, "objects": rep.objects,
+                "class_names": rep.class_names})
     return 0
 
 
@@ -93,36 +99,36 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from factory.experiments.export import export_coco
 
     res = export_coco(run_folder(args.run), Path(args.out))
-    console.print(f"[green]exported[/] {res['images']} images, {res['annotations']} annotations -> {res['path']}")
-    print(json.dumps(res))
+    console.print(f"[green]exported[/] {plural(res['images'], 'image')}, {plural(res['annotations'], 'annotation')} -> {res['path']}")
+    print_json(res)
     return 0
 
 
 def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     """Add the subparsers of preview, inspect, import, export, show."""
     pv = sub.add_parser("preview", help="simulate and render one scene, write a contact sheet")
-    pv.add_argument("--config", required=True)
-    pv.add_argument("--out", default="preview.png")
-    pv.add_argument("--scene", type=int, default=0)
+    pv.add_argument("--config", required=True, help="scene configuration (TOML)")
+    pv.add_argument("--out", default="preview.png", help="the contact sheet (PNG) to write")
+    pv.add_argument("--scene", type=int, default=0, help="which scene of the run to simulate (its seed comes from the index)")
     pv.set_defaults(func=_cmd_preview)
     ins = sub.add_parser("inspect", help="channels, counts, classes, label statistics, failures of a run")
-    ins.add_argument("dir")
+    ins.add_argument("dir", help="a run folder, or a folder holding exactly one run")
     ins.add_argument("--json", action="store_true", help="then the summary as one JSON line")
     ins.set_defaults(func=_cmd_inspect)
     im = sub.add_parser("import", help="real data into the MCAP layout (source=real)")
-    im.add_argument("format", choices=["bop", "apc"])
-    im.add_argument("dir")
+    im.add_argument("format", choices=["bop", "apc"], help="bop: a BOP dataset scene; apc: an APC Shelf&Tote scene folder")
+    im.add_argument("dir", help="the BOP dataset root (with --scene) or scene folder, or the APC scene folder")
     im.add_argument("--scene", default="", help="BOP scene id, e.g. 000002")
     im.add_argument("--out", required=True, help="run folder to create")
     im.add_argument("--frames", type=int, default=None, help="bop: only the first N frames of the scene")
     im.set_defaults(func=_cmd_import)
-    ex = sub.add_parser("export", help="export a run")
-    ex.add_argument("format", choices=["coco"])
-    ex.add_argument("run")
-    ex.add_argument("out")
+    ex = sub.add_parser("export", help="a run as another dataset format (COCO detection)")
+    ex.add_argument("format", choices=["coco"], help="coco: a COCO detection dataset (annotations JSON and images)")
+    ex.add_argument("run", help="the run folder to export")
+    ex.add_argument("out", help="the folder to write the dataset to")
     ex.set_defaults(func=_cmd_export)
     sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
-    sh.add_argument("dir")
-    sh.add_argument("--scene", type=int, default=0)
-    sh.add_argument("--out", default="sheet.png")
+    sh.add_argument("dir", help="a run folder, or a folder holding exactly one run")
+    sh.add_argument("--scene", type=int, default=0, help="the scene index")
+    sh.add_argument("--out", default="sheet.png", help="the contact sheet (PNG) to write")
     sh.set_defaults(func=_cmd_show)

@@ -13,6 +13,7 @@ from factory.cli.common import (
     console,
     free_port,
     local_worker_args,
+    print_json,
     register_params,
     run_folder,
     security_opts,
@@ -60,7 +61,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
                         evaluate_only=args.evaluate_only,
                         progress=lambda m: console.print(f"[bold]table1[/]: {m}"))
     console.print((Path(args.out) / "table1.md").read_text())
-    print(json.dumps(report))
+    print_json(report, rounded=False)
     return 0
 
 
@@ -92,17 +93,18 @@ def _cmd_table3(args: argparse.Namespace, cfg, real: Path) -> int:  # type: igno
         sym = bop_symmetries(Path(args.symmetries), LM_NAMES)
     report = run_table3(captures, methods, params, Path(args.out), detector_boxes=detector, symmetries=sym)
     console.print((Path(args.out) / "table3.md").read_text())
-    print(json.dumps(report["rows"]))
+    print_json(report["rows"], rounded=False)
     return 0
 
 
 def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     """Add the subparsers of experiment (table1, table3)."""
     xp = sub.add_parser("experiment", help="the paper's Table I (generators) or Table III (pose labelling) comparison")
-    xp.add_argument("name", choices=["table1", "table3"])
+    xp.add_argument("name", choices=["table1", "table3"], help="table1: generators compared; table3: segmentation source x registration")
     xp.add_argument("--config", required=True, help="scene configuration whose classes match the real run (examples/lmo.toml)")
     xp.add_argument("--real", required=True, help="imported real run to evaluate on")
-    xp.add_argument("--budget", default="smoke", choices=["smoke", "small", "cpu", "full"])
+    xp.add_argument("--budget", default="smoke", choices=["smoke", "small", "cpu", "full"],
+                    help="table1: scenes and training steps per training set (smoke: minutes on a CPU)")
     xp.add_argument("--workers", type=at_least(0), default=2, help="local worker processes per training set (0: remote workers only)")
     xp.add_argument("--listen", action="append", default=None,
                     help="coordinator endpoint for workers on other machines (default: a loopback port)")
@@ -114,9 +116,9 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     xp.add_argument("--symmetries", help="table3: BOP models_info.json (errors modulo the objects' symmetries)")
     xp.add_argument("--param", action="append", default=[], help="table3: register parameter KEY=VALUE")
     xp.add_argument("--background", default="", help="table3: scan of the empty surface (PLY)")
-    xp.add_argument("--arch", default=None, choices=list(ARCHS))
-    xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"])
-    xp.add_argument("--score-threshold", type=float, default=0.5)
+    xp.add_argument("--arch", default=None, choices=list(ARCHS), help="table1: the detectors' backbone (default: the budget's)")
+    xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"], help="table1: backbone weights")
+    xp.add_argument("--score-threshold", type=float, default=0.5, help="detections scored below this are dropped")
     xp.add_argument("--white-balance", type=float, default=0.0, help="table1: white-balance augmentation probability")
     xp.add_argument("--tta", default="flip", choices=["none", "flip"],
                     help="table1: test-time augmentation of the evaluation (flip: the mirrored image too, fused; default)")
@@ -127,5 +129,5 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
                                         "for a real run without poses, a `factory label` run of it)")
     xp.add_argument("--scenes", type=at_least(1), help="override the budget's scenes per training set")
     xp.add_argument("--steps", type=at_least(1), help="override the budget's training steps")
-    xp.add_argument("--out", default="runs/experiment")
+    xp.add_argument("--out", default="runs/experiment", help="folder of the training sets, detectors and the table")
     xp.set_defaults(func=_cmd_experiment)

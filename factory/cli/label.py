@@ -7,11 +7,14 @@ import json
 from pathlib import Path
 
 from factory.cli.common import (
+    REGISTER_METHODS,
     at_least,
     check_listen,
     console,
     free_port,
     local_worker_args,
+    print_json,
+    print_table,
     register_params,
     run_folder,
     security_opts,
@@ -64,12 +67,12 @@ def _cmd_label(args: argparse.Namespace) -> int:
         t.add_row(str(o["scene"]), o["class"], "[green]accepted[/]" if o["accepted"] else f"[red]{o['reason']}[/]", f"{o['lcp']:.2f}",
                   f"{o['rmse_mm']:.1f}", f"{o['box_agreement']:.2f}", f"{o['depth_violation']:.2f}", f"{o['surface_agreement']:.2f}", str(o["views_with_box"]),
                   str(o["cloud_points"]), f"{o['seconds']:.2f}")
-    console.print(t)
+    print_table(t)
     if report["pairs"]:
         console.print(f"projected visible boxes vs the capture's boxes: IoU > 0.5 in {report['iou_over_0.5']}/{report['pairs']} "
                       f"(object, view) pairs ({report['share']:.0%}); {report['false_labels']} labels of objects the capture does not show")
     console.print(f"wrote {out} and {sheet}")
-    print(json.dumps({"summary": summary, **{k: v for k, v in report.items() if k != "pair_ious"}}))
+    print_json({"summary": summary, **{k: v for k, v in report.items() if k != "pair_ious"}}, rounded=False)
     return 0 if summary["failures"] == 0 else 1
 
 
@@ -79,13 +82,13 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     lb.add_argument("--on", required=True, help="capture run folder (factory import apc|bop, or a reality run)")
     lb.add_argument("--config", required=True, help="configuration naming the object models and the resting surface")
     lb.add_argument("--boxes", default="gt", help="gt (the capture's visible boxes) or model:TRAIN_RUN (a trained detector)")
-    lb.add_argument("--method", default="lcp-hypotheses", choices=["pca-icp", "ransac-fpfh-icp", "fgr-icp", "lcp-hypotheses"])
+    lb.add_argument("--method", default="lcp-hypotheses", choices=REGISTER_METHODS, help="registration method")
     lb.add_argument("--out", required=True, help="the labelled run's folder")
     lb.add_argument("--background", default="", help="scan of the empty surface (PLY), e.g. ../shared/data/apc/bins/binB.ply")
     lb.add_argument("--param", action="append", default=[], help="register parameter KEY=VALUE (voxel_m, min_lcp, crop, ...)")
     lb.add_argument("--workers", type=at_least(0), default=1, help="local register workers (0: remote workers only, with --listen)")
     lb.add_argument("--listen", action="append", default=None, help="coordinator endpoint (default: a loopback port)")
-    lb.add_argument("--lease-s", type=float, default=30.0)
+    lb.add_argument("--lease-s", type=float, default=30.0, help="a job whose lease is not renewed for this long is requeued")
     lb.add_argument("--connect", help="join the zenoh router at this endpoint (workers connected to it do the jobs)")
     lb.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, credentials)")
     security_opts(lb)

@@ -4,16 +4,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 from pathlib import Path
 
 from factory.cli.common import (
+    REGISTER_METHODS,
     at_least,
     check_listen,
     client_session,
     console,
     coordinator_from_args,
     free_port,
+    log_level,
+    plural,
+    print_json,
+    print_table,
     progress,
     security_opts,
     serve_locally,
@@ -33,7 +39,7 @@ def _cmd_up(args: argparse.Namespace) -> int:
         files = write_round_report(report, coord.folder)
         console.print((coord.folder / "selflearn.md").read_text())
         out["self_learn"] = {"rounds": report["rounds"], "files": [str(f) for f in files]}
-    print(json.dumps(out))
+    print_json(out)
     return 0 if out["failures"] == 0 else 1
 
 
@@ -47,7 +53,7 @@ def _cmd_certs(args: argparse.Namespace) -> int:
     console.print(f"  coordinator: factory coordinator --secure {args.folder} --listen tls/0.0.0.0:7447 ...")
     console.print(f"  worker:      factory worker --connect tls/HOST:7447 --zenoh-config {args.folder}/clients/worker.json5")
     console.print(f"  keep {args.folder}/ca.key off every host; give each host only its clients/<user>.json5 and ca.crt")
-    print(json.dumps(info))
+    print_json(info)
     return 0
 
 
@@ -67,7 +73,7 @@ def _cmd_coordinator(args: argparse.Namespace) -> int:
         coord.linger()  # workers still connected hear that the run is done before we go
         while args.keep_serving:
             time.sleep(1)
-    print(json.dumps(out))
+    print_json(out)
     return 0 if out["failures"] == 0 else 1
 
 
@@ -76,6 +82,8 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 
     from factory.queue.worker import Worker
 
+    if not logging.getLogger().handlers:  # a process of `-n N` (spawned): the log level of the command
+        logging.basicConfig(level=log_level(args), format="%(levelname)s %(name)s: %(message)s")
     handlers = dict(h.split("=", 1) for h in args.handler)
     kinds = [k for k in args.kinds.split(",") if k]
     if args.n > 1:
@@ -124,12 +132,13 @@ def _cmd_status(args: argparse.Namespace) -> int:
         console.print(f"[red]no coordinator answered at {args.connect}[/]")
         return 1
     for st in replies:
-        t = Table(title=f"run {st['run']}: {len(st['workers'])} live workers, {st['images']} images, {st['images_per_s']:.2f} images/s")
+        t = Table(title=f"run {st['run']}: {plural(len(st['workers']), 'live worker')}, {plural(st['images'], 'image')}, "
+                        f"{st['images_per_s']:.2f} images/s")
         for col in ("kind", "queued", "leased", "done", "failed"):
             t.add_column(col)
         for kind, c in sorted(st["counts"].items()):
             t.add_row(kind, *(str(c.get(s, 0)) for s in ("queued", "leased", "done", "failed")))
-        console.print(t)
+        print_table(t)
         if st.get("cancelled"):
             console.print(f"[red]run {st['run']} was {st['cancelled']}[/]")
         for f in st["failures"][:10]:
@@ -144,7 +153,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
             console.print(f"[yellow]waiting:[/] {kind} jobs are queued and no live worker serves {kind} "
                           f"(start one: factory worker --connect ... --kinds {kind})")
     if args.json:
-        print(json.dumps(replies))
+        print_json(replies)
     return 0
 
 
@@ -168,7 +177,7 @@ def _cmd_cancel(args: argparse.Namespace) -> int:
             console.print(f"run [bold]{a['run']}[/]: nothing to cancel ({a['reason']})")
         else:
             console.print(f"run [bold]{a['run']}[/] {a['reason']}: {a['cancelled']} unfinished jobs failed")
-    print(json.dumps(answers))
+    print_json(answers)
     return 0
 
 
@@ -181,7 +190,7 @@ def run_opts(sp: argparse.ArgumentParser) -> None:
     sp.add_argument("--scenes", type=at_least(1), help="override num_scenes")
     sp.add_argument("--lease-s", type=float, default=30.0,
                     help="a job whose lease is not renewed for this long is requeued (a dead worker's jobs are requeued at once by liveliness)")
-    sp.add_argument("--max-attempts", type=at_least(1), default=3)
+    sp.add_argument("--max-attempts", type=at_least(1), default=3, help="attempts of a job before it is recorded as failed")
     sp.add_argument("--train-steps", type=at_least(0), default=0, help="then train a detector on the run as a train job")
     sp.add_argument("--pipeline", default="generate", choices=[*GENERATORS, "self-learn"],
                     help="generator: the config as written, or one of Table I's (the run is named <name>-<pipeline>); "
@@ -189,7 +198,7 @@ def run_opts(sp: argparse.ArgumentParser) -> None:
     sp.add_argument("--captures", help="self-learn: the training captures (an imported real or a reality run)")
     sp.add_argument("--holdout", help="self-learn: the held-out split each round's detector is evaluated on")
     sp.add_argument("--rounds", type=at_least(1), default=1, help="self-learn: label-and-retrain rounds")
-    sp.add_argument("--method", default="lcp-hypotheses", help="self-learn: registration method")
+    sp.add_argument("--method", default="lcp-hypotheses", choices=REGISTER_METHODS, help="self-learn: registration method")
     sp.add_argument("--param", action="append", default=[], help="self-learn: register parameter KEY=VALUE")
     sp.add_argument("--background", default="", help="self-learn: scan of the empty surface (PLY)")
     sp.add_argument("--reference", help="test_distribution: a real run with 6D poses (e.g. a `factory import bop` run)")
@@ -206,7 +215,7 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     co = sub.add_parser("coordinator", help="serve a run to workers on other machines")
     run_opts(co)
     co.add_argument("--listen", action="append", default=None, help="zenoh endpoint, e.g. tcp/0.0.0.0:7447")
-    co.add_argument("--keep-serving", action="store_true")
+    co.add_argument("--keep-serving", action="store_true", help="keep serving (status, store reads) after the run is done, until killed")
     co.add_argument("--resume", help="continue this run folder with the configuration and pipeline stored in it")
     co.add_argument("--zenoh-config", help="zenoh JSON5 file (see deploy/coordinator.json5)")
     co.add_argument("--connect", help="submit this run to a running fleet: join the zenoh router at this endpoint "
@@ -214,34 +223,35 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     security_opts(co)
     co.set_defaults(func=_cmd_coordinator)
     ce = sub.add_parser("certs", help="a CA, the coordinator's certificate, users with roles and zenoh configs, for --secure")
-    ce.add_argument("folder")
+    ce.add_argument("folder", help="folder to write the CA, certificates, users and clients/<user>.json5 to")
     ce.add_argument("--host", action="append", default=[], help="a name or address workers use to reach the coordinator (repeatable)")
     ce.add_argument("--user", action="append", default=[], metavar="NAME:ROLE[+ROLE]",
                     help="a user and its roles (worker, reader, admin); default: worker, trainer (worker+reader), reader, admin")
-    ce.add_argument("--days", type=int, default=365)
+    ce.add_argument("--days", type=at_least(1), default=365, help="validity of the certificates in days")
     ce.add_argument("--mtls", action="store_true", help="also a client certificate per user (for --mtls coordinators)")
     ce.set_defaults(func=_cmd_certs)
     wk = sub.add_parser("worker", help="a stateless worker")
     wk.add_argument("--connect", action="append", required=True, help="coordinator or router endpoint")
-    wk.add_argument("--kinds", default="simulate,render")
-    wk.add_argument("-n", type=int, default=1, help="worker processes")
+    wk.add_argument("--kinds", default="simulate,render", help="job kinds to serve, comma-separated: simulate, render, train, register")
+    wk.add_argument("-n", type=at_least(1), default=1, help="worker processes")
     wk.add_argument("--run", default="*", help="serve only this run")
-    wk.add_argument("--id", default=None)
-    wk.add_argument("--handler", action="append", default=[], help="KIND=module:function")
-    wk.add_argument("--exit-when-done", action="store_true")
+    wk.add_argument("--id", default=None, help="worker id in status and leases (default: host and process id; -n N appends -0, -1, ...)")
+    wk.add_argument("--handler", action="append", default=[], metavar="KIND=MODULE:FUNCTION",
+                    help="serve KIND with this handler instead of the built-in one (repeatable)")
+    wk.add_argument("--exit-when-done", action="store_true", help="exit once the coordinator says the run is done")
     wk.add_argument("--zenoh-config", help="zenoh JSON5 file (see deploy/worker.json5)")
     wk.add_argument("--batch-max", type=int, default=32,
                     help="most jobs claimed and acknowledged at once (jobs under 50 ms are batched; 1: never)")
     wk.set_defaults(func=_cmd_worker)
     stp = sub.add_parser("status", help="per kind: queued, leased, done, failed; workers; images/s")
-    stp.add_argument("--connect", default="tcp/127.0.0.1:7447")
-    stp.add_argument("--run", default="*")
-    stp.add_argument("--json", action="store_true")
+    stp.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the coordinator's (or router's) endpoint")
+    stp.add_argument("--run", default="*", help="only this run (*: every run the coordinator serves)")
+    stp.add_argument("--json", action="store_true", help="then the status replies as one JSON line on stdout")
     stp.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, credentials)")
     stp.set_defaults(func=_cmd_status)
     ca = sub.add_parser("cancel", help="cancel a run: its unfinished jobs fail with the reason (admin role)")
-    ca.add_argument("--connect", default="tcp/127.0.0.1:7447")
-    ca.add_argument("--run", required=True)
+    ca.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the coordinator's (or router's) endpoint")
+    ca.add_argument("--run", required=True, help="the run to cancel")
     ca.add_argument("--reason", default="", help="recorded with every cancelled job")
     ca.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, the admin's credentials)")
     ca.set_defaults(func=_cmd_cancel)

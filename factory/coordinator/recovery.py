@@ -40,8 +40,34 @@ def check_same_config(table: JobTable, pipeline: Pipeline, folder: Path) -> None
         table.set_meta("config_json", pipeline.config_json)
         table.set_meta("generator", generator)
     elif essence(stored) != essence(pipeline.config_json) or (table.get_meta("generator") or "generate") != generator:
+        was = {**essence(stored), "generator": table.get_meta("generator") or "generate"}
+        differs = config_differences(was, {**essence(pipeline.config_json), "generator": generator})
         raise ConfigError(str(folder / "jobs.sqlite"), "config",
-                          "this run folder was started with a different configuration; use another --out or run name")
+                          f"this run folder was started with a different configuration: {'; '.join(differs)}; "
+                          "use another --out or run name")
+
+
+def config_differences(run: Any, asked: Any, path: str = "", most: int = 3) -> list[str]:
+    """The first `most` fields in which two configurations (as JSON values) differ, e.g.
+    `num_scenes: the run has 8, this command asks 4`."""
+    if isinstance(run, dict) and isinstance(asked, dict):
+        out: list[str] = []
+        for k in sorted(set(run) | set(asked)):
+            sub = f"{path}.{k}" if path else k
+            out += config_differences(run.get(k), asked.get(k), sub, most - len(out)) if len(out) < most else []
+        return out
+    if isinstance(run, list) and isinstance(asked, list) and len(run) == len(asked):
+        out = []
+        for i, (a, b) in enumerate(zip(run, asked, strict=True)):
+            out += config_differences(a, b, f"{path}[{i}]", most - len(out)) if len(out) < most else []
+        return out
+    if run == asked:
+        return []
+
+    def shown(v: Any) -> str:
+        text = json.dumps(v)
+        return text if len(text) <= 80 else f"{text[:77]}..."
+    return [f"{path}: the run has {shown(run)}, this command asks {shown(asked)}"]
 
 
 def recover_store(folder: Path, table: JobTable, pipeline: Pipeline, stats: CoordinatorStats) -> None:

@@ -106,7 +106,7 @@ class Worker:
 
     def install_signal_handlers(self) -> None:
         def on_term(signum: int, frame: Any) -> None:
-            log.warning("signal %d: finishing the current job, then exiting", signum)
+            log.info("signal %d: finishing the current job, then exiting", signum)  # the usual end of a local worker
             self.stop.set()
         signal.signal(signal.SIGTERM, on_term)
         signal.signal(signal.SIGINT, on_term)
@@ -129,6 +129,7 @@ class Worker:
         if session is None:
             return 0
         with session:
+            log.info("worker %s serves %s jobs of run %s at %s", self.worker_id, ",".join(self.kinds), self.run, ",".join(self.connect))
             self.session = session
             self.ctx["session"] = session  # handlers that read the store API (train) use it
             renewer = threading.Thread(target=self._renew_leases, args=(session,), daemon=True)

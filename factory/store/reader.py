@@ -61,9 +61,9 @@ def _decode(schema: str, data: bytes) -> Any:
     """A message by its schema's name, as this process's class of it (None if it has none)."""
     from google.protobuf import descriptor_pool, message_factory
 
+    import factory.store.channels  # noqa: F401 - and the foxglove ones the store writes
     import schemas.physim_pb2  # noqa: F401 - registers the project's types
     import schemas.store_pb2  # noqa: F401
-    from factory.store import channels  # noqa: F401 - and the foxglove ones the store writes
 
     pool = descriptor_pool.Default()
     try:

@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import pybullet as pb
 
+from factory.backends.native import quiet_native
 from factory.backends.physics.bodies import create_object, create_surface, quiet_native_stdout, set_object_pose
 from factory.geometry.camera import gl_projection, gl_view, linearize_depth, to_gl_list
 from factory.geometry.labels import label_object
@@ -95,7 +96,7 @@ class Renderer:
         loader = pkgutil.get_loader("eglRenderer")
         if loader is None:
             return -1
-        with quiet_native_stdout():
+        with quiet_native():  # its device choice (stderr) and GL strings (stdout)
             return int(pb.loadPlugin(loader.get_filename(), "_eglRendererPlugin", physicsClientId=self.client))  # type: ignore[attr-defined]
 
     def _warm_up(self) -> None:
