@@ -242,11 +242,24 @@ def summary(coord, elapsed_s: float, *, already_complete: bool = False) -> dict:
         print_table(t)
     if st["cancelled"]:
         console.print(f"[red]run {coord.run} was {st['cancelled']}[/]")
+    for scene, reasons in summ["empty_scenes"][:10]:
+        warn_no_object(scene, reasons)
+    out["empty_scenes"] = [scene for scene, _ in summ["empty_scenes"]]
     for f in st["failures"][:10]:
-        console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {f['error'].strip().splitlines()[-1] if f['error'] else ''}")
+        console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: "
+                      f"{escape(f['error'].strip().splitlines()[-1]) if f['error'] else ''}")
     if st["failed"] > 10:
         console.print(f"[red]... {st['failed'] - 10} more failed jobs[/] (factory inspect {coord.folder})")
     return out
+
+
+def warn_no_object(scene: int, reasons: dict[str, int]) -> None:
+    """A settled scene with no object left (all fell off, found no room, ...): said on stderr,
+    not left to a silent `0 objects`; the usual cause is a scale that makes the objects huge."""
+    why = ", ".join(f"{r} {n}" for r, n in sorted(reasons.items()))
+    console.print(f"[yellow]warning:[/] scene {scene} keeps no object: {sum(reasons.values())} dropped ({escape(why)}); "
+                  "check each object's scale (a mesh file's converts its units to metres; on a built-in object it "
+                  "replaces the built-in's own, e.g. duck 0.05) and the surface size", soft_wrap=True)
 
 
 def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] = ()) -> dict:  # type: ignore[no-untyped-def]
@@ -291,6 +304,37 @@ def check_listen(args: argparse.Namespace) -> None:
                            "with --zenoh-config (e.g. clients/admin.json5 of `factory certs`)")
     if args.listen or args.secure:
         secure_coordinator(args)
+    check_free(args.listen or [])  # (after the exposure check: an exposed endpoint is refused as such)
+
+
+def check_free(endpoints: Sequence[str]) -> None:
+    """Each tcp/tls (udp/quic) endpoint's address can be bound here, before anything is made:
+    a taken port is one line, not zenoh's traceback after a run folder and its job table exist.
+    SO_REUSEADDR as zenoh binds: a port held only by connections closing (TIME_WAIT) is free."""
+    import socket
+
+    for endpoint in endpoints:
+        proto, _, addr = endpoint.partition("/")
+        kind = {"tcp": socket.SOCK_STREAM, "tls": socket.SOCK_STREAM, "udp": socket.SOCK_DGRAM, "quic": socket.SOCK_DGRAM}.get(proto)
+        host, _, port = addr.split("?")[0].split("#")[0].rpartition(":")
+        if kind is None or not port.isdigit() or int(port) == 0:
+            continue
+        try:
+            infos = socket.getaddrinfo(host.strip("[]") or None, int(port), type=kind, flags=socket.AI_PASSIVE)
+        except socket.gaierror as exc:
+            raise FactoryError(f"--listen {endpoint}: cannot resolve {host!r}: {exc.strerror}") from exc
+        for family, socktype, proto_num, _, sockaddr in infos[:1]:
+            with socket.socket(family, socktype, proto_num) as s:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                try:
+                    s.bind(sockaddr)
+                except OSError as exc:
+                    import errno
+
+                    if exc.errno == errno.EADDRINUSE:
+                        raise FactoryError(f"address {endpoint} is in use (another coordinator?); choose a free port "
+                                           "or stop the process that holds it") from None
+                    raise FactoryError(f"--listen {endpoint}: cannot listen there: {exc.strerror}") from None
 
 
 def secure_coordinator(args: argparse.Namespace) -> None:
@@ -357,9 +401,50 @@ def client_session(connect: str, zenoh_config: str | None):  # type: ignore[no-u
     from factory.queue.session import make_config
 
     try:
-        return zenoh.open(make_config(mode="client", connect=[connect], config_file=zenoh_config))
+        conf = make_config(mode="client", connect=[connect], config_file=zenoh_config)
     except zenoh.ZError as exc:
-        raise FactoryError(f"cannot reach a coordinator at {connect}: {str(exc).splitlines()[0][:300]}") from exc
+        raise FactoryError(f"--zenoh-config {zenoh_config}: not a zenoh config: {str(exc).splitlines()[0][:300]}") from exc
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        if not listening(connect):
+            raise FactoryError(f"cannot reach a coordinator at {connect}: nothing listens there "
+                               "(`factory up` prints the endpoint it listens on)") from exc
+        # something accepts TCP there, but the zenoh session was refused: TLS or credentials
+        if zenoh_config is None:
+            raise FactoryError(f"the coordinator at {connect} refused the connection: no credentials given (a --secure "
+                               "coordinator needs --zenoh-config with a client config of `factory certs`, e.g. "
+                               "DIR/clients/reader.json5; a tls/ endpoint needs tls/ here)") from exc
+        raise FactoryError(f"the coordinator at {connect} refused the connection with {zenoh_config}: wrong user or password, "
+                           "a certificate of another CA, or tcp/ for a tls/ endpoint") from exc
+
+
+def listening(endpoint: str, timeout_s: float = 2.0) -> bool:
+    """Whether a TCP connection to a tcp/ or tls/ endpoint is accepted (True when it cannot be told: udp, quic)."""
+    import socket
+
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.split("?")[0].split("#")[0].rpartition(":")
+    if proto not in ("tcp", "tls") or not port.isdigit():
+        return True
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def config_user(zenoh_config: str | None) -> str | None:
+    """The user a zenoh client config authenticates as (transport/auth/usrpwd/user), if any."""
+    if not zenoh_config:
+        return None
+    import zenoh
+
+    try:
+        user = json.loads(zenoh.Config.from_file(zenoh_config).get_json("transport/auth/usrpwd/user"))
+    except (zenoh.ZError, ValueError, TypeError):
+        return None
+    return str(user) if user else None
 
 
 def run_folder(path: str) -> Path:

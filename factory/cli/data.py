@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from factory.cli.common import console, plural, print_json, print_table, run_folder
+from rich.markup import escape
+
+from factory.cli.common import at_least, console, plural, print_json, print_table, run_folder, warn_no_object
 from factory.errors import FactoryError
 
 
@@ -14,8 +16,15 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     from factory.scene.load import load_config
 
     cfg = load_config(args.config)
+    if args.scene >= cfg.num_scenes:
+        raise FactoryError(f"--scene {args.scene}: {cfg.source} has {cfg.num_scenes} scene{'s' if cfg.num_scenes != 1 else ''} "
+                           f"(num_scenes = {cfg.num_scenes}): give 0 to {cfg.num_scenes - 1}")
     with console.status(f"simulating and rendering scene {args.scene} of {cfg.name}"):
         info = preview(cfg, Path(args.out), args.scene)
+    if not info["labelled_objects"] and info["dropped"]:
+        from collections import Counter
+
+        warn_no_object(args.scene, dict(Counter(reason for _, reason in info["dropped"])))
     console.print(f"[green]wrote[/] {args.out}: {plural(info['objects'], 'object')}, {plural(info['views'], 'view')} ({info['renderer']})")
     print_json(info)
     return 0
@@ -48,8 +57,10 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
         console.print(f"physics steps per scene: median {st['median']:.0f}, p90 {st['p90']:.0f}, max {st['max']}; "
                       f"{st['at_bound_unsettled']} of {st['scenes']} piles ended at the step bound unsettled; "
                       f"dropped objects {summ['dropped_objects'] or 'none'}")
+    for scene, reasons in summ["empty_scenes"][:10]:
+        warn_no_object(scene, reasons)
     for f in summ["failed_jobs"]:
-        console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {(f['error'] or '').strip()}")
+        console.print(f"[red]failed[/] {f['job_id']} after {f['attempts']} attempts: {escape((f['error'] or '').strip())}")
     if args.json:
         print_json(summ)
     return 0
@@ -78,6 +89,8 @@ def _cmd_import(args: argparse.Namespace) -> int:
     from factory.experiments.importers import import_apc, import_bop
 
     src = Path(args.dir)
+    if not src.is_dir():
+        raise FactoryError(f"{src}: no such folder (the {args.format.upper()} scene folder to import)")
     if args.frames is not None and (args.format != "bop" or args.frames < 1):
         raise FactoryError(f"--frames {args.frames}: " + ("a whole number of at least 1" if args.format == "bop"
                                                          else "bop scenes only (an APC scene is one scene of all its views)"))
@@ -109,7 +122,7 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     pv = sub.add_parser("preview", help="simulate and render one scene, write a contact sheet")
     pv.add_argument("--config", required=True, help="scene configuration (TOML)")
     pv.add_argument("--out", default="preview.png", help="the contact sheet (PNG) to write")
-    pv.add_argument("--scene", type=int, default=0, help="which scene of the run to simulate (its seed comes from the index)")
+    pv.add_argument("--scene", type=at_least(0), default=0, help="which scene of the run to simulate (its seed comes from the index)")
     pv.set_defaults(func=_cmd_preview)
     ins = sub.add_parser("inspect", help="channels, counts, classes, label statistics, failures of a run")
     ins.add_argument("dir", help="a run folder, or a folder holding exactly one run")

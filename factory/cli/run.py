@@ -8,14 +8,19 @@ import logging
 import os
 from pathlib import Path
 
+from rich.markup import escape
+
 from factory.cli.common import (
     REGISTER_METHODS,
     at_least,
+    check_free,
     check_listen,
     client_session,
+    config_user,
     console,
     coordinator_from_args,
     free_port,
+    listening,
     log_level,
     plural,
     print_json,
@@ -25,10 +30,14 @@ from factory.cli.common import (
     serve_locally,
     summary,
 )
+from factory.errors import FactoryError
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # where `factory coordinator` listens without --listen
 
 
 def _cmd_up(args: argparse.Namespace) -> int:
     endpoint = f"tcp/127.0.0.1:{args.port or free_port()}"
+    check_free([endpoint])  # before the run folder and its job table exist
     cfg, coord = coordinator_from_args(args, [endpoint])
     console.print(f"coordinator for run [bold]{coord.run}[/] on {endpoint} (factory status --connect {endpoint}); data in {coord.folder}")
     out = serve_locally(coord, args.workers, endpoint)
@@ -125,11 +134,23 @@ def _cmd_status(args: argparse.Namespace) -> int:
     from factory.queue import keys
     from factory.queue.session import payload_bytes
 
-    with client_session(args.connect, args.zenoh_config) as s:
-        replies = [json.loads(payload_bytes(r.ok)) for r in s.get(keys.status(args.run), timeout=5.0, target=zenoh.QueryTarget.ALL,
-                                                                 consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
+    replies = []
+    endpoints = coordinator_endpoints(args)
+    for endpoint in endpoints:
+        with client_session(endpoint, args.zenoh_config) as s:
+            replies += [json.loads(payload_bytes(r.ok)) for r in s.get(keys.status(args.run), timeout=5.0, target=zenoh.QueryTarget.ALL,
+                                                                      consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
     if not replies:
-        console.print(f"[red]no coordinator answered at {args.connect}[/]")
+        where = ", ".join(endpoints)
+        user = config_user(args.zenoh_config)
+        roles = user_roles(args.zenoh_config, user)
+        if roles is not None and not {"reader", "admin"} & set(roles):
+            raise FactoryError(f"the coordinator at {where} refused the status query of user {user!r} (roles: "
+                               f"{'+'.join(roles) or 'none'}): status needs the reader or admin role, e.g. "
+                               f"--zenoh-config {Path(args.zenoh_config).parent / 'reader.json5'}")
+        why = (f"connected as user {user!r}; a user without the reader or admin role is refused status by the "
+               "coordinator's access control" if user else "connected, but nothing replied")
+        console.print(f"[red]no coordinator of run {args.run!r} answered at {where}[/] ({why})")
         return 1
     for st in replies:
         t = Table(title=f"run {st['run']}: {plural(len(st['workers']), 'live worker')}, {plural(st['images'], 'image')}, "
@@ -142,7 +163,7 @@ def _cmd_status(args: argparse.Namespace) -> int:
         if st.get("cancelled"):
             console.print(f"[red]run {st['run']} was {st['cancelled']}[/]")
         for f in st["failures"][:10]:
-            console.print(f"[red]failed[/] {f['job_id']} ({f['attempts']} attempts): {f['error'].strip().splitlines()[0] if f['error'] else ''}")
+            console.print(f"[red]failed[/] {f['job_id']} ({f['attempts']} attempts): {escape(f['error'].strip().splitlines()[0]) if f['error'] else ''}")
         if st.get("failed", 0) > 10:
             console.print(f"[red]... {st['failed'] - 10} more failed jobs[/] (`factory inspect` on the run folder lists them)")
         if st["rejected"]:
@@ -164,6 +185,7 @@ def _cmd_cancel(args: argparse.Namespace) -> int:
     from factory.queue.session import payload_bytes
 
     req = json.dumps({"run": args.run, "reason": args.reason, "by": getpass.getuser()}).encode()
+    args.connect = coordinator_endpoints(args)[0]
     with client_session(args.connect, args.zenoh_config) as s:
         replies = list(s.get(keys.admin(args.run, "cancel"), payload=req, timeout=10.0))
     answers = [json.loads(payload_bytes(r.ok)) for r in replies if r.ok is not None]
@@ -179,6 +201,44 @@ def _cmd_cancel(args: argparse.Namespace) -> int:
             console.print(f"run [bold]{a['run']}[/] {a['reason']}: {a['cancelled']} unfinished jobs failed")
     print_json(answers)
     return 0
+
+
+def coordinator_endpoints(args: argparse.Namespace) -> list[str]:
+    """Where to ask: --connect; else the live coordinators noted in the run folders under
+    --out (of --run); else the port `factory coordinator` listens on by default, if taken."""
+    if args.connect:
+        return [args.connect]
+    from factory.coordinator.address import ADDRESS_FILE, noted_addresses
+
+    found = noted_addresses(Path(args.out), args.run)
+    if not found:
+        if listening(DEFAULT_ENDPOINT):
+            return [DEFAULT_ENDPOINT]
+        of = f" of run {args.run!r}" if args.run != "*" else ""
+        raise FactoryError(f"no running coordinator{of} found: none noted in {Path(args.out) / '*' / ADDRESS_FILE} and nothing "
+                           f"listens on {DEFAULT_ENDPOINT}; give --connect ENDPOINT (the one `factory up` or `factory "
+                           "coordinator` printed) or --out DIR, the data folder the run was started with")
+    for a in found:
+        if a.secure and not args.zenoh_config:
+            raise FactoryError(f"the coordinator of run {a.run!r} at {a.endpoints[0]} serves TLS with credentials: give "
+                               "--zenoh-config with a reader's or admin's client config (DIR/clients/reader.json5 of `factory certs`)")
+    return [a.endpoints[0] for a in found]
+
+
+def user_roles(zenoh_config: str | None, user: str | None) -> tuple[str, ...] | None:
+    """The roles of `user` when its client config lies in a `factory certs` folder (DIR/clients/USER.json5
+    beside DIR/roles.json); None when they cannot be told."""
+    if not (zenoh_config and user):
+        return None
+    from factory.queue.security import read_roles
+
+    folder = Path(zenoh_config).resolve().parent.parent
+    if not (folder / "roles.json").is_file():
+        return None
+    try:
+        return read_roles(folder).get(user)
+    except FactoryError:
+        return None
 
 
 def run_opts(sp: argparse.ArgumentParser) -> None:
@@ -244,13 +304,18 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
                     help="most jobs claimed and acknowledged at once (jobs under 50 ms are batched; 1: never)")
     wk.set_defaults(func=_cmd_worker)
     stp = sub.add_parser("status", help="per kind: queued, leased, done, failed; workers; images/s")
-    stp.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the coordinator's (or router's) endpoint")
+    stp.add_argument("--connect", default=None,
+                     help="the coordinator's (or router's) endpoint; default: the coordinators running for the run folders "
+                          f"under --out, else {DEFAULT_ENDPOINT}")
+    stp.add_argument("--out", default="runs", help="without --connect: the data folder the runs were started with (their --out)")
     stp.add_argument("--run", default="*", help="only this run (*: every run the coordinator serves)")
     stp.add_argument("--json", action="store_true", help="then the status replies as one JSON line on stdout")
     stp.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, credentials)")
     stp.set_defaults(func=_cmd_status)
     ca = sub.add_parser("cancel", help="cancel a run: its unfinished jobs fail with the reason (admin role)")
-    ca.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the coordinator's (or router's) endpoint")
+    ca.add_argument("--connect", default=None,
+                    help=f"the coordinator's (or router's) endpoint; default: the run's coordinator noted under --out, else {DEFAULT_ENDPOINT}")
+    ca.add_argument("--out", default="runs", help="without --connect: the data folder the run was started with (its --out)")
     ca.add_argument("--run", required=True, help="the run to cancel")
     ca.add_argument("--reason", default="", help="recorded with every cancelled job")
     ca.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, the admin's credentials)")

@@ -6,6 +6,7 @@ session, declares the keys, starts the threads and closes it all."""
 from __future__ import annotations
 
 import itertools
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -13,6 +14,7 @@ from typing import Any
 
 import zenoh
 
+from factory.coordinator.address import forget_address, note_address
 from factory.coordinator.admin import AdminService
 from factory.coordinator.asset_service import AssetHandler
 from factory.coordinator.claims import ClaimService
@@ -22,7 +24,7 @@ from factory.coordinator.recovery import check_same_config, recover_store, run_m
 from factory.coordinator.results import ResultService
 from factory.coordinator.status import StatusService
 from factory.coordinator.store_service import StoreReadService, serve_queries
-from factory.errors import ConfigError
+from factory.errors import ConfigError, FactoryError
 from factory.pipelines.base import Pipeline
 from factory.queue import keys
 from factory.queue.blobs import AssetService, asset_key
@@ -46,6 +48,7 @@ class Coordinator:
         self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.queue.refusals)
         self.run = cfg.name
         self.folder = Path(out) / self.run
+        self._made_folder = not self.folder.exists()  # removed again if the session cannot open (nothing was served)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.listen, self.mode = listen, mode
         self.connect = list(connect or [])  # join an existing zenoh router (its workers reach us through it)
@@ -126,7 +129,14 @@ class Coordinator:
 
     # ---------------------------------------------------------------- zenoh
     def start(self) -> Coordinator:
-        self.session = zenoh.open(make_config(mode=self.mode, listen=self.listen, connect=self.connect, config_file=self.zenoh_config))
+        try:
+            self.session = zenoh.open(make_config(mode=self.mode, listen=self.listen, connect=self.connect,
+                                                  config_file=self.zenoh_config))
+        except zenoh.ZError as exc:  # e.g. the port is taken: nothing is served, nothing is left behind
+            self.close()
+            if self._made_folder:
+                shutil.rmtree(self.folder, ignore_errors=True)
+            raise session_error(exc, self.listen, self.connect) from exc
         s, run = self.session, self.run
         # Served by our own threads from zenoh's FIFO channels (blocking recv is the fastest path).
         self._claims_q = s.declare_queryable(keys.claim(run, "*"))
@@ -161,6 +171,9 @@ class Coordinator:
             t = threading.Thread(target=target, args=args, name=f"coordinator-{name}", daemon=True)
             t.start()
             self._threads.append(t)
+        endpoints = self.listen or self.connect
+        if endpoints:  # where `factory status` finds us without --connect
+            note_address(self.folder, endpoints, secure=any(e.split("/", 1)[0] in ("tls", "quic") for e in endpoints))
         return self
 
     # ---------------------------------------------------------------- status
@@ -194,6 +207,7 @@ class Coordinator:
 
     def close(self) -> None:
         self._stop.set()
+        forget_address(self.folder)
         if self.session is not None:  # wake the threads blocked in recv(): one query on each one's own key
             for key in self._wake_keys:
                 try:
@@ -226,3 +240,13 @@ class Coordinator:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def session_error(exc: Exception, listen: list[str], connect: list[str]) -> FactoryError:
+    """Zenoh's refusal to open the coordinator's session, in one line: a taken port named as such."""
+    text = str(exc)
+    if "address already in use" in text.lower() or "addrinuse" in text.lower():
+        taken = next((e for e in listen if e.rsplit(":", 1)[-1] in text), None) or ", ".join(listen)
+        return FactoryError(f"address {taken} is in use (another coordinator?); choose a free port or stop the other process")
+    where = ", ".join(listen) if listen else f"the router at {', '.join(connect)}"
+    return FactoryError(f"cannot open the coordinator's zenoh session on {where}: {text.splitlines()[0][:300] if text else type(exc).__name__}")

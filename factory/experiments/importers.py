@@ -10,6 +10,9 @@ evaluate, inspect and show treat both alike.
 from __future__ import annotations
 
 import json
+import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -76,6 +79,26 @@ def _writer(folder: Path, source_kind: str, class_names: list[str], src: Path, e
     })
 
 
+@contextmanager
+def _undone_on_error(out: Path) -> Iterator[None]:
+    """A run folder this import makes is removed again when the import fails half-way (an
+    unreadable image): an import writes all of its scenes or nothing."""
+    made = not out.exists()
+    try:
+        yield
+    except BaseException:
+        if made:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _need_files(paths: list[Path], what: str) -> None:
+    """Every file an import reads, checked before anything is written; the first missing one named."""
+    for p in paths:
+        if not p.is_file():
+            raise ConfigError(str(p), "<file>", f"missing ({what})")
+
+
 def apc_bin_to_world(cam_info: Path) -> np.ndarray | None:
     """The `Bin-to-world transformation matrix` of an APC cam.info.txt (the frame of the
     pre-scanned empty-bin clouds), or None when the file has none."""
@@ -106,6 +129,18 @@ def _box(msg: pbm.Box2D, xywh: list[float]) -> bool:
     return True
 
 
+def dataset_names(root: Path) -> dict[int, str] | None:
+    """The class names of a BOP dataset's object ids where it says them: `classes.json` at its
+    root ({"<obj_id>": "<name>"}, as `factory export bop` writes it); None where it has none."""
+    path = root / "classes.json"
+    if not path.is_file():
+        return None
+    table = _json(path)
+    if not isinstance(table, dict) or not all(str(k).isdigit() and isinstance(v, str) for k, v in table.items()):
+        raise ConfigError(str(path), "<file>", 'not a table of object ids to class names ({"1": "ape", ...})')
+    return {int(k): v for k, v in table.items()}
+
+
 def import_bop(scene_dir: Path, out: Path, *, names: dict[int, str] | None = None,
                min_visib_fract: float = 0.1, frames: int | None = None) -> ImportReport:
     """One BOP scene folder (e.g. lmo/test/000002) into the run folder `out`; `frames`: only the
@@ -116,7 +151,7 @@ def import_bop(scene_dir: Path, out: Path, *, names: dict[int, str] | None = Non
     gt = _json(scene_dir / "scene_gt.json")
     info = _json(scene_dir / "scene_gt_info.json")
     cams = _json(scene_dir / "scene_camera.json")
-    names = names or LM_NAMES
+    names = names or dataset_names(scene_dir.resolve().parent.parent) or LM_NAMES
     limit = frames
     frames = sorted(gt, key=int)[:limit]
     for f in frames:
@@ -127,6 +162,13 @@ def import_bop(scene_dir: Path, out: Path, *, names: dict[int, str] | None = Non
             raise ConfigError(str(scene_dir / "scene_gt_info.json"), f, f"{len(info[f])} entries for {len(gt[f])} objects")
     obj_ids = sorted({int(o["obj_id"]) for f in frames for o in gt[f]})
     class_names = [names.get(i, f"obj_{i:06d}") for i in obj_ids]
+    _need_files([scene_dir / "rgb" / f"{int(f):06d}.png" for f in frames], "a frame listed in scene_gt.json needs its rgb/ image")
+    with _undone_on_error(out):
+        return _write_bop(scene_dir, out, frames, gt, info, cams, names, obj_ids, class_names, min_visib_fract)
+
+
+def _write_bop(scene_dir: Path, out: Path, frames: list[str], gt: Any, info: Any, cams: Any, names: dict[int, str],
+               obj_ids: list[int], class_names: list[str], min_visib_fract: float) -> ImportReport:
     writer = _writer(out, "bop", class_names, scene_dir)
     n_obj = 0
     try:
@@ -175,12 +217,18 @@ def decode_apc_depth(raw: np.ndarray) -> np.ndarray:
 def import_apc(scene_dir: Path, out: Path) -> ImportReport:
     """An APC Shelf&Tote scene folder: one scene, one view per frame."""
     scene_dir = Path(scene_dir)
+    if not scene_dir.is_dir():
+        raise ConfigError(str(scene_dir), "<folder>", "no such folder (an APC scene folder, e.g. shelf-scene-0000)")
+    _need_files([scene_dir / "cam.info.txt"], "an APC scene folder has one: the color intrinsics and each frame's camera pose")
     K, poses = read_apc_cam_info(scene_dir / "cam.info.txt")
     colors = sorted(scene_dir.glob("frame-*.color.png"))
     if not colors:
         raise ConfigError(str(scene_dir), "frame-*.color.png", "no color frames")
     if len(colors) != len(poses):
         raise ConfigError(str(scene_dir / "cam.info.txt"), "camera-to-world", f"{len(poses)} poses for {len(colors)} frames")
+    stems = [c.name.replace(".color.png", "") for c in colors]
+    _need_files([scene_dir / f"{stem}.depth.png" for stem in stems], "each color frame needs its depth frame")
+    _need_files([scene_dir / "segm" / f"{stem}.segm.png" for stem in stems], "each color frame needs its segmentation in segm/")
     segs = []
     for c in colors:
         stem = c.name.replace(".color.png", "")
@@ -196,6 +244,12 @@ def import_apc(scene_dir: Path, out: Path) -> ImportReport:
     class_names = [APC_2016[i - 1] for i in present]
     T_bin = apc_bin_to_world(scene_dir / "cam.info.txt")
     extra = {"T_world_bin": json.dumps(T_bin.reshape(-1).tolist())} if T_bin is not None else None
+    with _undone_on_error(out):
+        return _write_apc(scene_dir, out, K, poses, colors, segs, present, class_names, extra)
+
+
+def _write_apc(scene_dir: Path, out: Path, K: np.ndarray, poses: list[np.ndarray], colors: list[Path],
+               segs: list[np.ndarray], present: list[int], class_names: list[str], extra: dict[str, str] | None) -> ImportReport:
     writer = _writer(out, "apc", class_names, scene_dir, extra)
     n_obj = 0
     try:

@@ -23,5 +23,6 @@ def preview(cfg: SceneConfig, out: Path, scene_index: int = 0) -> dict[str, obje
         images.append(draw_boxes(v.rgb, boxes))
         titles.append(f"scene {scene_index} view {v.view_index} ({backend})")
     write_png(out, contact_sheet(images, titles))
-    return {"objects": len(scene.objects), "dropped": list(scene.dropped), "views": len(views),
+    return {"objects": len(scene.objects), "labelled_objects": sum(1 for o in scene.objects if o.class_id != 0),
+            "dropped": list(scene.dropped), "views": len(views),
             "settle_steps": scene.settle_steps, "settled": scene.settled, "renderer": backend, "out": str(out)}

@@ -100,9 +100,14 @@ def read_apc_cam_info(path: Path) -> tuple[np.ndarray, list[np.ndarray]]:
             rows = []
             j = i + 1
             while j < len(text) and text[j].strip() and not text[j].strip().startswith("#"):
-                rows.append([float(x) for x in text[j].split()])
+                try:
+                    rows.append([float(x) for x in text[j].split()])
+                except ValueError:
+                    raise ConfigError(str(path), f"line {j + 1}", f"expected a row of numbers under {title!r}, got {text[j].strip()!r}") from None
                 j += 1
             if rows:
+                if len({len(r) for r in rows}) != 1:
+                    raise ConfigError(str(path), title, f"rows of different lengths: {rows}")
                 m = np.asarray(rows, float)
                 if title.lower().startswith("camera-to-world"):
                     frames.append(m)

@@ -56,6 +56,10 @@ class _Fields:
     def error(self, key: str, message: str) -> ConfigError:
         return ConfigError(self.source, self.name(key), message)
 
+    def given(self, key: str, value: Any) -> Any:
+        """The value as written in the file, for a message (4 stays 4, not 4.0); `value` where the key is absent."""
+        return self.table.get(key, value)
+
     def number(self, key: str, default: float | None = None, *, positive: bool = False, minimum: float | None = None) -> float:
         if key not in self.table:
             if default is None:
@@ -95,7 +99,7 @@ class _Fields:
     def range(self, key: str, default: tuple[float, float]) -> tuple[float, float]:
         lo, hi = self.vector(key, 2, default)
         if lo > hi:
-            raise self.error(key, f"must be [min, max] with min <= max, got {[lo, hi]}")
+            raise self.error(key, f"must be [min, max] with min <= max, got {self.given(key, [lo, hi])}")
         return (lo, hi)
 
     def string(self, key: str, default: str | None = None, choices: tuple[str, ...] | None = None) -> str:
@@ -175,7 +179,7 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         far=cam.number("far", 5.0),
     )
     for fname, value, right in validate_intrinsics(intr):
-        raise ConfigError(source, f"camera.{fname}", f"{value!r} {right}")
+        raise ConfigError(source, f"camera.{fname}", f"{cam.given(fname, value)!r} {right}")
     seed = top.integer("seed", 0)
     cameras, shell = _parse_cameras(top.sub("cameras"), seed, base_dir)
     sc = top.sub("scene")
@@ -183,7 +187,7 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
                 "drop_region_m", "redrops", "upright_fraction", "upright_tilt_deg"})
     lo, hi = sc.vector("objects", 2, (3, 6))
     if not (1 <= lo <= hi) or lo != int(lo) or hi != int(hi):
-        raise sc.error("objects", f"must be [min, max] whole numbers with 1 <= min <= max, got {[lo, hi]}")
+        raise sc.error("objects", f"must be [min, max] whole numbers with 1 <= min <= max, got {sc.given('objects', [lo, hi])}")
     scene = SceneSampling(
         objects_min=int(lo),
         objects_max=int(hi),
@@ -198,11 +202,11 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         upright_tilt_deg=sc.number("upright_tilt_deg", 10.0, minimum=0.0),
     )
     if scene.upright_fraction > 1.0:
-        raise sc.error("upright_fraction", f"must be a share between 0 and 1, got {scene.upright_fraction}")
+        raise sc.error("upright_fraction", f"must be a share between 0 and 1, got {sc.given('upright_fraction', scene.upright_fraction)}")
     if scene.upright_tilt_deg > 90.0:
-        raise sc.error("upright_tilt_deg", f"must be at most 90 degrees, got {scene.upright_tilt_deg}")
+        raise sc.error("upright_tilt_deg", f"must be at most 90 degrees, got {sc.given('upright_tilt_deg', scene.upright_tilt_deg)}")
     if scene.drop_region_m is not None and min(scene.drop_region_m) <= 0:
-        raise sc.error("drop_region_m", f"must be two positive sizes in metres, got {list(scene.drop_region_m)}")
+        raise sc.error("drop_region_m", f"must be two positive sizes in metres, got {sc.given('drop_region_m', list(scene.drop_region_m))}")
     ph = top.sub("physics")
     ph.unknown(set(PhysicsSettings.__dataclass_fields__))
     base = PhysicsSettings()
@@ -271,13 +275,13 @@ def _parse_distractors(f: _Fields, seed: int) -> Distractors:
     f.unknown({"count", "shapes", "size_m", "density_kg_m3"})
     lo, hi = f.vector("count", 2, (2, 5))
     if not (0 <= lo <= hi) or lo != int(lo) or hi != int(hi):
-        raise f.error("count", f"must be [min, max] whole numbers with 0 <= min <= max, got {[lo, hi]}")
+        raise f.error("count", f"must be [min, max] whole numbers with 0 <= min <= max, got {f.given('count', [lo, hi])}")
     n = f.integer("shapes", 24, minimum=1)
     if n > RANDOM_SHAPES:
         raise f.error("shapes", f"at most {RANDOM_SHAPES} random shapes exist, got {n}")
     size = f.vector("size_m", 2, (0.06, 0.2))
     if not (0 < size[0] <= size[1] <= 1.0):
-        raise f.error("size_m", f"must be [min, max] sizes in metres, 0 < min <= max <= 1, got {list(size)}")
+        raise f.error("size_m", f"must be [min, max] sizes in metres, 0 < min <= max <= 1, got {f.given('size_m', list(size))}")
     density = f.number("density_kg_m3", 400.0, positive=True)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 31]))
     root = Path(pybullet_data.getDataPath()) / "random_urdfs"
@@ -308,17 +312,17 @@ def _parse_reality(f: _Fields) -> RealitySettings:
             vals[k] = f.number(k, default, minimum=0.0, positive=k == "edge_jump_mm")
     for k in ("light_temperature_k", "light_intensity", "saturation_gain", "value_gain", "color_gain", "gamma"):
         if vals[k][0] <= 0:
-            raise f.error(k, f"must be positive, got {list(vals[k])}")
+            raise f.error(k, f"must be positive, got {f.given(k, list(vals[k]))}")
     for k in ("light_ambient", "light_diffuse", "light_specular", "blur_sigma_px", "motion_blur_px"):
         if vals[k][0] < 0:
-            raise f.error(k, f"must be >= 0, got {list(vals[k])}")
+            raise f.error(k, f"must be >= 0, got {f.given(k, list(vals[k]))}")
     el = vals["light_elevation_deg"]
     if el[0] < 0 or el[1] > 90:
-        raise f.error("light_elevation_deg", f"must lie within [0, 90] degrees, got {list(el)}")
+        raise f.error("light_elevation_deg", f"must lie within [0, 90] degrees, got {f.given('light_elevation_deg', list(el))}")
     if vals["hue_shift_deg"] > 180:
-        raise f.error("hue_shift_deg", f"must be within [0, 180] degrees, got {vals['hue_shift_deg']!r}")
+        raise f.error("hue_shift_deg", f"must be within [0, 180] degrees, got {f.given('hue_shift_deg', vals['hue_shift_deg'])!r}")
     if vals["edge_dropout"] > 1:
-        raise f.error("edge_dropout", f"must be a probability in [0, 1], got {vals['edge_dropout']!r}")
+        raise f.error("edge_dropout", f"must be a probability in [0, 1], got {f.given('edge_dropout', vals['edge_dropout'])!r}")
     return RealitySettings(**vals)
 
 
@@ -334,7 +338,10 @@ def _resolve_path(value: str, base_dir: Path, f: _Fields, key: str, *, directory
 
 
 def _scale(f: _Fields, key: str = "scale") -> tuple[float, float, float]:
-    v = f.table.get(key, 1.0)
+    if key not in f.table:  # a mesh file's units are unknown: metres, millimetres, ...
+        raise f.error(key, "is required for mesh files: the factor from the file's units to metres "
+                           "(1.0 for a model in metres, 0.001 for one in millimetres)")
+    v = f.table[key]
     if isinstance(v, (int, float)) and not isinstance(v, bool):
         s = f.number(key, positive=True)
         return (s, s, s)
@@ -439,7 +446,7 @@ def _with_colors(src: _Fields, objs: list[ObjectSpec]) -> list[ObjectSpec]:
         if o.name in table:
             rgba = sub.vector(o.name, 4)
             if not all(0.0 <= c <= 1.0 for c in rgba):
-                raise sub.error(o.name, f"colour components must be in 0..1, got {list(rgba)}")
+                raise sub.error(o.name, f"colour components must be in 0..1, got {sub.given(o.name, list(rgba))}")
             o = replace(o, color=rgba)
         out.append(o)
     return out
@@ -451,9 +458,9 @@ def _parse_surface(f: _Fields) -> SurfaceSpec:
     default = {"table": (0.6, 0.6, 0.05), "shelf_bin": (0.26, 0.43, 0.22), "tote": (0.55, 0.35, 0.2)}[kind]
     size = f.vector("size", 3, default)
     if min(size) <= 0:
-        raise f.error("size", f"must be positive extents in metres, got {list(size)}")
+        raise f.error("size", f"must be positive extents in metres, got {f.given('size', list(size))}")
     if max(size) > 20:
-        raise f.error("size", f"{list(size)} looks like millimetres; sizes are in metres")
+        raise f.error("size", f"{f.given('size', list(size))} looks like millimetres; sizes are in metres")
     yaw = np.radians(f.number("yaw_deg", 0.0))
     R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
     T = make_transform(R, np.array(f.vector("position", 3, (0.0, 0.0, 0.0))))
@@ -507,7 +514,7 @@ def _parse_cameras(f: _Fields, seed: int, base_dir: Path) -> tuple[tuple[tuple[f
             d, e = np.array(samples).T
             shell = replace(shell, radius_m=(float(d.min()), float(d.max())), elevation_deg=(float(e.min()), float(e.max())))
         if shell.radius_m[0] <= 0:
-            raise s.error("radius_m", f"must be positive, got {list(shell.radius_m)}")
+            raise s.error("radius_m", f"must be positive, got {s.given('radius_m', list(shell.radius_m))}")
         poses.extend(shell_poses(shell, seed, 0))
     if not poses:
         raise ConfigError(f.source, "cameras", "no camera poses: give poses, look_at, shell or from_apc_cam_info")

@@ -128,7 +128,7 @@ def steps_distribution(steps: list[int], unsettled: int) -> dict[str, Any]:
             "max": int(a.max()), "mean": float(a.mean()), "at_bound_unsettled": unsettled}
 
 
-SUMMARY_VERSION = 1
+SUMMARY_VERSION = 2  # 2: empty_scenes
 VISIB_BINS = 10
 
 
@@ -148,6 +148,7 @@ def _shard_stats(path: Path) -> dict[str, Any]:
     low_vis = settled_objects = solved = matches = unsettled = 0
     steps: list[int] = []
     failures = []
+    empty: list[list[Any]] = []  # [scene, {reason: n}]: settled here, every object dropped
     for m in iter_shard(path, decode=False):
         channels[m.topic] += 1
         schemas[m.topic] = m.schema
@@ -167,10 +168,13 @@ def _shard_stats(path: Path) -> dict[str, Any]:
             st = pbm.SceneState.FromString(m.data)
             settled.add(st.scene_index)
             dropped.update(d.reason for d in st.dropped)
-            settled_objects += sum(1 for o in st.objects if o.class_id != 0)  # not distractors
+            kept = sum(1 for o in st.objects if o.class_id != 0)  # not distractors
+            settled_objects += kept
             if st.settle_steps:  # 0: a scene that was not simulated here (imports, reconfigured)
                 steps.append(st.settle_steps)
                 unsettled += int(not st.settled)
+                if not kept and st.dropped:
+                    empty.append([st.scene_index, dict(Counter(d.reason for d in st.dropped))])
             solved += st.solved_cameras
             matches += st.reference_matches
         elif m.topic == "/failures":
@@ -181,7 +185,7 @@ def _shard_stats(path: Path) -> dict[str, Any]:
             "visib_sum": float(np.sum(np.asarray(visib, np.float64))) if visib else 0.0, "visib_n": len(visib),
             "visib_hist": visibility_histogram(visib, VISIB_BINS), "low_visibility": low_vis, "dropped": dict(dropped),
             "settled_objects": settled_objects, "settle_steps": steps, "unsettled": unsettled, "solved_cameras": solved,
-            "reference_matches": matches, "failures": failures}
+            "reference_matches": matches, "failures": failures, "empty_scenes": empty}
 
 
 def shard_stats(path: Path) -> dict[str, Any]:
@@ -224,8 +228,10 @@ def summarize(folder: Path) -> dict[str, Any]:
     low_vis = settled_objects = solved_cameras = reference_matches = unsettled = 0
     settle_steps: list[int] = []
     failures: list[dict[str, Any]] = []
+    empty_scenes: list[list[Any]] = []
     for path in shards(folder):
         s = shard_stats(path)
+        empty_scenes += s["empty_scenes"]
         channels.update(s["channels"])
         schemas.update(s["schemas"])
         scenes.update(s["scenes"])
@@ -261,6 +267,7 @@ def summarize(folder: Path) -> dict[str, Any]:
         "low_visibility_labels": low_vis,
         "dropped_objects": dict(dropped),
         "settled_objects": settled_objects,
+        "empty_scenes": sorted(empty_scenes, key=lambda e: e[0]),  # [scene, {reason: n}]: simulated scenes that kept no object
         "settle_steps": steps_distribution(settle_steps, unsettled),
         "solved_cameras": solved_cameras,
         "reference_matches": reference_matches,
