@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 
 from rich.markup import escape
 
-from factory.cli.common import at_least, console, plural, print_json, print_table, run_folder, warn_no_object
+from factory.cli.common import at_least, console, plural, print_json, print_table, progress_bar, run_folder, warn_no_object
 from factory.errors import FactoryError
 
 
@@ -109,10 +110,45 @@ def _cmd_import(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from factory.experiments.export import export_coco
+    if args.format == "coco":
+        from factory.experiments.export import export_coco
 
-    res = export_coco(run_folder(args.run), Path(args.out))
-    console.print(f"[green]exported[/] {plural(res['images'], 'image')}, {plural(res['annotations'], 'annotation')} -> {res['path']}")
+        if args.segments:
+            raise FactoryError("--segments: yolo only (COCO annotations carry RLE masks already)")
+        res = export_coco(run_folder(args.run), Path(args.out))
+        console.print(f"[green]exported[/] {plural(res['images'], 'image')}, {plural(res['annotations'], 'annotation')} -> {res['path']}")
+        print_json(res)
+        return 0
+    return _export_streamed(args)
+
+
+def _export_streamed(args: argparse.Namespace) -> int:
+    """bop and yolo: written scene by scene, with a progress bar on stderr."""
+    from factory.experiments.export_bop import export_bop
+    from factory.experiments.export_yolo import export_yolo
+
+    if args.segments and args.format != "yolo":
+        raise FactoryError(f"--segments: yolo only (a {args.format.upper()} export writes its masks as PNGs)")
+    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", args.split):
+        raise FactoryError(f"--split {args.split!r}: a folder name of letters, digits, '_', '-' and '.' (e.g. train, test)")
+    from factory.experiments.export import refuse_non_empty
+
+    run = run_folder(args.run)
+    refuse_non_empty(Path(args.out))  # before a progress bar is drawn
+    with progress_bar(0, f"export {args.format}") as bar:
+        task = bar.add_task(args.format, total=None, extra="")
+
+        def show(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total, extra=f"{plural(done, 'view')}")
+
+        if args.format == "bop":
+            res = export_bop(run, Path(args.out), split=args.split, progress=show)
+        else:
+            res = export_yolo(run, Path(args.out), split=args.split, segments=args.segments, progress=show)
+    for note in res.get("notes", []):
+        console.print(f"[yellow]note:[/] {escape(note)}")
+    console.print(f"[green]exported[/] {plural(res['views'], 'view')} of {plural(res['scenes'], 'scene')}, "
+                  f"{plural(res['objects'], 'object')} -> {res['out']} ({res['views_per_s']:.0f} views/s)")
     print_json(res)
     return 0
 
@@ -135,10 +171,15 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     im.add_argument("--out", required=True, help="run folder to create")
     im.add_argument("--frames", type=int, default=None, help="bop: only the first N frames of the scene")
     im.set_defaults(func=_cmd_import)
-    ex = sub.add_parser("export", help="a run as another dataset format (COCO detection)")
-    ex.add_argument("format", choices=["coco"], help="coco: a COCO detection dataset (annotations JSON and images)")
+    ex = sub.add_parser("export", help="a run as another dataset format (COCO, BOP, YOLO)")
+    ex.add_argument("format", choices=["coco", "bop", "yolo"],
+                    help="coco: a COCO detection dataset (annotations JSON and images); bop: the BOP 6D pose format "
+                         "(scene_gt*.json, scene_camera.json, rgb/, depth/, masks, models in mm); yolo: Ultralytics "
+                         "(images/, labels/*.txt, data.yaml)")
     ex.add_argument("run", help="the run folder to export")
-    ex.add_argument("out", help="the folder to write the dataset to")
+    ex.add_argument("out", help="the folder to write the dataset to (bop, yolo: a new or empty folder)")
+    ex.add_argument("--split", default="train", help="bop, yolo: the split folder to write (e.g. train, val, test)")
+    ex.add_argument("--segments", action="store_true", help="yolo: polygons of the visible masks instead of boxes")
     ex.set_defaults(func=_cmd_export)
     sh = sub.add_parser("show", help="one scene's views with boxes drawn, as a PNG")
     sh.add_argument("dir", help="a run folder, or a folder holding exactly one run")

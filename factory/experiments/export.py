@@ -1,16 +1,22 @@
 """Exports of a run: a COCO detection dataset (images + visible boxes + RLE masks), with what
 the labels know beyond COCO as extra fields: each image's camera, each annotation's 6D pose,
-unclipped amodal box (BOP's `bbox_obj`), visible fraction and truncation."""
+unclipped amodal box (BOP's `bbox_obj`), visible fraction and truncation; and what the
+streamed exports (BOP: `export_bop.py`, YOLO: `export_yolo.py`) share: an empty output folder,
+the run read scene by scene."""
 
 from __future__ import annotations
 
 import json
+import shutil
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from factory.store.dataset import read_views
+from factory.errors import FactoryError
+from factory.store.dataset import read_index, read_scenes, read_views
 from factory.store.messages import label_pose
 from factory.store.reader import read_metadata
 from schemas import physim_pb2 as pbm
@@ -83,3 +89,55 @@ def export_coco(run: Path, out: Path, *, min_visib_fract: float = 0.0) -> dict[s
     (out / "annotations.json").write_text(json.dumps(doc))
     return {"images": len(images), "annotations": len(annotations), "categories": len(names), "path": str(out / "annotations.json"),
             "images_dir": str(images_dir)}
+
+
+Progress = Callable[[int, int], None]  # (views written, views in all)
+
+
+def refuse_non_empty(out: Path) -> None:
+    """Raise unless `out` is a new or an empty folder: an export never mixes with other files."""
+    if out.exists():
+        if not out.is_dir():
+            raise FactoryError(f"{out}: not a folder; give a new or empty folder to export into")
+        held = sorted(p.name for p in out.iterdir())
+        if held:
+            raise FactoryError(f"{out}: not empty ({len(held)} entries, e.g. {held[0]!r}); give a new or empty folder to export into")
+
+
+@contextmanager
+def fresh_out(out: Path) -> Iterator[Path]:
+    """`out`, refused unless it is a new or empty folder (nothing is written then); what the
+    export wrote is removed again when it fails half-way."""
+    refuse_non_empty(out)
+    made = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        yield out
+    except BaseException:
+        if made:
+            shutil.rmtree(out, ignore_errors=True)
+        else:
+            for p in out.iterdir():
+                shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        raise
+
+
+def run_scenes(run: Path) -> tuple[list[int], int, list[str]]:
+    """(the run's scenes with stored views, its views in all, its class names), from its index."""
+    index = read_index(run)
+    scenes = [int(s) for s in index["scenes"]]
+    views = sum(len(v) for v in index["scenes"].values())
+    if not views:
+        raise FactoryError(f"{run}: no rendered or imported views to export")
+    return scenes, views, list(index["class_names"])
+
+
+def iter_views(run: Path, scenes: list[int]) -> Iterator[tuple[int, list[tuple[int, pbm.ViewImages]]]]:
+    """(scene, its views by view index) one scene at a time: never the whole run in memory."""
+    for scene, views in read_scenes(run, scenes):
+        yield scene, [(v, msg) for (_, v), msg in sorted(views.items())]
+
+
+def image_suffix(data: bytes) -> str:
+    """.png or .jpg, by the stored image's own bytes (imported captures keep their files)."""
+    return ".jpg" if data[:3] == b"\xff\xd8\xff" else ".png"
