@@ -2,7 +2,7 @@
 TLS handshakes (a plain-TCP or untrusted client on a TLS port) and access-control denials.
 
 zenoh refuses these in its own (Rust) code and says so only in its log (on stdout), so a secure
-coordinator sends its process's stdout through a small child process (this module's `main`) that forwards
+coordinator sends its process's fd 1 through a small child process (this module's `main`) that forwards to stderr
 what people should see, counts every refusal, logs each one (at most `MAX_LOGGED_PER_S` a
 second, then a summary) and keeps the counts in a JSON file the coordinator's status reads.
 The child holds no lock of the coordinator's, so a busy coordinator can never deadlock on its
@@ -133,7 +133,8 @@ def read_counts(path: Path | None) -> dict[str, int]:
 
 
 def start_counting(counts_path: Path) -> subprocess.Popen:
-    """Route this process's stdout (where zenoh logs) through the counting child, and turn on
+    """Route this process's fd 1 (where zenoh logs) through the counting child, which forwards
+    it to stderr (the command's stdout is kept for its results), and turn on
     the zenoh log levels at which refusals are reported. Call once, before opening zenoh."""
     import zenoh
 
@@ -141,7 +142,7 @@ def start_counting(counts_path: Path) -> subprocess.Popen:
     _write_counts(counts_path, {})
     sys.stdout.flush()
     child = subprocess.Popen([sys.executable, "-m", "factory.queue.refusals", str(counts_path)],
-                             stdin=subprocess.PIPE, stdout=os.dup(1), close_fds=True)
+                             stdin=subprocess.PIPE, stdout=os.dup(2), close_fds=True)  # logs go to stderr
     assert child.stdin is not None
     os.dup2(child.stdin.fileno(), 1)
     child.stdin.close()  # fd 1 is now the only write end: the child ends when this process does
