@@ -358,8 +358,6 @@ def test_vhacd_collision_of_a_millimetre_model_has_its_real_size(shared_data):
 
 
 def test_distractors_and_textures_render_unlabelled_clutter(renderer):
-    from factory.backends.render.renderer import Renderer
-
     data = table_config(num_scenes=2, scene={"objects": [3, 4], "upright_fraction": 1.0},
                         distractors={"count": [3, 3], "shapes": 4, "size_m": [0.05, 0.08]},
                         render={"textures": True, "texture_pool": 4})
@@ -384,15 +382,35 @@ def test_distractors_and_textures_render_unlabelled_clutter(renderer):
         if far.sum() > 1000:  # the textured background where nothing is hit
             assert v.rgb[far].std() > 3.0
     # the same bytes from a fresh renderer (texture cache files reused, pool made anew); and,
-    # textures off, the pooled renderer's surface is plain again, as on a renderer never textured
-    off = parse_config({**data, "render": {"textures": False}})
-    untextured = renderer.render_scene(off, 0, tuple(labelled))
-    with Renderer("auto") as other:
-        again = other.render_scene(cfg, 0, scene.objects)
-    with Renderer("auto") as never:
-        fresh = never.render_scene(off, 0, tuple(labelled))
-    for v, w in zip(views, again):
-        assert np.array_equal(v.rgb, w.rgb) and np.array_equal(v.mask, w.mask)
-    for u, f, p in zip(untextured, fresh, plain):
-        assert np.array_equal(u.rgb, f.rgb), f"view {u.view_index}: the surface kept its texture"
+    # textures off, the pooled renderer's surface is plain again, as on a renderer never textured.
+    # The fresh renderers live in another process: EGL clients of one process share the plugin's
+    # GL programs, and closing one leaves the others drawing nothing.
+    off = {**data, "render": {"textures": False}}
+    untextured = renderer.render_scene(parse_config(off), 0, tuple(labelled))
+    script = FRESH_SCRIPT.format(root=str(ROOT), cfg=json.dumps(data), off=json.dumps(off),
+                                 labelled=json.dumps([o.instance_id for o in labelled]))
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=True)
+    fresh = json.loads(next(x for x in proc.stdout.splitlines() if x.startswith("RESULT"))[6:])
+    digest = lambda a: hashlib.sha256(a.tobytes()).hexdigest()  # noqa: E731
+    assert [(digest(v.rgb), digest(v.mask)) for v in views] == [tuple(x) for x in fresh["again"]]
+    for u, f, p in zip(untextured, fresh["never"], plain):
+        assert digest(u.rgb) == f, f"view {u.view_index}: the surface kept its texture"
         assert not np.array_equal(u.rgb, p.rgb)
+
+
+FRESH_SCRIPT = """
+import hashlib, json, sys
+sys.path.insert(0, {root!r})
+from factory.scene.load import parse_config
+from factory.backends.render.renderer import Renderer
+from factory.backends.physics.settle import settle
+cfg, off = parse_config(json.loads({cfg!r})), parse_config(json.loads({off!r}))
+objects = settle(cfg, 0).objects
+labelled = tuple(o for o in objects if o.instance_id in set(json.loads({labelled!r})))
+d = lambda a: hashlib.sha256(a.tobytes()).hexdigest()
+with Renderer("auto") as r:
+    again = [(d(v.rgb), d(v.mask)) for v in r.render_scene(cfg, 0, objects)]
+with Renderer("auto") as r:
+    never = [d(v.rgb) for v in r.render_scene(off, 0, labelled)]
+print("RESULT" + json.dumps({{"again": again, "never": never}}))
+"""

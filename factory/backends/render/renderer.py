@@ -72,7 +72,9 @@ class Renderer:
     """One pybullet client kept for many scenes: loading the EGL plugin costs about a second,
     so it is loaded once. Bodies are pooled per asset and moved between scenes rather than
     re-created: the EGL plugin never frees the graphics of removed bodies (memory would grow
-    by megabytes per scene) and re-parsing meshes per scene is slow."""
+    by megabytes per scene) and re-parsing meshes per scene is slow. One EGL renderer to a
+    process: the plugin's GL programs are shared by a process's EGL clients and freed when any
+    of them closes, leaving the others drawing nothing."""
 
     def __init__(self, backend: str = "auto") -> None:
         self.client = pb.connect(pb.DIRECT)
