@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml
 	@touch $@
 
 demo: setup
-	$(VENV)/bin/factory up --config examples/tabletop.toml --workers 2 --out runs/
+	$(VENV)/bin/factory up --config examples/tabletop.toml --workers 2 --runs runs/
 
 test: setup check-schemas
 	$(PY) -m pytest -q $(TEST_JOBS) tests/unit tests/integration tests/e2e $(PYTEST_ARGS)

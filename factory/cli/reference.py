@@ -50,7 +50,7 @@ def cli_table(parser: argparse.ArgumentParser) -> str:
     top = [_usage(a) for a in parser._actions if a.option_strings and not isinstance(a, argparse._HelpAction)]
     rows.append(f"| `factory` | {_md(parser.description or '')} | {' '.join(f'`{_md(u)}`' for u in top)} |")
     for name, text, sp in _subparsers(parser):
-        args = [a for a in sp._actions if not isinstance(a, argparse._HelpAction)]
+        args = [a for a in sp._actions if not isinstance(a, argparse._HelpAction) and a.help != argparse.SUPPRESS]
         always = [_usage(a) for a in args if not a.option_strings or a.required]
         other = [_usage(a, short=True) for a in args if a.option_strings and not a.required]
         rows.append(f"| `{_md(' '.join(['factory', name, *always]))}` | {_md(text)} | "

@@ -205,7 +205,7 @@ def _cmd_cancel(args: argparse.Namespace) -> int:
 
 def coordinator_endpoints(args: argparse.Namespace) -> list[str]:
     """Where to ask: --connect; else the live coordinators noted in the run folders under
-    --out (of --run); else the port `factory coordinator` listens on by default, if taken."""
+    --runs (of --run); else the port `factory coordinator` listens on by default, if taken."""
     if args.connect:
         return [args.connect]
     from factory.coordinator.address import ADDRESS_FILE, noted_addresses
@@ -217,7 +217,7 @@ def coordinator_endpoints(args: argparse.Namespace) -> list[str]:
         of = f" of run {args.run!r}" if args.run != "*" else ""
         raise FactoryError(f"no running coordinator{of} found: none noted in {Path(args.out) / '*' / ADDRESS_FILE} and nothing "
                            f"listens on {DEFAULT_ENDPOINT}; give --connect ENDPOINT (the one `factory up` or `factory "
-                           "coordinator` printed) or --out DIR, the data folder the run was started with")
+                           "coordinator` printed) or --runs DIR, the data folder the run was started with")
     for a in found:
         if a.secure and not args.zenoh_config:
             raise FactoryError(f"the coordinator of run {a.run!r} at {a.endpoints[0]} serves TLS with credentials: give "
@@ -241,12 +241,20 @@ def user_roles(zenoh_config: str | None, user: str | None) -> tuple[str, ...] | 
         return None
 
 
+def runs_opt(sp: argparse.ArgumentParser, help_: str) -> None:
+    """--runs: the folder that holds runs (a run is RUNS/<name>). Every other command's --out is
+    what it writes itself (a run folder, a PNG, a report folder); --out is still accepted here,
+    unlisted, for scripts written before the two were named apart."""
+    sp.add_argument("--runs", dest="out", default="runs", metavar="DIR", help=help_)
+    sp.add_argument("--out", dest="out", help=argparse.SUPPRESS)
+
+
 def run_opts(sp: argparse.ArgumentParser) -> None:
     """The options of every command that starts a run (up, coordinator)."""
     from factory.pipelines.generate import GENERATORS
 
     sp.add_argument("--config", help="scene configuration (TOML)")
-    sp.add_argument("--out", default="runs", help="data folder; the run goes to OUT/<name>")
+    runs_opt(sp, "the data folder: the run goes to DIR/<name>")
     sp.add_argument("--scenes", type=at_least(1), help="override num_scenes")
     sp.add_argument("--lease-s", type=float, default=30.0,
                     help="a job whose lease is not renewed for this long is requeued (a dead worker's jobs are requeued at once by liveliness)")
@@ -306,16 +314,16 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     stp = sub.add_parser("status", help="per kind: queued, leased, done, failed; workers; images/s")
     stp.add_argument("--connect", default=None,
                      help="the coordinator's (or router's) endpoint; default: the coordinators running for the run folders "
-                          f"under --out, else {DEFAULT_ENDPOINT}")
-    stp.add_argument("--out", default="runs", help="without --connect: the data folder the runs were started with (their --out)")
+                          f"under --runs, else {DEFAULT_ENDPOINT}")
+    runs_opt(stp, "without --connect: the data folder the runs were started with (their --runs)")
     stp.add_argument("--run", default="*", help="only this run (*: every run the coordinator serves)")
     stp.add_argument("--json", action="store_true", help="then the status replies as one JSON line on stdout")
     stp.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, credentials)")
     stp.set_defaults(func=_cmd_status)
     ca = sub.add_parser("cancel", help="cancel a run: its unfinished jobs fail with the reason (admin role)")
     ca.add_argument("--connect", default=None,
-                    help=f"the coordinator's (or router's) endpoint; default: the run's coordinator noted under --out, else {DEFAULT_ENDPOINT}")
-    ca.add_argument("--out", default="runs", help="without --connect: the data folder the run was started with (its --out)")
+                    help=f"the coordinator's (or router's) endpoint; default: the run's coordinator noted under --runs, else {DEFAULT_ENDPOINT}")
+    runs_opt(ca, "without --connect: the data folder the run was started with (its --runs)")
     ca.add_argument("--run", required=True, help="the run to cancel")
     ca.add_argument("--reason", default="", help="recorded with every cancelled job")
     ca.add_argument("--zenoh-config", help="zenoh JSON5 config (TLS, the admin's credentials)")

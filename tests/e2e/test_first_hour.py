@@ -159,7 +159,7 @@ def test_preview_of_a_scene_the_run_does_not_have(tmp_path: Path, scene: str, wo
 # ---------------------------------------------------------------- status finds the coordinator
 def _serve(tmp_path: Path, endpoint: str, *extra: str) -> subprocess.Popen:
     cfg = write_config(tmp_path, scenes=1)
-    return subprocess.Popen([sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg), "--out", str(tmp_path / "runs"),
+    return subprocess.Popen([sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg), "--runs", str(tmp_path / "runs"),
                              "--listen", endpoint, "--keep-serving", *extra],
                             cwd=ROOT, env=env(), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
@@ -178,20 +178,20 @@ def test_status_without_connect_finds_the_coordinator_of_the_out_folder(tmp_path
 
     runs = tmp_path / "runs"
     if not listening("tcp/127.0.0.1:7447"):  # (another coordinator on the default port would be asked instead)
-        line = _one_error(factory("status", "--out", str(runs), check=False, timeout=60))
-        assert "no running coordinator found" in line and "--connect ENDPOINT" in line and "--out DIR" in line, line
+        line = _one_error(factory("status", "--runs", str(runs), check=False, timeout=60))
+        assert "no running coordinator found" in line and "--connect ENDPOINT" in line and "--runs DIR" in line, line
     coord = _serve(tmp_path, free_endpoint())
     try:
         wait_for(lambda: coord.poll() is not None or (runs / "small" / ".coordinator.json").exists(), 60, "the coordinator's note")
         assert coord.poll() is None, coord.stderr.read() if coord.stderr else ""
-        [st] = last_json(factory("status", "--out", str(runs), "--json", timeout=60).stdout)
+        [st] = last_json(factory("status", "--runs", str(runs), "--json", timeout=60).stdout)
         assert st["run"] == "small" and st["counts"]["simulate"]["queued"] == 1
-        [st] = last_json(factory("status", "--out", str(runs / "small"), "--run", "small", "--json", timeout=60).stdout)
+        [st] = last_json(factory("status", "--runs", str(runs / "small"), "--run", "small", "--json", timeout=60).stdout)
         assert st["run"] == "small"
     finally:
         _stop(coord)
     if not listening("tcp/127.0.0.1:7447"):  # killed: its note names a process that is gone
-        line = _one_error(factory("status", "--out", str(runs), check=False, timeout=60))
+        line = _one_error(factory("status", "--runs", str(runs), check=False, timeout=60))
         assert "no running coordinator found" in line, line
 
 
@@ -207,7 +207,7 @@ def test_status_against_a_secure_coordinator_says_who_refused(tmp_path: Path) ->
         wait_for(lambda: coord.poll() is not None or (runs / "small" / ".coordinator.json").exists(), 60, "the coordinator's note")
         assert coord.poll() is None
         # found under --out, without credentials: says which to give
-        line = _one_error(factory("status", "--out", str(runs), check=False, timeout=60))
+        line = _one_error(factory("status", "--runs", str(runs), check=False, timeout=60))
         assert "serves TLS with credentials" in line and "--zenoh-config" in line and "reader" in line, line
         # no credentials: the coordinator refused the connection (not "cannot reach")
         line = _one_error(factory("status", "--connect", endpoint, check=False, timeout=60))
@@ -223,7 +223,7 @@ def test_status_against_a_secure_coordinator_says_who_refused(tmp_path: Path) ->
                                   check=False, timeout=60))
         assert "refused the status query of user 'worker'" in line and "reader or admin role" in line, line
         # the reader's: the counts, found under --out too
-        [st] = last_json(factory("status", "--out", str(runs), "--zenoh-config", reader, "--json", timeout=60).stdout)
+        [st] = last_json(factory("status", "--runs", str(runs), "--zenoh-config", reader, "--json", timeout=60).stdout)
         assert st["run"] == "small"
     finally:
         _stop(coord)

@@ -182,3 +182,23 @@ def test_config_differences_name_the_field():
     assert config_differences(run, asked) == ['num_scenes: the run has 8, this command asks 4',
                                               'objects[1].name: the run has "mug", this command asks "cup"']
     assert len(config_differences({f"k{i}": i for i in range(9)}, {f"k{i}": -i - 1 for i in range(9)})) == 3
+
+
+def _command(p: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
+    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices[name]
+
+
+@pytest.mark.parametrize("command", ["up", "coordinator", "status", "cancel"])
+def test_the_folder_of_runs_is_named_apart_from_what_a_command_writes(command: str) -> None:
+    """--runs is the folder that holds runs; --out is what a command writes itself. The commands
+    that take a folder of runs still accept --out for it, unlisted."""
+    extra = ["--run", "r"] if command == "cancel" else []
+    p = build_parser()
+    assert p.parse_args([command, *extra]).out == "runs"
+    assert p.parse_args([command, *extra, "--runs", "a"]).out == "a"
+    assert p.parse_args([command, *extra, "--out", "b"]).out == "b"
+    text = _command(p, command).format_help()
+    assert "--runs DIR" in text and "--out" not in text
+    for writer in ("label", "train", "preview", "evaluate", "experiment"):
+        assert "--out" in _command(p, writer).format_help() and "--runs" not in _command(p, writer).format_help()
