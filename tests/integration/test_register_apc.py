@@ -37,11 +37,18 @@ def apc(shared_data: Path, tmp_path_factory: pytest.TempPathFactory):  # type: i
     return cfg, views, params, models, background, gt_boxes(views, list(MODELLED))
 
 
+_FIRST: dict[int, tuple] = {}  # the module's first default labelling, which the determinism test repeats
+
+
 def _label(apc, **over):  # type: ignore[no-untyped-def]
     from factory.handlers.capture import label_views
 
     cfg, views, params, models, background, boxes = apc
-    return label_views(cfg, models, 0, views, over.pop("boxes", boxes), replace(params, **over), background)
+    default = not over
+    got = label_views(cfg, models, 0, views, over.pop("boxes", boxes), replace(params, **over), background)
+    if default:
+        _FIRST.setdefault(id(apc), got)
+    return got
 
 
 def test_ground_truth_boxes_give_accepted_poses_whose_projections_match_the_segmentation(apc) -> None:  # type: ignore[no-untyped-def]
@@ -104,8 +111,10 @@ def test_an_empty_cloud_is_rejected_without_a_pose(apc) -> None:  # type: ignore
 
 
 def test_the_same_job_gives_the_same_poses(apc) -> None:  # type: ignore[no-untyped-def]
-    a, _ = _label(apc, method="pca-icp")
-    b, _ = _label(apc, method="pca-icp")
+    """The default method's job run again gives the poses of its first run (by the ground-truth test)."""
+    a, _ = _FIRST[id(apc)] if id(apc) in _FIRST else _label(apc)
+    b, _ = _label(apc)
+    assert len(a) == len(b) == len(MODELLED)
     for x, y in zip(a, b):
         assert x.accepted == y.accepted
         np.testing.assert_array_equal(x.T_world_obj, y.T_world_obj)
