@@ -95,15 +95,16 @@ def verbosity_flags() -> list[str]:
     return ["-q"] if level >= logging.ERROR else [] if level >= logging.WARNING else ["-v"] if level >= logging.INFO else ["-vv"]
 
 
-def at_least(least: int):  # type: ignore[no-untyped-def]
-    """An argparse type: a whole number of at least `least` (argparse names the flag and exits 2)."""
+def at_least(least: int, hint: str = ""):  # type: ignore[no-untyped-def]
+    """An argparse type: a whole number of at least `least` (argparse names the flag and exits 2);
+    `hint`, what to do instead, is said after a number below it."""
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"must be a whole number of at least {least}, got {text!r}") from None
         if value < least:
-            raise argparse.ArgumentTypeError(f"must be a whole number of at least {least}, got {value}")
+            raise argparse.ArgumentTypeError(f"must be a whole number of at least {least}, got {value}{hint}")
         return value
     parse.__name__ = f"at least {least}"
     return parse
@@ -232,7 +233,7 @@ def summary(coord, elapsed_s: float, *, already_complete: bool = False) -> dict:
         console.print(f"run [bold]{coord.run}[/] is already complete: {plural(out['scenes'], 'scene')}, "
                       f"{plural(out['images'], 'image')}, {plural(out['labels'], 'label')}, "
                       f"{plural(out['failures'], 'failed job')} in {coord.folder}; nothing to do "
-                      "(another --out or run name makes a new run)")
+                      "(another --runs folder or run name makes a new run)")
     else:
         from rich.table import Table
 

@@ -276,7 +276,8 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     """Add the subparsers of up, coordinator, certs, worker, status, cancel."""
     up = sub.add_parser("up", help="coordinator + N local workers: the embedded default")
     run_opts(up)
-    up.add_argument("--workers", type=at_least(1), default=2,
+    up.add_argument("--workers", type=at_least(1, "; for workers on other machines start `factory coordinator --listen tcp/0.0.0.0:7447` "
+                                                  "and on each of them `factory worker --connect tcp/HOST:7447`"), default=2,
                     help="local worker processes (for remote workers: factory coordinator --listen E, factory worker --connect E)")
     up.add_argument("--port", type=int, default=0, help="loopback port (default: a free one)")
     up.set_defaults(func=_cmd_up)

@@ -44,7 +44,7 @@ def check_same_config(table: JobTable, pipeline: Pipeline, folder: Path) -> None
         differs = config_differences(was, {**essence(pipeline.config_json), "generator": generator})
         raise ConfigError(str(folder / "jobs.sqlite"), "config",
                           f"this run folder was started with a different configuration: {'; '.join(differs)}; "
-                          "use another --out or run name")
+                          "use another --runs folder or run name")
 
 
 def config_differences(run: Any, asked: Any, path: str = "", most: int = 3) -> list[str]:

@@ -25,3 +25,11 @@ def test_counts_below_their_least_are_refused_by_flag(tmp_path, args: tuple[str,
     assert f"argument {flag}: must be a whole number of at least" in " ".join(proc.stderr.split()), proc.stderr
     assert "tabletop.toml" not in proc.stderr  # the flag is blamed, not the file
     assert not out.exists()
+
+
+def test_no_local_workers_says_how_to_start_remote_ones(tmp_path) -> None:
+    proc = factory("up", "--workers", "0", "--config", str(ROOT / "examples" / "tabletop.toml"), "--runs", str(tmp_path / "runs"),
+                   check=False, timeout=60)
+    said = " ".join(proc.stderr.split())
+    assert proc.returncode == 2 and "factory coordinator --listen" in said and "factory worker --connect" in said, proc.stderr
+    assert not (tmp_path / "runs").exists()
