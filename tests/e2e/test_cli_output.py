@@ -78,6 +78,12 @@ def test_rerun_of_a_finished_run_says_it_is_complete(made):
     result = json.loads(proc.stdout)
     assert result["already_complete"] is True and result["images_per_s"] is None and result["images"] == 2
     assert "is already complete: 1 scene, 2 images" in proc.stderr, proc.stderr
+    from factory_helpers import free_endpoint
+
+    coordinator = ("coordinator", *made["up"][1:3], "--runs", str(made["out"]), "--listen", free_endpoint())
+    proc = factory(*coordinator, timeout=120)  # the same from a coordinator for remote workers: it does not wait for any
+    result = json.loads(proc.stdout)
+    assert result["already_complete"] is True and result["images"] == 2 and "is already complete" in proc.stderr, proc.stderr
 
 
 def test_changed_scenes_on_an_existing_run_names_the_field(made):
