@@ -12,11 +12,12 @@ from collections.abc import Iterator
 
 
 @contextlib.contextmanager
-def quiet_native(fds: tuple[int, ...] = (1, 2)) -> Iterator[None]:
-    """Native prints on `fds` (stdout and stderr) go nowhere while the block runs. Python's own
-    errors still surface: they are raised, not printed, and the descriptors are back by then.
-    Keep the block short: another thread's log line in it is lost too."""
-    if logging.getLogger().getEffectiveLevel() <= logging.INFO:
+def quiet_native(fds: tuple[int, ...] = (1, 2), *, unless_verbose: bool = True) -> Iterator[None]:
+    """Native prints on `fds` (stdout and stderr) go nowhere while the block runs (with
+    `unless_verbose`, only below the INFO log level). Python's own errors still surface: they
+    are raised, not printed, and the descriptors are back by then. Keep the block short:
+    another thread's log line in it is lost too."""
+    if unless_verbose and logging.getLogger().getEffectiveLevel() <= logging.INFO:
         yield
         return
     for stream in (sys.stdout, sys.stderr):
@@ -33,3 +34,9 @@ def quiet_native(fds: tuple[int, ...] = (1, 2)) -> Iterator[None]:
             os.dup2(copy, fd)
             os.close(copy)
         os.close(devnull)
+
+
+def quiet_native_stdout() -> contextlib.AbstractContextManager[None]:
+    """Silence what native code (vhacd, the EGL plugin's frames and exit) prints on file
+    descriptor 1, at every log level: it is never a message."""
+    return quiet_native((1,), unless_verbose=False)

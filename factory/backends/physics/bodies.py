@@ -2,33 +2,17 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
-import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import pybullet as pb
 
+from factory.backends.native import quiet_native_stdout
 from factory.errors import AssetError
 from factory.geometry.surface import SurfaceSpec, surface_boxes
 from factory.geometry.transforms import make_transform, matrix_to_pose, pose_to_matrix
 from factory.scene.meshes import PreparedAsset, cache_dir
-
-
-@contextlib.contextmanager
-def quiet_native_stdout() -> Iterator[None]:
-    """Silence what native code (vhacd, the EGL plugin) prints on file descriptor 1."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
 
 
 def vhacd_decomposition(asset: PreparedAsset, client: int) -> str:

@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 import pybullet as pb
 
-from factory.backends.native import quiet_native
-from factory.backends.physics.bodies import create_object, create_surface, quiet_native_stdout, set_object_pose
+from factory.backends.native import quiet_native, quiet_native_stdout
+from factory.backends.physics.bodies import create_object, create_surface, set_object_pose
 from factory.geometry.camera import gl_projection, gl_view, linearize_depth, to_gl_list
 from factory.geometry.labels import label_object
 from factory.geometry.noise import jitter_color, noisy_depth
