@@ -16,6 +16,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from run_in_process import write_rendered_run  # noqa: E402
 
 from factory.experiments.export_bop import export_bop  # noqa: E402
 from factory.experiments.export_yolo import export_yolo  # noqa: E402
@@ -23,26 +26,13 @@ from factory.experiments.export_yolo import export_yolo  # noqa: E402
 
 def make_run(folder: Path, scenes: int) -> float:
     """A tabletop run of `scenes` scenes written in-process; returns the seconds it took."""
-    from factory.backends.physics.settle import settle
     from factory.backends.render.renderer import Renderer
     from factory.scene.load import load_config
-    from factory.store.channels import view_topics
-    from factory.store.layout import scene_log_time_ns
-    from factory.store.messages import view_to_proto
-    from factory.store.writer import ShardWriter
 
     t0 = time.perf_counter()
     cfg = load_config(ROOT / "examples" / "tabletop.toml", overrides={"num_scenes": scenes})
-    w = ShardWriter(folder, metadata={"physim.config": {"config_json": cfg.to_json()},
-                                      "physim.run": {"run": folder.name, "class_names": json.dumps(cfg.class_names), "source": "synthetic"}})
     with Renderer(cfg.render.backend) as renderer:
-        for s in range(scenes):
-            settled = settle(cfg, s)
-            for v in renderer.render_scene(cfg, s, settled.objects):
-                for topic, msg in view_topics(view_to_proto(v, scene_index=s, K=cfg.intrinsics.K), scene_log_time_ns(s)):
-                    w.write(topic, msg, scene_log_time_ns(s))
-            w.commit()
-    w.finish()
+        write_rendered_run(folder, cfg, renderer)
     return time.perf_counter() - t0
 
 

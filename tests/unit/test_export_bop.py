@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import table_config
+from run_in_process import write_rendered_run
 
 from factory.cli import main
 from factory.store import open_run
@@ -24,26 +25,11 @@ CAMERA = {"fx": 154.0, "fy": 154.0, "cx": 79.5, "cy": 59.5, "width": W, "height"
 
 
 def make_synthetic_run(folder: Path, renderer: Any, scenes: int = 2) -> Path:
-    """A run as the render workers store it: settled piles, rendered views, the resolved
-    configuration as metadata; written here in-process (no queue)."""
-    from factory.backends.physics.settle import settle
+    """A run as the render workers store it, written here in-process (no queue)."""
     from factory.scene.load import parse_config
-    from factory.store.channels import view_topics
-    from factory.store.layout import scene_log_time_ns
-    from factory.store.messages import view_to_proto
-    from factory.store.writer import ShardWriter
 
     cfg = parse_config(table_config(num_scenes=scenes, camera=CAMERA, scene={"objects": [3, 3], "min_visible_px": 10}))
-    w = ShardWriter(folder, metadata={"physim.config": {"config_json": cfg.to_json()},
-                                      "physim.run": {"run": folder.name, "class_names": json.dumps(cfg.class_names), "source": "synthetic"}})
-    for s in range(scenes):
-        settled = settle(cfg, s)
-        for v in renderer.render_scene(cfg, s, settled.objects):
-            for topic, msg in view_topics(view_to_proto(v, scene_index=s, K=cfg.intrinsics.K), scene_log_time_ns(s)):
-                w.write(topic, msg, scene_log_time_ns(s))
-        w.commit()
-    w.finish()
-    return folder
+    return write_rendered_run(folder, cfg, renderer)
 
 
 # ---------------------------------------------------------------- a BOP reader, from the format's docs
