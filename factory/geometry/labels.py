@@ -66,10 +66,10 @@ def unclipped_box(uv: np.ndarray) -> tuple[float, float, float, float] | None:
 
 def amodal_box(uv: np.ndarray, width: int, height: int) -> tuple[float, float, float, float] | None:
     """Bounds of projected points, clipped to the image; None when they miss it."""
-    if len(uv) == 0:
+    box = unclipped_box(uv)
+    if box is None:
         return None
-    x1, y1 = uv.min(axis=0) + 0.5
-    x2, y2 = uv.max(axis=0) + 0.5
+    x1, y1, x2, y2 = box
     x1, x2 = np.clip([x1, x2], 0, width)
     y1, y2 = np.clip([y1, y2], 0, height)
     if x2 <= x1 or y2 <= y1:

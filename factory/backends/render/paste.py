@@ -77,11 +77,12 @@ def render_pasted(cfg: SceneConfig, index: int, renderer: Renderer) -> pbm.Rende
         for j, (k, total) in enumerate(pasted):
             sel = inst == j + 1
             spec = cfg.objects[k]
+            n_vis = int(sel.sum())
+            fract = n_vis / max(1, total)
             o = labels.objects.add(instance_id=j + 1, class_name=spec.class_name, class_id=cfg.class_id(spec.class_name),
-                                   px_count_visib=int(sel.sum()), px_count_all=total,
-                                   visib_fract=float(sel.sum()) / max(1, total), in_view=True,
-                                   low_visibility=float(sel.sum()) / max(1, total) < cfg.scene.min_visible_fraction,
-                                   px_count_full=total, visib_fract_full=float(sel.sum()) / max(1, total))  # pasted whole: never truncated
+                                   px_count_visib=n_vis, px_count_all=total, visib_fract=fract, in_view=True,
+                                   low_visibility=fract < cfg.scene.min_visible_fraction,
+                                   px_count_full=total, visib_fract_full=fract)  # pasted whole: never truncated
             b = mask_box(sel)
             if b is not None:
                 o.visible_box.x1, o.visible_box.y1, o.visible_box.x2, o.visible_box.y2 = b
