@@ -13,6 +13,7 @@ from rich.markup import escape
 from factory import __version__
 from factory.cli import config, data, detector, experiments, label, run
 from factory.cli.common import HelpFormatter, console, log_level
+from factory.cli.run import DEFAULT_ENDPOINT
 from factory.errors import FactoryError
 
 
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     console.quiet = bool(args.quiet)
     if (getattr(args, "listen", "") is None and args.command not in ("label", "experiment")  # those pick a free port
             and not getattr(args, "connect", None)):  # a coordinator joining a router need not listen
-        args.listen = ["tcp/127.0.0.1:7447"]
+        args.listen = [DEFAULT_ENDPOINT]
     try:
         return int(args.func(args))
     except FactoryError as exc:

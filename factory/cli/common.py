@@ -263,6 +263,17 @@ def warn_no_object(scene: int, reasons: dict[str, int]) -> None:
                   "replaces the built-in's own, e.g. duck 0.05) and the surface size", soft_wrap=True)
 
 
+def summary_if_complete(coord) -> dict | None:  # type: ignore[no-untyped-def]
+    """A rerun of a finished run has nothing to serve: its summary (said to be complete), the
+    coordinator closed unstarted; None for a run with work left."""
+    if not coord.is_done():
+        return None
+    try:
+        return summary(coord, 0.0, already_complete=True)
+    finally:
+        coord.close()
+
+
 def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] = ()) -> dict:  # type: ignore[no-untyped-def]
     """Run a coordinator until its run is done, with `n_workers` local worker processes (0: only
     workers that connect from elsewhere; `worker_args`: e.g. their --zenoh-config); the run's summary."""
@@ -271,11 +282,9 @@ def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] =
 
     workers = []
     t0 = time.time()
-    if coord.is_done():  # a rerun of a finished run: nothing to serve
-        try:
-            return summary(coord, 0.0, already_complete=True)
-        finally:
-            coord.close()
+    done = summary_if_complete(coord)
+    if done is not None:
+        return done
     with coord:
         cmd = [sys.executable, "-m", "factory.cli", *verbosity_flags(), "worker", "--connect", endpoint,
                "--kinds", ",".join(coord.pipeline.kinds), "--exit-when-done", "--run", coord.run, *worker_args]

@@ -18,7 +18,7 @@ def _cmd_preview(args: argparse.Namespace) -> int:
 
     cfg = load_config(args.config)
     if args.scene >= cfg.num_scenes:
-        raise FactoryError(f"--scene {args.scene}: {cfg.source} has {cfg.num_scenes} scene{'s' if cfg.num_scenes != 1 else ''} "
+        raise FactoryError(f"--scene {args.scene}: {cfg.source} has {plural(cfg.num_scenes, 'scene')} "
                            f"(num_scenes = {cfg.num_scenes}): give 0 to {cfg.num_scenes - 1}")
     with console.status(f"simulating and rendering scene {args.scene} of {cfg.name}"):
         info = preview(cfg, Path(args.out), args.scene)

@@ -29,6 +29,7 @@ from factory.cli.common import (
     security_opts,
     serve_locally,
     summary,
+    summary_if_complete,
 )
 from factory.errors import FactoryError
 
@@ -75,13 +76,10 @@ def _cmd_coordinator(args: argparse.Namespace) -> int:
         coord.mode, coord.connect = "peer", [args.connect]
     where = f"joined the router at {args.connect}" if args.connect else f"listening on {', '.join(args.listen)}"
     t0 = time.time()
-    if coord.is_done() and not args.keep_serving:  # a rerun of a finished run: nothing to serve
-        try:
-            out = summary(coord, 0.0, already_complete=True)
-        finally:
-            coord.close()
-        print_json(out)
-        return 0 if out["failures"] == 0 else 1
+    done = None if args.keep_serving else summary_if_complete(coord)  # --keep-serving: status and reads go on
+    if done is not None:
+        print_json(done)
+        return 0 if done["failures"] == 0 else 1
     with coord:
         console.print(f"coordinator for run [bold]{coord.run}[/] {where}; data in {coord.folder}")
         progress(coord)
