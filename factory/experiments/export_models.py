@@ -24,7 +24,7 @@ import numpy as np
 import trimesh
 
 from factory.scene.spec import ObjectSpec, SceneConfig
-from factory.store.reader import read_metadata
+from factory.store.reader import read_config_dict, read_metadata
 
 BOP_MODEL = re.compile(r"^obj_(\d+)\.ply$")
 
@@ -46,13 +46,8 @@ class RunModel:
 
 def run_config(run: Path) -> SceneConfig | None:
     """The scene configuration a generated (or auto-labelled) run was made with; None for imports."""
-    text = read_metadata(run).get("physim.config", {}).get("config_json")
-    if not text:
-        return None
-    d = json.loads(text)
-    if "label" in d and "config" in d:  # factory label: the capture and box source beside the config
-        d = d["config"]
-    return SceneConfig.from_json(json.dumps(d)) if "objects" in d else None
+    d = read_config_dict(run)
+    return SceneConfig.from_json(json.dumps(d)) if d and "objects" in d else None
 
 
 def _source_symmetries(mesh_path: Path, scale: tuple[float, float, float]) -> dict[str, Any]:

@@ -180,6 +180,21 @@ def read_metadata(folder: Path) -> dict[str, dict[str, str]]:
     return {}
 
 
+def read_config_dict(folder: Path) -> dict | None:
+    """The resolved scene configuration a run was made with (SceneConfig's JSON as a dict), from
+    its metadata; a `factory label` run's is unwrapped from beside its capture and box source.
+    None where the run has none (an import)."""
+    import json
+
+    text = read_metadata(folder).get("physim.config", {}).get("config_json")
+    if not text:
+        return None
+    d = json.loads(text)
+    if "label" in d and "config" in d:  # factory label: the capture and box source beside the config
+        d = d["config"]
+    return d if isinstance(d, dict) else None
+
+
 def recover_shard(path: Path) -> int:
     """Rewrite a shard cut short by a crash into a complete, indexed file; returns messages kept.
     Attachments are kept with their records (`acknowledged_attachments`); one whose result was

@@ -4,7 +4,6 @@ See docs/python_api.md."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cached_property
@@ -16,7 +15,7 @@ import numpy as np
 from factory.store.dataset import read_index, read_scenes
 from factory.store.layout import shards
 from factory.store.messages import decode_rgb, decode_u16, label_pose
-from factory.store.reader import read_metadata
+from factory.store.reader import read_config_dict, read_metadata
 from schemas import physim_pb2 as pbm
 
 
@@ -113,10 +112,10 @@ class Run:
         """The MCAP metadata records (physim.config, physim.run, physim.versions)."""
         return read_metadata(self.folder)
 
-    @property
+    @cached_property
     def config(self) -> dict[str, Any]:
-        """The resolved configuration the run was made with, as a dict (SceneConfig's JSON)."""
-        return dict(json.loads(self.metadata.get("physim.config", {}).get("config_json", "{}")))
+        """The resolved configuration the run was made with, as a dict (SceneConfig's JSON; {} for an import)."""
+        return read_config_dict(self.folder) or {}
 
     def scene(self, scene: int) -> list[View]:
         """One scene's views, by view index (read through the index: only that scene's chunks)."""
