@@ -7,7 +7,6 @@ import tomllib
 from pathlib import Path
 
 from factory.cli.common import plural, print_json
-from factory.errors import ConfigError
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
@@ -33,11 +32,8 @@ def _cmd_show(args: argparse.Namespace) -> int:
     from factory.scene.load import load_config
 
     path = Path(args.config)
-    load_config(path, validate_meshes=False)  # the same errors as every other command
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:  # (load_config said so already)
-        raise ConfigError(str(path), "<file>", f"not valid TOML: {exc}") from exc
+    load_config(path, validate_meshes=False)  # the same errors as every other command (invalid TOML among them)
+    data = tomllib.loads(path.read_text())
     print(f"# {path.resolve()} with every default filled in (factory config show)")
     print(to_toml(resolved(data, path.resolve().parent, name=path.stem)), end="", flush=True)
     return 0
