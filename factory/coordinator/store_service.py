@@ -13,13 +13,14 @@ from typing import Any
 
 import zenoh
 
+from factory.store.checkpoints import CheckpointCache
 from schemas import physim_pb2 as pbm
 
 Serve = Callable[[zenoh.Query], None]
 MAX_REPLY_BYTES = 8 * 1024 * 1024  # a store/read/scenes reply stops after the scene that passes this (8 MiB: 2,024 views/s over loopback zenoh, 64 MiB: 1,156)
 MAX_SCENES_PER_REPLY = 1000
 USAGE = (b"store/read/index, store/read/scene/<scene>, store/read/scenes/<first>/<last>, "
-         b"store/read/sample/<scene>/<view> or store/read/checkpoint")
+         b"store/read/sample/<scene>/<view>, store/read/checkpoint or store/read/checkpoint/digest")
 
 
 def serve_queries(queryable: Any, serve: Serve, stop: threading.Event) -> None:
@@ -50,6 +51,7 @@ class StoreReadService:
         self.folder = folder
         self.class_names = class_names
         self.serve_runs = serve_runs  # other runs' folders, by run name
+        self.checkpoints = CheckpointCache()  # each served folder's newest checkpoint, rescanned only where a shard changed
 
     def readers(self) -> list[tuple[str, Serve]]:
         """(run name, serve) of every run read through this coordinator, this one first."""
@@ -66,15 +68,15 @@ class StoreReadService:
             self.read_store(query, folder, names)
         return serve
 
-    @staticmethod
-    def read_store(query: zenoh.Query, folder: Path, class_names: list[str]) -> None:
+    def read_store(self, query: zenoh.Query, folder: Path, class_names: list[str]) -> None:
         """index | scene/<scene> (every view, one RenderOutput) | scenes/<first>/<last> (many
         scenes' views, one StoredViews of at most MAX_REPLY_BYTES past one scene or
         MAX_SCENES_PER_REPLY scenes; `next_scene` says where to go on) | sample/<scene>/<view> |
-        checkpoint (the newest, as stored) of one run folder. Every read but the checkpoint's goes
-        through the folder's persistent index: its cost does not grow with the run."""
+        checkpoint (the newest, as stored) | checkpoint/digest (its name, sha256 and size, JSON:
+        a reader that holds it already streams nothing) of one run folder. Every read but the
+        checkpoint's goes through the folder's persistent index: its cost does not grow with the
+        run; the checkpoint's scans only the shards changed since the last (`CheckpointCache`)."""
         from factory.store.dataset import read_index, read_view, read_views
-        from factory.store.reader import latest_checkpoint_bytes
 
         key = str(query.key_expr)
         parts = key.split("/store/read/", 1)[1].split("/") if "/store/read/" in key else []
@@ -82,12 +84,14 @@ class StoreReadService:
             index = read_index(folder)
             index["class_names"] = class_names or index["class_names"]
             query.reply(query.key_expr, json.dumps(index).encode())
-        elif parts == ["checkpoint"]:
-            found = latest_checkpoint_bytes(folder)
+        elif parts in (["checkpoint"], ["checkpoint", "digest"]):
+            found = self.checkpoints.newest(folder)
             if found is None:
                 query.reply_err(f"run {folder.name} holds no checkpoint".encode())
+            elif parts == ["checkpoint"]:
+                query.reply(query.key_expr, found.data)
             else:
-                query.reply(query.key_expr, found[1])
+                query.reply(query.key_expr, json.dumps(found.digest()).encode())
         elif len(parts) == 2 and parts[0] == "scene" and _index(parts[1]) is not None:
             scene = int(parts[1])
             out = pbm.RenderOutput(scene_index=scene)

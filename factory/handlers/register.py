@@ -27,9 +27,15 @@ def _cached(ctx: dict[str, Any], key: str, make: Any) -> Any:
 
 
 def _detector(ctx: dict[str, Any], source: Any) -> tuple[Any, list[str]]:
+    """The detector of `source`'s newest checkpoint, prepared once per process: its digest is
+    read first, and the checkpoint itself streamed only when no model of that sha256 is held."""
     from factory.backends.detector.checkpoint import load_checkpoint_bytes, model_from_checkpoint
 
+    key = "detector:" + str(source.checkpoint_digest()["sha256"])
+    if key in ctx:
+        return ctx[key]
     data = source.checkpoint()
+    # keyed by what came: a newer checkpoint may have landed between the digest and the stream
     key = "detector:" + hashlib.sha256(data).hexdigest()
     return _cached(ctx, key, lambda: model_from_checkpoint(load_checkpoint_bytes(data, f"{source.name}/checkpoint")))
 

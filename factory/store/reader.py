@@ -158,14 +158,24 @@ def acknowledged_attachments(path: Path) -> Iterator[Attachment]:
                 yield record
 
 
+def shard_checkpoint(path: Path) -> tuple[int, str, bytes] | None:
+    """The newest acknowledged `checkpoint-<step>.pt` attachment of one shard (step, name,
+    bytes); of equal steps the last one written."""
+    best: tuple[int, str, bytes] | None = None
+    for att in acknowledged_attachments(path):
+        step = checkpoint_number(att.name)
+        if step is not None and (best is None or step >= best[0]):
+            best = (step, att.name, att.data)
+    return best
+
+
 def latest_checkpoint_bytes(folder: Path) -> tuple[str, bytes] | None:
     """The newest acknowledged `checkpoint-<step>.pt` attachment of a run (name, bytes), unparsed."""
     best: tuple[int, str, bytes] | None = None
     for path in shards(folder):
-        for att in acknowledged_attachments(path):
-            step = checkpoint_number(att.name)
-            if step is not None and (best is None or step >= best[0]):
-                best = (step, att.name, att.data)
+        found = shard_checkpoint(path)
+        if found is not None and (best is None or found[0] >= best[0]):
+            best = found
     return None if best is None else (best[1], best[2])
 
 

@@ -630,8 +630,11 @@ def test_store_reads_answer_each_query_and_name_what_they_serve(tmp_path: Path) 
     serve_queries(Queryable([bad, ckpt]), Rejections(stats).guard("store", reads.on_store_read), threading.Event())
     assert bad.dropped and ckpt.dropped and not bad.replies and not ckpt.replies
     assert bad.errors == [b"store/read/index, store/read/scene/<scene>, store/read/scenes/<first>/<last>, "
-                          b"store/read/sample/<scene>/<view> or store/read/checkpoint"]
+                          b"store/read/sample/<scene>/<view>, store/read/checkpoint or store/read/checkpoint/digest"]
     assert ckpt.errors == [f"run {tmp_path.name} holds no checkpoint".encode()]
+    digest = Query(keys.store_read(RUN, "checkpoint", "digest"))
+    reads.on_store_read(digest)
+    assert digest.errors == [f"run {tmp_path.name} holds no checkpoint".encode()] and not digest.replies
     stop = threading.Event()
     stop.set()
     late = Query(keys.store_read(RUN, "index"))
@@ -668,6 +671,55 @@ def test_store_reads_many_scenes_a_request_and_say_where_to_go_on(tmp_path: Path
     assert ask("scenes", "6", "8").errors == [b"no views of scenes 6..8"]
     assert ask("scenes", "5", "4").errors == [b"scenes 5..4: the last scene is before the first"]
     assert ask("scenes", "5").errors and ask("scenes", "x", "9").errors
+
+
+def _attach_checkpoint(w: ShardWriter, step: int, data: bytes) -> None:
+    """A train result's commit: its provenance and its checkpoint, attached."""
+    from factory.store.layout import checkpoint_name
+
+    w.write("/provenance", pbm.Provenance(job_id=f"train-{step}"), step * 10**9)
+    w.attach(checkpoint_name(step), "application/x-pytorch", data)
+    w.commit()
+
+
+def test_checkpoint_reads_rescan_only_the_shards_that_changed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """store/read/checkpoint/digest names the newest checkpoint (name, sha256, bytes) without its
+    bytes; it and store/read/checkpoint scan no shard while the folder's shards are unchanged,
+    and only the changed or new shard once a checkpoint lands."""
+    from factory.store import checkpoints
+    from factory.store.layout import checkpoint_name
+
+    first, second, third = b"first" * 1000, b"second" * 1000, b"third" * 1000
+    w = ShardWriter(tmp_path, metadata={})
+    _attach_checkpoint(w, 1, first)
+    w.finish()
+    reads = StoreReadService(RUN, tmp_path, ["duck"], {})
+    scanned: list[str] = []
+    real_scan = checkpoints.shard_checkpoint
+    monkeypatch.setattr(checkpoints, "shard_checkpoint", lambda path: (scanned.append(path.name), real_scan(path))[1])
+
+    def ask(*parts: str) -> bytes:
+        q = Query(keys.store_read(RUN, *parts))
+        reads.on_store_read(q)
+        assert not q.errors and len(q.replies) == 1, q.errors
+        return q.replies[0]
+
+    def digest_of(data: bytes, step: int) -> dict[str, Any]:
+        return {"name": checkpoint_name(step), "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+
+    assert json.loads(ask("checkpoint", "digest")) == digest_of(first, 1) and scanned == ["shard-00000.mcap"]
+    for _ in range(3):
+        assert json.loads(ask("checkpoint", "digest")) == digest_of(first, 1)
+        assert ask("checkpoint") == first
+    assert scanned == ["shard-00000.mcap"]  # unchanged shards: nothing read again
+    w = ShardWriter(tmp_path, metadata={})  # a new shard, still open, with a newer checkpoint
+    _attach_checkpoint(w, 2, second)
+    assert json.loads(ask("checkpoint", "digest")) == digest_of(second, 2) and ask("checkpoint") == second
+    assert scanned == ["shard-00000.mcap", "shard-00001.mcap"]
+    _attach_checkpoint(w, 3, third)  # the open shard grew: it alone is read again
+    assert json.loads(ask("checkpoint", "digest")) == digest_of(third, 3) and ask("checkpoint") == third
+    assert scanned == ["shard-00000.mcap", "shard-00001.mcap", "shard-00001.mcap"]
+    w.finish()
 
 
 def test_guard_counts_and_swallows_callback_errors() -> None:

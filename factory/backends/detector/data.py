@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import torch
 
+from factory.store.checkpoints import CheckpointCache, StoredCheckpoint
 from factory.store.dataset import read_views
 from factory.store.messages import decode_rgb
 from factory.store.reader import read_metadata
@@ -28,6 +29,7 @@ class RunSource(Protocol):
 @dataclass
 class LocalRun:
     folder: Path
+    _checkpoints: CheckpointCache = field(default_factory=CheckpointCache, repr=False, compare=False)
 
     @property
     def name(self) -> str:
@@ -58,13 +60,18 @@ class LocalRun:
     def scene_views(self, scene: int) -> dict[int, pbm.ViewImages]:
         return {v: img for (_, v), img in read_views(self.folder, scene).items()}
 
-    def checkpoint(self) -> bytes:
-        from factory.store.reader import latest_checkpoint_bytes
-
-        found = latest_checkpoint_bytes(self.folder)
+    def _newest_checkpoint(self) -> StoredCheckpoint:
+        found = self._checkpoints.newest(self.folder)
         if found is None:
             raise RuntimeError(f"{self.folder}: no checkpoint")
-        return found[1]
+        return found
+
+    def checkpoint(self) -> bytes:
+        return self._newest_checkpoint().data
+
+    def checkpoint_digest(self) -> dict[str, Any]:
+        """The newest checkpoint's name, sha256 and size, as `RemoteRun.checkpoint_digest`."""
+        return self._newest_checkpoint().digest()
 
 
 def scene_ranges(scenes: list[int], gap: int = 16) -> list[tuple[int, int]]:
@@ -134,6 +141,14 @@ class RemoteRun:
     def checkpoint(self) -> bytes:
         """The run's newest detector checkpoint, as stored (loaded weights-only by the caller)."""
         return self._get("checkpoint")
+
+    def checkpoint_digest(self) -> dict[str, Any]:
+        """{name, sha256, bytes} of the run's newest checkpoint, without its bytes: a reader that
+        holds that checkpoint already need not stream it again."""
+        got = json.loads(self._get("checkpoint", "digest"))
+        if not isinstance(got, dict) or not isinstance(got.get("sha256"), str):
+            raise RuntimeError(f"store/read/checkpoint/digest of run {self.name}: not a digest: {got!r}")
+        return got
 
 
 @dataclass(frozen=True)
