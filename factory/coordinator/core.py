@@ -60,7 +60,8 @@ class Coordinator:
                 raise ConfigError(str(folder), "serve_runs", f"run {name!r} must be another run's existing folder")
         self.zenoh_config = zenoh_config
         pipe_cfg = getattr(self.pipeline, "cfg", None)
-        self.assets = AssetService(cfg, *([pipe_cfg] if pipe_cfg is not None and pipe_cfg is not cfg else []))
+        self.assets = AssetService(cfg, *([pipe_cfg] if pipe_cfg is not None and pipe_cfg is not cfg else []),
+                                   files=self.pipeline.asset_files)
         self.table = JobTable(self.folder / "jobs.sqlite", max_attempts=max_attempts, backoff_base_s=backoff_base_s)
         check_same_config(self.table, self.pipeline, self.folder)
         self.fleet = Fleet()  # the live workers and their kinds

@@ -4,6 +4,7 @@ segments inside boxes, and multi-view box consistency of fused points."""
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -38,6 +39,9 @@ class RegisterParams:
     min_visible_px: int = 80  # smaller visible parts get no box
     seed: int = 0
     background_cloud: str = ""  # a scan of the empty surface, e.g. an APC bin
+    # its sha256: a worker with a session fetches it as an asset by this, never reading the path
+    # (set by the pipeline from the file; "" in jobs of coordinators that sent the path alone)
+    background_sha256: str = ""
     background_T_world: tuple[float, ...] = ()  # its pose in the capture's world frame (16, row-major); () = identity
     crop: str = "auto"  # surface | plane | none | auto (surface when the capture has camera poses)
     consensus: bool = True  # detector boxes: those that agree across views (False: the best per view)
@@ -47,6 +51,7 @@ class RegisterParams:
 
 
 METHODS = ("pca-icp", "ransac-fpfh-icp", "fgr-icp", "lcp-hypotheses")
+SHA256 = re.compile(r"^[0-9a-f]{64}$")
 CROPS = ("auto", "surface", "plane", "none")
 
 
@@ -68,6 +73,10 @@ def params_from_json(text: str) -> RegisterParams:
         raise ValueError(f"method: {p.method!r}; known: {', '.join(METHODS)}")
     if p.crop not in CROPS:
         raise ValueError(f"crop: {p.crop!r}; known: {', '.join(CROPS)}")
+    if not isinstance(p.background_sha256, str) or not (p.background_sha256 == "" or SHA256.match(p.background_sha256)):
+        raise ValueError(f"background_sha256: {p.background_sha256!r} must be 64 lowercase hex digits, or empty")
+    if p.background_sha256 and not p.background_cloud:
+        raise ValueError("background_sha256 names a scan but background_cloud is empty")
     if not isinstance(p.clusters, int) or p.clusters < 1:
         raise ValueError(f"clusters: {p.clusters!r} must be an integer >= 1")
     for name in ("voxel_m", "max_rmse_m", "visible_tol_m", "surface_tol_m"):

@@ -40,6 +40,23 @@ def _detector(ctx: dict[str, Any], source: Any) -> tuple[Any, list[str]]:
     return _cached(ctx, key, lambda: model_from_checkpoint(load_checkpoint_bytes(data, f"{source.name}/checkpoint")))
 
 
+def _background(ctx: dict[str, Any], params: RegisterParams, run: str) -> Any:
+    """The job's background scan in the capture's world frame (None without one), once per
+    process: named by its sha256, fetched from the run's coordinator as an asset through the
+    worker's session (verified and kept in the asset cache, never read from the path, which is
+    the coordinator's); only without a session the path itself, checked against the sha256. A
+    job that names the path alone (an older coordinator's) reads the path."""
+    from factory.queue.blobs import resolve_file
+
+    def load() -> Any:
+        path = params.background_cloud
+        if params.background_sha256:
+            path = str(resolve_file(params.background_sha256, path, ctx.get("session"), run))
+        return load_background(path, params.background_T_world)
+
+    return _cached(ctx, f"background:{params.background_sha256 or params.background_cloud}:{params.background_T_world}", load)
+
+
 def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source: Any = None, run: str = "") -> pbm.RegisterOutput:
     """The register job on views read from `capture` (and a detector from `model_source`)."""
     from factory.queue.blobs import resolve
@@ -48,8 +65,7 @@ def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source:
     params = _params(req.params_json)
     digest = hashlib.sha256(req.config_json.encode()).hexdigest()
     models = _cached(ctx, f"models:{digest}:{params.voxel_m}:{params.seed}", lambda: Models(cfg, params.voxel_m, params.seed))
-    background = _cached(ctx, f"background:{params.background_cloud}:{params.background_T_world}",
-                         lambda: load_background(params.background_cloud, params.background_T_world))
+    background = _background(ctx, params, run)
     got = capture.scene_views(req.scene_index)  # the whole scene in one store read
     missing = [v for v in req.view_indices if v not in got]
     if missing:

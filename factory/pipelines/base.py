@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from factory.queue.jobs import JobRow, JobTable, NewJob
@@ -32,6 +33,9 @@ class Pipeline(Protocol):
     source: str  # synthetic | reality | real | auto: the run's `source` metadata
     config_json: str  # the resolved configuration a restart must match
     kinds: tuple[str, ...]  # the job kinds the run needs workers for
+    # files the jobs name by sha256 besides the configuration's (a register job's background
+    # scan): sha256 -> path, served as assets by the coordinator
+    asset_files: dict[str, Path]
 
     def initial_jobs(self) -> Iterable[NewJob]:
         """The first jobs; made lazily (the coordinator queues them in chunks)."""

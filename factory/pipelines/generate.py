@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -68,6 +69,7 @@ class GeneratePipeline:
         first = (RENDER,) if generator == "uniform" else (SIMULATE, RENDER)
         self.kinds: tuple[str, ...] = first + (TRAIN,) if train_args_json else first
         self._hulls: dict[str, np.ndarray] | None = None
+        self.asset_files: dict[str, Path] = {}  # the configuration's files are all its jobs name
 
     def stage_jobs(self, table: JobTable) -> list[NewJob]:
         """Jobs of a later stage, once the earlier stages have drained (idempotent)."""
@@ -276,6 +278,7 @@ class NoopPipeline:
         self.n = n
         self.store = store
         self.config_json = f'{{"noop": {n}}}'
+        self.asset_files: dict[str, Path] = {}
 
     def initial_jobs(self) -> Iterator[NewJob]:
         return (NewJob(job_id("noop", i), "noop", i, i, b"") for i in range(self.n))
@@ -301,8 +304,6 @@ class NoopPipeline:
 
 def load_reference_poses(run: Any) -> dict[str, list[np.ndarray]]:
     """Ground-truth object poses in the camera frame (T_cam_obj, metres) per class of a real run."""
-    from pathlib import Path
-
     from factory.errors import ConfigError
     from factory.store.dataset import read_views
     from factory.store.messages import label_pose

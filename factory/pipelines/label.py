@@ -4,6 +4,7 @@ the fused clouds (foxglove.PointCloud), the registered poses and their scores.""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,6 +34,34 @@ class LabelSpec:
     boxes: str = "gt"  # gt | model
     model_run: Path | None = None  # boxes = model: a run holding a detector checkpoint
     params: dict[str, Any] | None = None  # RegisterParams fields
+
+
+def with_background(params_json: str) -> tuple[str, dict[str, Path]]:
+    """Register params (JSON) that name their background scan by content too
+    (`background_sha256`, from the file now), and the file by its sha256: the coordinator serves
+    it as an asset, as remote register workers cannot read its disk. A file that cannot be read
+    is a ConfigError before any job is made; one whose sha256 differs from one the params name
+    already (a resumed run's scan, changed since) too."""
+    p = params_from_json(params_json)
+    if not p.background_cloud:
+        return params_json, {}
+    path = Path(p.background_cloud)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(str(path), "background_cloud", f"cannot be read ({exc.strerror or exc}): "
+                          "--background names a scan of the empty surface (PLY)") from exc
+    sha = hashlib.sha256(data).hexdigest()
+    if p.background_sha256 and p.background_sha256 != sha:
+        raise ConfigError(str(path), "background_sha256", f"the params name {p.background_sha256}, the file's is {sha} "
+                          "(it changed since the run started)")
+    return replace(p, background_sha256=sha).to_json(), {sha: path.resolve()}
+
+
+def restart_params(params_json: str) -> dict[str, Any]:
+    """Register params as a restart spec stores them: without the background's sha256, which is
+    read from the file again (a changed file then differs in the run's configuration)."""
+    return {k: v for k, v in json.loads(params_json).items() if k != "background_sha256"}
 
 
 def label_config(cfg: SceneConfig, capture: Path, run_name: str) -> SceneConfig:
@@ -70,9 +99,10 @@ class LabelPipeline:
         self.capture_name = capture.name
         self.model_name = Path(spec.model_run).name if spec.model_run else ""
         try:
-            self.params_json = params_from_json(json.dumps(spec.params or {})).to_json()
+            params_json = params_from_json(json.dumps(spec.params or {})).to_json()
         except (TypeError, ValueError) as exc:
             raise ConfigError("<args>", "register params", str(exc)) from exc
+        self.params_json, self.asset_files = with_background(params_json)  # asset_files: sha256 -> file, served to workers
 
         self.scenes = {int(k): v for k, v in read_index(capture)["scenes"].items()}
         if not self.scenes:
@@ -99,7 +129,7 @@ class LabelPipeline:
         """What, besides the configuration, rebuilds this pipeline on a restart (stored with the run)."""
         return {"pipeline": "label", "capture": str(Path(self.spec.capture).resolve()), "boxes": self.spec.boxes,
                 "model_run": str(Path(self.spec.model_run).resolve()) if self.spec.model_run else None,
-                "params": json.loads(self.params_json)}
+                "params": restart_params(self.params_json)}
 
     def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:
         return []  # no simulate stage: nothing follows a scene

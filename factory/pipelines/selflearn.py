@@ -22,7 +22,7 @@ from factory.geometry.registration import params_from_json
 from factory.geometry.sampling import STAGE_REGISTER, STAGE_TRAIN, job_seed
 from factory.pipelines.base import Accepted
 from factory.pipelines.generate import GeneratePipeline, train_accepted, train_result
-from factory.pipelines.label import accept_register
+from factory.pipelines.label import accept_register, restart_params, with_background
 from factory.queue.jobs import REGISTER, RENDER, SIMULATE, TRAIN, JobRow, JobTable, NewJob, job_id
 from factory.scene.spec import SceneConfig
 from factory.store.layout import after_scenes_ns, scene_of
@@ -60,9 +60,10 @@ class SelfLearnPipeline:
         if Path(spec.captures).name == Path(spec.holdout).name:
             raise ConfigError(str(spec.holdout), "--holdout", "must be another run than the captures")
         try:
-            self.params_json = params_from_json(json.dumps(spec.params or {})).to_json()
+            params_json = params_from_json(json.dumps(spec.params or {})).to_json()
         except (TypeError, ValueError) as exc:
             raise ConfigError("<args>", "register params", str(exc)) from exc
+        self.params_json, self.asset_files = with_background(params_json)  # asset_files: sha256 -> file, served to workers
         self.cfg, self.spec = cfg, spec
         self.synthetic = GeneratePipeline(cfg, generator="physics")
         self.train_args_json = train_args_json
@@ -89,7 +90,7 @@ class SelfLearnPipeline:
         """What, besides the configuration, rebuilds this pipeline on a restart (stored with the run)."""
         return {"pipeline": "self-learn", "captures": str(Path(self.spec.captures).resolve()),
                 "holdout": str(Path(self.spec.holdout).resolve()), "rounds": self.spec.rounds,
-                "params": json.loads(self.params_json), "train_args_json": self.train_args_json}
+                "params": restart_params(self.params_json), "train_args_json": self.train_args_json}
 
     def total(self, kind: str) -> int:
         if kind == TRAIN:

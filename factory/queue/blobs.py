@@ -6,8 +6,10 @@ another host needs only the connect address and its credentials, and a file chan
 can never mix into a run (its hash no longer matches the one the run's jobs carry).
 
 - `factory.scene.files.with_asset_files(cfg)`: at load, every object's files as (name, sha256), the mesh first;
-- `AssetService`: the coordinator's side (sha -> file, re-hashed when served);
-- `resolve(cfg, ctx, run)`: the worker's side (fetch, verify, cache, rewrite paths).
+- `AssetService`: the coordinator's side (sha -> file, re-hashed when served), with the files a
+  pipeline names beside the configuration (`Pipeline.asset_files`: a register job's background scan);
+- `resolve(cfg, ctx, run)`: the worker's side (fetch, verify, cache, rewrite paths);
+  `resolve_file(sha, path, session, run)` the same for one file a job names by its sha256.
 """
 
 from __future__ import annotations
@@ -38,18 +40,11 @@ def asset_key(run: str, sha: str) -> str:
     return f"{PREFIX}/{run}/asset/{sha}"
 
 
-
-
-
-
-
-
-
-
 class AssetService:
-    """The coordinator's assets: sha256 -> the file it was computed from."""
+    """The coordinator's assets: sha256 -> the file it was computed from: every file of the
+    configurations' objects, and `files` (sha256 -> path) that a pipeline's jobs name besides."""
 
-    def __init__(self, *cfgs: Any) -> None:
+    def __init__(self, *cfgs: Any, files: dict[str, Path] | None = None) -> None:
         self.paths: dict[str, Path] = {}
         for cfg in cfgs:
             for spec in (*cfg.objects, *cfg.distractors.specs):
@@ -57,6 +52,10 @@ class AssetService:
                 for name, sha in spec.files:
                     src = Path(spec.collision) if name.startswith(COLLISION_DIR + "/") else root / name
                     self.paths[sha] = src
+        for sha, path in (files or {}).items():
+            if not _SHA.match(sha):
+                raise ValueError(f"asset {path}: {sha!r} is not a sha256 (64 lowercase hex digits)")
+            self.paths[sha] = Path(path)
 
     def read(self, sha: str) -> bytes:
         """The bytes of an asset, re-hashed: a file changed since the run started is refused."""
@@ -154,6 +153,35 @@ def resolve_spec(spec: Any, session: Any, run: str, root: Path | None = None) ->
         if name.startswith(COLLISION_DIR + "/"):
             collision = str(folder / name)
     return replace(spec, path=str(mesh), collision=collision)
+
+
+def resolve_file(sha: str, path: str, session: Any, run: str, root: Path | None = None) -> Path:
+    """A local copy of one file a job names by `sha` (a register job's background scan), verified
+    against it: fetched over zenoh when a session is given (never reading `path`, which is the
+    coordinator's) and kept under the asset cache, as `<sha>/<path's file name>` (readers that go
+    by the suffix, such as open3d, still can); without a session, `path` itself, checked."""
+    if session is None:
+        try:
+            data = Path(path).read_bytes()
+        except OSError as exc:
+            raise AssetError(f"{path}: {exc}") from exc
+        if hashlib.sha256(data).hexdigest() != sha:
+            raise AssetError(f"{path}: sha256 is not the {sha[:12]}... the job names (the file changed since the run started)")
+        return Path(path)
+    root = root or _cache_root()
+    folder = root / sha
+    dst = folder / (Path(path).name or "asset")
+    if not (dst.is_file() and hashlib.sha256(dst.read_bytes()).hexdigest() == sha):
+        data = _fetch(session, run, sha)
+        if hashlib.sha256(data).hexdigest() != sha:
+            raise AssetError(f"asset {Path(path).name} ({sha[:12]}...): the bytes fetched are not the sha256 the job names")
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f".{dst.name}.{os.getpid()}"
+        tmp.write_bytes(data)
+        os.replace(tmp, dst)  # whole or not at all, also beside another process fetching it
+        _evict(root, {sha}, cache_limit_bytes())
+    os.utime(folder)  # most recently used
+    return dst
 
 
 def resolve(cfg: Any, ctx: dict[str, Any], run: str) -> Any:

@@ -56,6 +56,7 @@ class OneTrainJob:
     generator = "train-test"
     source = "synthetic"
     config_json = json.dumps({"train-test": 1})
+    asset_files: dict[str, Path] = {}
 
     def __init__(self) -> None:
         self.cfg = parse_config(table_config(name="atomic", num_scenes=1))
