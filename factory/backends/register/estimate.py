@@ -91,7 +91,8 @@ def _verdict(res: ObjectResult, params: RegisterParams) -> str:
     min_lcp = params.min_lcp_refined if res.refined else params.min_lcp
     if res.lcp < min_lcp:
         return f"lcp {res.lcp:.2f} < {min_lcp}"
-    if res.rmse_m > params.max_rmse_m:
+    if not res.refined and res.rmse_m > params.max_rmse_m:  # refined: the views' surface agreement judges the fit (below);
+        # the cloud's inlier RMSE reads its fuzz as much as the fit there (the chenille pack's, 5.3-5.9 mm from exact boxes)
         return f"inlier rmse {res.rmse_m * 1000:.1f} mm > {params.max_rmse_m * 1000:.1f} mm"
     if res.depth_violation > params.max_depth_violation:
         return f"depth violation {res.depth_violation:.2f} > {params.max_depth_violation}"
@@ -193,22 +194,141 @@ def refine(reg: Registration, T_world_obj: np.ndarray, scene: np.ndarray, radii_
     return T, seg
 
 
+class ViewAgreement:
+    """A fast judge of a posed model against every view's depth and boxes, from surface samples
+    rather than ray casting: per view, the samples facing the camera are projected, each weighted
+    by the image area it covers (cos / z^2), and compared with the observed depth there. Gives
+    _score's surface agreement and depth violation, and the mean IoU of the visible samples' box
+    with the box used: close enough to rank hundreds of poses, while the verdict on the one kept
+    is _score's."""
+
+    def __init__(self, model: Any, views: dict[int, View], boxes: dict[int, list[Box]], params: RegisterParams,
+                 samples: int = 1000) -> None:
+        step = max(1, len(model.points) // samples)
+        self.points, self.normals = model.points[::step], model.normals[::step]
+        order = sorted(views)
+        self.T_cw = np.stack([invert(views[i].T_world_cam) for i in order])  # V x 4 x 4
+        self.K = np.stack([views[i].K for i in order])
+        self.depth = np.stack([views[i].depth_m for i in order])  # V x H x W
+        self.depth_flat = self.depth.reshape(-1)
+        first = [(boxes.get(i) or [None])[0] for i in order]
+        self.has_box = np.array([b is not None for b in first])
+        self.boxes = np.array([b if b is not None else (0.0, 0.0, 0.0, 0.0) for b in first], float)
+        self.visible_tol, self.surface_tol = params.visible_tol_m, params.surface_tol_m
+
+    def __call__(self, T_world_obj: np.ndarray) -> tuple[float, float, float]:
+        T = self.T_cw @ T_world_obj  # V x 4 x 4: the object in every camera
+        Rt = T[:, :3, :3].transpose(0, 2, 1)
+        p = self.points[None] @ Rt + T[:, None, :3, 3]  # V x N x 3 (batched BLAS: einsum is ten times slower here)
+        n = self.normals[None] @ Rt
+        z = p[..., 2]
+        cos = -(p * n).sum(axis=2) / np.sqrt(np.maximum(1e-18, (p * p).sum(axis=2)))
+        ok = (z > 1e-3) & (cos > 0)  # in front of the camera, facing it
+        zs = np.where(ok, z, 1.0)
+        wt = np.where(ok, cos / np.maximum(1e-6, zs) ** 2, 0.0)  # the image area a sample covers
+        uf = self.K[:, None, 0, 0] * p[..., 0] / zs + self.K[:, None, 0, 2]
+        vf = self.K[:, None, 1, 1] * p[..., 1] / zs + self.K[:, None, 1, 2]
+        V, h, w = self.depth.shape
+        u, v = np.floor(uf).astype(np.int64), np.floor(vf).astype(np.int64)
+        inside = ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        at = (np.arange(V)[:, None] * h + np.clip(v, 0, h - 1)) * w + np.clip(u, 0, w - 1)
+        obs = np.where(inside, self.depth_flat[at], 0.0)
+        valid = obs > 0
+        both = float(wt[valid].sum())
+        viol = float(wt[valid & (obs - z > self.visible_tol)].sum())
+        vis = valid & (z <= obs + self.visible_tol)
+        seen = float(wt[vis].sum())
+        agree = float(wt[vis & (np.abs(obs - z) < self.surface_tol)].sum())
+        iou = 0.0
+        if self.has_box.any():
+            shown = (vis | (inside & ~valid))[self.has_box]
+            U, W = uf[self.has_box], vf[self.has_box]
+            x1, x2 = np.where(shown, U, np.inf).min(axis=1), np.where(shown, U, -np.inf).max(axis=1)
+            y1, y2 = np.where(shown, W, np.inf).min(axis=1), np.where(shown, W, -np.inf).max(axis=1)
+            b = self.boxes[self.has_box]
+            iw = np.clip(np.minimum(x2, b[:, 2]) - np.maximum(x1, b[:, 0]), 0, None)
+            ih = np.clip(np.minimum(y2, b[:, 3]) - np.maximum(y1, b[:, 1]), 0, None)
+            inter = np.where(shown.sum(axis=1) >= 3, iw * ih, 0.0)
+            area = np.where(shown.sum(axis=1) >= 3, (x2 - x1) * (y2 - y1), 0.0)
+            union = area + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
+            iou = float(np.mean(np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)))
+        return (agree / seen if seen else 0.0), (viol / both if both else 1.0), iou
+
+    def key(self, T_world_obj: np.ndarray) -> float:
+        surface, violation, iou = self(T_world_obj)
+        return surface - violation + iou
+
+
 REFINE_RADII_M = (0.02, 0.01)  # the segment around the posed model, nearer each round
 SEARCH_SEEDS = 2  # global-registration draws per cloud part (seed, seed + 1, ...)
+HYPOTHESES_JUDGED = 60  # lcp-hypotheses: the best by the cloud's LCP, then judged by the views
+HYPOTHESES_FITTED = 6  # ... and the best of those by the views through ICP
+SETTLE_SLACK = 0.02  # the views' key a pose may lose to sit exactly on its cloud
+SEARCH_KEEP = 4  # candidate poses (all parts, draws and half-turns) fitted again to the scene
 SEGMENT_MARGIN_M = 0.02  # the object's cloud may lie this far outside the posed model's extent (noise, parts the mesh lacks)
+
+
+def _half_turns(m: Any) -> list[np.ndarray]:
+    """The identity and half a turn about each principal axis of the model, through its centre
+    (a flat or boxy object's front/back and end-for-end mix-ups)."""
+    c = m.points.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov((m.points - c).T))
+    out = [np.eye(4)]
+    for j in range(3):
+        a = axes[:, j]
+        flip = np.eye(4)
+        flip[:3, :3] = 2 * np.outer(a, a) - np.eye(3)
+        flip[:3, 3] = c - flip[:3, :3] @ c
+        out.append(flip)
+    return out
+
+
+def _climb(judge: ViewAgreement, T: np.ndarray, key: float, axes: np.ndarray, centre: np.ndarray, pivot: np.ndarray,
+           steps: tuple[tuple[float, float], ...] = ((0.04, 20.0), (0.02, 10.0), (0.01, 5.0), (0.005, 2.5)), rounds: int = 6) -> tuple[np.ndarray, float]:
+    """A pattern search of the views' key around a pose: shifts along the model's principal axes,
+    turns about them through the model's centre and through `pivot` (the seen part's centre, a
+    world point: turning there keeps what was seen in place), the best move taken while it
+    helps, then smaller moves. Loose boxes leave a flat or long object's pose free to slide or
+    swing where the search put it."""
+    from scipy.spatial.transform import Rotation
+
+    from factory.geometry.transforms import make_transform
+
+    def moved(T: np.ndarray, j: int, sign: float, shift: float, turn: float) -> np.ndarray:
+        a = T[:3, :3] @ axes[:, j % 3]
+        if j < 3:
+            M = np.eye(4)
+            M[:3, 3] = sign * shift * a
+            return M @ T
+        R = Rotation.from_rotvec(sign * np.radians(turn) * a).as_matrix()
+        c = T[:3, :3] @ centre + T[:3, 3] if j < 6 else pivot
+        return make_transform(R, c - R @ c) @ T
+
+    for shift, turn in steps:
+        for _ in range(rounds):
+            trials = [moved(T, j, sg, shift, turn) for j in range(9) for sg in (1.0, -1.0)]
+            keys = [judge.key(x) for x in trials]
+            b = int(np.argmax(keys))
+            if keys[b] <= key + 1e-6:
+                break
+            T, key = trials[b], keys[b]
+    return T, key
 
 
 def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, list[Box]], parts: list[np.ndarray],
                     params: RegisterParams, env: Environment, projected: Any, free_space: Any) -> tuple[np.ndarray, int, dict[int, Projection], np.ndarray]:
-    """Each cloud part registered and its pose fitted again to the scene near it, then the best
-    pose turned half a turn about each model axis (a flat object's front/back mix-up) and fitted
-    again; the pose the views agree with most (surface agreement less depth violation) wins.
+    """Every cloud part registered (SEARCH_SEEDS draws each); every candidate pose of those
+    searches, and each turned half a turn about each model axis, judged against the views
+    (ViewAgreement: surface agreement less depth violation); the best SEARCH_KEEP fitted again to
+    the scene near them, and the one the views agree with most kept. The views judge, not the
+    cloud: a loose box's cloud holds clutter that a wrong pose may fit better than the right one.
     Returns the pose, its segment's size, its projections and the part it came from."""
     from factory.backends.register.cloud import consistency
 
     box_geo = geometry(views, boxes)
     m = reg.model
     c = m.points.mean(axis=0)
+    judge = ViewAgreement(m, views, boxes, params)
 
     def near(T: np.ndarray) -> np.ndarray:
         """The scene around a posed object; without a known surface (crop none) only what its boxes hold."""
@@ -217,32 +337,44 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
             scene = scene[consistency(scene, box_geo) >= 0.5]
         return scene
 
-    best: tuple[tuple[float, int], np.ndarray, int, dict[int, Projection], np.ndarray] | None = None
-
-    def consider(T0: np.ndarray, part: np.ndarray, k: int) -> None:
-        nonlocal best
-        T, seg = refine(reg, T0, near(T0), REFINE_RADII_M, params.min_points)
-        prs = projected(T)
-        trial = ObjectResult("", 0, False, "")
-        _score(trial, prs, views, boxes, params)
-        key = (trial.surface_agreement - trial.depth_violation, -k)
-        if best is None or key > best[0]:
-            best = (key, T, len(seg), prs, part)
-
-    for k, part in enumerate(p for p in parts if len(p) >= params.min_points):
+    cands: list[tuple[float, int, np.ndarray, int]] = []  # (key, order, pose, part)
+    turns = _half_turns(m)
+    usable = [p for p in parts if len(p) >= params.min_points]
+    for k, part in enumerate(usable):
         for i in range(SEARCH_SEEDS):  # global registration is a random search: more than one draw, the views decide
-            consider(reg.run(part, params.method, params.seed + i, free_space).T_world_obj, part, k)
+            if params.method == "lcp-hypotheses":  # its many hypotheses judged by the views before any ICP
+                src, hyps = reg.hypotheses(part, params.seed + i, HYPOTHESES_JUDGED)
+                hyps.sort(key=lambda T: -judge.key(invert(T)))
+                starts = [invert(reg.polish(src, part, T)) for T in hyps[:HYPOTHESES_FITTED]]
+            else:
+                fit = reg.run(part, params.method, params.seed + i, free_space)
+                starts = [fit.T_world_obj, *(invert(reg.settle(part, invert(T))) for T in fit.coarse)]
+            for T0 in starts:
+                for f in turns:  # each turned pose settled on its part's final correspondences: reruns agree exactly
+                    T = invert(reg.settle(part, invert(T0 @ f))) if f is not turns[0] else T0
+                    cands.append((judge.key(T), len(cands), T, k))
+    assert cands
+    cands.sort(key=lambda x: (-x[0], x[1]))
+    c0 = m.points.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov((m.points - c0).T))
+    best: tuple[tuple[float, int], np.ndarray, int, int] | None = None
+    for key0, order, T0, k in cands[:SEARCH_KEEP]:
+        T0, key0 = _climb(judge, T0, key0, axes, c0, usable[k].mean(axis=0))
+        T, seg = refine(reg, T0, near(T0), REFINE_RADII_M, params.min_points)
+        key = judge.key(T)
+        if key < key0:  # the scene near a pose holds its neighbours too: a fit that the views like less is not kept
+            T, key = T0, key0
+        if best is None or (key, -order) > best[0]:
+            best = ((key, -order), T, len(seg), k)
     assert best is not None
-    _, axes = np.linalg.eigh(np.cov((m.points - c).T))
-    T_best, part = best[1], best[4]
-    for j in range(3):
-        a = axes[:, j]
-        flip = np.eye(4)
-        flip[:3, :3] = 2 * np.outer(a, a) - np.eye(3)  # half a turn about axis a, through the model's centre
-        flip[:3, 3] = c - flip[:3, :3] @ c
-        consider(T_best @ flip, part, 10 + j)
-    _, T, n_seg, prs, part = best
-    return T, n_seg, prs, part
+    _, T, n_seg, k = best
+    # the cloud part the pose explains best (it may have slid off the part it came from), and the
+    # pose settled on it where the views like that as well
+    k = max(range(len(usable)), key=lambda j: (reg.score(usable[j], invert(T))[0], -j))
+    T_settled = invert(reg.settle(usable[k], invert(T)))
+    if judge.key(T_settled) >= best[0][0] - SETTLE_SLACK:
+        T = T_settled
+    return T, n_seg, projected(T), usable[k]
 
 
 def register_object(class_name: str, class_id: int, reg: Registration, caster: Caster, views: dict[int, View],

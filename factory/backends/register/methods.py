@@ -41,6 +41,7 @@ class Fit:
     lcp: float  # share of cloud points within the inlier distance of the model surface
     rmse_m: float  # of those inliers
     hypotheses: int
+    coarse: tuple[np.ndarray, ...] = ()  # every candidate after coarse ICP (T_world_obj), for callers that judge them otherwise
 
 
 def model_from_mesh(mesh: Any, class_name: str, *, samples: int = 6000, seed: int = 0) -> Model:
@@ -139,7 +140,19 @@ class Registration:
         _, _, i = ranked(fine, cloud_world)[0]
         T = self.settle(cloud_world, fine[-i])
         lcp, rmse = self.score(cloud_world, T)
-        return Fit(invert(T), lcp, rmse, len(inits))
+        return Fit(invert(T), lcp, rmse, len(inits), tuple(invert(T) for T in coarse))
+
+    def hypotheses(self, cloud_world: np.ndarray, seed: int, keep: int) -> tuple[o3d.geometry.PointCloud, list[np.ndarray]]:
+        """lcp-hypotheses' candidates before ICP (T_model_world), the best `keep` by LCP of a
+        subsample, with the cloud (normals estimated) that `polish` fits them to."""
+        o3d.utility.random.seed(seed)
+        src = to_pcd(cloud_world)
+        src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.voxel_m, max_nn=30))
+        return src, self._hypotheses(src, cloud_world, seed, keep=keep)
+
+    def polish(self, src: o3d.geometry.PointCloud, cloud_world: np.ndarray, T_model_world: np.ndarray) -> np.ndarray:
+        """One candidate through the coarse ICP stages and `settle`: T_model_world."""
+        return self.settle(cloud_world, icp(src, self.model_pcd, T_model_world, self.voxel_m, COARSE))
 
     def settle(self, cloud: np.ndarray, T_model_world: np.ndarray, iterations: int = 3) -> np.ndarray:
         """A few point-to-point steps on the inliers: the pose then depends only on the final
