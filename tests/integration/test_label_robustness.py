@@ -29,7 +29,7 @@ def test_loose_boxes_label_almost_every_pair_and_never_the_book(capture, iou: fl
     s = label_level(capture, iou, 0, drop=drop, false_book=false_book)
     assert s["pairs"] == 45 and s["right"] + s["wrong"] + s["missed"] == 45
     # seed 0 labels 44-45 of the 45 pairs right at these levels; the benchmark's three seeds give
-    # 87-100% right and, from IoU 0.6 down, a few near misses of the half-hidden chenille pack
+    # 89-100% right and, from IoU 0.6 down, a few near misses of the half-hidden chenille pack
     # (its projected box at IoU 0.4-0.5 with the truth's in 1-6 of 15 views)
     assert s["right"] >= 0.9 * s["pairs"], s
     assert s["wrong"] <= 2, s  # counts any label of the unmodelled book too
