@@ -239,19 +239,12 @@ class ViewAgreement:
         vis = valid & (z <= obs + self.visible_tol)
         seen = float(wt[vis].sum())
         agree = float(wt[vis & (np.abs(obs - z) < self.surface_tol)].sum())
-        iou = 0.0
-        if self.has_box.any():
-            shown = (vis | (inside & ~valid))[self.has_box]
-            U, W = uf[self.has_box], vf[self.has_box]
-            x1, x2 = np.where(shown, U, np.inf).min(axis=1), np.where(shown, U, -np.inf).max(axis=1)
-            y1, y2 = np.where(shown, W, np.inf).min(axis=1), np.where(shown, W, -np.inf).max(axis=1)
-            b = self.boxes[self.has_box]
-            iw = np.clip(np.minimum(x2, b[:, 2]) - np.maximum(x1, b[:, 0]), 0, None)
-            ih = np.clip(np.minimum(y2, b[:, 3]) - np.maximum(y1, b[:, 1]), 0, None)
-            inter = np.where(shown.sum(axis=1) >= 3, iw * ih, 0.0)
-            area = np.where(shown.sum(axis=1) >= 3, (x2 - x1) * (y2 - y1), 0.0)
-            union = area + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
-            iou = float(np.mean(np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)))
+        ious = []  # the visible samples' box against the box used, in each view with one
+        for j in np.flatnonzero(self.has_box):
+            sh = vis[j] | (inside[j] & ~valid[j])  # shown: visible, or where the sensor has no depth
+            ious.append(box_iou((float(uf[j, sh].min()), float(vf[j, sh].min()), float(uf[j, sh].max()), float(vf[j, sh].max())),
+                                tuple(self.boxes[j])) if sh.sum() >= 3 else 0.0)
+        iou = float(np.mean(ious)) if ious else 0.0
         return (agree / seen if seen else 0.0), (viol / both if both else 1.0), iou
 
     def key(self, T_world_obj: np.ndarray) -> float:
@@ -268,17 +261,15 @@ SEARCH_KEEP = 4  # candidate poses (all parts, draws and half-turns) fitted agai
 SEGMENT_MARGIN_M = 0.02  # the object's cloud may lie this far outside the posed model's extent (noise, parts the mesh lacks)
 
 
-def _half_turns(m: Any) -> list[np.ndarray]:
-    """The identity and half a turn about each principal axis of the model, through its centre
+def _half_turns(centre: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
+    """The identity and half a turn about each of the model's principal axes, through its centre
     (a flat or boxy object's front/back and end-for-end mix-ups)."""
-    c = m.points.mean(axis=0)
-    _, axes = np.linalg.eigh(np.cov((m.points - c).T))
     out = [np.eye(4)]
     for j in range(3):
         a = axes[:, j]
         flip = np.eye(4)
         flip[:3, :3] = 2 * np.outer(a, a) - np.eye(3)
-        flip[:3, 3] = c - flip[:3, :3] @ c
+        flip[:3, 3] = centre - flip[:3, :3] @ centre
         out.append(flip)
     return out
 
@@ -328,6 +319,7 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     box_geo = geometry(views, boxes)
     m = reg.model
     c = m.points.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov((m.points - c).T))  # the model's principal axes
     judge = ViewAgreement(m, views, boxes, params)
 
     def near(T: np.ndarray) -> np.ndarray:
@@ -338,7 +330,7 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
         return scene
 
     cands: list[tuple[float, int, np.ndarray, int]] = []  # (key, order, pose, part)
-    turns = _half_turns(m)
+    turns = _half_turns(c, axes)
     usable = [p for p in parts if len(p) >= params.min_points]
     for k, part in enumerate(usable):
         for i in range(SEARCH_SEEDS):  # global registration is a random search: more than one draw, the views decide
@@ -355,11 +347,9 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
                     cands.append((judge.key(T), len(cands), T, k))
     assert cands
     cands.sort(key=lambda x: (-x[0], x[1]))
-    c0 = m.points.mean(axis=0)
-    _, axes = np.linalg.eigh(np.cov((m.points - c0).T))
     best: tuple[tuple[float, int], np.ndarray, int, int] | None = None
     for key0, order, T0, k in cands[:SEARCH_KEEP]:
-        T0, key0 = _climb(judge, T0, key0, axes, c0, usable[k].mean(axis=0))
+        T0, key0 = _climb(judge, T0, key0, axes, c, usable[k].mean(axis=0))
         T, seg = refine(reg, T0, near(T0), REFINE_RADII_M, params.min_points)
         key = judge.key(T)
         if key < key0:  # the scene near a pose holds its neighbours too: a fit that the views like less is not kept
