@@ -237,3 +237,19 @@ def box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, 
     inter = ix * iy
     union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
     return inter / union if union > 0 else 0.0
+
+
+def match_boxes(truth: list[tuple[str, tuple[float, float, float, float]]],
+                found: list[tuple[str, tuple[float, float, float, float]]], min_iou: float = 0.0) -> list[tuple[int, int, float]]:
+    """One-to-one matching of (class, box) pairs of the same class, the highest IoU first:
+    (truth index, found index, IoU) for every pair matched with IoU above `min_iou`. Two instances
+    of a class in one view each find their own label."""
+    pairs = sorted(((box_iou(t, f), i, j) for i, (tc, t) in enumerate(truth) for j, (fc, f) in enumerate(found) if tc == fc),
+                   key=lambda x: (-x[0], x[1], x[2]))
+    used_t, used_f, out = set(), set(), []
+    for iou, i, j in pairs:
+        if iou > min_iou and i not in used_t and j not in used_f:
+            used_t.add(i)
+            used_f.add(j)
+            out.append((i, j, iou))
+    return sorted(out)

@@ -75,12 +75,14 @@ class Models:
     """Registration models per class of a configuration, prepared once per worker process."""
 
     def __init__(self, cfg: SceneConfig, voxel_m: float, seed: int = 0) -> None:
+        from factory.backends.register.consensus import instance_caps
         from factory.scene.meshes import load_mesh
 
         self.models: dict[str, Model] = {}
         for o in cfg.objects:
             if o.class_name not in self.models:
                 self.models[o.class_name] = model_from_mesh(load_mesh(o), o.class_name, seed=seed)
+        self.caps = instance_caps(cfg)  # the instances of a class one capture may show
         self.reg = {c: Registration(m, voxel_m) for c, m in self.models.items()}
         self.casters = {c: Caster(m) for c, m in self.models.items()}
 
@@ -105,6 +107,23 @@ def load_background(path: str, T_world_cloud: tuple[float, ...] = ()) -> np.ndar
     return pts
 
 
+def instance_boxes(boxes: Boxes, views: dict[int, View], models: Models) -> Boxes:
+    """The boxes keyed by instance: a class the configuration holds more than once and that has
+    more than one box in a view (ground truth: no scores) split into instances across the views
+    (consensus.consistent_boxes, every box scored 1); boxes already keyed by instance, and every
+    other class, as they are."""
+    from factory.backends.register.consensus import INSTANCE_SEP, consistent_boxes
+
+    out: Boxes = {}
+    for k, per_view in boxes.items():
+        if INSTANCE_SEP in k or models.caps.get(k, 1) <= 1 or k not in models.reg:
+            out[k] = per_view
+            continue
+        out.update(consistent_boxes({k: {i: [(1.0, b) for b in bs] for i, bs in per_view.items()}}, views,
+                                    {k: models.reg[k].model.diameter_m}, models.caps))
+    return out
+
+
 def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list[pbm.ViewImages], boxes: Boxes,
                 params: RegisterParams, background: np.ndarray | None = None,
                 detections: list[tuple[int, str, Box, float]] | None = None,
@@ -112,18 +131,26 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
     """Register every modelled class of one capture; `detections` (all of them, with scores) are
     recorded instead of `boxes` when the boxes came from a detector; `views`: `images` already
     decoded (to_view), when the caller has them."""
+    from factory.backends.register.consensus import class_of, instance_of
+
     views = views or {v.view_index: to_view(v) for v in images}
+    boxes = instance_boxes(boxes, views, models)
     env = environment(cfg, list(views.values()), params, background)
     t0 = time.perf_counter()
-    clouds = object_clouds(models.reg, views, boxes, env, params)
+    keys = [k for c in models.models for k in [c, *sorted((k for k in boxes if k != c and class_of(k) == c), key=instance_of)]]
+    clouds = object_clouds({k: models.reg[class_of(k)] for k in keys}, views, boxes, env, params)
     fuse_s = (time.perf_counter() - t0) / max(1, len(clouds))
-    results = [register_object(c, cfg.class_id(c), models.reg[c], models.casters[c], views, boxes.get(c, {}), *clouds[c], params, env)
-               for c in models.models]
+    results = []
+    for k in keys:
+        c = class_of(k)
+        r = register_object(c, cfg.class_id(c), models.reg[c], models.casters[c], views, boxes.get(k, {}), *clouds[k], params, env)
+        r.instance = instance_of(k)
+        results.append(r)
     for r in results:
         r.seconds += fuse_s
     out = pbm.RegisterOutput(scene_index=scene_index, method=params.method)
     for r in results:
-        o = out.objects.add(class_name=r.class_name, class_id=r.class_id, accepted=r.accepted, reason=r.reason,
+        o = out.objects.add(class_name=r.class_name, class_id=r.class_id, instance=r.instance, accepted=r.accepted, reason=r.reason,
                             lcp=r.lcp, rmse_m=r.rmse_m if np.isfinite(r.rmse_m) else -1.0, box_agreement=r.box_agreement,
                             depth_violation=r.depth_violation, surface_agreement=r.surface_agreement,
                             segment_points=r.segment_points, box_inside=r.box_inside, views_with_box=r.views_with_box, cloud_points=len(r.cloud),
@@ -134,7 +161,7 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
         lab, mask = view_labels(scene_index, v, results, params)
         out.views.add(view_index=v.index, mask=mask.astype("<u2").tobytes(), labels=lab)
     if detections is None:
-        detections = [(vi, c, b, 1.0) for c, per_view in sorted(boxes.items()) for vi, bs in sorted(per_view.items()) for b in bs]
+        detections = [(vi, class_of(k), b, 1.0) for k, per_view in sorted(boxes.items()) for vi, bs in sorted(per_view.items()) for b in bs]
     for vi, c, b, sc in detections:
         out.boxes.add(view_index=vi, class_name=c, box=pbm.Box2D(x1=b[0], y1=b[1], x2=b[2], y2=b[3]), score=sc)
     return results, out
@@ -142,10 +169,11 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
 
 def detector_boxes(detector: Any, classes: list[str], images: list[pbm.ViewImages], wanted: list[str],
                    score_threshold: float, views: dict[int, View] | None = None,
-                   diameters: dict[str, float] | None = None) -> tuple[Boxes, list[tuple[int, str, Box, float]]]:
-    """Per class and view, the detection at or above the threshold that is kept (with `views`:
-    the one that agrees with the other views, factory.backends.register.consensus; without: the best
-    score), and all detections."""
+                   diameters: dict[str, float] | None = None,
+                   caps: dict[str, int] | None = None) -> tuple[Boxes, list[tuple[int, str, Box, float]]]:
+    """Per class (with `views`: per instance, up to `caps` of a class) and view, the detection at
+    or above the threshold that is kept (with `views`: the one that agrees with the other views,
+    factory.backends.register.consensus; without: the best score), and all detections."""
     from factory.backends.detector.engine import predict
     from factory.backends.register.consensus import consistent_boxes
     from factory.store.messages import decode_rgb
@@ -164,5 +192,5 @@ def detector_boxes(detector: Any, classes: list[str], images: list[pbm.ViewImage
         for bs in per_view.values():
             bs.sort(key=lambda sb: -sb[0])
     if views is not None:
-        return consistent_boxes(cands, views, diameters or {}), every
+        return consistent_boxes(cands, views, diameters or {}, caps), every
     return {c: {i: [bs[0][1]] for i, bs in per_view.items()} for c, per_view in cands.items()}, every

@@ -81,7 +81,8 @@ def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source:
         detector, det_classes = _detector(ctx, model_source)
         views = {v.view_index: to_view(v) for v in images} if params.consensus else None
         diameters = {c: models.reg[c].model.diameter_m for c in classes}
-        boxes, detections = detector_boxes(detector, det_classes, images, classes, params.score_threshold, views, diameters)
+        boxes, detections = detector_boxes(detector, det_classes, images, classes, params.score_threshold, views, diameters,
+                                            models.caps)
     else:
         raise Fatal(f"register job boxes {req.boxes!r}: expected gt or model")
     _, out = label_views(cfg, models, req.scene_index, images, boxes, params, background, detections, views)

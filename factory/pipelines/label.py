@@ -176,7 +176,8 @@ def accept_register(row: JobRow, out: pbm.RegisterOutput, capture: Path, capture
         if o.class_name not in class_names or len(o.cloud_xyz) % 12 or (o.T_world_obj and len(o.T_world_obj) != 16):
             raise DecodeError(f"registered object {o.class_name!r} is malformed")
         topics.append(("/register/objects", o))
-        topics.append((f"/register/{o.class_name}/cloud", point_cloud(np.frombuffer(o.cloud_xyz, "<f4").reshape(-1, 3), ns)))
+        topic = f"/register/{o.class_name}/cloud" if o.instance <= 1 else f"/register/{o.class_name}/{o.instance}/cloud"
+        topics.append((topic, point_cloud(np.frombuffer(o.cloud_xyz, "<f4").reshape(-1, 3), ns)))
     for b in out.boxes:
         topics.append(("/register/boxes", b))
     return Accepted(topics, ns, [])
@@ -200,7 +201,7 @@ def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou:
     """Auto labels against the capture's own ground truth, where it has some: per (object, view)
     pair with a visible ground-truth box, the IoU of the auto visible box; per registered object
     its verdict and scores; and auto labels of classes without ground truth (false labels)."""
-    from factory.geometry.labels import box_iou
+    from factory.geometry.labels import match_boxes
     from factory.store.dataset import read_views
     from factory.store.reader import iter_messages
 
@@ -209,20 +210,20 @@ def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou:
     pairs, hits, false_labels = [], 0, 0
     per_class: dict[str, list[int]] = {}
     for key, v in sorted(real.items()):
-        gt = {o.class_name: o for o in v.labels.objects if o.px_count_visib > 0}
-        got = {o.class_name: o for o in auto[key].labels.objects if o.px_count_visib > 0} if key in auto else {}
-        false_labels += sum(1 for c in got if c not in gt)
-        for c, g in sorted(gt.items()):
+        gt = [(o.class_name, _xyxy(o.visible_box)) for o in v.labels.objects if o.px_count_visib > 0]
+        got = [(o.class_name, _xyxy(o.visible_box)) for o in auto[key].labels.objects if o.px_count_visib > 0] if key in auto else []
+        false_labels += sum(1 for c, _ in got if c not in {g for g, _ in gt})
+        matched = {i: iou for i, _, iou in match_boxes(gt, got)}  # two instances of a class: each its own label
+        for i, (c, _) in sorted(enumerate(gt), key=lambda x: (x[1][0], x[0])):
             if c not in class_names:
                 continue
-            a = got.get(c)
-            iou = box_iou(_xyxy(a.visible_box), _xyxy(g.visible_box)) if a is not None else 0.0
+            iou = matched.get(i, 0.0)
             pairs.append({"scene": key[0], "view": key[1], "class": c, "iou": round(iou, 3)})
             hits += iou > min_iou
             per_class.setdefault(c, [0, 0])
             per_class[c][0] += iou > min_iou
             per_class[c][1] += 1
-    objects = [{"scene": scene_of(m.log_time_ns), "class": o.class_name, "accepted": o.accepted, "reason": o.reason,
+    objects = [{"scene": scene_of(m.log_time_ns), "class": o.class_name, "instance": max(1, o.instance), "accepted": o.accepted, "reason": o.reason,
                 "lcp": round(o.lcp, 3), "rmse_mm": round(o.rmse_m * 1000, 2), "box_agreement": round(o.box_agreement, 3),
                 "depth_violation": round(o.depth_violation, 3), "surface_agreement": round(o.surface_agreement, 3), "box_inside": round(o.box_inside, 3),
                 "segment_points": o.segment_points, "views_with_box": o.views_with_box,

@@ -168,7 +168,7 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
     (visible boxes, IoU > 0.5), pose success (< 5 cm, < 15 deg) where the captures have 6D poses."""
     import numpy as np
 
-    from factory.geometry.labels import box_iou
+    from factory.geometry.labels import match_boxes
     from factory.geometry.registration import pose_errors, pose_success
     from factory.store.dataset import read_views
     from factory.store.reader import iter_messages
@@ -182,12 +182,12 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
                                    "holdout_objects": ev.get("objects")}
     truth = read_views(Path(spec.captures))
     labelled = read_views(folder)
-    gt_poses: dict[tuple[int, str], np.ndarray] = {}
+    gt_poses: dict[tuple[int, str], dict[int, np.ndarray]] = {}  # (scene, class) -> instance -> pose (every view has them)
     for (s, _), v in truth.items():
         T_wc = np.asarray(v.labels.T_world_cam).reshape(4, 4)
         for o in v.labels.objects:
             if (T_cam_obj := label_pose(o)) is not None:
-                gt_poses[(s, o.class_name)] = T_wc @ T_cam_obj
+                gt_poses.setdefault((s, o.class_name), {})[o.instance_id] = T_wc @ T_cam_obj
     for r, row in rounds.items():
         kept = rejected = pose_ok = pose_n = tp = n_auto = n_gt = 0
         for m in iter_messages(folder, {"/register/objects"}):
@@ -198,19 +198,18 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
             kept += o.accepted
             rejected += not o.accepted
             key = (scene % ROUND_STRIDE, o.class_name)
-            if o.accepted and key in gt_poses:
-                rot, trans = pose_errors(np.asarray(o.T_world_obj).reshape(4, 4), gt_poses[key])
+            if o.accepted and key in gt_poses:  # against the nearest instance of its class
+                T = np.asarray(o.T_world_obj).reshape(4, 4)
+                rot, trans = min((pose_errors(T, g) for g in gt_poses[key].values()), key=lambda e: e[1])
                 pose_ok += pose_success(rot, trans)
                 pose_n += 1
         for (s, vi), v in truth.items():
             auto = labelled.get((label_scene(r, s), vi))
-            gt = {o.class_name: o for o in v.labels.objects if o.px_count_visib > 0 and o.class_name in class_names}
-            got = {o.class_name: o for o in (auto.labels.objects if auto else []) if o.px_count_visib > 0}
+            gt = [(o.class_name, _box(o.visible_box)) for o in v.labels.objects if o.px_count_visib > 0 and o.class_name in class_names]
+            got = [(o.class_name, _box(o.visible_box)) for o in (auto.labels.objects if auto else []) if o.px_count_visib > 0]
             n_gt += len(gt)
             n_auto += len(got)
-            for c, a in got.items():
-                g = gt.get(c)
-                tp += g is not None and box_iou(_box(a.visible_box), _box(g.visible_box)) > 0.5
+            tp += len(match_boxes(gt, got, 0.5))  # one to one: two instances of a class each need their own label
         if kept + rejected == 0 and not any(label_scene(r, s) in {k[0] for k in labelled} for s in {k[0] for k in truth}):
             continue  # the last round's detector labels nothing: it is only evaluated
         row.update({"poses_kept": kept, "poses_rejected": rejected, "auto_labels": n_auto,

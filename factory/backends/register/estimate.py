@@ -51,6 +51,7 @@ class ObjectResult:
     seconds: float = 0.0
     projections: dict[int, Projection] = field(default_factory=dict)
     boxes: dict[int, list[Box]] = field(default_factory=dict)  # the boxes used, per view
+    instance: int = 1  # 1, 2, ... among the capture's objects of its class
 
 
 def _score(res: ObjectResult, projections: dict[int, Projection], views: dict[int, View],
