@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Collection
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,6 +35,7 @@ class LabelSpec:
     boxes: str = "gt"  # gt | model
     model_run: Path | None = None  # boxes = model: a run holding a detector checkpoint
     params: dict[str, Any] | None = None  # RegisterParams fields
+    views: tuple[int, ...] | None = None  # label only these view indices of each scene (None: every view)
 
 
 def with_background(params_json: str) -> tuple[str, dict[str, Path]]:
@@ -107,10 +109,12 @@ class LabelPipeline:
         self.scenes = {int(k): v for k, v in read_index(capture)["scenes"].items()}
         if not self.scenes:
             raise ConfigError(str(capture), "--on", "holds no views")
+        label = {"capture": self.capture_name, "boxes": spec.boxes, "model_run": self.model_name, "params": json.loads(self.params_json)}
+        if spec.views is not None:  # only then a field of the run's configuration: runs of every view read as before
+            self.scenes = subset_views(self.scenes, spec.views, capture)
+            label["views"] = sorted(set(spec.views))
         self.capture_meta = read_metadata(capture).get("physim.run", {})
-        self.config_json = json.dumps({"label": {"capture": self.capture_name, "boxes": spec.boxes, "model_run": self.model_name,
-                                                 "params": json.loads(self.params_json)}, "config": json.loads(cfg.to_json())},
-                                      sort_keys=True)
+        self.config_json = json.dumps({"label": label, "config": json.loads(cfg.to_json())}, sort_keys=True)
 
     def initial_jobs(self) -> list[NewJob]:
         cfg_json = self.cfg.to_json()
@@ -127,9 +131,12 @@ class LabelPipeline:
 
     def restart_spec(self) -> dict[str, Any]:
         """What, besides the configuration, rebuilds this pipeline on a restart (stored with the run)."""
-        return {"pipeline": "label", "capture": str(Path(self.spec.capture).resolve()), "boxes": self.spec.boxes,
+        spec = {"pipeline": "label", "capture": str(Path(self.spec.capture).resolve()), "boxes": self.spec.boxes,
                 "model_run": str(Path(self.spec.model_run).resolve()) if self.spec.model_run else None,
                 "params": restart_params(self.params_json)}
+        if self.spec.views is not None:  # only then: a run of every view restarts as it was stored
+            spec["views"] = sorted(set(self.spec.views))
+        return spec
 
     def scene_followups(self, scene: pbm.SceneState) -> list[NewJob]:
         return []  # no simulate stage: nothing follows a scene
@@ -142,6 +149,18 @@ class LabelPipeline:
         except Exception as exc:  # protobuf raises its own DecodeError
             raise DecodeError(f"register output of {row.job_id} does not decode: {exc}") from exc
         return accept_register(row, out, Path(self.spec.capture), row.index, self.scenes.get(row.index, []), self.cfg.class_names)
+
+
+def subset_views(scenes: dict[int, list[int]], views: tuple[int, ...], capture: Path) -> dict[int, list[int]]:
+    """Each scene's view indices restricted to `views`; a scene left without any has no job. A
+    subset that keeps no view of the capture is a ConfigError."""
+    keep = set(views)
+    kept = {s: [v for v in vs if v in keep] for s, vs in scenes.items()}
+    kept = {s: vs for s, vs in kept.items() if vs}
+    if not kept:
+        have = sorted({v for vs in scenes.values() for v in vs})
+        raise ConfigError(str(capture), "views", f"{sorted(keep)} names none of the capture's view indices {have}")
+    return kept
 
 
 def accept_register(row: JobRow, out: pbm.RegisterOutput, capture: Path, capture_scene: int, want: list[int],
@@ -197,22 +216,29 @@ def point_cloud(points: np.ndarray, ns: int, frame: str = "world") -> Any:
     return pc
 
 
-def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou: float = 0.5) -> dict[str, Any]:
+def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou: float = 0.5,
+                 views: Collection[int] | None = None) -> dict[str, Any]:
     """Auto labels against the capture's own ground truth, where it has some: per (object, view)
     pair with a visible ground-truth box, the IoU of the auto visible box; per registered object
-    its verdict and scores; and auto labels of classes without ground truth (false labels)."""
+    its verdict and scores; and auto labels of classes without ground truth (false labels).
+    `views`: only the capture's views of these indices (those a label run was asked for).
+    `precision`: the share of auto labels of modelled classes that match a ground-truth box at
+    IoU > `min_iou`; `share` (recall): the share of ground-truth pairs matched so."""
     from factory.geometry.labels import match_boxes
     from factory.store.dataset import read_views
     from factory.store.reader import iter_messages
 
     real = read_views(capture)
+    if views is not None:
+        real = {k: v for k, v in real.items() if k[1] in set(views)}
     auto = read_views(labelled)
-    pairs, hits, false_labels = [], 0, 0
+    pairs, hits, false_labels, labels = [], 0, 0, 0
     per_class: dict[str, list[int]] = {}
     for key, v in sorted(real.items()):
         gt = [(o.class_name, _xyxy(o.visible_box)) for o in v.labels.objects if o.px_count_visib > 0]
         got = [(o.class_name, _xyxy(o.visible_box)) for o in auto[key].labels.objects if o.px_count_visib > 0] if key in auto else []
         false_labels += sum(1 for c, _ in got if c not in {g for g, _ in gt})
+        labels += sum(1 for c, _ in got if c in class_names)
         matched = {i: iou for i, _, iou in match_boxes(gt, got)}  # two instances of a class: each its own label
         for i, (c, _) in sorted(enumerate(gt), key=lambda x: (x[1][0], x[0])):
             if c not in class_names:
@@ -230,6 +256,7 @@ def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou:
                 "cloud_points": o.cloud_points, "seconds": round(o.seconds, 3)}
                for m in iter_messages(labelled, {"/register/objects"}) for o in [m.message]]
     return {"capture": capture.name, "pairs": len(pairs), "iou_over_0.5": hits, "share": hits / len(pairs) if pairs else 0.0,
+            "labels": labels, "precision": hits / labels if labels else 0.0,
             "per_class": {c: {"hits": h, "pairs": n, "share": h / n} for c, (h, n) in sorted(per_class.items())},
             "false_labels": false_labels, "objects": objects, "pair_ious": pairs}
 

@@ -45,7 +45,8 @@ def stored_pipeline(folder: Path) -> tuple[SceneConfig, Any, dict[str, Path]]:
 
         cfg = SceneConfig.from_json(json.dumps(json.loads(meta["config_json"])["config"]))
         model = Path(spec["model_run"]) if spec.get("model_run") else None
-        pipe = LabelPipeline(cfg, LabelSpec(Path(spec["capture"]), spec["boxes"], model, spec["params"]))
+        views = tuple(spec["views"]) if spec.get("views") is not None else None
+        pipe = LabelPipeline(cfg, LabelSpec(Path(spec["capture"]), spec["boxes"], model, spec["params"], views))
         return cfg, pipe, {Path(spec["capture"]).name: Path(spec["capture"]), **({model.name: model} if model else {})}
     if kind == "self-learn":
         from factory.pipelines.selflearn import SelfLearnPipeline, SelfLearnSpec
