@@ -74,6 +74,33 @@ class LocalRun:
         return self._newest_checkpoint().digest()
 
 
+@dataclass(frozen=True)
+class ViewSubset:
+    """A run source restricted to some view indices (each scene's cameras `view_indices`) and,
+    optionally, to some classes: a split of one capture's views into training and held-out
+    views (the held-out views never reach a trainer given the rest), and a capture's labels of
+    the modelled classes only (objects of other classes are not labelled, as in auto labels)."""
+
+    source: RunSource
+    view_indices: frozenset[int]
+    classes: tuple[str, ...] | None = None
+
+    @property
+    def name(self) -> str:
+        return self.source.name
+
+    def class_names(self) -> list[str]:
+        names = self.source.class_names()
+        return names if self.classes is None else [c for c in names if c in self.classes]
+
+    def views(self) -> list[pbm.ViewImages]:
+        return [v for v in self.source.views() if v.view_index in self.view_indices]
+
+    def keys(self) -> list[str]:
+        """The views kept, as "scene/view" (the keys of an evaluation's `per_image`)."""
+        return [f"{v.labels.scene_index}/{v.view_index}" for v in self.views()]
+
+
 def scene_ranges(scenes: list[int], gap: int = 16) -> list[tuple[int, int]]:
     """Sorted scene indices as (first, last) ranges, joined over gaps of up to `gap` scenes
     (a gap costs the reply at most those scenes; a range of its own costs a request)."""

@@ -75,7 +75,11 @@ def _batches(samples: list[Sample], cfg: TrainConfig, start: int, dev: torch.dev
                                        generator=torch.Generator().manual_seed(cfg.seed + start))
 
 
-def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Progress | None = None) -> dict[str, Any]:
+def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Progress | None = None,
+          init: Path | None = None) -> dict[str, Any]:
+    """Train on `sources` into the training run `out` (resumed where it holds a checkpoint).
+    `init`: a training run (or .pt file) whose newest weights the model starts from, with a fresh
+    optimiser and schedule (fine-tuning); it must have the same classes and arch."""
     check_arch(cfg.arch, cfg.pretrained)
     classes: list[str] = []
     for s in sources:
@@ -103,8 +107,11 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
         sched.load_state_dict(resumed["lr_scheduler"])
         torch.set_rng_state(resumed["torch_rng"])
         start = int(resumed["step"])
+    elif init is not None:
+        model.load_state_dict(_init_weights(init, classes, cfg.arch))
     writer = ShardWriter(out, metadata={"physim.train": {"args": json.dumps(asdict(cfg)), "classes": json.dumps(classes),
-                                                          "data": json.dumps([s.name for s in sources]), "device": str(dev)}})
+                                                          "data": json.dumps([s.name for s in sources]), "device": str(dev),
+                                                          **({"init": str(init)} if init is not None else {})}})
     amp = cfg.amp and dev.type == "cuda"
     history: list[dict[str, float]] = []
     model.train()
@@ -146,8 +153,24 @@ def train(cfg: TrainConfig, sources: list[RunSource], out: Path, *, progress: Pr
     seconds = time.perf_counter() - t0
     trained = (cfg.steps - start) * cfg.batch
     return {"classes": classes, "images": len(samples), "start_step": start, "steps": cfg.steps, "final_loss": last_loss,
+            "init": str(init) if init is not None else None,
             "history": history, "seconds": round(seconds, 1), "device": str(dev),
             "images_per_s": round(trained / seconds, 3) if seconds > 0 and trained else 0.0}
+
+
+def _init_weights(init: Path, classes: list[str], arch: str) -> dict[str, Any]:
+    """The model weights of the newest checkpoint of `init` (a training run or a .pt file),
+    refused where its classes or arch differ from the training's."""
+    from factory.backends.detector.checkpoint import load_checkpoint_bytes
+
+    init = Path(init)
+    ckpt = latest_checkpoint(init) if init.is_dir() else (load_checkpoint_bytes(init.read_bytes(), str(init)) if init.is_file() else None)
+    if ckpt is None:
+        raise ConfigError(str(init), "init", "no checkpoint to start from (a training run folder or a .pt file)")
+    if ckpt["classes"] != classes or ckpt["args"]["arch"] != arch:
+        raise ConfigError(str(init), "init", f"its detector has classes {ckpt['classes']} and arch {ckpt['args']['arch']}; "
+                                             f"this training has {classes} and {arch}")
+    return ckpt["model"]
 
 
 TTA = ("none", "flip")
