@@ -73,6 +73,27 @@ class _LongFirst:
 def pytest_configure(config: pytest.Config) -> None:
     if config.pluginmanager.hasplugin("xdist"):
         config.pluginmanager.register(_LongFirst(), "long-first-scheduling")
+    if not hasattr(config, "workerinput"):  # the controller (or the only process), before any test process starts
+        _warm_model_cache()
+
+
+def _warm_model_cache() -> None:
+    """The suite's models prepared into the shared cache once, by two processes (tests/warm_cache.py),
+    before the tests start; skipped while the cache holds them for these meshes and this code."""
+    import hashlib
+    import subprocess
+
+    stamp_of = hashlib.sha256()
+    for f in (ROOT / "tests" / "warm_cache.py", ROOT / "factory" / "scene" / "meshes.py", *sorted((ROOT / "examples").glob("*.toml"))):
+        stamp_of.update(f.read_bytes())
+    stamp = Path(os.environ["PHYSIM_CACHE"]) / f"warm-{stamp_of.hexdigest()[:16]}"
+    if stamp.is_file():
+        return
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "warm_cache.py"), str(k), "2"], env=env) for k in range(2)]
+    if all(p.wait() == 0 for p in procs):
+        stamp.parent.mkdir(parents=True, exist_ok=True)
+        stamp.touch()
 
 
 @pytest.hookimpl(wrapper=True)

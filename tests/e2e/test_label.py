@@ -13,10 +13,7 @@ import pytest
 from conftest import ROOT
 from factory_helpers import factory, free_endpoint, last_json, spawn_worker, wait_for
 
-from factory.coordinator import Coordinator
 from factory.experiments.importers import import_apc
-from factory.pipelines.label import LabelPipeline, LabelSpec, label_config
-from factory.scene.load import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages, read_metadata
 
@@ -68,32 +65,6 @@ def test_label_writes_a_run_of_auto_labels_clouds_and_poses(capture: Path, label
     assert (out / "labels.png").stat().st_size > 100_000 and (out / "label_report.json").is_file()
 
 
-def test_a_killed_register_worker_changes_nothing(capture: Path, labelled: tuple[Path, dict], shared_data: Path,
-                                                 tmp_path: Path) -> None:
-    reference, _ = labelled
-    params = {"method": "lcp-hypotheses", "background_cloud": str(shared_data / "apc" / "bins" / "binB.ply"),
-              "background_T_world": json.loads(read_metadata(capture)["physim.run"]["T_world_bin"])}
-    cfg = label_config(load_config(CONFIG), capture, "apc-auto")
-    pipe = LabelPipeline(cfg, LabelSpec(capture, "gt", None, params))
-    endpoint = free_endpoint()
-    with Coordinator(cfg, tmp_path, listen=[endpoint], pipeline=pipe, serve_runs={capture.name: capture}, lease_s=30.0) as coord:
-        victim = spawn_worker(endpoint, "victim", "--kinds", "register")
-        wait_for(lambda: coord.table.get("register-000000").state == "leased", 120, "the register job leased", poll_s=0.01)
-        victim.send_signal(signal.SIGKILL)
-        victim.wait()
-        wait_for(lambda: coord.table.get("register-000000").state != "leased", 10, "the job requeued")
-        helper = spawn_worker(endpoint, "helper", "--kinds", "register")
-        assert coord.wait(timeout_s=300)
-        helper.wait(timeout=60)
-        assert coord.table.get("register-000000").attempts == 2
-    got, want = read_views(tmp_path / "apc-auto"), read_views(reference)
-    assert sorted(got) == sorted(want)
-    for key in want:
-        assert got[key].labels.SerializeToString() == want[key].labels.SerializeToString()
-        assert got[key].mask == want[key].mask
-    assert _messages(tmp_path / "apc-auto") == _messages(reference)
-
-
 def test_label_refuses_bad_input_before_any_job(capture: Path, tmp_path: Path) -> None:
     bad = factory("label", "--on", str(tmp_path / "nothing"), "--config", str(CONFIG), "--out", str(tmp_path / "x"), check=False)
     assert bad.returncode != 0 and "nothing" in bad.stdout + bad.stderr
@@ -106,9 +77,25 @@ def test_label_refuses_bad_input_before_any_job(capture: Path, tmp_path: Path) -
     assert not (tmp_path / "y").exists() or not any((tmp_path / "y").glob("shard-*.mcap"))
 
 
-def test_label_through_an_existing_router_with_a_remote_worker(capture: Path, labelled: tuple[Path, dict], shared_data: Path,
-                                                              tmp_path: Path) -> None:
-    """`--connect`: the label coordinator joins a router; a worker that knows only the router does the job."""
+def _job(db: Path, job_id: str) -> tuple[str, int] | None:
+    """(state, attempts) of a job in a run's job table, read beside its coordinator (None before it exists)."""
+    import sqlite3
+
+    if not db.is_file():
+        return None
+    with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5) as con:
+        try:
+            row = con.execute("SELECT state, attempts FROM jobs WHERE job_id = ?", (job_id,)).fetchone()
+        except sqlite3.OperationalError:  # the table not made yet
+            return None
+    return (row[0], row[1]) if row else None
+
+
+def test_a_remote_worker_killed_mid_job_through_a_router_changes_nothing(capture: Path, labelled: tuple[Path, dict],
+                                                                          shared_data: Path, tmp_path: Path) -> None:
+    """`--connect`: the label coordinator joins a router, and workers that know only the router do
+    the job; the first is killed (-9) while it holds the register job's lease, the job is
+    requeued, and a second worker's labels are the labels of the run without the kill."""
     import subprocess
     import sys
 
@@ -123,15 +110,28 @@ def test_label_through_an_existing_router_with_a_remote_worker(capture: Path, la
         out = tmp_path / "apc-auto"
         label = subprocess.Popen([sys.executable, "-m", "factory.cli", "label", "--on", str(capture), "--config", str(CONFIG),
                                   "--out", str(out), "--background", str(shared_data / "apc" / "bins" / "binB.ply"),
-                                  "--connect", endpoint, "--workers", "0"], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
-                                 stderr=subprocess.PIPE, text=True)
-        worker = spawn_worker(endpoint, "remote", "--kinds", "register", "--run", "apc-auto")
+                                  "--connect", endpoint, "--workers", "0", "--lease-s", "30"], cwd=ROOT, env=env(),
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        helper = None
+        victim = spawn_worker(endpoint, "victim", "--kinds", "register", "--run", "apc-auto")
         try:
+            wait_for(lambda: (_job(out / "jobs.sqlite", "register-000000") or ("",))[0] == "leased", 180,
+                     "the register job leased", poll_s=0.02)
+            victim.send_signal(signal.SIGKILL)
+            victim.wait()
+            helper = spawn_worker(endpoint, "helper", "--kinds", "register", "--run", "apc-auto")
             stdout, stderr = label.communicate(timeout=300)
         finally:
-            worker.kill()
+            for w in (victim, helper):
+                if w is not None:
+                    w.kill()
+            label.kill()
     assert label.returncode == 0, stderr[-3000:]
     assert last_json(stdout)["share"] >= 0.9
+    assert _job(out / "jobs.sqlite", "register-000000") == ("done", 2)
     got, want = read_views(out), read_views(reference)
     assert sorted(got) == sorted(want)
-    assert all(got[k].labels.SerializeToString() == want[k].labels.SerializeToString() for k in want)
+    for key in want:
+        assert got[key].labels.SerializeToString() == want[key].labels.SerializeToString()
+        assert got[key].mask == want[key].mask
+    assert _messages(out) == _messages(reference)

@@ -1,0 +1,49 @@
+"""Prepare the models the suite uses into the shared cache (PHYSIM_CACHE) before the test
+processes start: each model's pybullet asset, its decimated render and label meshes. Without
+it, on a fresh clone, every test process and every worker process it starts that meets a model
+first prepares it at the same time as the others (the LM-O scans take seconds each).
+
+`python tests/warm_cache.py K N`: the models with index k mod N == K (a share for one process)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+BUILTINS = ("duck", "mug", "lego", "jenga", "soccerball", "teddy", "random_000", "random_001")
+
+
+def specs() -> list:
+    from factory.scene.builtins import builtin_object
+    from factory.scene.load import load_config
+
+    out, seen = [], set()
+    for path in sorted((ROOT / "examples").glob("*.toml")):
+        cfg = load_config(path)
+        for o in (*cfg.objects, *cfg.distractors.specs):
+            out.append((o, cfg.render.render_mesh_tolerance_mm, cfg.render.label_mesh_tolerance_mm))
+    for name in BUILTINS:
+        out.append((builtin_object(name), 0.5, 0.3))
+    unique = []
+    for s in out:
+        if s[0] not in seen:
+            seen.add(s[0])
+            unique.append(s)
+    return unique
+
+
+def warm(share: int, shares: int) -> None:
+    from factory.scene.meshes import label_raster_mesh, prepare_asset, render_visual_obj
+
+    for k, (spec, render_tol, label_tol) in enumerate(specs()):
+        if k % shares == share:
+            asset = prepare_asset(spec)
+            render_visual_obj(asset, render_tol)
+            label_raster_mesh(asset, label_tol)
+
+
+if __name__ == "__main__":
+    warm(int(sys.argv[1]), int(sys.argv[2]))
