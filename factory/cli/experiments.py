@@ -91,7 +91,7 @@ def _cmd_selflearn_real(args: argparse.Namespace, cfg, real: Path, budget, gener
         return _serve(args, listen, lcfg, pipe, runs, serve_runs=serve)
 
     out = Path(args.out)
-    report = run_selflearn_real(cfg, real, out, budget, generate, label, folds=args.folds, retrain_steps=args.retrain_steps,
+    report = run_selflearn_real(cfg, real, out, budget, generate, label, folds=args.folds, retrain_steps=args.retrain_steps, real_share=args.real_share,
                                 params=params, score_threshold=args.score_threshold, arch=args.arch, pretrained=args.pretrained,
                                 tta=args.tta, progress=lambda m: console.print(f"[bold]selflearn-real[/]: {m}"))
     console.print((out / "selflearn_real.md").read_text())
@@ -157,6 +157,8 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
                     help="selflearn-real: fold k holds out the views with view_index %% FOLDS == k (and labels the rest)")
     xp.add_argument("--retrain-steps", type=at_least(1),
                     help="selflearn-real: steps of the retrained detectors, from the synthetic one's weights (default: half of --steps)")
+    xp.add_argument("--real-share", type=float, default=0.5,
+                    help="selflearn-real: about this share of the retraining samples are the labelled real views, repeated (0: each once)")
     xp.add_argument("--arch", default=None, choices=list(ARCHS), help="table1, selflearn-real: the detectors' backbone (default: the budget's)")
     xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"], help="table1, selflearn-real: backbone weights")
     xp.add_argument("--score-threshold", type=float, default=0.5, help="detections scored below this are dropped")

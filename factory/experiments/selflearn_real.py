@@ -94,17 +94,21 @@ def _class_names(capture: Path, views: Iterable[Any]) -> list[str]:
 
 
 def run_selflearn_real(cfg: SceneConfig, capture: Path, out: Path, budget: Budget, generate: Generate, label: Label, *,
-                       folds: int = 3, retrain_steps: int | None = None, params: dict[str, Any] | None = None,
+                       folds: int = 3, retrain_steps: int | None = None, real_share: float = 0.5, params: dict[str, Any] | None = None,
                        score_threshold: float = 0.5, arch: str | None = None, pretrained: str = "imagenet",
                        tta: str = "none", progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """The experiment; writes selflearn_real.md / .json / .png in `out` (after every fold) and
     returns the report. `retrain_steps`: the retrained detectors' steps from the synthetic one's
-    weights (default half the budget's)."""
+    weights (default half the budget's). `real_share`: about this share of the retraining
+    samples are the capture's labelled views (repeated; 0: each once, as many as the synthetic
+    images drown them: a fold labels ten views against hundreds of synthetic images)."""
     from factory.backends.detector.config import DEFAULT_ARCH
 
     split = check_capture(cfg, capture, folds)  # before torch is imported: a refusal is quick
     arch = arch or DEFAULT_ARCH
     retrain_steps = retrain_steps or max(1, budget.steps // 2)
+    if not 0.0 <= real_share < 1.0:
+        raise ConfigError("<args>", "--real-share", f"{real_share}: must lie in [0, 1)")
     gcfg, gpipe = make_pipeline(replace(cfg, num_scenes=budget.scenes), "physics")
     synthetic_model = out / "model-synthetic"
     lcfgs = [label_config(cfg, capture, f"fold{f.index}") for f in split]
@@ -127,8 +131,9 @@ def run_selflearn_real(cfg: SceneConfig, capture: Path, out: Path, budget: Budge
     per_fold: list[dict[str, Any]] = []
     report: dict[str, Any] = {}
     for f, lcfg, pipe in zip(split, lcfgs, pipes):
+        repeat = max(1, round(real_share / (1.0 - real_share) * synthetic["images"] / max(1, len(f.labelled))))
         per_fold.append(_run_fold(f, cfg, capture, out, lcfg, pipe, label, fit, synth, synthetic, retrain_steps,
-                                  score_threshold, tta, note))
+                                  score_threshold, tta, note, repeat))
         timing["folds"] = [p["timing_s"] for p in per_fold]
         report = _write_report(cfg, capture, out, budget, retrain_steps, arch, pretrained, score_threshold, tta, folds, synthetic,
                                data_run, per_fold, timing, time.time() - t0)
@@ -165,9 +170,10 @@ class _Trainer:
 
 def _run_fold(f: Fold, cfg: SceneConfig, capture: Path, out: Path, lcfg: SceneConfig, pipe: LabelPipeline, label: Label,
               fit: _Trainer, synth: Any, synthetic: dict[str, Any], retrain_steps: int, score_threshold: float, tta: str,
-              note: Callable[[str], None]) -> dict[str, Any]:
+              note: Callable[[str], None], repeat: int = 1) -> dict[str, Any]:
     """One fold: label the views it does not hold out, retrain on them (auto labels, the
-    capture's own boxes) from the synthetic detector, evaluate all three on the held-out views."""
+    capture's own boxes) from the synthetic detector, evaluate all three on the held-out views.
+    `repeat`: the labelled views' copies among the retraining samples."""
     from factory.backends.detector.data import LocalRun, ViewSubset
 
     ft: dict[str, float] = {}
@@ -184,9 +190,9 @@ def _run_fold(f: Fold, cfg: SceneConfig, capture: Path, out: Path, lcfg: SceneCo
     synthetic_model = out / synthetic["model"]
     t = time.time()
     training = {"synthetic": synthetic,
-                "auto": {**fit(f"fold {f.index} + auto", retrain_steps, [synth, auto_src], out / f"model-fold{f.index}-auto",
+                "auto": {**fit(f"fold {f.index} + auto", retrain_steps, [synth, *[auto_src] * repeat], out / f"model-fold{f.index}-auto",
                                synthetic_model), "capture_views": _keys(auto_src.views())},
-                "gt": {**fit(f"fold {f.index} + gt", retrain_steps, [synth, gt_src], out / f"model-fold{f.index}-gt",
+                "gt": {**fit(f"fold {f.index} + gt", retrain_steps, [synth, *[gt_src] * repeat], out / f"model-fold{f.index}-gt",
                              synthetic_model), "capture_views": gt_src.keys()}}
     ft["retrain_s"] = round(time.time() - t, 1)
     t = time.time()
@@ -198,6 +204,7 @@ def _run_fold(f: Fold, cfg: SceneConfig, capture: Path, out: Path, lcfg: SceneCo
                               training[det])
     ft["evaluate_s"] = round(time.time() - t, 1)
     return {"fold": f.index, "held_out_views": list(f.held_out), "labelled_views": list(f.labelled), "label_run": str(labelled_run),
+            "labelled_view_copies": repeat,
             "rows": [rows[d] for d in DETECTORS], "differences": _differences(rows), "labels": labels, "timing_s": ft}
 
 
@@ -294,7 +301,8 @@ def _markdown(r: dict[str, Any]) -> str:
             f"({s['data_run']['scenes']} scenes; budget {r['budget']}); trained once, the same in every fold",
             f"- + auto labels / + ground-truth labels: {r['retrain_steps']} steps from the synthetic detector's weights (fresh "
             "optimiser and schedule) on the synthetic images + the fold's labelled views (auto labels, or the capture's own boxes of "
-            "the same views)",
+            f"the same views), each view {', '.join(str(f['labelled_view_copies']) for f in r['per_fold'])} times a pass "
+            "(per fold) so that they are about the asked share of the samples",
             "- auto-labelled views carry `ignore` regions for the objects whose pose was rejected: the trainer paints them over "
             "outside the labelled objects' masks, so a rejected object is neither an object nor background",
             f"- {r['arch']} ({r['pretrained']}), score >= {r['score_threshold']}, test-time augmentation: {r['tta']}; success: IoU > 0.5, "

@@ -90,6 +90,7 @@ def test_a_wrong_model_is_rejected_and_labels_nothing(apc, seed: int) -> None:  
     wrong.models = {"kleenex_tissue_box": models.models["laugh_out_loud_joke_book"]}
     wrong.reg = {"kleenex_tissue_box": models.reg["laugh_out_loud_joke_book"]}
     wrong.casters = {"kleenex_tissue_box": models.casters["laugh_out_loud_joke_book"]}
+    wrong.caps = {"kleenex_tissue_box": 1}
     from factory.handlers.capture import label_views
 
     results, out = label_views(cfg, wrong, 0, views, boxes, replace(params, seed=seed), background)

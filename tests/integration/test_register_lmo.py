@@ -139,6 +139,7 @@ def _swapped(models: Any, box_class: str, model_class: str) -> Any:
     wrong.models = {box_class: models.models[model_class]}
     wrong.reg = {box_class: models.reg[model_class]}
     wrong.casters = {box_class: models.casters[model_class]}
+    wrong.caps = {box_class: 1}
     return wrong
 
 

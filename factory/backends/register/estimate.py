@@ -214,6 +214,7 @@ class ViewAgreement:
         self.depth_flat = self.depth.reshape(-1)
         first = [(boxes.get(i) or [None])[0] for i in order]
         self.has_box = np.array([b is not None for b in first])
+        self.box_views = np.flatnonzero(self.has_box)
         self.boxes = np.array([b if b is not None else (0.0, 0.0, 0.0, 0.0) for b in first], float)
         self.visible_tol, self.surface_tol = params.visible_tol_m, params.surface_tol_m
 
@@ -240,12 +241,20 @@ class ViewAgreement:
         vis = valid & (z <= obs + self.visible_tol)
         seen = float(wt[vis].sum())
         agree = float(wt[vis & (np.abs(obs - z) < self.surface_tol)].sum())
-        ious = []  # the visible samples' box against the box used, in each view with one
-        for j in np.flatnonzero(self.has_box):
-            sh = vis[j] | (inside[j] & ~valid[j])  # shown: visible, or where the sensor has no depth
-            ious.append(box_iou((float(uf[j, sh].min()), float(vf[j, sh].min()), float(uf[j, sh].max()), float(vf[j, sh].max())),
-                                tuple(self.boxes[j])) if sh.sum() >= 3 else 0.0)
-        iou = float(np.mean(ious)) if ious else 0.0
+        iou = 0.0  # the visible samples' box against the box used, in each view with one (box_iou's arithmetic, all views at once)
+        J = self.box_views
+        if len(J):
+            sh = vis[J] | (inside[J] & ~valid[J])  # shown: visible, or where the sensor has no depth
+            u, v = uf[J], vf[J]
+            x1, x2 = np.where(sh, u, np.inf).min(axis=1), np.where(sh, u, -np.inf).max(axis=1)
+            y1, y2 = np.where(sh, v, np.inf).min(axis=1), np.where(sh, v, -np.inf).max(axis=1)
+            b = self.boxes[J]
+            inter = (np.maximum(0.0, np.minimum(x2, b[:, 2]) - np.maximum(x1, b[:, 0]))
+                     * np.maximum(0.0, np.minimum(y2, b[:, 3]) - np.maximum(y1, b[:, 1])))
+            ok3 = sh.sum(axis=1) >= 3
+            union = np.where(ok3, (x2 - x1) * (y2 - y1), 0.0) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - np.where(ok3, inter, 0.0)
+            good = ok3 & (union > 0)
+            iou = float(np.mean(np.where(good, inter / np.where(good, union, 1.0), 0.0)))
         return (agree / seen if seen else 0.0), (viol / both if both else 1.0), iou
 
     def key(self, T_world_obj: np.ndarray) -> float:
