@@ -157,3 +157,41 @@ def mesh_folder_config(folder: Path) -> Path:
         shutil.copy(src / name, meshes / name)
     (folder / "fetched.toml").write_text(MESH_FOLDER_CONFIG)
     return meshes
+
+
+def made_once(tmp_path_factory, name: str, make) -> Path:  # type: ignore[no-untyped-def]
+    """A folder that `make(folder)` fills once for the whole suite, whichever test process asks
+    first (the others wait on a lock beside it and read it as it is): for inputs that several
+    modules only read, such as the real APC scene's label run. It lives beside the processes'
+    own temporary folders, which their modules remove as they end."""
+    import fcntl
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # shared by the test processes of this session
+    folder = root / "made-once" / name
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with open(folder.parent / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (folder.parent / f"{name}.done").is_file():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            make(folder)
+            (folder.parent / f"{name}.done").touch()
+    return folder
+
+
+def apc_capture_and_labels(tmp_path_factory, shared_data: Path) -> tuple[Path, Path, dict]:  # type: ignore[no-untyped-def]
+    """The real APC shelf scene imported, and its `factory label --boxes gt` run with the bin scan
+    (examples/apc_shelf.toml), made once for the suite: (capture, label run, the label command's JSON)."""
+    from factory.experiments.importers import import_apc
+
+    capture = made_once(tmp_path_factory, "apc-real", lambda f: import_apc(shared_data / "apc" / "shelf-scene-0000", f / "apc-real")) / "apc-real"
+
+    def label(folder: Path) -> None:
+        proc = factory("label", "--on", str(capture), "--config", str(ROOT / "examples" / "apc_shelf.toml"), "--boxes", "gt",
+                       "--out", str(folder / "apc-auto"), "--background", str(shared_data / "apc" / "bins" / "binB.ply"), timeout=600)
+        (folder / "label.json").write_text(json.dumps(last_json(proc.stdout)))
+
+    labels = made_once(tmp_path_factory, "apc-auto", label)
+    return capture, labels / "apc-auto", json.loads((labels / "label.json").read_text())

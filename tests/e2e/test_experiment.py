@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 from conftest import ROOT
-from factory_helpers import factory, last_json
+from factory_helpers import apc_capture_and_labels, factory, last_json
 
 from factory.experiments.table1 import matches_reference
 from factory.geometry.transforms import make_transform
@@ -32,7 +32,7 @@ def test_table1_smoke(shared_data, tmp_path):
     assert imported["views"] == 12
     out = tmp_path / "table1"
     proc = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
-                   "--budget", "smoke", "--out", str(out), "--tta", "none", timeout=900)
+                   "--budget", "smoke", "--out", str(out), "--tta", "none", "--workers", "1", timeout=900)  # one worker: the CPU is the suite's
     report = last_json(proc.stdout)
     methods = [r["method"] for r in report["rows"]]
     assert methods == ["uniform", "physics", "physics_light", "test_distribution"]
@@ -81,21 +81,17 @@ def test_table1_smoke(shared_data, tmp_path):
     assert empty.returncode == 2 and "table1.json" in empty.stderr
 
 
-def test_table1_reference_poses_come_from_another_run_when_asked(shared_data, tmp_path):
+def test_table1_reference_poses_come_from_another_run_when_asked(shared_data, tmp_path, tmp_path_factory):
     """--reference RUN: test_distribution aims at that run's 6D poses (the APC shelf scene has
     none of its own: a `factory label` run of it has them). A run without any is refused, by
     name, before any training set exists."""
-    real = tmp_path / "apc-real"
-    factory("import", "apc", str(shared_data / "apc" / "shelf-scene-0000"), "--out", str(real))
+    real, auto, _ = apc_capture_and_labels(tmp_path_factory, shared_data)  # the suite's one label run of the scene
     out = tmp_path / "t1"
     bad = factory("experiment", "table1", "--config", str(ROOT / "examples" / "apc_shelf.toml"), "--real", str(real),
                   "--budget", "smoke", "--out", str(out), check=False)
     assert bad.returncode == 2 and "--reference" in bad.stderr and str(real) in " ".join(bad.stderr.split()).replace(" ", "")
     assert not (out / "data").exists()
     # a label run of the scene has a pose per accepted object and view: test_distribution aims at those
-    auto = tmp_path / "apc-auto"
-    factory("label", "--on", str(real), "--config", str(ROOT / "examples" / "apc_shelf.toml"), "--boxes", "gt",
-            "--out", str(auto), "--background", str(shared_data / "apc" / "bins" / "binB.ply"))
     from dataclasses import replace
 
     from factory.pipelines.generate import load_reference_poses, make_pipeline

@@ -262,7 +262,7 @@ def test_train_job_through_the_factory(tmp_path):
     store API; its checkpoint becomes an MCAP attachment that `factory evaluate` loads."""
     cfg = write_config(tmp_path, scenes=2)
     out = tmp_path / "runs"
-    summary = last_json(factory("up", "--config", str(cfg), "--workers", "2", "--out", str(out), "--train-steps", "3").stdout)
+    summary = last_json(factory("up", "--config", str(cfg), "--workers", "1", "--out", str(out), "--train-steps", "3").stdout)
     assert summary["failures"] == 0
     report = last_json(factory("inspect", str(out / "small"), "--json").stdout)
     assert report["jobs"]["train"] == {"done": 1}

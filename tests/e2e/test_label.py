@@ -11,9 +11,8 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT
-from factory_helpers import factory, free_endpoint, last_json, spawn_worker, wait_for
+from factory_helpers import apc_capture_and_labels, factory, free_endpoint, last_json, spawn_worker, wait_for
 
-from factory.experiments.importers import import_apc
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages, read_metadata
 
@@ -22,17 +21,15 @@ CONFIG = ROOT / "examples" / "apc_shelf.toml"
 
 @pytest.fixture(scope="module")
 def capture(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    run = tmp_path_factory.mktemp("capture") / "apc-real"
-    import_apc(shared_data / "apc" / "shelf-scene-0000", run)
-    return run
+    """The imported APC scene, made once for the suite (read only)."""
+    return apc_capture_and_labels(tmp_path_factory, shared_data)[0]
 
 
 @pytest.fixture(scope="module")
 def labelled(capture: Path, shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    out = tmp_path_factory.mktemp("label") / "apc-auto"
-    proc = factory("label", "--on", str(capture), "--config", str(CONFIG), "--boxes", "gt", "--out", str(out),
-                   "--background", str(shared_data / "apc" / "bins" / "binB.ply"), timeout=600)
-    return out, last_json(proc.stdout)
+    """`factory label --boxes gt` of the APC scene, made once for the suite (test_experiment reads it too)."""
+    _, out, report = apc_capture_and_labels(tmp_path_factory, shared_data)
+    return out, report
 
 
 def _messages(folder: Path) -> Counter[str]:

@@ -37,7 +37,7 @@ SMALL = {"min_size": 240, "max_size": 320, "warmup_steps": 10, "log_every": 5}
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("train")
     for name, seed, scenes in (("trainset", 101, 30), ("heldout", 202, 8)):
-        factory("up", "--config", str(train_config(tmp, name, seed, scenes)), "--workers", "2", "--out", str(tmp / "runs"))
+        factory("up", "--config", str(train_config(tmp, name, seed, scenes)), "--workers", "1", "--out", str(tmp / "runs"))
     return tmp / "runs"
 
 
