@@ -28,7 +28,7 @@ def setup(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("pipes")
     cfg = write_config(tmp, "small", 3)
     ref_cfg = write_config(tmp, "poses", 4, seed=77)
-    factory("up", "--config", str(ref_cfg), "--workers", "2", "--out", str(tmp / "ref"))
+    factory("up", "--config", str(ref_cfg), "--workers", "1", "--out", str(tmp / "ref"))
     reference = tmp / "ref" / "poses"
     one = {}
     for p in PIPELINES:

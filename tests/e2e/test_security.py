@@ -241,7 +241,7 @@ def test_forged_grants_in_live_workers_names_change_nothing(tmp_path):
     users = dict(line.split(":") for line in (folder / "users.txt").read_text().split())
     scenes = 12  # long enough for the attack to span most of the run
     cfg = write_config(tmp_path, scenes=scenes)
-    factory("up", "--config", str(cfg), "--workers", "2", "--out", str(tmp_path / "reference"))
+    factory("up", "--config", str(cfg), "--workers", "1", "--out", str(tmp_path / "reference"))  # the undisturbed dataset
     endpoint = free_endpoint().replace("tcp/", "tls/")
     log = (tmp_path / "coordinator.log").open("w")  # read at the end: a pipe nobody reads would fill and block it
     coord = subprocess.Popen([sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg), "--out", str(tmp_path / "runs"),

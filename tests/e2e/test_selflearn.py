@@ -30,7 +30,7 @@ def captures(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path
 def test_self_learn_smoke_run(captures: tuple[Path, Path, Path], tmp_path: Path) -> None:
     caps, hold, cfg = captures
     proc = factory("up", "--config", str(cfg), "--pipeline", "self-learn", "--captures", str(caps), "--holdout", str(hold),
-                   "--rounds", "1", "--train-steps", "3", "--workers", "2", "--out", str(tmp_path / "runs"), timeout=900)
+                   "--rounds", "1", "--train-steps", "3", "--workers", "1", "--out", str(tmp_path / "runs"), timeout=900)
     out = last_json(proc.stdout)
     assert out["failures"] == 0
     run = tmp_path / "runs" / "sl-self-learn"
