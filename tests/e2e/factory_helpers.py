@@ -17,6 +17,15 @@ from factory.store.dataset import read_views
 from factory.store.reader import iter_messages
 from schemas import physim_pb2 as pbm
 
+CAMERA_320 = """[camera]
+fx = 300.0
+fy = 300.0
+cx = 159.5
+cy = 119.5
+width = 320
+height = 240
+"""  # the small configurations' camera: 320x240
+
 SMALL_CONFIG = """
 name = "{name}"
 seed = {seed}
@@ -25,14 +34,7 @@ num_scenes = {scenes}
 [surface]
 kind = "table"
 size = [{table}, {table}, 0.05]
-[camera]
-fx = 300.0
-fy = 300.0
-cx = 159.5
-cy = 119.5
-width = 320
-height = 240
-[cameras]
+{camera}[cameras]
 look_at = [{{ eye = [{eye}, 0.0, {eye}], target = [0, 0, 0] }}, {{ eye = [0.0, -{eye}, {eye}], target = [0, 0, 0] }}]
 [scene]
 objects = [2, {max_objects}]
@@ -47,7 +49,7 @@ def write_config(folder: Path, name: str = "small", scenes: int = 4, *, seed: in
     """A small table-top configuration (320x240, two cameras) written as TOML."""
     p = folder / f"{name}.toml"
     objs = "\n".join(f'[[objects]]\nbuiltin = "{o}"' for o in objects)
-    p.write_text(SMALL_CONFIG.format(name=name, seed=seed, scenes=scenes, objects=objs, table=table, eye=eye,
+    p.write_text(SMALL_CONFIG.format(camera=CAMERA_320, name=name, seed=seed, scenes=scenes, objects=objs, table=table, eye=eye,
                                      max_objects=max_objects, lighting=str(lighting).lower()))
     return p
 
@@ -131,15 +133,8 @@ collision = "hull"
 [surface]
 kind = "table"
 size = [0.35, 0.35, 0.05]
-[camera]
-fx = 300.0
-fy = 300.0
-cx = 159.5
-cy = 119.5
-width = 320
-height = 240
-[cameras]
-look_at = [{ eye = [0.45, 0.0, 0.45], target = [0, 0, 0] }]
+{camera}[cameras]
+look_at = [{{ eye = [0.45, 0.0, 0.45], target = [0, 0, 0] }}]
 [scene]
 objects = [2, 3]
 """
@@ -155,7 +150,7 @@ def mesh_folder_config(folder: Path) -> Path:
     meshes.mkdir(parents=True)
     for name in ("duck.obj", "duck.mtl", "duckCM.png", "duck_vhacd.obj", "soccerball.obj", "soccerball.mtl", "colors16.png"):
         shutil.copy(src / name, meshes / name)
-    (folder / "fetched.toml").write_text(MESH_FOLDER_CONFIG)
+    (folder / "fetched.toml").write_text(MESH_FOLDER_CONFIG.format(camera=CAMERA_320))
     return meshes
 
 
@@ -195,3 +190,41 @@ def apc_capture_and_labels(tmp_path_factory, shared_data: Path) -> tuple[Path, P
 
     labels = made_once(tmp_path_factory, "apc-auto", label)
     return capture, labels / "apc-auto", json.loads((labels / "label.json").read_text())
+
+
+FOUR_CAMERA_PILE = """
+name = "{name}"
+seed = {seed}
+num_scenes = 1
+{objects}
+[surface]
+kind = "table"
+size = [0.4, 0.4, 0.05]
+{camera}[cameras]
+look_at = [{{ eye = [0.45, 0.0, 0.45], target = [0, 0, 0] }}, {{ eye = [0.0, 0.45, 0.45], target = [0, 0, 0] }},
+           {{ eye = [-0.45, 0.0, 0.45], target = [0, 0, 0] }}, {{ eye = [0.0, -0.45, 0.45], target = [0, 0, 0] }}]
+[scene]
+objects = [{count}, {count}]
+drop_region_m = [0.16, 0.16]
+[lighting]
+enabled = false
+"""
+
+
+def reality_pile(folder: Path, name: str, seed: int, objects: str, count: int) -> tuple[Path, Path]:
+    """A one-pile configuration seen by four cameras at 320x240 (`objects`: its [[objects]]
+    tables; `count` of them in the pile) and its `reality` capture, made by one worker through a
+    coordinator: (configuration, capture run)."""
+    from factory.coordinator import Coordinator
+    from factory.pipelines.generate import make_pipeline
+    from factory.scene.load import load_config
+
+    config = folder / f"{name}.toml"
+    config.write_text(FOUR_CAMERA_PILE.format(camera=CAMERA_320, name=name, seed=seed, objects=objects.strip(), count=count))
+    cfg, pipe = make_pipeline(load_config(config), "reality")
+    endpoint = free_endpoint()
+    with Coordinator(cfg, folder / "captures", listen=[endpoint], lease_s=30.0, pipeline=pipe) as coord:
+        proc = spawn_worker(endpoint, f"{name}-capture")
+        assert coord.wait(timeout_s=120), "the reality run did not finish"
+        proc.wait(timeout=30)
+    return config, folder / "captures" / cfg.name

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT, SHARED
-from factory_helpers import SMALL_CONFIG, env, factory, free_endpoint, last_json, wait_for, write_config
+from factory_helpers import CAMERA_320, SMALL_CONFIG, env, factory, free_endpoint, last_json, wait_for, write_config
 
 from factory.errors import ConfigError, FactoryError
 
@@ -234,7 +234,7 @@ def _giant_config(folder: Path) -> Path:
     """Built-in soccer balls given `scale = 1.0` (their own is 0.07): far too big for the table."""
     objects = '[[objects]]\nbuiltin = "soccerball"\nscale = 1.0'
     p = folder / "giant.toml"
-    p.write_text(SMALL_CONFIG.format(name="giant", seed=3, scenes=1, objects=objects, table=0.35, eye=0.45, max_objects=3,
+    p.write_text(SMALL_CONFIG.format(camera=CAMERA_320, name="giant", seed=3, scenes=1, objects=objects, table=0.35, eye=0.45, max_objects=3,
                                      lighting="false"))
     return p
 
@@ -255,7 +255,7 @@ def test_up_warns_when_a_scene_keeps_no_object(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------- messages print as written
-BASE = SMALL_CONFIG.format(name="bad", seed=1, scenes=1, objects='[[objects]]\nbuiltin = "duck"', table=0.35, eye=0.45,
+BASE = SMALL_CONFIG.format(camera=CAMERA_320, name="bad", seed=1, scenes=1, objects='[[objects]]\nbuiltin = "duck"', table=0.35, eye=0.45,
                            max_objects=3, lighting="false")
 
 

@@ -9,13 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from factory_helpers import free_endpoint, spawn_worker
+from factory_helpers import reality_pile
 
-from factory.coordinator import Coordinator
 from factory.geometry.labels import box_iou, match_boxes
 from factory.geometry.perturb import perturb_boxes
 from factory.geometry.registration import RegisterParams
-from factory.pipelines.generate import make_pipeline
 from factory.scene.load import load_config
 from factory.store.dataset import read_views
 from factory.store.messages import label_pose
@@ -23,9 +21,6 @@ from factory.store.messages import label_pose
 pytestmark = pytest.mark.slow
 
 TWINS = """
-name = "twins"
-seed = 3
-num_scenes = 1
 [[objects]]
 builtin = "mug"
 [[objects]]
@@ -34,39 +29,12 @@ name = "mug_2"
 class_name = "mug"
 [[objects]]
 builtin = "duck"
-[surface]
-kind = "table"
-size = [0.4, 0.4, 0.05]
-[camera]
-fx = 300.0
-fy = 300.0
-cx = 159.5
-cy = 119.5
-width = 320
-height = 240
-[cameras]
-look_at = [{ eye = [0.45, 0.0, 0.45], target = [0, 0, 0] }, { eye = [0.0, 0.45, 0.45], target = [0, 0, 0] },
-           { eye = [-0.45, 0.0, 0.45], target = [0, 0, 0] }, { eye = [0.0, -0.45, 0.45], target = [0, 0, 0] }]
-[scene]
-objects = [3, 3]
-drop_region_m = [0.16, 0.16]
-[lighting]
-enabled = false
 """
 
 
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    tmp = tmp_path_factory.mktemp("twins")
-    config = tmp / "twins.toml"
-    config.write_text(TWINS)
-    cfg, pipe = make_pipeline(load_config(config), "reality")
-    endpoint = free_endpoint()
-    with Coordinator(cfg, tmp / "runs", listen=[endpoint], lease_s=30.0, pipeline=pipe) as coord:
-        proc = spawn_worker(endpoint, "twins-0")
-        assert coord.wait(timeout_s=120), "the reality run did not finish"
-        proc.wait(timeout=30)
-    return config, tmp / "runs" / cfg.name
+    return reality_pile(tmp_path_factory.mktemp("twins"), "twins", 3, TWINS, 3)
 
 
 def _label(config: Path, run: Path, boxes_of: object) -> tuple[list, object, list, dict]:

@@ -10,60 +10,19 @@ import json
 from pathlib import Path
 
 import pytest
-from factory_helpers import factory, free_endpoint, last_json, spawn_worker
+from factory_helpers import factory, last_json, reality_pile
 
-from factory.coordinator import Coordinator
-from factory.pipelines.generate import make_pipeline
 from factory.scene.load import load_config
 from factory.store.dataset import read_views
 from factory.store.reader import iter_messages
 
 pytestmark = pytest.mark.slow
 
-TABLE = """
-name = "fourcam"
-seed = 7
-num_scenes = 1
-[[objects]]
-builtin = "duck"
-[[objects]]
-builtin = "mug"
-[[objects]]
-builtin = "soccerball"
-[surface]
-kind = "table"
-size = [0.4, 0.4, 0.05]
-[camera]
-fx = 300.0
-fy = 300.0
-cx = 159.5
-cy = 119.5
-width = 320
-height = 240
-[cameras]
-look_at = [{ eye = [0.45, 0.0, 0.45], target = [0, 0, 0] }, { eye = [0.0, 0.45, 0.45], target = [0, 0, 0] },
-           { eye = [-0.45, 0.0, 0.45], target = [0, 0, 0] }, { eye = [0.0, -0.45, 0.45], target = [0, 0, 0] }]
-[scene]
-objects = [3, 3]
-drop_region_m = [0.16, 0.16]
-[lighting]
-enabled = false
-"""
-
-
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """The configuration and a `reality` capture of it: one pile, four views with depth and exact labels."""
-    tmp = tmp_path_factory.mktemp("selflearn-real")
-    config = tmp / "fourcam.toml"
-    config.write_text(TABLE)
-    cfg, pipe = make_pipeline(load_config(config), "reality")
-    endpoint = free_endpoint()
-    with Coordinator(cfg, tmp / "captures", listen=[endpoint], lease_s=30.0, pipeline=pipe) as coord:
-        proc = spawn_worker(endpoint, "capture-0")
-        assert coord.wait(timeout_s=120), "the reality run did not finish"
-        proc.wait(timeout=30)
-    return config, tmp / "captures" / cfg.name
+    objects = '[[objects]]\nbuiltin = "duck"\n[[objects]]\nbuiltin = "mug"\n[[objects]]\nbuiltin = "soccerball"'
+    return reality_pile(tmp_path_factory.mktemp("selflearn-real"), "fourcam", 7, objects, 3)
 
 
 def test_selflearn_real_two_folds(capture: tuple[Path, Path], tmp_path: Path) -> None:
@@ -142,7 +101,7 @@ def test_selflearn_real_refuses_a_capture_without_depth_or_the_configuration_s_c
     cfg = load_config(config)
     assert [f.held_out for f in check_capture(cfg, run, 3)] == [(0, 3), (1,), (2,)]
     extra = tmp_path / "extra.toml"
-    extra.write_text(TABLE.replace('builtin = "soccerball"', 'builtin = "soccerball"\n[[objects]]\nbuiltin = "lego"'))
+    extra.write_text(config.read_text().replace('builtin = "soccerball"', 'builtin = "soccerball"\n[[objects]]\nbuiltin = "lego"'))
     with pytest.raises(ConfigError, match=r"objects: classes \['lego'\] are not in the capture fourcam-reality"):
         check_capture(load_config(extra), run, 2)
     flat = tmp_path / "flat"  # views with labels but no images
