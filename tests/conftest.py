@@ -28,8 +28,8 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 LONG_FIRST = ("e2e/test_factory.py", "e2e/test_experiment.py", "integration/test_training.py", "e2e/test_label.py",
               "e2e/test_pipelines.py", "integration/test_label_robustness.py", "integration/test_scenes.py",
               "e2e/test_hosts.py", "e2e/test_security.py", "integration/test_register_apc.py", "e2e/test_fuzz.py",
-              "e2e/test_label_secure.py", "e2e/test_selflearn.py", "e2e/test_reality_runs.py",
-              "integration/test_register_lmo.py", "integration/test_label_exactness.py")
+              "e2e/test_label_secure.py", "e2e/test_selflearn.py", "e2e/test_selflearn_real.py", "e2e/test_reality_runs.py",
+              "integration/test_register_lmo.py", "e2e/test_label_instances.py", "integration/test_label_exactness.py")
 
 
 def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
