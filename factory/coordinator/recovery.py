@@ -31,8 +31,9 @@ def check_same_config(table: JobTable, pipeline: Pipeline, folder: Path) -> None
     spec = json.dumps(pipeline.restart_spec(), sort_keys=True)
     stored_spec = table.get_meta("pipeline_json")
     if stored is not None and stored_spec is not None and stored_spec != spec:
+        differs = config_differences(json.loads(stored_spec), json.loads(spec))  # the fields, not two whole specs
         raise ConfigError(str(folder / "jobs.sqlite"), "pipeline",
-                          f"this run was started as {stored_spec}, not {spec}; continue it with "
+                          f"this run was started with other pipeline settings: {'; '.join(differs) or spec}; continue it with "
                           f"`factory coordinator --resume {folder} --listen ...`")
     if stored_spec is None:
         table.set_meta("pipeline_json", spec)

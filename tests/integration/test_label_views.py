@@ -51,7 +51,8 @@ def test_a_label_run_of_some_views_names_only_those_and_a_restart_keeps_them(tmp
     assert isinstance(again, LabelPipeline) and again.spec.views == (0, 2) and _jobs(again) == _jobs(pipe)
     assert served == {"cap": capture.resolve()}
     Coordinator(cfg2, tmp_path / "runs", listen=[], pipeline=again).close()  # the same views: the run goes on
-    with pytest.raises(ConfigError, match=r'pipeline: this run was started as .*"views": \[0, 2\]\}, not .*"views": \[1, 3\]'):
+    with pytest.raises(ConfigError, match=r"pipeline: this run was started with other pipeline settings: "
+                                          r"views\[0\]: the run has 0, this command asks 1; views\[1\]: the run has 2, this command asks 3"):
         Coordinator(cfg, tmp_path / "runs", listen=[], pipeline=LabelPipeline(cfg, LabelSpec(capture, views=(1, 3))))
 
 

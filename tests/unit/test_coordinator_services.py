@@ -752,7 +752,7 @@ def test_the_coordinator_wires_one_table_and_shares_its_settings(tmp_path: Path)
         assert not coord.wait(timeout_s=1)
     finally:
         coord.close()
-    with pytest.raises(ConfigError, match="was started as"):
+    with pytest.raises(ConfigError, match="was started with other pipeline settings: "):
         Coordinator(cfg, tmp_path, listen=[], pipeline=NoopPipeline(4))
 
 
