@@ -108,10 +108,9 @@ def load_background(path: str, T_world_cloud: tuple[float, ...] = ()) -> np.ndar
 
 
 def instance_boxes(boxes: Boxes, views: dict[int, View], models: Models) -> Boxes:
-    """The boxes keyed by instance: a class the configuration holds more than once and that has
-    more than one box in a view (ground truth: no scores) split into instances across the views
-    (consensus.consistent_boxes, every box scored 1); boxes already keyed by instance, and every
-    other class, as they are."""
+    """The boxes keyed by instance: each class the configuration holds more than once split into
+    instances across the views (consensus.consistent_boxes, every box scored 1: ground truth has
+    no scores); boxes already keyed by instance, and every other class, as they are."""
     from factory.backends.register.consensus import INSTANCE_SEP, consistent_boxes
 
     out: Boxes = {}
@@ -134,7 +133,8 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
     from factory.backends.register.consensus import class_of, instance_of
 
     views = views or {v.view_index: to_view(v) for v in images}
-    boxes = instance_boxes(boxes, views, models)
+    if detections is None:  # a detector's boxes went through the consensus already (detector_boxes), split by instance there
+        boxes = instance_boxes(boxes, views, models)
     env = environment(cfg, list(views.values()), params, background)
     t0 = time.perf_counter()
     keys = [k for c in models.models for k in [c, *sorted((k for k in boxes if k != c and class_of(k) == c), key=instance_of)]]

@@ -44,8 +44,12 @@ def _label(config: Path, run: Path, boxes_of: object) -> tuple[list, object, lis
     images = [v for _, v in sorted(read_views(run).items())]
     params = RegisterParams()
     models = Models(cfg, params.voxel_m)
-    boxes = boxes_of(images, gt_boxes(images, ["mug", "duck"]), models) if callable(boxes_of) else gt_boxes(images, ["mug", "duck"])
-    results, out = label_views(cfg, models, 0, images, boxes, params)
+    detections = None  # ground truth; a detector's boxes come with its detections, as in the register handler
+    if callable(boxes_of):
+        boxes, detections = boxes_of(images, gt_boxes(images, ["mug", "duck"]), models)
+    else:
+        boxes = gt_boxes(images, ["mug", "duck"])
+    results, out = label_views(cfg, models, 0, images, boxes, params, detections=detections)
     truth = {}  # instance id -> world pose, from the capture's exact labels
     for v in images:
         T_wc = np.asarray(v.labels.T_world_cam).reshape(4, 4)
@@ -100,14 +104,15 @@ def test_two_mugs_from_ground_truth_boxes_get_a_pose_each(capture: tuple[Path, P
 def test_two_mugs_from_loose_shuffled_boxes_split_by_the_views(capture: tuple[Path, Path]) -> None:
     """Detector-like boxes: loosened to IoU 0.8 with the truth, each view's two mug boxes in a
     random order with random scores; the consensus keys them mug and mug#2, each view's box of
-    a key on the same mug, and both are labelled."""
+    a key on the same mug, and both are labelled (as a detector's boxes, which are not split
+    again)."""
     from factory.backends.register.consensus import consistent_boxes
     from factory.handlers.capture import to_view
 
     config, run = capture
     seen: dict[str, set[int]] = {}
 
-    def loose(images: list, truth_boxes: dict, models: object) -> dict:
+    def loose(images: list, truth_boxes: dict, models: object) -> tuple[dict, list]:
         rng = np.random.default_rng(4)
         boxes = perturb_boxes(truth_boxes, 0.8, 4, (320, 240))
         cands = {c: {i: sorted(((float(rng.uniform(0.6, 0.95)), bs[k]) for k in rng.permutation(len(bs))), reverse=True)
@@ -121,7 +126,7 @@ def test_two_mugs_from_loose_shuffled_boxes_split_by_the_views(capture: tuple[Pa
                 ids = [(box_iou(b, (o.visible_box.x1, o.visible_box.y1, o.visible_box.x2, o.visible_box.y2)), o.instance_id)
                        for o in img.labels.objects if o.class_name == "mug"]
                 seen.setdefault(key, set()).add(max(ids)[1])
-        return kept
+        return kept, [(i, c, b, sc) for c, per in sorted(cands.items()) for i, bs in sorted(per.items()) for sc, b in bs]
 
     _check_twins(*_label(config, run, loose))
     assert all(len(ids) == 1 for ids in seen.values()) and seen["mug"] != seen["mug#2"], seen

@@ -117,25 +117,34 @@ def _agreeing(views: dict[int, View], inv: dict[int, np.ndarray], per_view: dict
             if _inside(views[j], inv[j], X, b) and (Y is None or float(np.linalg.norm(Y - X)) <= diam)]
 
 
-def _one_instance(per_view: dict, views: dict[int, View], inv: dict[int, np.ndarray], diam: float) -> dict[int, list[Box]]:
+def _best_supported(per_view: dict, agree: Any, skip: Any = None) -> np.ndarray | None:
+    """The front-surface point of the candidate with the most support: its score plus, in every
+    other view, the best score among `agree(j, X)`; candidates without depth, or that
+    `skip(i, k, X)`, left out. None when none is left."""
     best: tuple[float, float, int, int] | None = None
     best_X = None
     for i, hyps in per_view.items():
         for k, (s, _b, X) in enumerate(hyps):
-            if X is None:
+            if X is None or (skip is not None and skip(i, k, X)):
                 continue
-            support = s + sum(max((a[1] for a in _agreeing(views, inv, per_view, X, j, diam)), default=0.0)
-                              for j in per_view if j != i)
+            support = s + sum(max((a[1] for a in agree(j, X)), default=0.0) for j in per_view if j != i)
             key = (support, s, -i, -k)
             if best is None or key > best:
                 best, best_X = key, X
+    return best_X
+
+
+def _one_instance(per_view: dict, views: dict[int, View], inv: dict[int, np.ndarray], diam: float) -> dict[int, list[Box]]:
+    def agree(j: int, X: np.ndarray) -> list[tuple[int, float, Box, np.ndarray | None]]:
+        return _agreeing(views, inv, per_view, X, j, diam)
+
+    best_X = _best_supported(per_view, agree)
     if best_X is None:  # no candidate has depth: the best box per view, as the detector ranks them
         return {i: [bs[0][1]] for i, bs in per_view.items() if bs}
     kept = {}
     for j in per_view:
-        agree = _agreeing(views, inv, per_view, best_X, j, diam)
-        if agree:
-            kept[j] = [max(agree, key=lambda a: a[1])[2]]
+        if got := agree(j, best_X):
+            kept[j] = [max(got, key=lambda a: a[1])[2]]
     return kept
 
 
@@ -147,23 +156,16 @@ def _next_instance(per_view: dict, views: dict[int, View], inv: dict[int, np.nda
     def free(j: int, X: np.ndarray) -> list[tuple[int, float, Box, np.ndarray | None]]:
         return [a for a in _agreeing(views, inv, per_view, X, j, diam) if (j, a[0]) not in claimed]
 
-    best: tuple[float, float, int, int] | None = None
-    best_X = None
-    for i, hyps in per_view.items():
-        for k, (s, _b, X) in enumerate(hyps):
-            if X is None or (i, k) in claimed or any(float(np.linalg.norm(X - P)) < diam / 2 for P in places):
-                continue
-            support = s + sum(max((a[1] for a in free(j, X)), default=0.0) for j in per_view if j != i)
-            key = (support, s, -i, -k)
-            if best is None or key > best:
-                best, best_X = key, X
+    def taken_or_near(i: int, k: int, X: np.ndarray) -> bool:
+        return (i, k) in claimed or any(float(np.linalg.norm(X - P)) < diam / 2 for P in places)
+
+    best_X = _best_supported(per_view, free, taken_or_near)
     if best_X is None:
         return None
     kept: dict[int, list[Box]] = {}
     taken = []
     for j in per_view:
-        agree = free(j, best_X)
-        if agree:
+        if agree := free(j, best_X):
             k, _s, b, _Y = min(agree, key=lambda a: (float(np.linalg.norm(a[3] - best_X)) if a[3] is not None else np.inf, -a[1]))
             kept[j] = [b]
             taken.append((j, k))
