@@ -174,7 +174,7 @@ def _run_fold(f: Fold, cfg: SceneConfig, capture: Path, out: Path, lcfg: SceneCo
     """One fold: label the views it does not hold out, retrain on them (auto labels, the
     capture's own boxes) from the synthetic detector, evaluate all three on the held-out views.
     `repeat`: the labelled views' copies among the retraining samples."""
-    from factory.backends.detector.data import LocalRun, ViewSubset
+    from factory.backends.detector.data import LocalRun, ViewSubset, view_keys
 
     ft: dict[str, float] = {}
     note(f"fold {f.index}: labelling views {list(f.labelled)} with the synthetic detector (holding out {list(f.held_out)})")
@@ -191,7 +191,7 @@ def _run_fold(f: Fold, cfg: SceneConfig, capture: Path, out: Path, lcfg: SceneCo
     t = time.time()
     training = {"synthetic": synthetic,
                 "auto": {**fit(f"fold {f.index} + auto", retrain_steps, [synth, *[auto_src] * repeat], out / f"model-fold{f.index}-auto",
-                               synthetic_model), "capture_views": _keys(auto_src.views())},
+                               synthetic_model), "capture_views": view_keys(auto_src.views())},
                 "gt": {**fit(f"fold {f.index} + gt", retrain_steps, [synth, *[gt_src] * repeat], out / f"model-fold{f.index}-gt",
                              synthetic_model), "capture_views": gt_src.keys()}}
     ft["retrain_s"] = round(time.time() - t, 1)
@@ -206,10 +206,6 @@ def _run_fold(f: Fold, cfg: SceneConfig, capture: Path, out: Path, lcfg: SceneCo
     return {"fold": f.index, "held_out_views": list(f.held_out), "labelled_views": list(f.labelled), "label_run": str(labelled_run),
             "labelled_view_copies": repeat,
             "rows": [rows[d] for d in DETECTORS], "differences": _differences(rows), "labels": labels, "timing_s": ft}
-
-
-def _keys(views: list[Any]) -> list[str]:
-    return [f"{v.labels.scene_index}/{v.view_index}" for v in views]
 
 
 def _label_summary(rep: dict[str, Any], summary: dict[str, Any]) -> dict[str, Any]:

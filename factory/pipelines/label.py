@@ -230,7 +230,8 @@ def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou:
 
     real = read_views(capture)
     if views is not None:
-        real = {k: v for k, v in real.items() if k[1] in set(views)}
+        keep = set(views)
+        real = {k: v for k, v in real.items() if k[1] in keep}
     auto = read_views(labelled)
     pairs, hits, false_labels, labels = [], 0, 0, 0
     per_class: dict[str, list[int]] = {}

@@ -97,8 +97,17 @@ class ViewSubset:
         return [v for v in self.source.views() if v.view_index in self.view_indices]
 
     def keys(self) -> list[str]:
-        """The views kept, as "scene/view" (the keys of an evaluation's `per_image`)."""
-        return [f"{v.labels.scene_index}/{v.view_index}" for v in self.views()]
+        """The views kept, as `view_keys` names them."""
+        return view_keys(self.views())
+
+
+def view_key(scene_index: int, view_index: int) -> str:
+    """A view's name in reports, "scene/view" (the keys of an evaluation's `per_image`)."""
+    return f"{scene_index}/{view_index}"
+
+
+def view_keys(views: list[pbm.ViewImages]) -> list[str]:
+    return [view_key(v.labels.scene_index, v.view_index) for v in views]
 
 
 def scene_ranges(scenes: list[int], gap: int = 16) -> list[tuple[int, int]]:

@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from factory.backends.detector.data import RunSource, Sample, to_samples
+from factory.backends.detector.data import RunSource, Sample, to_samples, view_key
 from factory.backends.detector.engine import predict
 from factory.metrics import Detection, GroundTruth, coco_ap, match, per_image_hits, success_rate
 
@@ -40,7 +40,7 @@ def evaluate(model: torch.nn.Module, classes: list[str], source: RunSource, *, s
         "success_rate": succ["success_rate"], "AP": ap["AP"], "AP50": ap["AP50"],
         "hits": succ["hits"], "false_positives": succ["false_positives"],
         "ms_per_image": round(1000 * infer_s / max(1, len(samples)), 1), "device": str(next(model.parameters()).device),
-        "per_image": {f"{s.key[1]}/{s.key[2]}": list(per_image.get(i, (0, 0))) for i, s in enumerate(samples)},
+        "per_image": {view_key(s.key[1], s.key[2]): list(per_image.get(i, (0, 0))) for i, s in enumerate(samples)},
         "per_class": {c: {"success_rate": succ["per_class"].get(k + 1, 0.0), **ap["per_class"].get(k + 1, {})}
                       for k, c in enumerate(common)},
     }
