@@ -5,10 +5,23 @@ STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 PYTEST_ARGS ?=
 # four test processes on this 2-core kind (tests wait on sockets, subprocesses and leases much of the time), a module to each at a time: its fixtures made once
 TEST_JOBS ?= -n 4 --dist loadscope
+# Blender as a Python module (bpy) for the cycles render backend: an interpreter of its own, since
+# bpy pins numpy < 2 and the project's venv has numpy 2; workers drive it as a child process
+CYCLES_VENV ?= .venv-cycles
+BPY        := bpy==5.0.1
+CYCLES_STAMP := $(CYCLES_VENV)/.installed-$(subst ==,-,$(BPY))
 
 .PHONY: setup demo test bench schemas check-schemas lint clean
 
-setup: $(STAMP)
+setup: $(STAMP) $(CYCLES_STAMP)
+
+$(CYCLES_STAMP):
+	@test -x $(CYCLES_VENV)/bin/python || python3 -m venv $(CYCLES_VENV)
+	@# bpy 5.0 is built for CPython 3.11 only
+	$(CYCLES_VENV)/bin/python -m pip install -q --no-compile '$(BPY)' \
+	  || (echo "could not install $(BPY) into $(CYCLES_VENV) (it needs CPython 3.11); the cycles backend will not run"; exit 1)
+	@rm -f $(CYCLES_VENV)/.installed-*
+	@touch $@
 
 $(STAMP): pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then \

@@ -8,19 +8,41 @@ from typing import Any
 import numpy as np
 
 from factory.backends.render.renderer import Renderer
-from factory.errors import Fatal
+from factory.errors import Fatal, Retry
 from factory.queue.blobs import resolve as resolve_assets
 from factory.scene.spec import SceneConfig
 from factory.store.messages import objects_from_proto, view_to_proto
 from schemas import physim_pb2 as pbm
 
+CYCLES = "cycles"
+
 
 def renderer_for(ctx: dict[str, Any], backend: str) -> Renderer:
-    """One renderer per worker process and backend (the EGL plugin is slow to load)."""
+    """One renderer per worker process and backend (the EGL plugin is slow to load); the
+    cycles backend's labels come from the `auto` one."""
+    backend = "auto" if backend == CYCLES else backend
     key = f"renderer:{backend}"
     if key not in ctx:
         ctx[key] = Renderer(backend)
     return ctx[key]
+
+
+def blender_for(ctx: dict[str, Any]) -> Any:
+    """One Blender process per worker process, started by the first cycles job and kept."""
+    if "blender" not in ctx:
+        from factory.backends.blender import BlenderProcess
+
+        ctx["blender"] = BlenderProcess()
+    return ctx["blender"]
+
+
+def render_backends() -> tuple[list[str], dict[str, str]]:
+    """The render backends beyond pybullet's that this host can run (a worker's claims list
+    them), and why it cannot run the others."""
+    from factory.backends.blender import cycles_unavailable
+
+    why = cycles_unavailable()
+    return ([CYCLES], {}) if why is None else ([], {CYCLES: why})
 
 
 def warm_up(ctx: dict[str, Any]) -> None:
@@ -36,6 +58,10 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
         raise Fatal(f"render job {job.job_id}: bad config_json: {exc}") from exc
     cfg = resolve_assets(cfg, ctx, job.run)  # every mesh a verified copy, fetched by content
     renderer = renderer_for(ctx, cfg.render.backend)
+    cycles = cfg.render.backend == CYCLES
+    if cycles and (req.mode or cfg.reality.enabled):
+        raise Fatal(f"render job {job.job_id}: the cycles backend draws physics scenes only, not "
+                    f"{'mode ' + repr(req.mode) if req.mode else 'reality captures'}")
     if req.mode == "paste":
         from factory.backends.render.paste import render_pasted
 
@@ -55,6 +81,14 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
         views = render_reality(cfg, req.scene.scene_index, objects, renderer, renderer_for(ctx, "tiny") if other else None,
                                camera_poses=poses)
         source = "reality"
+    elif cycles:
+        from factory.backends.blender import BlenderUnavailable
+        from factory.backends.render.cycles import render_cycles
+
+        try:
+            views = render_cycles(cfg, req.scene.scene_index, objects, renderer, blender_for(ctx), camera_poses=poses)
+        except BlenderUnavailable as exc:  # this host's fault, not the job's: another worker may have Blender
+            raise Retry(str(exc), delay_s=5.0) from exc
     else:
         views = renderer.render_scene(cfg, req.scene.scene_index, objects, camera_poses=poses)
     out = pbm.RenderOutput(scene_index=req.scene.scene_index)

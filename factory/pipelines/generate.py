@@ -325,6 +325,9 @@ def make_pipeline(cfg: SceneConfig, generator: str = "generate", *, reference_ru
 
     if generator not in GENERATORS:
         raise ConfigError("<args>", "--pipeline", f"must be one of {', '.join(GENERATORS)}; got {generator!r}")
+    if cfg.render.backend == "cycles" and generator in ("uniform", "reality", "reconfigure"):
+        raise ConfigError(cfg.source, "render.backend", f"cycles draws physics scenes; the {generator} generator needs "
+                          "auto, egl or tiny")
     gcfg = generator_config(cfg, generator)
     refs = None
     if generator == "test_distribution":

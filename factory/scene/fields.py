@@ -184,7 +184,8 @@ TABLES: tuple[Table, ...] = (
         _from(_LI, "specular", "specular coefficient"),
     )),
     Table("render", "the renderer and appearance randomisation", (
-        _from(_RE, "backend", "auto, egl or tiny (TinyRenderer; auto falls back to it without EGL)"),
+        _from(_RE, "backend", "auto, egl, tiny (TinyRenderer; auto falls back to it without EGL) or cycles (Blender's path "
+                              "tracer draws the RGB; labels, depth and masks stay auto's)"),
         _from(_RE, "depth_noise", "add noise to the depth images"),
         _from(_RE, "color_jitter", "jitter the images' colours"),
         _from(_RE, "shadows", "draw shadows"),
@@ -192,6 +193,12 @@ TABLES: tuple[Table, ...] = (
         _from(_RE, "texture_pool", "textures made from the run's seed"),
         _from(_RE, "label_mesh_tolerance_mm", "the visible fraction's silhouette uses a decimation within this of the model (0: the full model)"),
         _from(_RE, "render_mesh_tolerance_mm", "a dense model is drawn by a decimation within this of it (0: the full model)"),
+        _from(_RE, "cycles_samples", "cycles: samples per pixel"),
+        _from(_RE, "cycles_denoise", "cycles: denoise each image with OpenImageDenoise"),
+        _from(_RE, "cycles_roughness", "cycles: each object's and the surface's roughness, uniform, within [0, 1]"),
+        _from(_RE, "cycles_specular", "cycles: each object's and the surface's specular level, uniform, within [0, 1]"),
+        _from(_RE, "cycles_threads", "cycles: CPU threads per render (a fixed count)"),
+        _from(_RE, "cycles_bounces", "cycles: light bounces of a path"),
     )),
     Table("reality", "the `reality` generator's domain gap (appearance only; labels stay exact)", (
         _from(_RL, "rgb_renderer", "tiny: RGB by TinyRenderer (its own shading); same: the label renderer"),

@@ -222,10 +222,9 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         **{k: li.range(k, getattr(lbase, k)) for k in LightingRanges.__dataclass_fields__ if k != "enabled"},
     )
     re = top.sub("render")
-    re.unknown({"backend", "depth_noise", "color_jitter", "shadows", "textures", "texture_pool", "label_mesh_tolerance_mm",
-                "render_mesh_tolerance_mm"})
+    re.unknown(set(RenderSettings.__dataclass_fields__))
     render = RenderSettings(
-        backend=re.string("backend", "auto", ("auto", "egl", "tiny")),
+        backend=re.string("backend", "auto", ("auto", "egl", "tiny", "cycles")),
         depth_noise=re.boolean("depth_noise", False),
         color_jitter=re.boolean("color_jitter", False),
         shadows=re.boolean("shadows", True),
@@ -233,6 +232,7 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         texture_pool=re.integer("texture_pool", 32, minimum=1),
         label_mesh_tolerance_mm=re.number("label_mesh_tolerance_mm", 0.3, minimum=0.0),
         render_mesh_tolerance_mm=re.number("render_mesh_tolerance_mm", 0.5, minimum=0.0),
+        **_parse_cycles(re),
     )
     reality = _parse_reality(top.sub("reality"))
     distractors = _parse_distractors(top.sub("distractors"), seed)
@@ -259,6 +259,23 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
     return with_asset_files(cfg)  # jobs name every file by content
 
 
+
+
+def _parse_cycles(f: _Fields) -> dict[str, Any]:
+    """The `[render]` fields of the cycles backend: samples, threads and bounces whole numbers,
+    roughness and specular level ranges within [0, 1]."""
+    base = RenderSettings()
+    vals: dict[str, Any] = {
+        "cycles_samples": f.integer("cycles_samples", base.cycles_samples, minimum=1),
+        "cycles_denoise": f.boolean("cycles_denoise", base.cycles_denoise),
+        "cycles_threads": f.integer("cycles_threads", base.cycles_threads, minimum=1),
+        "cycles_bounces": f.integer("cycles_bounces", base.cycles_bounces, minimum=0),
+    }
+    for k in ("cycles_roughness", "cycles_specular"):
+        lo, hi = vals[k] = f.range(k, getattr(base, k))
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise f.error(k, f"must be [min, max] with 0 <= min <= max <= 1, got {f.given(k, [lo, hi])}")
+    return vals
 
 
 def _parse_distractors(f: _Fields, seed: int) -> Distractors:

@@ -65,7 +65,7 @@ class PhysicsSettings:
 
 @dataclass(frozen=True)
 class RenderSettings:
-    backend: str = "auto"  # auto | egl | tiny
+    backend: str = "auto"  # auto | egl | tiny | cycles
     depth_noise: bool = False
     color_jitter: bool = False
     shadows: bool = True
@@ -81,6 +81,16 @@ class RenderSettings:
     # this distance of the model's (0: always the full model); labels' amodal boxes still come
     # from the full model
     render_mesh_tolerance_mm: float = 0.5
+    # backend "cycles": Blender's path tracer draws the RGB of the same scene and cameras (the
+    # labels, depth and masks stay pybullet's); samples per pixel, OpenImageDenoise, the
+    # ranges each object's (and the surface's) roughness and specular level are drawn from,
+    # CPU threads per render (a fixed count, as is the sampling seed), light bounces
+    cycles_samples: int = 16
+    cycles_denoise: bool = True
+    cycles_roughness: tuple[float, float] = (0.4, 0.9)
+    cycles_specular: tuple[float, float] = (0.2, 0.5)
+    cycles_threads: int = 1
+    cycles_bounces: int = 4
 
 
 @dataclass(frozen=True)
@@ -202,7 +212,7 @@ class SceneConfig:
             scene=SceneSampling(**d["scene"]),
             physics=PhysicsSettings(**d["physics"]),
             lighting=_tuplify(LightingRanges, d["lighting"]),
-            render=RenderSettings(**d["render"]),
+            render=_tuplify(RenderSettings, d["render"]),
             reality=_tuplify(RealitySettings, d["reality"]) if "reality" in d else RealitySettings(),
             shell=_tuplify(CameraShell, d["shell"]) if d.get("shell") else None,
             source=d.get("source", "<json>"),

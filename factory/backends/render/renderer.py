@@ -68,6 +68,22 @@ def _write_textured_boxes(folder: Path, texture: np.ndarray, spec: SurfaceSpec) 
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def surface_texture_index(cfg: SceneConfig, scene_index: int) -> int:
+    """Which texture of the run's pool a scene's surface wears (with `render.textures`)."""
+    return int(rng_for(cfg.seed, STAGE_TEXTURES, scene_index).integers(cfg.render.texture_pool))
+
+
+def textured_surface_meshes(spec: SurfaceSpec, k: int, texture: np.ndarray) -> list[str]:
+    """The OBJ files (one per surface box, in the box's frame) that draw the surface with
+    texture k of the pool (tiled 3-6 times), written once to the cache."""
+    tiled = np.tile(texture, (3 + k % 4, 3 + k % 4, 1))
+    name = hashlib.sha256(tiled.tobytes() + repr(spec).encode()).hexdigest()[:24]
+    folder = cache_dir() / "textures" / name
+    if not (folder / "surface.obj").is_file():
+        _write_textured_boxes(folder, tiled, spec)
+    return [str(p) for p in sorted(folder.glob("box-*.obj"))]
+
+
 class Renderer:
     """One pybullet client kept for many scenes: loading the EGL plugin costs about a second,
     so it is loaded once. Bodies are pooled per asset and moved between scenes rather than
@@ -77,6 +93,8 @@ class Renderer:
     of them closes, leaving the others drawing nothing."""
 
     def __init__(self, backend: str = "auto") -> None:
+        if backend not in ("auto", "egl", "tiny"):
+            raise ValueError(f"pybullet renders with auto, egl or tiny, not {backend!r} (cycles: backends/render/cycles.py)")
         self.client = pb.connect(pb.DIRECT)
         self.backend = "tiny"
         self._plugin = -1
@@ -127,7 +145,7 @@ class Renderer:
             for b, pos, quat in boxes:
                 pb.resetBasePositionAndOrientation(b, pos if k == key else PARKED, quat, physicsClientId=self.client)
 
-    def _texture(self, seed: int, k: int) -> np.ndarray:
+    def texture(self, seed: int, k: int) -> np.ndarray:
         """Texture k of a run's pool (RGB, made from (seed, k); kept for backgrounds)."""
         if (seed, k) not in self._textures:
             self._textures[(seed, k)] = procedural_texture(rng_for(seed, STAGE_TEXTURE_POOL, k))
@@ -139,14 +157,7 @@ class Renderer:
         the EGL plugin numbers its own way (it depends on what was loaded before), so it is
         loaded as every object's texture is: through the mesh's material file."""
         key = f"{cfg.surface!r} textured {cfg.seed} {k}"
-        meshes = None
-        if key not in self._surfaces:
-            tiled = np.tile(self._texture(cfg.seed, k), (3 + k % 4, 3 + k % 4, 1))
-            name = hashlib.sha256(tiled.tobytes() + repr(cfg.surface).encode()).hexdigest()[:24]
-            folder = cache_dir() / "textures" / name
-            if not (folder / "surface.obj").is_file():
-                _write_textured_boxes(folder, tiled, cfg.surface)
-            meshes = [str(p) for p in sorted(folder.glob("box-*.obj"))]
+        meshes = None if key in self._surfaces else textured_surface_meshes(cfg.surface, k, self.texture(cfg.seed, k))
         self._place_surface(cfg.surface, meshes, key)
 
     @property
@@ -173,7 +184,7 @@ class Renderer:
         """Render every camera view of a settled scene, with labels per object."""
         c = self.client
         if with_surface and cfg.render.textures:
-            self._place_textured_surface(cfg, int(rng_for(cfg.seed, STAGE_TEXTURES, scene_index).integers(cfg.render.texture_pool)))
+            self._place_textured_surface(cfg, surface_texture_index(cfg, scene_index))
         else:
             self._place_surface(cfg.surface if with_surface else None)
         bodies = []
@@ -214,7 +225,7 @@ class Renderer:
             depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
             if cfg.render.textures and with_surface:  # nothing hit: a textured far background
                 trng = rng_for(cfg.seed, STAGE_TEXTURES, scene_index, v)
-                tex_rgb = self._texture(cfg.seed, int(trng.integers(cfg.render.texture_pool)))
+                tex_rgb = self.texture(cfg.seed, int(trng.integers(cfg.render.texture_pool)))
                 empty = seg < 0
                 rgb[empty] = background_fill(trng, tex_rgb, intr.height, intr.width)[empty]
             mask = np.zeros((intr.height, intr.width), np.uint16)
