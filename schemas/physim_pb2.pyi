@@ -30,16 +30,18 @@ class Job(_message.Message):
     def __init__(self, job_id: _Optional[str] = ..., run: _Optional[str] = ..., kind: _Optional[str] = ..., index: _Optional[int] = ..., seed: _Optional[int] = ..., attempt: _Optional[int] = ..., payload: _Optional[bytes] = ..., lease_s: _Optional[float] = ..., grant_token: _Optional[bytes] = ...) -> None: ...
 
 class ClaimRequest(_message.Message):
-    __slots__ = ("worker_id", "kind", "max_jobs", "claimant")
+    __slots__ = ("worker_id", "kind", "max_jobs", "claimant", "render_backends")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
     MAX_JOBS_FIELD_NUMBER: _ClassVar[int]
     CLAIMANT_FIELD_NUMBER: _ClassVar[int]
+    RENDER_BACKENDS_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     kind: str
     max_jobs: int
     claimant: bytes
-    def __init__(self, worker_id: _Optional[str] = ..., kind: _Optional[str] = ..., max_jobs: _Optional[int] = ..., claimant: _Optional[bytes] = ...) -> None: ...
+    render_backends: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, worker_id: _Optional[str] = ..., kind: _Optional[str] = ..., max_jobs: _Optional[int] = ..., claimant: _Optional[bytes] = ..., render_backends: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class ClaimReply(_message.Message):
     __slots__ = ("has_job", "job", "reason", "run", "more")

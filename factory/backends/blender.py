@@ -179,8 +179,10 @@ class BlenderProcess:
             except (OSError, ValueError, subprocess.TimeoutExpired):
                 proc.kill()
                 proc.wait()
-        for f in (proc.stdout, proc.stderr):
-            if f is not None:
+        if self._drain is not None:  # it ends at the closed pipe's end of file
+            self._drain.join(timeout=5)
+        for f in (proc.stdin, proc.stdout, proc.stderr):
+            if f is not None and not f.closed:
                 f.close()
 
     def close(self) -> None:

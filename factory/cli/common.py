@@ -163,6 +163,7 @@ def coordinator_from_args(args: argparse.Namespace, listen: list[str]):  # type:
                                 zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe, serve_runs=pipe.serve_runs,
                                 refusals_file=getattr(args, "refusals_file", None))
     cfg, pipe = make_pipeline(cfg, args.pipeline, reference_run=args.reference, train_args_json=train_json)
+    check_local_backend(pipe, getattr(args, "workers", 0) or 0)
     return cfg, Coordinator(cfg, Path(args.out), listen=listen, lease_s=args.lease_s, max_attempts=args.max_attempts,
                             zenoh_config=getattr(args, "zenoh_config", None), pipeline=pipe,
                             refusals_file=getattr(args, "refusals_file", None))
@@ -302,6 +303,20 @@ def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] =
                 except subprocess.TimeoutExpired:
                     w.kill()
         return summary(coord, time.time() - t0)
+
+
+def check_local_backend(pipeline, n_workers: int) -> None:  # type: ignore[no-untyped-def]
+    """Local workers that could not draw the run's render jobs would wait for ever: say why
+    before the run's folder and jobs are made."""
+    from factory.coordinator.common import needed_backend
+
+    need = needed_backend(pipeline, "render")
+    if need == "cycles" and n_workers > 0:
+        from factory.backends.blender import cycles_unavailable
+
+        why = cycles_unavailable()
+        if why is not None:
+            raise FactoryError(f"{pipeline.cfg.source}: render.backend = \"cycles\", and no local worker can render with cycles: {why}")
 
 
 def check_listen(args: argparse.Namespace) -> None:

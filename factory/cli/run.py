@@ -175,6 +175,9 @@ def _cmd_status(args: argparse.Namespace) -> int:
             console.print(f"rejected messages: {st['rejected']}")
         if st.get("refused"):
             console.print(f"[yellow]refused by the transport[/] (authentication, TLS, access control): {st['refused']}")
+        for backend in st.get("unserved_backends", []):
+            console.print(f"[yellow]waiting:[/] render jobs are drawn with {backend} and no worker here renders with {backend} "
+                          f"(start one where Blender's Python with bpy is: `make setup`, or set PHYSIM_BLENDER_PYTHON)")
         for kind in st.get("unserved_kinds", []):
             console.print(f"[yellow]waiting:[/] {kind} jobs are queued and no live worker serves {kind} "
                           f"(start one: factory worker --connect ... --kinds {kind})")

@@ -10,14 +10,17 @@ from typing import Any
 import zenoh
 
 from factory.coordinator.common import (
+    MAX_BACKENDS,
     MAX_CLAIM_BYTES,
     MAX_CLAIMANT_BYTES,
     MAX_JOBS_PER_CLAIM,
     MIN_CLAIMANT_BYTES,
+    NEEDS_BACKEND,
     Fleet,
     Reject,
     RunState,
     log,
+    needed_backend,
 )
 from factory.pipelines.base import Pipeline
 from factory.queue import keys
@@ -39,6 +42,7 @@ class ClaimService:
         self.fleet = fleet  # the live workers (kept by the liveness service)
         self.state = state
         self.reject = reject
+        self._told: set[tuple[str, str]] = set()  # (worker, backend) refusals logged (once each)
 
     def serve(self, queryable: Any, stop: threading.Event) -> None:
         while not stop.is_set():
@@ -76,7 +80,24 @@ class ClaimService:
         if not MIN_CLAIMANT_BYTES <= len(req.claimant) <= MAX_CLAIMANT_BYTES:
             self.reject("claim_no_claimant", f"worker_id={req.worker_id!r}: a claimant secret of {len(req.claimant)} bytes")
             return pbm.ClaimReply(reason=f"ClaimRequest needs a claimant secret of {MIN_CLAIMANT_BYTES} to {MAX_CLAIMANT_BYTES} bytes")
+        need = needed_backend(self.pipeline, kind)
+        # (a stopped or finished run, or a worker without its token, is told so by claim_for)
+        if need is not None and self.state.stopped is None and self.fleet.is_alive(req.worker_id, kind) and not self.state.run_done():
+            backends = frozenset(b[:32] for b in req.render_backends[:MAX_BACKENDS])
+            self.fleet.advertise(req.worker_id, backends)
+            if need not in backends:
+                return self._lacks(req.worker_id, need)
         return self.claim_for(req.worker_id, kind, req.max_jobs, digest(req.claimant))
+
+    def _lacks(self, worker_id: str, backend: str) -> pbm.ClaimReply:
+        """A render worker that cannot run the run's backend: no job, and why, by name."""
+        if (worker_id, backend) not in self._told and len(self._told) < 10_000:
+            self._told.add((worker_id, backend))
+            log.warning("worker %s renders, but not with %s: the render jobs of run %s wait for a worker that does%s",
+                        worker_id[:80], backend, self.run, "" if self.fleet.renders_with(backend) else
+                        f" (no worker here renders with {backend})")
+        return pbm.ClaimReply(reason=f"{NEEDS_BACKEND} {backend}: the render jobs of run {self.run} are drawn with {backend}, "
+                                     "which this worker did not say it can run", run=self.run)
 
     def claim_for(self, worker_id: str, kind: str, max_jobs: int = 1, claimant: bytes = b"") -> pbm.ClaimReply:
         """Jobs for `worker_id`, each with a fresh grant token; `claimant` is the sha256 of the

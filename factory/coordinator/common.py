@@ -25,6 +25,17 @@ MAX_JOBS_PER_CLAIM = 64  # jobs one claim (or one ResultBatch) may carry
 MIN_CLAIMANT_BYTES, MAX_CLAIMANT_BYTES = 16, 64  # a claim's session secret (ClaimRequest.claimant)
 
 Reject = Callable[[str, str], None]  # reject(reason, detail): counted in stats.rejected, logged
+NEEDS_BACKEND = "needs-backend"  # a ClaimReply.reason: "needs-backend <name>: ..."
+EXTRA_RENDER_BACKENDS = ("cycles",)  # render backends a worker must say it has (pybullet's it always has)
+MAX_BACKENDS = 8  # render backends read from one claim
+
+
+def needed_backend(pipeline: Any, kind: str) -> str | None:
+    """The render backend beyond pybullet's that a run's jobs of `kind` are drawn with, or None."""
+    cfg = getattr(pipeline, "cfg", None)
+    backend = getattr(getattr(cfg, "render", None), "backend", None)
+    needed = kind == "render" and kind in getattr(pipeline, "kinds", ()) and backend in EXTRA_RENDER_BACKENDS
+    return backend if needed else None
 
 
 @dataclass
@@ -97,6 +108,7 @@ class Fleet:
         self._alive: set[tuple[str, str]] = set()
         self._kinds: dict[str, set[str]] = {}
         self._claimant: dict[str, bytes] = {}  # worker id -> the claimant hash of the session that claims as it
+        self._backends: dict[str, frozenset[str]] = {}  # live worker id -> the render backends its last claim listed
 
     def up(self, worker: str, kind: str) -> None:
         with self._lock:
@@ -112,6 +124,7 @@ class Fleet:
                 self._kinds.pop(worker, None)
             if not any(w == worker for w, _ in self._alive):  # gone: its id is free for a new session
                 self._claimant.pop(worker, None)
+                self._backends.pop(worker, None)
 
     def bind(self, worker: str, claimant: bytes) -> bool:
         """The first session to claim as `worker` (while its liveliness is up) owns the id: a claim
@@ -124,6 +137,17 @@ class Fleet:
         """A worker was handed jobs of `kind` (it is listed with that kind in status)."""
         with self._lock:
             self._kinds.setdefault(worker, set()).add(kind)
+
+    def advertise(self, worker: str, backends: frozenset[str]) -> None:
+        """The render backends a live worker's claim listed (a worker not alive is not recorded)."""
+        with self._lock:
+            if any(w == worker for w, _ in self._alive):
+                self._backends[worker] = backends
+
+    def renders_with(self, backend: str) -> bool:
+        """Whether a live render worker said it can run `backend`."""
+        with self._lock:
+            return any(backend in b for w, b in self._backends.items() if (w, "render") in self._alive)
 
     def is_alive(self, worker: str, kind: str) -> bool:
         with self._lock:

@@ -18,7 +18,7 @@ from factory.coordinator.address import forget_address, note_address
 from factory.coordinator.admin import AdminService
 from factory.coordinator.asset_service import AssetHandler
 from factory.coordinator.claims import ClaimService
-from factory.coordinator.common import MAX_PAYLOAD_BYTES, CoordinatorStats, Fleet, Rejections, RunState, log
+from factory.coordinator.common import MAX_PAYLOAD_BYTES, CoordinatorStats, Fleet, Rejections, RunState, log, needed_backend
 from factory.coordinator.liveness import LivenessService
 from factory.coordinator.recovery import check_same_config, recover_store, run_metadata
 from factory.coordinator.results import ResultService
@@ -92,7 +92,8 @@ class Coordinator:
                                      stats=self.stats, state=self._state, reject=rejections.reject,
                                      next_jobs=self.claims.claim_for, max_payload_bytes=max_payload_bytes)
         self.status_service = StatusService(self.run, self.table, self.stats, fleet=self.fleet, assets=self.assets,
-                                            refusals_file=refusals_file, state=self._state)
+                                            refusals_file=refusals_file, state=self._state,
+                                            needs_backend=needed_backend(self.pipeline, "render"))
         self.store_reads = StoreReadService(self.run, self.folder, cfg.class_names, self.serve_runs)
         self.asset_handler = AssetHandler(self.assets, self.stats, rejections.reject)
         self.admin = AdminService(self.run, self.table, record_failed=self.liveness.record_failed, reject=rejections.reject)

@@ -21,7 +21,7 @@ MAX_LISTED = 50  # failed jobs listed in a status object (all are counted; `fact
 
 class StatusService:
     def __init__(self, run: str, table: JobTable, stats: CoordinatorStats, *, fleet: Fleet, assets: AssetService,
-                 refusals_file: Path | None, state: RunState) -> None:
+                 refusals_file: Path | None, state: RunState, needs_backend: str | None = None) -> None:
         self.run = run
         self.table = table
         self.stats = stats
@@ -29,12 +29,13 @@ class StatusService:
         self.assets = assets
         self.refusals_file = refusals_file  # transport refusals counted from zenoh's log (factory.queue.refusals)
         self.state = state
+        self.needs_backend = needs_backend  # the render backend beyond pybullet's the run is drawn with (cycles)
 
     def status(self) -> dict[str, Any]:
         st = self.stats
         span = (st.last_image_s - st.first_image_s) if st.first_image_s and st.last_image_s else 0.0
         elapsed = time.time() - st.started_s
-        return {
+        out: dict[str, Any] = {
             "run": self.run,
             "counts": self.table.counts(),
             "workers": {w: sorted(k) for w, k in sorted(self.fleet.workers().items())},
@@ -55,11 +56,22 @@ class StatusService:
             "cancelled": self.table.cancelled(),
             "done": self.table.unfinished() == 0,
         }
+        if self.needs_backend is not None:  # only a run drawn with a backend a worker may lack says it
+            out["unserved_backends"] = self.unserved_backends()
+        return out
 
     def unserved_kinds(self) -> list[str]:
         """Kinds with queued jobs that no live worker serves: the run waits for a worker of that kind."""
         served = self.fleet.served_kinds()
         return sorted(k for k, c in self.table.counts().items() if c.get("queued", 0) and k not in served)
+
+    def unserved_backends(self) -> list[str]:
+        """The run's render backend when render jobs are queued, live workers serve render and none
+        of them said it can run that backend: the run waits for a worker that can."""
+        need = self.needs_backend
+        if need is None or not self.table.counts().get("render", {}).get("queued", 0) or "render" not in self.fleet.served_kinds():
+            return []
+        return [] if self.fleet.renders_with(need) else [need]
 
     def on_status(self, query: zenoh.Query) -> None:
         query.reply(keys.status(self.run), json.dumps(self.status()).encode())  # this run's own key (a query may be for run *)

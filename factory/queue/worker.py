@@ -74,6 +74,16 @@ class Worker:
         for kind in sorted(kinds, key=lambda k: k not in ("train", "register")):
             self.handler(kind)
 
+        # what a render worker can draw beyond pybullet's backends (cycles, where Blender's Python
+        # with bpy is): claims say it, and the coordinator hands a run's render jobs only to a
+        # worker that can draw them
+        self.render_backends: list[str] = []
+        self._lacking: dict[str, str] = {}  # backend -> why this host cannot run it
+        if "render" in kinds:  # the render handler knows what its host has
+            module = importlib.import_module(specs["render"].partition(":")[0])
+            if hasattr(module, "render_backends"):
+                self.render_backends, self._lacking = module.render_backends()
+        self._told: set[tuple[str, str]] = set()  # (run, reason) refusals logged once
         self.idle_max_s = idle_max_s
         self.exit_when_done = exit_when_done
         self.max_jobs = max_jobs
@@ -197,7 +207,7 @@ class Worker:
         fleet's router answers: the jobs of all of them are held and done), or why there are
         none: "done" only when every run that answered is done."""
         req = pbm.ClaimRequest(worker_id=self.worker_id, kind=kind, max_jobs=self._batch_size(),
-                               claimant=self.claimant).SerializeToString()
+                               claimant=self.claimant, render_backends=self.render_backends).SerializeToString()
         jobs: list[pbm.Job] = []
         reasons: list[str] = []
         declared = False
@@ -222,6 +232,8 @@ class Worker:
                     self._token(session, msg.run, kind)
                     declared = True
                 else:
+                    if msg.reason.startswith("needs-backend "):
+                        self._tell_lacking(msg.run, msg.reason)
                     reasons.append(msg.reason)
         except Exception as exc:  # noqa: BLE001 - no coordinator reachable right now
             log.debug("claim failed: %s", exc)
@@ -235,6 +247,16 @@ class Worker:
         if not reasons:
             return [], "unreachable"
         return [], "done" if all(r == "done" for r in reasons) else next(r for r in reasons if r != "done")
+
+    def _tell_lacking(self, run: str, reason: str) -> None:
+        """Say once per run why its render jobs are left to others: the backend, and why this host lacks it."""
+        backend = reason.split(" ", 2)[1].rstrip(":")
+        if (run, backend) in self._told:
+            return
+        self._told.add((run, backend))
+        why = self._lacking.get(backend, "the coordinator did not hear that this worker has it")
+        log.warning("run %s renders with %s, which this worker cannot run (%s): its render jobs are left to a worker "
+                    "that can (no worker here renders with %s)", run, backend, why, backend)
 
     def _token(self, session: zenoh.Session, run: str, kind: str) -> None:
         if (run, kind) not in self._tokens:
