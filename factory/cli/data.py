@@ -17,6 +17,15 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     from factory.scene.load import load_config
 
     cfg = load_config(args.config)
+    if args.backend:
+        from dataclasses import replace
+
+        cfg = replace(cfg, render=replace(cfg.render, backend=args.backend))
+    if cfg.render.backend == "cycles":
+        from factory.backends.blender import cycles_unavailable
+
+        if (why := cycles_unavailable()) is not None:
+            raise FactoryError(f"the cycles backend cannot run here: {why}")
     if args.scene >= cfg.num_scenes:
         raise FactoryError(f"--scene {args.scene}: {cfg.source} has {plural(cfg.num_scenes, 'scene')} "
                            f"(num_scenes = {cfg.num_scenes}): give 0 to {cfg.num_scenes - 1}")
@@ -159,6 +168,9 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     pv.add_argument("--config", required=True, help="scene configuration (TOML)")
     pv.add_argument("--out", default="preview.png", help="the contact sheet (PNG) to write")
     pv.add_argument("--scene", type=at_least(0), default=0, help="which scene of the run to simulate (its seed comes from the index)")
+    pv.add_argument("--backend", choices=["auto", "egl", "tiny", "cycles"], default=None,
+                    help="the render backend instead of the configuration's [render] backend; cycles: each view's Cycles image "
+                         "beside its EGL twin")
     pv.set_defaults(func=_cmd_preview)
     ins = sub.add_parser("inspect", help="channels, counts, classes, label statistics, failures of a run")
     ins.add_argument("dir", help="a run folder, or a folder holding exactly one run")
