@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from factory.geometry.transforms import look_at
 
@@ -36,12 +35,16 @@ def job_seed(seed: int, stage: int, index: int) -> int:
 
 def sample_rotation(rng: np.random.Generator) -> np.ndarray:
     """Uniform on SO(3), as a quaternion (x, y, z, w)."""
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial is slow to import, and most commands make no rotation
+
     return Rotation.random(random_state=rng).as_quat()
 
 
 def sample_upright_rotation(rng: np.random.Generator, tilt_deg: float) -> np.ndarray:
     """Model z up in the surface frame, any yaw, tilted about a random horizontal axis by at most
     tilt_deg; a quaternion (x, y, z, w)."""
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial is slow to import, and most commands make no rotation
+
     yaw = Rotation.from_euler("z", rng.uniform(0.0, 2 * np.pi))
     axis_angle = rng.uniform(0.0, 2 * np.pi)
     tilt = np.radians(rng.uniform(0.0, tilt_deg))

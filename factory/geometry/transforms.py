@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -14,11 +13,15 @@ def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def pose_to_matrix(position: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial is slow to import, and most commands make no rotation
+
     return make_transform(Rotation.from_quat(quat_xyzw).as_matrix(), np.asarray(position, float))
 
 
 def matrix_to_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Return (position, quaternion xyzw) of a 4x4 transform."""
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial is slow to import, and most commands make no rotation
+
     return T[:3, 3].copy(), Rotation.from_matrix(T[:3, :3]).as_quat()
 
 

@@ -118,14 +118,9 @@ class GeneratePipeline:
     def hulls(self) -> dict[str, np.ndarray]:
         """Convex hull triangles of each asset (model frame), for the /scene channel."""
         if self._hulls is None:
-            import trimesh
-
             from factory.scene.meshes import prepare_asset
 
-            self._hulls = {}
-            for o in self.cfg.objects:
-                hull = trimesh.convex.convex_hull(prepare_asset(o).hull_vertices)
-                self._hulls[o.name] = np.asarray(hull.triangles, np.float32)
+            self._hulls = {o.name: prepare_asset(o).hull_triangles for o in self.cfg.objects}
         return self._hulls
 
     def render_job(self, scene: pbm.SceneState) -> NewJob:

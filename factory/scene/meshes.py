@@ -13,12 +13,15 @@ import os
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from factory.errors import AssetError
 from factory.scene.spec import ObjectSpec
+
+if TYPE_CHECKING:
+    import trimesh
 
 MIN_EXTENT_M = 0.002
 MAX_EXTENT_M = 3.0
@@ -50,6 +53,7 @@ class PreparedAsset:
     convex: bool  # whether the convex hull is a faithful collision shape
     digest: str
     hull_vertices: np.ndarray  # at most MAX_HULL_POINTS points of the convex hull
+    hull_triangles: np.ndarray  # the convex hull of hull_vertices as triangles (T x 3 x 3, float32), for the /scene channel
 
     @property
     def radius_m(self) -> float:
@@ -70,6 +74,8 @@ def _digest(spec: ObjectSpec) -> str:
 
 def load_mesh(spec: ObjectSpec, field: str = "objects") -> trimesh.Trimesh:
     """Load and scale a mesh; raise AssetError naming file and field when it is unusable."""
+    import trimesh  # here: slow to import, and a worker whose meshes are prepared never needs it
+
     path = Path(spec.path)
     where = f"{path} ({field})"
     if not path.is_file():
@@ -121,6 +127,8 @@ def _hull_from_points(points: np.ndarray, colors: np.ndarray | None) -> trimesh.
     is subdivided into faces of at most HULL_FACE_M and each face takes the mean colour of
     the points nearest to it (by face centre; a face no point is nearest to takes its nearest
     point's), so a multicoloured scan stays multicoloured."""
+    import trimesh  # here: slow to import, and a worker whose meshes are prepared never needs it
+
     hull = trimesh.PointCloud(points).convex_hull
     if colors is None or len(colors) != len(points):
         return hull
@@ -169,6 +177,8 @@ def _face_texture(mesh: trimesh.Trimesh, rgba: np.ndarray, block: int = 4, level
     """Per-face colours as a texture. Colours are quantised to `levels` per channel and each
     colour owns a block x block patch; every corner of a face samples the centre of its
     colour's patch, so neither neighbouring faces nor mipmapping (EGL) mixes colours."""
+    import trimesh  # here: slow to import, and a worker whose meshes are prepared never needs it
+
     step = 255.0 / (levels - 1)
     q = np.round(rgba[:, :3].astype(float) / step).astype(np.int64)
     palette, index = np.unique(q, axis=0, return_inverse=True)
@@ -208,6 +218,8 @@ def _material_color(visual: object) -> tuple[float, float, float, float] | None:
 
 
 def _write_obj(mesh: trimesh.Trimesh, folder: Path) -> Path:
+    import trimesh  # here: slow to import, and a worker whose meshes are prepared never needs it
+
     folder.mkdir(parents=True, exist_ok=True)
     obj_path = folder / "visual.obj"
     if obj_path.is_file():
@@ -251,12 +263,15 @@ def prepare_asset(spec: ObjectSpec) -> PreparedAsset:
     cached = _read_prepared(spec, digest, record)
     if cached is not None:
         return cached
+    import trimesh
+
     mesh = load_mesh(spec)
     props, convex = mass_properties(mesh, spec)
     obj = _write_obj(_visual_mesh(mesh, spec), cache_dir() / "assets" / f"{spec.name}-{digest}")
     asset = PreparedAsset(
         spec=spec, vertices=np.asarray(mesh.vertices, float), faces=np.asarray(mesh.faces, np.int64),
-        visual_obj=str(obj), mass=props, convex=convex, digest=digest, hull_vertices=hull_points(mesh),
+        visual_obj=str(obj), mass=props, convex=convex, digest=digest, hull_vertices=(hull := hull_points(mesh)),
+        hull_triangles=np.asarray(trimesh.convex.convex_hull(hull).triangles, np.float32),
     )
     _write_prepared(asset, record)
     return asset
@@ -273,7 +288,7 @@ def mesh_is_prepared(spec: ObjectSpec) -> bool:
 
 
 def _prepared_path(spec: ObjectSpec, digest: str) -> Path:
-    key = hashlib.sha256(repr((digest, spec.density_kg_m3, spec.mass_kg, spec.collision, "prepared-v1")).encode())
+    key = hashlib.sha256(repr((digest, spec.density_kg_m3, spec.mass_kg, spec.collision, "prepared-v2")).encode())
     return cache_dir() / "prepared" / f"{spec.name}-{key.hexdigest()[:16]}.npz"
 
 
@@ -291,7 +306,7 @@ def _write_prepared(asset: PreparedAsset, path: Path) -> None:
     meta = {"mass_kg": m.mass_kg, "com": m.com, "inertia_diag": m.inertia_diag, "principal_quat": m.principal_quat,
             "convex": asset.convex, "visual_obj": asset.visual_obj, "digest": asset.digest}
     _save_npz(path, vertices=asset.vertices, faces=asset.faces, hull_vertices=asset.hull_vertices,
-              meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
+              hull_triangles=asset.hull_triangles, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8))
 
 
 def _read_prepared(spec: ObjectSpec, digest: str, path: Path) -> PreparedAsset | None:
@@ -300,14 +315,14 @@ def _read_prepared(spec: ObjectSpec, digest: str, path: Path) -> PreparedAsset |
     try:
         with np.load(path) as z:
             meta = json.loads(z["meta"].tobytes())
-            vertices, faces, hull = z["vertices"], z["faces"], z["hull_vertices"]
+            vertices, faces, hull, tris = z["vertices"], z["faces"], z["hull_vertices"], z["hull_triangles"]
     except Exception:  # a damaged record is prepared again (and rewritten)
         return None
     if meta["digest"] != digest or not Path(meta["visual_obj"]).is_file():
         return None
     props = MassProperties(float(meta["mass_kg"]), tuple(meta["com"]), tuple(meta["inertia_diag"]), tuple(meta["principal_quat"]))
     return PreparedAsset(spec=spec, vertices=vertices, faces=faces, visual_obj=meta["visual_obj"], mass=props,
-                         convex=bool(meta["convex"]), digest=digest, hull_vertices=hull)
+                         convex=bool(meta["convex"]), digest=digest, hull_vertices=hull, hull_triangles=tris)
 
 
 def hull_points(mesh: trimesh.Trimesh, limit: int = MAX_HULL_POINTS) -> np.ndarray:
@@ -391,17 +406,23 @@ def render_visual_obj(asset: PreparedAsset, tolerance_mm: float) -> str:
     out = asset.visual_obj
     if tolerance_mm > 0 and len(asset.faces) >= RENDER_MESH_MIN_FACES:
         folder = cache_dir() / "render-meshes" / f"{asset.spec.name}-{asset.digest}-{tolerance_mm:g}mm"
-        done = folder / "visual.obj"
+        done, own = folder / "visual.obj", folder.with_name(folder.name + ".own")  # own: decided to draw the asset's OBJ
         if done.is_file():
             out = str(done)
+        elif own.is_file():
+            pass
         elif _vertex_coloured(mesh := load_mesh(asset.spec), asset.spec) and (face_rgba := _face_colors(mesh, asset.spec)) is not None:
             coarse = _decimate_within(asset.vertices, asset.faces, tolerance_mm / 1000.0, RENDER_MESH_LEVELS)
             if coarse is not None:
+                import trimesh
                 from scipy.spatial import cKDTree
 
                 dv, df = coarse
                 _, nearest = cKDTree(asset.vertices[asset.faces].mean(axis=1)).query(dv[df].mean(axis=1))
                 out = str(_write_obj(_face_texture(trimesh.Trimesh(dv, df, process=False), face_rgba[nearest]), folder))
+        if out == asset.visual_obj and not own.is_file():  # said once, so no other process loads the mesh to decide again
+            own.parent.mkdir(parents=True, exist_ok=True)
+            own.touch()
     _render_objs[key] = out
     return out
 
@@ -409,12 +430,16 @@ def render_visual_obj(asset: PreparedAsset, tolerance_mm: float) -> str:
 def _vertex_coloured(mesh: trimesh.Trimesh, spec: ObjectSpec) -> bool:
     """A scan coloured per vertex (a smooth colour field that survives decimation); per-face
     colours (e.g. a point cloud's hull carrying its colours) and textures would not."""
+    import trimesh  # here: slow to import, and a worker whose meshes are prepared never needs it
+
     return spec.color is None and isinstance(mesh.visual, trimesh.visual.ColorVisuals) and mesh.visual.kind == "vertex"
 
 
 def _face_colors(mesh: trimesh.Trimesh, spec: ObjectSpec) -> np.ndarray | None:
     """Per-face RGBA as `_visual_mesh` bakes them; None for a textured model (its UVs would
     not survive decimation)."""
+    import trimesh  # here: slow to import, and a worker whose meshes are prepared never needs it
+
     visual = mesh.visual
     if spec.color is None and isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and getattr(visual.material, "image", None) is not None:
         return None

@@ -17,7 +17,6 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 from google.protobuf.timestamp_pb2 import Timestamp
-from scipy.spatial.transform import Rotation
 
 from factory.store.layout import SECOND
 from schemas import physim_pb2 as pbm
@@ -30,6 +29,8 @@ def _stamp(ns: int) -> Timestamp:
 
 
 def _transform(parent: str, child: str, T: np.ndarray, ns: int) -> FrameTransform:
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial is slow to import, and most commands make no rotation
+
     ft = FrameTransform(parent_frame_id=parent, child_frame_id=child)
     ft.timestamp.CopyFrom(_stamp(ns))
     ft.translation.x, ft.translation.y, ft.translation.z = T[:3, 3].tolist()
@@ -84,6 +85,8 @@ def view_topics(view: pbm.ViewImages, ns: int) -> Iterator[Topic]:
 
 
 def scene_topics(scene: pbm.SceneState, views: list[pbm.ViewImages], hulls: dict[str, np.ndarray] | None, ns: int) -> Iterator[Topic]:
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial is slow to import, and most commands make no rotation
+
     tfs = FrameTransforms()
     tfs.transforms.append(_transform("world", "surface", np.asarray(scene.T_world_surface).reshape(4, 4), ns))
     for v in views:
