@@ -1,5 +1,6 @@
 """Handlers for end-to-end tests (loaded by workers through --handler KIND=module:function)."""
 
+import os
 import time
 from typing import Any
 
@@ -9,9 +10,12 @@ def always_fails(job: Any, ctx: dict[str, Any]) -> bytes:
 
 
 def naps(job: Any, ctx: dict[str, Any]) -> bytes:
-    """Holds its job for 8 s (long enough to cancel the run under it, with `factory cancel` starting
-    on a loaded machine), then returns nothing."""
-    time.sleep(8)
+    """Holds its job until the file that PHYSIM_TEST_RELEASE names exists (at most 60 s), so a test
+    can cancel the run under it however slowly `factory cancel` starts, then returns nothing."""
+    release = os.environ.get("PHYSIM_TEST_RELEASE", "")
+    end = time.monotonic() + 60
+    while time.monotonic() < end and not (release and os.path.exists(release)):
+        time.sleep(0.05)
     return b""
 
 

@@ -289,8 +289,10 @@ def test_a_job_failed_by_a_lost_worker_is_recorded_and_inspected(tmp_path):
     assert "victim disappeared" in report["failed_jobs"][0]["error"]
 
 
-def test_factory_cancel_ends_a_run_and_a_restart_keeps_it_cancelled(tmp_path):
+def test_factory_cancel_ends_a_run_and_a_restart_keeps_it_cancelled(tmp_path, monkeypatch):
     cfg_path = write_config(tmp_path, scenes=3)
+    release = tmp_path / "release"  # the worker's job is held until the run is cancelled
+    monkeypatch.setenv("PHYSIM_TEST_RELEASE", str(release))
     ep = free_endpoint()
     args = [sys.executable, "-m", "factory.cli", "coordinator", "--config", str(cfg_path), "--out", str(tmp_path / "runs"), "--listen", ep]
     coord = subprocess.Popen(args, cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -304,6 +306,7 @@ def test_factory_cancel_ends_a_run_and_a_restart_keeps_it_cancelled(tmp_path):
         done = factory("cancel", "--connect", ep, "--run", "small", "--reason", "wrong table size")
         (answer,) = last_json(done.stdout)
         assert answer["cancelled"] == 3 and "wrong table size" in answer["reason"]  # the 3 simulate jobs (renders follow them)
+        release.touch()
         out, err = coord.communicate(timeout=60)  # the run is over: the coordinator ends, failing
         assert worker.wait(timeout=60) == 0  # told the run is done; its late result refused
     finally:
