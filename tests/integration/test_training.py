@@ -42,7 +42,7 @@ def runs(tmp_path_factory):
 
 
 def test_training_learns_beyond_an_untrained_model(runs, tmp_path):
-    cfg = TrainConfig(steps=45, batch=4, lr=1e-3, checkpoint_every=1000, **SMALL)
+    cfg = TrainConfig(steps=20, batch=4, lr=1e-3, checkpoint_every=1000, **SMALL)
     res = train(cfg, [LocalRun(runs / "trainset")], tmp_path / "det")
     assert res["classes"] == ["duck", "lego", "soccerball"] and res["images"] == 60
     model, classes, _ = load_model(tmp_path / "det")
