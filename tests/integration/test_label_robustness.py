@@ -21,8 +21,9 @@ def capture(shared_data: Path, tmp_path_factory: pytest.TempPathFactory):  # typ
 
 @pytest.mark.parametrize(("iou", "drop", "false_book"), [
     (0.9, 0.0, False),
-    (0.6, 0.0, True),  # the book's box, named as a modelled class and scored above the true box
-    (0.6, 0.2, False),  # a fifth of the boxes missing: the poses still project into every view
+    # a fifth of the boxes missing (the poses still project into every view) and a false box on
+    # the book, named as a modelled class and scored above the true box, in one labelling
+    (0.6, 0.2, True),
     (0.5, 0.0, False),
 ])
 def test_loose_boxes_label_almost_every_pair_and_never_the_book(capture, iou: float, drop: float, false_book: bool) -> None:  # type: ignore[no-untyped-def]

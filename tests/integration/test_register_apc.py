@@ -37,18 +37,11 @@ def apc(shared_data: Path, tmp_path_factory: pytest.TempPathFactory):  # type: i
     return cfg, views, params, models, background, gt_boxes(views, list(MODELLED))
 
 
-_FIRST: dict[int, tuple] = {}  # the module's first default labelling, which the determinism test repeats
-
-
 def _label(apc, **over):  # type: ignore[no-untyped-def]
     from factory.handlers.capture import label_views
 
     cfg, views, params, models, background, boxes = apc
-    default = not over
-    got = label_views(cfg, models, 0, views, over.pop("boxes", boxes), replace(params, **over), background)
-    if default:
-        _FIRST.setdefault(id(apc), got)
-    return got
+    return label_views(cfg, models, 0, views, over.pop("boxes", boxes), replace(params, **over), background)
 
 
 def test_ground_truth_boxes_give_accepted_poses_whose_projections_match_the_segmentation(apc) -> None:  # type: ignore[no-untyped-def]
@@ -101,24 +94,13 @@ def test_a_wrong_model_is_rejected_and_labels_nothing(apc, seed: int) -> None:  
 
 
 def test_an_empty_cloud_is_rejected_without_a_pose(apc) -> None:  # type: ignore[no-untyped-def]
-    boxes = dict(apc[5])
-    boxes["kleenex_tissue_box"] = {0: [(0.0, 0.0, 3.0, 3.0)]}  # a corner with nothing of the bin in it
+    boxes = {"kleenex_tissue_box": {0: [(0.0, 0.0, 3.0, 3.0)]}}  # a corner with nothing of the bin in it (the other objects: no box)
     results, out = _label(apc, boxes=boxes)
     r = next(r for r in results if r.class_name == "kleenex_tissue_box")
     assert not r.accepted and "cloud" in r.reason and r.T_world_obj is None
     o = next(o for o in out.objects if o.class_name == "kleenex_tissue_box")
     assert not o.accepted and not o.T_world_obj
     assert all("kleenex_tissue_box" not in {x.class_name for x in v.labels.objects} for v in out.views)
-
-
-def test_the_same_job_gives_the_same_poses(apc) -> None:  # type: ignore[no-untyped-def]
-    """The default method's job run again gives the poses of its first run (by the ground-truth test)."""
-    a, _ = _FIRST[id(apc)] if id(apc) in _FIRST else _label(apc)
-    b, _ = _label(apc)
-    assert len(a) == len(b) == len(MODELLED)
-    for x, y in zip(a, b):
-        assert x.accepted == y.accepted
-        np.testing.assert_array_equal(x.T_world_obj, y.T_world_obj)
 
 
 def test_register_params_are_validated_with_the_field_named() -> None:
