@@ -44,6 +44,16 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     from factory.scene.load import load_config
 
     cfg = load_config(args.config)
+    if args.backend:  # the training sets' render backend instead of the configuration's
+        from dataclasses import replace as _replace
+
+        cfg = _replace(cfg, render=_replace(cfg.render, backend=args.backend))
+        if args.backend == "cycles":
+            from factory.backends.blender import cycles_unavailable
+
+            why = cycles_unavailable()
+            if why:
+                raise FactoryError(f"--backend cycles cannot run here: {why}")
     real = Path(args.real)
     if not (real.is_dir() and any(real.glob("shard-*.mcap"))):
         raise FactoryError(f"{real}: not an imported run; create one with `factory import bop ... --out {real}`")
@@ -162,6 +172,9 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     xp.add_argument("--arch", default=None, choices=list(ARCHS), help="table1, selflearn-real: the detectors' backbone (default: the budget's)")
     xp.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"], help="table1, selflearn-real: backbone weights")
     xp.add_argument("--score-threshold", type=float, default=0.5, help="detections scored below this are dropped")
+    xp.add_argument("--backend", choices=["auto", "egl", "tiny", "cycles"], default=None,
+                    help="table1, selflearn-real: the training sets' render backend instead of the configuration's "
+                         "[render] backend (cycles: Blender Cycles draws the pixels; uniform cannot use it)")
     xp.add_argument("--white-balance", type=float, default=0.0, help="table1: white-balance augmentation probability")
     xp.add_argument("--tta", default="flip", choices=["none", "flip"],
                     help="table1, selflearn-real: test-time augmentation of the evaluation (flip: the mirrored image too, fused; default)")

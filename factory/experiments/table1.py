@@ -154,7 +154,7 @@ def _write_report(cfg: SceneConfig, real_run: Path, real_hist: dict[str, Any], o
     diffs = {k: v for k, v in diffs.items() if v is not None}
     best = max(ordered, key=lambda r: r["success_rate"]) if ordered else None
     report = {"config": cfg.name, "real_run": str(real_run), "budget": budget.__dict__, "arch": arch, "pretrained": pretrained,
-              "score_threshold": score_threshold, "tta": tta, "rows": [{k: v for k, v in r.items() if k != "per_image"} for r in ordered],
+              "render_backend": cfg.render.backend, "score_threshold": score_threshold, "tta": tta, "rows": [{k: v for k, v in r.items() if k != "per_image"} for r in ordered],
               "differences": diffs, "best": best["method"] if best else None, "timing_s": timing,
               "data_runs": data_runs, "seconds": round(seconds, 1),
               "paper": {"uniform": 0.31, "physics": "0.64-0.70", "physics_light": "0.64-0.79", "self_learning": 0.82},
@@ -165,7 +165,7 @@ def _write_report(cfg: SceneConfig, real_run: Path, real_hist: dict[str, Any], o
         lines.append(f"| {r['method']} | {r['training_images']} | {r['steps']} | {r['success_rate']:.3f} | {r['AP']:.3f} | "
                      f"{r['AP50']:.3f} | {worst[0]} {worst[1]:.2f} |")
     text = (f"# Table I on {real_run.name}\n\nbudget {budget}, {arch} ({pretrained}), score >= {score_threshold}, "
-            f"test-time augmentation: {tta}\n\n" + "\n".join(lines) + "\n")
+            f"render backend: {cfg.render.backend}, test-time augmentation: {tta}\n\n" + "\n".join(lines) + "\n")
     if best:
         text += f"\nBest: **{best['method']}** at {best['success_rate']:.3f} success.\n"
     for k, d in diffs.items():

@@ -24,15 +24,16 @@ def test_pose_matching_thresholds():
     assert not matches_reference(make_transform(np.eye(3), np.array([0.1, 0.06, 0.8])), ref)
 
 
-def test_table1_smoke(shared_data, tmp_path):
+def test_table1_smoke(shared_data, tmp_path, monkeypatch):
     real = tmp_path / "lmo-real"
-    # the first 12 of the 40 real frames: the machinery is the same, the evaluations a third as long
+    # the first 6 of the 40 real frames: the machinery is the same, the evaluations a seventh as long
     imported = last_json(factory("import", "bop", str(shared_data / "lmo"), "--scene", "000002", "--out", str(real),
-                                 "--frames", "12").stdout)
-    assert imported["views"] == 12
+                                 "--frames", "6").stdout)
+    assert imported["views"] == 6
     out = tmp_path / "table1"
     proc = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
-                   "--budget", "smoke", "--out", str(out), "--tta", "none", "--workers", "1", timeout=900)  # one worker: the CPU is the suite's
+                   "--budget", "smoke", "--steps", "4", "--out", str(out), "--tta", "none", "--workers", "1",
+                   timeout=900)  # one worker: the CPU is the suite's
     report = last_json(proc.stdout)
     methods = [r["method"] for r in report["rows"]]
     assert methods == ["uniform", "physics", "physics_light", "test_distribution"]
@@ -58,15 +59,16 @@ def test_table1_smoke(shared_data, tmp_path):
     assert report["data_runs"]["test_distribution"]["reference_matches"] > 0
     assert report["data_runs"]["test_distribution"]["solved_cameras"] > 0
     d = report["differences"]["physics - uniform"]
-    assert d["low"] <= d["difference"] <= d["high"] and d["frames"] == 12
+    assert d["low"] <= d["difference"] <= d["high"] and d["frames"] == 6
     assert "95% bootstrap" in (out / "table1.md").read_text() and report["best"] in methods
     assert set(report["timing_s"]["physics"]) == {"generate_s", "train_s", "evaluate_s"}
     assert report["tta"] == "none" and "test-time augmentation: none" in (out / "table1.md").read_text()
+    assert report["render_backend"] == "auto" and "render backend: auto" in (out / "table1.md").read_text()
     # one detector evaluated again with the default test-time augmentation (flip): nothing generated or trained anew
     db = out / "data" / "lmo-physics" / "jobs.sqlite"
     stamp = db.stat().st_mtime_ns
     again = last_json(factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
-                              "--budget", "smoke", "--out", str(out), "--evaluate-only", "--methods", "physics", timeout=600).stdout)
+                              "--budget", "smoke", "--steps", "4", "--out", str(out), "--evaluate-only", "--methods", "physics", timeout=600).stdout)
     assert again["tta"] == "flip" and db.stat().st_mtime_ns == stamp
     assert "test-time augmentation: flip" in (out / "table1.md").read_text()
     assert [r["method"] for r in again["rows"]] == ["physics"]
@@ -79,6 +81,15 @@ def test_table1_smoke(shared_data, tmp_path):
     empty = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
                     "--budget", "smoke", "--out", str(tmp_path / "none"), "--evaluate-only", check=False)
     assert empty.returncode == 2 and "table1.json" in empty.stderr
+    # --backend cycles: a generator that cannot draw with it is refused before any training set exists
+    cy = tmp_path / "cycles"
+    bad = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
+                  "--budget", "smoke", "--out", str(cy), "--backend", "cycles", "--methods", "uniform", check=False)
+    assert bad.returncode == 2 and "render.backend" in bad.stderr and "uniform" in bad.stderr and not (cy / "data").exists()
+    monkeypatch.setenv("PHYSIM_BLENDER_PYTHON", str(tmp_path / "no-such-python"))  # a host without Blender: refused by name
+    bad = factory("experiment", "table1", "--config", str(ROOT / "examples" / "lmo.toml"), "--real", str(real),
+                  "--budget", "smoke", "--out", str(cy), "--backend", "cycles", "--methods", "physics", check=False)
+    assert bad.returncode == 2 and "--backend cycles" in bad.stderr and "no-such-python" in bad.stderr and not (cy / "data").exists()
 
 
 def test_table1_reference_poses_come_from_another_run_when_asked(shared_data, tmp_path, tmp_path_factory):
