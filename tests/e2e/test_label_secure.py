@@ -5,6 +5,7 @@ credentials and the ACL, also when the label coordinator joins a router (`--conn
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from factory_helpers import factory, free_endpoint, last_json
@@ -15,15 +16,19 @@ def test_secure_label_workers_read_the_capture_and_label_it(capture: Path, share
     certs = tmp_path / "certs"
     factory("certs", str(certs))
     out = tmp_path / "apc-auto"
+    # the joke book alone: the transport is what is tested here (test_label labels all three)
+    one = tmp_path / "apc_book.toml"
+    text = CONFIG.read_text().replace('"../../shared/', f'"{shared_data.parent}/')
+    one.write_text(re.sub(r"(?m)^only = \[.*\]$", 'only = ["laugh_out_loud_joke_book"]', text))
     endpoint = free_endpoint().replace("tcp/", "tls/")  # loopback TLS: the certificate names 127.0.0.1
-    proc = factory("label", "--on", str(capture), "--config", str(CONFIG), "--boxes", "gt", "--out", str(out),
+    proc = factory("label", "--on", str(capture), "--config", str(one), "--boxes", "gt", "--out", str(out),
                    "--background", str(shared_data / "apc" / "bins" / "binB.ply"), "--secure", str(certs),
                    "--listen", endpoint, timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = last_json(proc.stdout)
     assert report["summary"]["failures"] == 0
     accepted = [o for o in report["objects"] if o["accepted"]]
-    assert accepted and report["pairs"] > 0, report["objects"]
+    assert [o["class"] for o in accepted] == ["laugh_out_loud_joke_book"] and report["pairs"] > 0, report["objects"]
 
 
 def test_label_refuses_an_exposed_listener_as_the_coordinator_does(capture: Path, tmp_path: Path) -> None:  # noqa: F811
