@@ -13,7 +13,9 @@ CYCLES_STAMP := $(CYCLES_VENV)/.installed-$(subst ==,-,$(BPY))
 
 .PHONY: setup demo test bench schemas check-schemas lint clean
 
-setup: $(STAMP) $(CYCLES_STAMP)
+# the two interpreters install side by side (mostly unpacking wheels from disk)
+setup:
+	@$(MAKE) --no-print-directory -j2 $(STAMP) $(CYCLES_STAMP)
 
 $(CYCLES_STAMP):
 	@test -x $(CYCLES_VENV)/bin/python || python3 -m venv $(CYCLES_VENV)
