@@ -108,13 +108,15 @@ def object_errors(T_est: np.ndarray, truths: Sequence[np.ndarray], symmetries: S
 def detector_source(detector: Any, classes: list[str], score_threshold: float, consensus: bool = True) -> BoxSource:
     """Box source from a trained detector (torch is imported only when it is called): per class
     and view the box a register job would keep, the one that agrees with the capture's other views
-    (factory.backends.register.consensus) unless `consensus` is off, then the best-scoring one."""
+    (factory.backends.register.consensus, as many instances of a class as the configuration
+    allows, as register jobs do) unless `consensus` is off, then the best-scoring one."""
+    from factory.backends.register.consensus import instance_caps
     from factory.handlers.capture import detector_boxes, to_view
 
     def boxes(cap: Capture) -> Boxes:
         views = {v.view_index: to_view(v) for v in cap.views} if consensus else None
         out, _ = detector_boxes(detector, classes, list(cap.views), cap.cfg.class_names, score_threshold, views,
-                                _diameters(cap.cfg) if consensus else None)
+                                _diameters(cap.cfg) if consensus else None, instance_caps(cap.cfg) if consensus else None)
         return out
 
     return boxes

@@ -21,6 +21,7 @@ from factory.queue.jobs import REGISTER, JobRow, JobTable, NewJob, job_id
 from factory.scene.spec import SceneConfig
 from factory.store.channels import view_topics
 from factory.store.layout import SECOND, scene_log_time_ns, scene_of
+from factory.store.messages import box_from_proto
 from schemas import physim_pb2 as pbm
 
 if TYPE_CHECKING:
@@ -236,8 +237,8 @@ def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou:
     pairs, hits, false_labels, labels = [], 0, 0, 0
     per_class: dict[str, list[int]] = {}
     for key, v in sorted(real.items()):
-        gt = [(o.class_name, _xyxy(o.visible_box)) for o in v.labels.objects if o.px_count_visib > 0]
-        got = [(o.class_name, _xyxy(o.visible_box)) for o in auto[key].labels.objects if o.px_count_visib > 0] if key in auto else []
+        gt = [(o.class_name, box_from_proto(o.visible_box)) for o in v.labels.objects if o.px_count_visib > 0]
+        got = [(o.class_name, box_from_proto(o.visible_box)) for o in auto[key].labels.objects if o.px_count_visib > 0] if key in auto else []
         false_labels += sum(1 for c, _ in got if c not in {g for g, _ in gt})
         labels += sum(1 for c, _ in got if c in class_names)
         matched = {i: iou for i, _, iou in match_boxes(gt, got)}  # two instances of a class: each its own label
@@ -262,10 +263,6 @@ def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou:
             "false_labels": false_labels, "objects": objects, "pair_ious": pairs}
 
 
-def _xyxy(b: pbm.Box2D) -> tuple[float, float, float, float]:
-    return (b.x1, b.y1, b.x2, b.y2)
-
-
 CAPTURE_BOX_COLOR = (40, 220, 40)
 UNMODELLED_BOX_COLOR = (185, 185, 185)
 
@@ -276,10 +273,10 @@ def label_sheet_boxes(auto: pbm.ViewLabels, real: pbm.ViewLabels | None, modelle
     labels' solid boxes captioned with class and visible fraction."""
     from factory.sheet import DrawBox, color_for
 
-    bs = [DrawBox(_xyxy(o.visible_box), "" if o.class_name in modelled else f"{o.class_name[:14]}: not modelled",
+    bs = [DrawBox(box_from_proto(o.visible_box), "" if o.class_name in modelled else f"{o.class_name[:14]}: not modelled",
                   CAPTURE_BOX_COLOR if o.class_name in modelled else UNMODELLED_BOX_COLOR, dashed=True)
           for o in (real.objects if real else []) if o.px_count_visib > 0]
-    bs += [DrawBox(_xyxy(o.visible_box), f"{o.class_name[:14]} {o.visib_fract:.2f}", color_for(o.instance_id))
+    bs += [DrawBox(box_from_proto(o.visible_box), f"{o.class_name[:14]} {o.visib_fract:.2f}", color_for(o.instance_id))
            for o in auto.objects if o.px_count_visib > 0]
     return bs
 

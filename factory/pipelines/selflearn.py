@@ -26,7 +26,7 @@ from factory.pipelines.label import accept_register, restart_params, with_backgr
 from factory.queue.jobs import REGISTER, RENDER, SIMULATE, TRAIN, JobRow, JobTable, NewJob, job_id
 from factory.scene.spec import SceneConfig
 from factory.store.layout import after_scenes_ns, scene_of
-from factory.store.messages import label_pose
+from factory.store.messages import box_from_proto, label_pose
 from schemas import physim_pb2 as pbm
 
 ROUND_STRIDE = 100_000  # scene indices of round r's labels start at (r + 1) * ROUND_STRIDE
@@ -205,8 +205,8 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
                 pose_n += 1
         for (s, vi), v in truth.items():
             auto = labelled.get((label_scene(r, s), vi))
-            gt = [(o.class_name, _box(o.visible_box)) for o in v.labels.objects if o.px_count_visib > 0 and o.class_name in class_names]
-            got = [(o.class_name, _box(o.visible_box)) for o in (auto.labels.objects if auto else []) if o.px_count_visib > 0]
+            gt = [(o.class_name, box_from_proto(o.visible_box)) for o in v.labels.objects if o.px_count_visib > 0 and o.class_name in class_names]
+            got = [(o.class_name, box_from_proto(o.visible_box)) for o in (auto.labels.objects if auto else []) if o.px_count_visib > 0]
             n_gt += len(gt)
             n_auto += len(got)
             tp += len(match_boxes(gt, got, 0.5))  # one to one: two instances of a class each need their own label
@@ -217,10 +217,6 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
                     "pose_success": pose_ok / pose_n if pose_n else None, "poses_with_truth": pose_n})
     return {"run": folder.name, "captures": Path(spec.captures).name, "holdout": Path(spec.holdout).name,
             "rounds": [rounds[r] for r in sorted(rounds)]}
-
-
-def _box(b: pbm.Box2D) -> tuple[float, float, float, float]:
-    return (b.x1, b.y1, b.x2, b.y2)
 
 
 def write_round_report(report: dict[str, Any], out: Path) -> list[Path]:

@@ -35,6 +35,11 @@ def _box(msg: pbm.Box2D, box: tuple[float, float, float, float] | None) -> None:
         msg.x1, msg.y1, msg.x2, msg.y2 = box
 
 
+def box_from_proto(msg: pbm.Box2D) -> tuple[float, float, float, float]:
+    """A box message as (x1, y1, x2, y2), pixels."""
+    return (msg.x1, msg.y1, msg.x2, msg.y2)
+
+
 def light_to_proto(light: Light) -> pbm.Lighting:
     return pbm.Lighting(direction=list(light.direction), color=list(light.color), temperature_k=light.temperature_k,
                         intensity=light.intensity, ambient=light.ambient, diffuse=light.diffuse, specular=light.specular)

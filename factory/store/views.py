@@ -14,7 +14,7 @@ import numpy as np
 
 from factory.store.dataset import read_index, read_scenes
 from factory.store.layout import shards
-from factory.store.messages import decode_rgb, decode_u16, label_pose
+from factory.store.messages import box_from_proto, decode_rgb, decode_u16, label_pose
 from factory.store.reader import read_config_dict, read_metadata
 from schemas import physim_pb2 as pbm
 
@@ -83,10 +83,7 @@ class View:
 
     @cached_property
     def objects(self) -> tuple[ObjectLabel, ...]:
-        def box(b: pbm.Box2D) -> tuple[float, float, float, float]:
-            return (b.x1, b.y1, b.x2, b.y2)
-
-        return tuple(ObjectLabel(o.instance_id, o.class_name, o.class_id, box(o.amodal_box), box(o.visible_box), o.visib_fract,
+        return tuple(ObjectLabel(o.instance_id, o.class_name, o.class_id, box_from_proto(o.amodal_box), box_from_proto(o.visible_box), o.visib_fract,
                                  o.px_count_visib, label_pose(o), o.low_visibility) for o in self.labels.objects)
 
 
