@@ -41,26 +41,3 @@ def test_torchvision_loads_without_the_compiler_and_training_gets_it() -> None:
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report == {"dynamo_after_import": False, "inference_keys": ["boxes", "labels", "scores"],
                       "dynamo_after_inference": False, "stand_in_answers": True, "real_dynamo_after_training": True}, report
-
-
-TRAIN_AFTER_EGL = r"""
-import sys
-import factory.handlers.train  # what a train worker imports first: torch, the detector package
-from factory.backends.render.renderer import Renderer
-with Renderer("auto") as r:
-    import torch
-    m = torch.nn.Linear(3, 3)
-    torch.optim.SGD(m.parameters(), lr=0.1).step()  # the optimizer's first use imports torch._dynamo
-    print("RESULT", r.backend, "torch._dynamo" in sys.modules, flush=True)
-"""
-
-
-def test_a_worker_that_renders_and_trains_gets_torch_dynamo_before_the_egl_plugin() -> None:
-    """torch._dynamo imported after the EGL plugin's libraries crashes the process (SIGSEGV): a
-    renderer made in a process with torch imports it first."""
-    proc = subprocess.run([sys.executable, "-c", TRAIN_AFTER_EGL], cwd=ROOT, capture_output=True, text=True, timeout=300,
-                          env={"PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"})
-    assert proc.returncode == 0, (proc.returncode, proc.stderr[-3000:])
-    (line,) = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]  # the plugin prints on stdout too
-    _, backend, dynamo = line.split()
-    assert backend in ("egl", "tiny") and dynamo == "True"

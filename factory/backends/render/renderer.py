@@ -7,7 +7,6 @@ import hashlib
 import logging
 import os
 import pkgutil
-import sys
 from pathlib import Path
 
 import cv2
@@ -117,11 +116,6 @@ class Renderer:
         loader = pkgutil.get_loader("eglRenderer")
         if loader is None:
             return -1
-        # In a process with torch (one that may train), torch._dynamo is imported now: its import
-        # crashes once the plugin's libraries are loaded, and torchvision leaves it to the
-        # optimizer's first use (factory.backends.detector).
-        if "torch" in sys.modules:
-            import torch._dynamo  # noqa: F401
         with quiet_native():  # its device choice (stderr) and GL strings (stdout)
             return int(pb.loadPlugin(loader.get_filename(), "_eglRendererPlugin", physicsClientId=self.client))  # type: ignore[attr-defined]
 
