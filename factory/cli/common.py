@@ -503,3 +503,18 @@ def sources(paths: list[str], connect: str | None, zenoh_config: str | None = No
         session = zenoh.open(make_config(mode="client", connect=[connect], config_file=zenoh_config))
         return [RemoteRun(session, p) for p in paths]
     return [LocalRun(run_folder(p)) for p in paths]
+
+
+def with_render_backend(cfg: Any, backend: str | None) -> Any:
+    """The configuration with `--backend` in place of its `[render] backend` (when given), refused
+    by name where the backend it ends with is cycles and this host has no Blender Python."""
+    from dataclasses import replace
+
+    if backend:
+        cfg = replace(cfg, render=replace(cfg.render, backend=backend))
+    if cfg.render.backend == "cycles":
+        from factory.backends.blender import cycles_unavailable
+
+        if (why := cycles_unavailable()) is not None:
+            raise FactoryError(f"the cycles backend (--backend cycles or [render] backend) cannot run here: {why}")
+    return cfg

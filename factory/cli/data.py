@@ -8,7 +8,17 @@ from pathlib import Path
 
 from rich.markup import escape
 
-from factory.cli.common import at_least, console, plural, print_json, print_table, progress_bar, run_folder, warn_no_object
+from factory.cli.common import (
+    at_least,
+    console,
+    plural,
+    print_json,
+    print_table,
+    progress_bar,
+    run_folder,
+    warn_no_object,
+    with_render_backend,
+)
 from factory.errors import FactoryError
 
 
@@ -16,16 +26,7 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     from factory.experiments.preview import preview
     from factory.scene.load import load_config
 
-    cfg = load_config(args.config)
-    if args.backend:
-        from dataclasses import replace
-
-        cfg = replace(cfg, render=replace(cfg.render, backend=args.backend))
-    if cfg.render.backend == "cycles":
-        from factory.backends.blender import cycles_unavailable
-
-        if (why := cycles_unavailable()) is not None:
-            raise FactoryError(f"the cycles backend cannot run here: {why}")
+    cfg = with_render_backend(load_config(args.config), args.backend)
     if args.scene >= cfg.num_scenes:
         raise FactoryError(f"--scene {args.scene}: {cfg.source} has {plural(cfg.num_scenes, 'scene')} "
                            f"(num_scenes = {cfg.num_scenes}): give 0 to {cfg.num_scenes - 1}")

@@ -19,6 +19,7 @@ from factory.cli.common import (
     run_folder,
     security_opts,
     serve_locally,
+    with_render_backend,
 )
 from factory.errors import FactoryError
 
@@ -43,17 +44,7 @@ def _cmd_experiment(args: argparse.Namespace) -> int:
     from factory.experiments.table1 import BUDGETS, run_table1
     from factory.scene.load import load_config
 
-    cfg = load_config(args.config)
-    if args.backend:  # the training sets' render backend instead of the configuration's
-        from dataclasses import replace as _replace
-
-        cfg = _replace(cfg, render=_replace(cfg.render, backend=args.backend))
-        if args.backend == "cycles":
-            from factory.backends.blender import cycles_unavailable
-
-            why = cycles_unavailable()
-            if why:
-                raise FactoryError(f"--backend cycles cannot run here: {why}")
+    cfg = with_render_backend(load_config(args.config), args.backend)  # the training sets' render backend
     real = Path(args.real)
     if not (real.is_dir() and any(real.glob("shard-*.mcap"))):
         raise FactoryError(f"{real}: not an imported run; create one with `factory import bop ... --out {real}`")
