@@ -3,6 +3,9 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 PYTEST_ARGS ?=
+# Python caches the bytecode of what it imports in the venv even where the environment turns that off:
+# without it every worker and test process compiles torch's modules anew (~6 s of CPU a process)
+unexport PYTHONDONTWRITEBYTECODE
 # four test processes on this 2-core kind (tests wait on sockets, subprocesses and leases much of the time), a module to each at a time: its fixtures made once
 TEST_JOBS ?= -n 4 --dist loadscope
 # Blender as a Python module (bpy) for the cycles render backend: an interpreter of its own, since
