@@ -6,11 +6,9 @@ pybullet or bpy: the worker's capability check and the CLI's stay light."""
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
-import struct
 import subprocess
 import sys
 import tempfile
@@ -20,6 +18,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from factory.backends.render.cycles_scene import SCRATCH_PREFIX, read_message, write_message
 from factory.errors import FactoryError
 
 log = logging.getLogger(__name__)
@@ -80,21 +79,11 @@ def child_env() -> dict[str, str]:
     return env
 
 
-def _write(stream: BinaryIO, msg: dict[str, Any]) -> None:
-    data = json.dumps(msg).encode()
-    stream.write(struct.pack(">I", len(data)) + data)
-    stream.flush()
-
-
 def _read(stream: BinaryIO) -> dict[str, Any] | None:
-    head = stream.read(4)
-    if len(head) < 4:
-        return None
-    (n,) = struct.unpack(">I", head)
-    if n > MAX_REPLY_BYTES:
-        raise RuntimeError(f"Blender replied with {n} bytes (at most {MAX_REPLY_BYTES})")
-    body = stream.read(n)
-    return json.loads(body.decode()) if len(body) == n else None
+    try:
+        return read_message(stream, MAX_REPLY_BYTES)
+    except ValueError as exc:
+        raise RuntimeError(f"Blender's reply: {exc}") from None
 
 
 class BlenderProcess:
@@ -104,7 +93,7 @@ class BlenderProcess:
 
     def __init__(self, python: Path | None = None) -> None:
         self.python = Path(python) if python is not None else blender_python()
-        self.folder = Path(tempfile.mkdtemp(prefix="physim-cycles-"))
+        self.folder = Path(tempfile.mkdtemp(prefix=SCRATCH_PREFIX))
         self.version = ""
         self._proc: subprocess.Popen[bytes] | None = None
         self._stderr: deque[str] = deque(maxlen=STDERR_LINES)
@@ -152,7 +141,7 @@ class BlenderProcess:
         proc = self._proc
         assert proc.stdin is not None
         try:
-            _write(proc.stdin, msg)
+            write_message(proc.stdin, msg)
             reply = self._reply(proc)
         except (OSError, RuntimeError):
             self._stop()
@@ -173,7 +162,7 @@ class BlenderProcess:
         if proc.poll() is None:
             try:
                 assert proc.stdin is not None
-                _write(proc.stdin, {"op": "quit"})
+                write_message(proc.stdin, {"op": "quit"})
                 proc.stdin.close()
                 proc.wait(timeout=10)
             except (OSError, ValueError, subprocess.TimeoutExpired):

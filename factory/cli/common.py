@@ -362,9 +362,16 @@ def check_free(endpoints: Sequence[str]) -> None:
                     raise FactoryError(f"--listen {endpoint}: cannot listen there: {exc.strerror}") from None
 
 
+def _exit_on_sigterm(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def secure_coordinator(args: argparse.Namespace) -> None:
     """--secure DIR: the zenoh config (TLS, credentials, ACL) from DIR, refusals counted; any
     coordinator: no endpoint reachable from other hosts without them unless --insecure."""
+    import atexit
+    import shutil
+    import signal
     import tempfile
 
     import zenoh
@@ -377,6 +384,9 @@ def secure_coordinator(args: argparse.Namespace) -> None:
         if args.zenoh_config:
             raise FactoryError("--secure DIR makes the zenoh config; do not also give --zenoh-config")
         private = Path(tempfile.mkdtemp(prefix="physim-secure-"))
+        atexit.register(shutil.rmtree, private, True)  # the config and the refusal counts live as long as the coordinator
+        if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:  # a SIGTERM'd coordinator exits through atexit too
+            signal.signal(signal.SIGTERM, _exit_on_sigterm)
         conf = router_config(Path(args.secure), mtls=args.mtls)
         (private / "coordinator.json5").write_text(json.dumps(conf))
         args.zenoh_config = str(private / "coordinator.json5")

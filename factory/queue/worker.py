@@ -170,6 +170,9 @@ class Worker:
             renewer.join()
             for token in self._tokens.values():
                 token.undeclare()
+        blender = self.ctx.pop("blender", None)  # the cycles backend's child process and its scratch folder
+        if blender is not None:
+            blender.close()
         return 0
 
     def _renew_leases(self, session: zenoh.Session) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import struct
 import sys
 import threading
@@ -28,16 +29,19 @@ from typing import Any, BinaryIO
 
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 MAX_KEPT_MESHES = 64  # imported OBJ meshes kept between scenes (least recently used dropped)
+SCRATCH_PREFIX = "physim-cycles-"  # the worker's scratch folder for this process (backends/blender.py)
 ROUGHNESS, SPECULAR = "physim_roughness", "physim_specular"  # per-object properties the materials read
 
 
-def read_message(stream: BinaryIO) -> dict[str, Any] | None:
+def read_message(stream: BinaryIO, limit: int = MAX_MESSAGE_BYTES) -> dict[str, Any] | None:
+    """One framed message (both sides read with this: the worker imports this module), None at
+    the stream's end; a length over `limit` raises ValueError."""
     head = stream.read(4)
     if len(head) < 4:
         return None
     (n,) = struct.unpack(">I", head)
-    if n > MAX_MESSAGE_BYTES:
-        raise ValueError(f"a request of {n} bytes (at most {MAX_MESSAGE_BYTES})")
+    if n > limit:
+        raise ValueError(f"a message of {n} bytes (at most {limit})")
     body = stream.read(n)
     if len(body) < n:
         return None
@@ -276,9 +280,14 @@ def _aim(position: list[float], target: list[float]) -> Any:
 
 
 def _watch_parent(parent: int) -> None:
-    """Exit when the worker that started this process is gone (its pipe may stay open in a fork)."""
+    """Exit when the worker that started this process is gone (its pipe may stay open in a fork),
+    removing the scratch folder the worker made for it (this process's working folder), which a
+    worker killed with -9 could not remove."""
     while True:
         if os.getppid() != parent:
+            folder = os.getcwd()
+            if os.path.basename(folder).startswith(SCRATCH_PREFIX):
+                shutil.rmtree(folder, ignore_errors=True)
             os._exit(3)
         time.sleep(1.0)
 
