@@ -25,11 +25,14 @@ class RegisterParams:
     max_rmse_m: float = 0.006
     max_depth_violation: float = 0.25  # share of model pixels in front of the observed surface
     min_box_agreement: float = 0.6  # mean IoU of projected visible boxes with the boxes used
-    # With two or more views of the object, the pose is fitted again to all the views' points near
-    # it and judged by them, its boxes only as loosely as a detector's allow (backends.register.estimate):
+    # The pose is searched for by the views and fitted again to all the views' points near it, and
+    # judged by them, its boxes only as loosely as a detector's allow (backends.register.estimate):
     refine: bool = True
     min_lcp_refined: float = 0.3  # share of the box cloud's points on the posed model (a loose box holds clutter)
     min_surface_agreement: float = 0.35  # share of the model's visible pixels where the observed surface is the model's
+    # with one view of the object nothing else corroborates the pose: its visible surface must be
+    # the observed one nearly everywhere, and its box agree with the box used (min_box_agreement)
+    min_surface_agreement_one_view: float = 0.8
     min_box_inside: float = 0.5  # mean share of each projected visible box inside the box used
     min_segment_inside: float = 0.75  # share of the object's cloud inside the posed model's extent (2 cm margin)
     clusters: int = 3  # with refine: the cloud's largest clusters each registered, the best kept
@@ -83,7 +86,7 @@ def params_from_json(text: str) -> RegisterParams:
         if not getattr(p, name) > 0:
             raise ValueError(f"{name}: {getattr(p, name)} must be > 0")
     for name in ("score_threshold", "min_lcp", "max_depth_violation", "min_box_agreement", "min_lcp_refined", "min_surface_agreement",
-                 "min_box_inside", "min_segment_inside", "core"):
+                 "min_surface_agreement_one_view", "min_box_inside", "min_segment_inside", "core"):
         if not 0.0 <= getattr(p, name) <= 1.0:
             raise ValueError(f"{name}: {getattr(p, name)} must lie in [0, 1]")
     return p
@@ -95,9 +98,19 @@ SUCCESS_ROT_DEG = 15.0
 SUCCESS_TRANS_M = 0.05
 
 
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """The rotation nearest a 3x3 matrix (Frobenius norm): datasets' ground-truth rotations are
+    not always orthonormal (LM-O's scene_gt.json: determinants up to 1.003)."""
+    U, _, Vt = np.linalg.svd(R)
+    return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+
 def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
-    """(rotation error in degrees, translation error in metres) between two poses."""
-    return rotation_angle_deg(T_est[:3, :3], T_gt[:3, :3]), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
+    """(rotation error in degrees, translation error in metres) between two poses, the rotations
+    taken as their nearest rotations: against a matrix whose trace with the estimate passes 3 the
+    angle's arccos would clip to 0 however far off the estimate is by a degree or two."""
+    angle = rotation_angle_deg(nearest_rotation(T_est[:3, :3]), nearest_rotation(T_gt[:3, :3]))
+    return angle, float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
 
 
 def pose_success(rot_deg: float, trans_m: float) -> bool:

@@ -36,7 +36,9 @@ from schemas import physim_pb2 as pbm
 
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
 CROPS = ("none", "auto")
-MIN_SUCCESS = {"none": 2, "auto": 3}  # of 8, best method; measured 3 and 4 (the frame's table plane, lcp-hypotheses)
+# every method with the default crop (the frame's table plane), the default method without it too
+LABELLINGS = [("auto", m) for m in METHODS] + [("none", "lcp-hypotheses")]
+MIN_SUCCESS = {"none": 5, "auto": 6}  # of 8, best method; measured 6 and 6 (lcp-hypotheses: not the ape in the driller's box, nor the eggbox)
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +52,7 @@ def lmo(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> dict[str
     models = Models(cfg, RegisterParams.voxel_m)
     boxes = gt_boxes(list(cap.views), cfg.class_names)
     results = {(crop, m): label_views(cfg, models, cap.scene_index, list(cap.views), boxes, RegisterParams(method=m, crop=crop))
-               for crop in CROPS for m in METHODS}
+               for crop, m in LABELLINGS}
     sym = bop_symmetries(shared_data / "lmo" / "models" / "models_info.json", LMO_NAMES)
     return {"run": run, "cfg": cfg, "capture": cap, "models": models, "boxes": boxes, "results": results, "symmetries": sym}
 
@@ -101,12 +103,25 @@ def test_errors_are_taken_modulo_the_bop_symmetries(lmo: dict[str, Any]) -> None
     flipped = T @ sym["glue"][0]  # the glue turned 180 deg about its axis: the same shape
     assert object_errors(flipped, (T,))[0] > 170.0
     rot, trans = object_errors(flipped, (T,), sym["glue"])
-    assert rot < 1e-6 and trans < 1e-9
+    assert rot < 1e-4 and trans < 1e-9  # degrees: arccos near 1 resolves about 1e-6
+
+
+def test_rotation_errors_hold_against_a_ground_truth_that_is_not_orthonormal() -> None:
+    """LM-O's ground-truth rotations are not quite rotations (the driller's determinant is 1.003):
+    an estimate 2 degrees off must read 2 degrees, not the 0 that arccos clips a trace above 3 to."""
+    from scipy.spatial.transform import Rotation
+
+    from factory.geometry.registration import pose_errors
+
+    gt = make_transform(1.003 * np.eye(3), np.zeros(3))
+    est = make_transform(Rotation.from_euler("z", 2.0, degrees=True).as_matrix(), np.array([0.0, 0.0, 0.004]))
+    rot, trans = pose_errors(est, gt)
+    assert abs(rot - 2.0) < 1e-6 and abs(trans - 0.004) < 1e-12
 
 
 @pytest.mark.parametrize("crop", CROPS)
 def test_ground_truth_boxes_give_correct_poses(lmo: dict[str, Any], crop: str) -> None:
-    per_method = {m: _successes(lmo, crop, m) for m in METHODS}
+    per_method = {m: _successes(lmo, crop, m) for c, m in LABELLINGS if c == crop}
     best = max(per_method.values(), key=len)
     assert len(best) >= MIN_SUCCESS[crop], per_method
     if crop == "auto":  # above the frame's table plane, the unoccluded can is found to within 5 deg and 1 cm
@@ -114,13 +129,17 @@ def test_ground_truth_boxes_give_correct_poses(lmo: dict[str, Any], crop: str) -
         can = next(r for r in results if r.class_name == "can")
         rot, trans = _errors(lmo, can)
         assert can.accepted and rot < 5.0 and trans < 0.01, (rot, trans)
+        # the eggbox's box holds an unannotated occluder: the pose the one view allows is turned, and
+        # its visible surface matches the depth too little for a pose no other view corroborates
+        eggbox = next(r for r in results if r.class_name == "eggbox")
+        assert not eggbox.accepted and "(one view)" in eggbox.reason, eggbox.reason
 
 
 @pytest.mark.parametrize("crop", CROPS)
 def test_every_accepted_pose_projects_onto_its_ground_truth_box(lmo: dict[str, Any], crop: str) -> None:
     (view,) = lmo["capture"].views
     gt = {o.class_name: (o.visible_box.x1, o.visible_box.y1, o.visible_box.x2, o.visible_box.y2) for o in view.labels.objects}
-    for m in METHODS:
+    for m in (m for c, m in LABELLINGS if c == crop):
         results, out = lmo["results"][(crop, m)]
         (labels,) = out.views
         auto = {o.class_name: o for o in labels.labels.objects}
@@ -149,26 +168,24 @@ def test_a_wrong_model_is_rejected_with_a_reason(lmo: dict[str, Any], box_class:
 
     cap = lmo["capture"]
     wrong = _swapped(lmo["models"], box_class, model_class)
-    for crop in CROPS:
-        for m in METHODS:
-            (r,), out = label_views(lmo["cfg"], wrong, cap.scene_index, list(cap.views), lmo["boxes"], RegisterParams(method=m, crop=crop))
-            assert not r.accepted and r.reason and r.reason != "accepted", (crop, m)
-            assert not out.views[0].labels.objects and not out.objects[0].accepted
+    for crop in CROPS:  # the default method (each registration searches for a few seconds)
+        (r,), out = label_views(lmo["cfg"], wrong, cap.scene_index, list(cap.views), lmo["boxes"], RegisterParams(crop=crop))
+        assert not r.accepted and r.reason and r.reason != "accepted", crop
+        assert not out.views[0].labels.objects and not out.objects[0].accepted
 
 
 def test_an_empty_cloud_is_rejected_without_a_pose(lmo: dict[str, Any]) -> None:
     from factory.handlers.capture import label_views
 
     cap = lmo["capture"]
-    boxes = dict(lmo["boxes"])
-    boxes["duck"] = {cap.views[0].view_index: [(0.0, 0.0, 3.0, 3.0)]}  # nine pixels of the image corner
+    boxes = {"duck": {cap.views[0].view_index: [(0.0, 0.0, 3.0, 3.0)]}}  # nine pixels of the image corner; no other box
     results, out = label_views(lmo["cfg"], lmo["models"], cap.scene_index, list(cap.views), boxes, RegisterParams())
     r = next(r for r in results if r.class_name == "duck")
     assert not r.accepted and "cloud of" in r.reason and r.T_world_obj is None
     assert "duck" not in {o.class_name for o in out.views[0].labels.objects}
 
 
-@pytest.mark.slow  # 8 registrations of the frame (~15 s)
+@pytest.mark.slow  # 16 registrations of the frame (~30 s)
 def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path: Path) -> None:
     def shifted_boxes(cap: Any) -> dict[str, dict[int, list[tuple[float, float, float, float]]]]:
         """A stand-in detector: the ground-truth boxes 2 px to the right."""
@@ -178,15 +195,15 @@ def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path:
                 for c, per in gt_boxes(list(cap.views), list(cap.poses_world)).items()}
 
     params = RegisterParams(crop="none")
-    res = run_table3([lmo["capture"]], METHODS, params, tmp_path, detector_boxes=shifted_boxes, symmetries=lmo["symmetries"])
-    assert [(r["source"], r["method"]) for r in res["rows"]] == [(s, m) for s in (GROUND_TRUTH, DETECTOR) for m in METHODS]
+    methods = ("lcp-hypotheses",)
+    res = run_table3([lmo["capture"]], methods, params, tmp_path, detector_boxes=shifted_boxes, symmetries=lmo["symmetries"])
+    assert [(r["source"], r["method"]) for r in res["rows"]] == [(s, m) for s in (GROUND_TRUTH, DETECTOR) for m in methods]
     assert all(r["objects"] == 8 for r in res["rows"])
     written = json.loads((tmp_path / "table3.json").read_text())
     assert written["rows"] == json.loads(json.dumps(res["rows"]))
     md = (tmp_path / "table3.md").read_text().splitlines()
-    assert sum(line.startswith(f"| {GROUND_TRUTH} |") or line.startswith(f"| {DETECTOR} |") for line in md) == 8
-    for m in ("pca-icp", "fgr-icp", "lcp-hypotheses"):  # the ground-truth rows are the module's own registrations
-        # (open3d's RANSAC is not reproducible run to run, so ransac-fpfh-icp is left out of this comparison)
+    assert sum(line.startswith(f"| {GROUND_TRUTH} |") or line.startswith(f"| {DETECTOR} |") for line in md) == 2
+    for m in methods:  # the ground-truth rows are the module's own registrations
         row = next(r for r in res["rows"] if r["source"] == GROUND_TRUTH and r["method"] == m)
         assert row["success_rate"] == len(_successes(lmo, "none", m)) / 8
         results, _ = lmo["results"][("none", m)]

@@ -99,6 +99,11 @@ def _verdict(res: ObjectResult, params: RegisterParams) -> str:
         return f"depth violation {res.depth_violation:.2f} > {params.max_depth_violation}"
     if res.refined and res.surface_agreement < params.min_surface_agreement:
         return f"surface agreement {res.surface_agreement:.2f} < {params.min_surface_agreement}"
+    if res.refined and res.views_with_box == 1:  # one view: no other to corroborate the pose
+        if res.surface_agreement < params.min_surface_agreement_one_view:
+            return f"surface agreement {res.surface_agreement:.2f} < {params.min_surface_agreement_one_view} (one view)"
+        if res.box_agreement < params.min_box_agreement:
+            return f"box agreement {res.box_agreement:.2f} < {params.min_box_agreement} (one view)"
     if res.refined and res.box_inside < params.min_box_inside:
         return f"box inside {res.box_inside:.2f} < {params.min_box_inside}"
     if res.refined and res.segment_inside < params.min_segment_inside:
@@ -381,11 +386,11 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
                     boxes: dict[int, list[Box]], parts: list[np.ndarray], stats: CloudStats | None, params: RegisterParams,
                     env: Environment | None = None) -> ObjectResult:
     """Register one object's cloud and judge the pose. `parts`: the cloud's clusters, largest
-    first (and the boxes' cores). With `params.refine` and two or more views with a box, the pose
-    is fitted again to every view's points near it (`env` crops them: surface bounds, background
+    first (and the boxes' cores). With `params.refine`, the pose is searched for by the views
+    and fitted again to every view's points near it (`env` crops them: surface bounds, background
     scan), so that neither a loose box's clutter nor a neighbour's cluster holds it
-    (_refined_search), and judged by the views with its boxes taken as loose. Projections only
-    when the pose is accepted."""
+    (_refined_search), and judged by the views with its boxes taken as loose; a pose seen in one
+    view alone is judged more strictly (_verdict). Projections only when the pose is accepted."""
     cloud = parts[0]
     t0 = time.perf_counter()
     res = ObjectResult(class_name, class_id, False, "", views_with_box=sum(1 for i in views if boxes.get(i)), cloud=cloud, stats=stats,
@@ -403,7 +408,7 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
     def projected(T: np.ndarray) -> dict[int, Projection]:
         return {i: project(caster, v.K, v.T_world_cam, T, v.depth_m, params.visible_tol_m) for i, v in views.items()}
 
-    res.refined = params.refine and res.views_with_box >= 2
+    res.refined = params.refine
     if res.refined:
         T, res.segment_points, projections, res.cloud = _refined_search(reg, views, boxes, parts, params, env or Environment(),
                                                                          projected, free_space)
