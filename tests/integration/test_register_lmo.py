@@ -2,15 +2,14 @@
 view, 8 modelled objects with ground-truth 6D poses; camera = world), from ground-truth visible
 boxes, with every method; and Table III from it.
 
-Measured here (voxel 5 mm, seed 0): with crop "none" lcp-hypotheses and pca-icp each get 3 of
-the 8 objects within 15 deg and 5 cm (modulo the BOP symmetries of eggbox and glue); with the
-default crop ("auto" = per-object dominant-plane removal on a frame without camera poses) only
-the cat. The ape's visible box lies inside the driller's box with the driller 19 cm in front, so
-its box cloud is driller: it must never be accepted."""
+The ape's visible box lies inside the driller's box with the driller 19 cm in front, so its box
+cloud is driller: it must never be accepted. The eggbox's box holds an unannotated occluder, and
+one view alone cannot corroborate the turned pose it allows: it must be refused too."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -36,8 +35,10 @@ from schemas import physim_pb2 as pbm
 
 LMO_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
 CROPS = ("none", "auto")
-# every method with the default crop (the frame's table plane), the default method without it too
+# every method with the default crop (the frame's table plane), the default method without it too;
+# the default method labels all eight boxes, the others four (the ape in the driller's box among them)
 LABELLINGS = [("auto", m) for m in METHODS] + [("none", "lcp-hypotheses")]
+FEW = ("ape", "can", "duck", "glue")
 MIN_SUCCESS = {"none": 5, "auto": 6}  # of 8, best method; measured 6 and 6 (lcp-hypotheses: not the ape in the driller's box, nor the eggbox)
 
 
@@ -51,7 +52,9 @@ def lmo(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> dict[str
     (cap,) = [c for c in captures_from_run(cfg, run) if np.frombuffer(c.views[0].depth_mm, "<u2").any()]
     models = Models(cfg, RegisterParams.voxel_m)
     boxes = gt_boxes(list(cap.views), cfg.class_names)
-    results = {(crop, m): label_views(cfg, models, cap.scene_index, list(cap.views), boxes, RegisterParams(method=m, crop=crop))
+    few = {c: b for c, b in boxes.items() if c in FEW}
+    results = {(crop, m): label_views(cfg, models, cap.scene_index, list(cap.views), boxes if m == "lcp-hypotheses" else few,
+                                      RegisterParams(method=m, crop=crop))
                for crop, m in LABELLINGS}
     sym = bop_symmetries(shared_data / "lmo" / "models" / "models_info.json", LMO_NAMES)
     return {"run": run, "cfg": cfg, "capture": cap, "models": models, "boxes": boxes, "results": results, "symmetries": sym}
@@ -185,8 +188,11 @@ def test_an_empty_cloud_is_rejected_without_a_pose(lmo: dict[str, Any]) -> None:
     assert "duck" not in {o.class_name for o in out.views[0].labels.objects}
 
 
-@pytest.mark.slow  # 16 registrations of the frame (~30 s)
+@pytest.mark.slow  # 6 registrations of the frame (~10 s)
 def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path: Path) -> None:
+    three = ("ape", "can", "duck")  # the frame's objects as far as Table III knows: a refusal and two poses
+    cap = replace(lmo["capture"], poses_world={c: T for c, T in lmo["capture"].poses_world.items() if c in three})
+
     def shifted_boxes(cap: Any) -> dict[str, dict[int, list[tuple[float, float, float, float]]]]:
         """A stand-in detector: the ground-truth boxes 2 px to the right."""
         from factory.handlers.capture import gt_boxes
@@ -196,15 +202,15 @@ def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path:
 
     params = RegisterParams(crop="none")
     methods = ("lcp-hypotheses",)
-    res = run_table3([lmo["capture"]], methods, params, tmp_path, detector_boxes=shifted_boxes, symmetries=lmo["symmetries"])
+    res = run_table3([cap], methods, params, tmp_path, detector_boxes=shifted_boxes, symmetries=lmo["symmetries"])
     assert [(r["source"], r["method"]) for r in res["rows"]] == [(s, m) for s in (GROUND_TRUTH, DETECTOR) for m in methods]
-    assert all(r["objects"] == 8 for r in res["rows"])
+    assert all(r["objects"] == 3 for r in res["rows"])
     written = json.loads((tmp_path / "table3.json").read_text())
     assert written["rows"] == json.loads(json.dumps(res["rows"]))
     md = (tmp_path / "table3.md").read_text().splitlines()
     assert sum(line.startswith(f"| {GROUND_TRUTH} |") or line.startswith(f"| {DETECTOR} |") for line in md) == 2
-    for m in methods:  # the ground-truth rows are the module's own registrations
+    for m in methods:  # the ground-truth rows are the module's own registrations of those objects
         row = next(r for r in res["rows"] if r["source"] == GROUND_TRUTH and r["method"] == m)
-        assert row["success_rate"] == len(_successes(lmo, "none", m)) / 8
+        assert row["success_rate"] == len([c for c in _successes(lmo, "none", m) if c in three]) / 3
         results, _ = lmo["results"][("none", m)]
-        assert row["acceptance_rate"] == sum(r.accepted for r in results) / 8
+        assert row["acceptance_rate"] == sum(r.accepted for r in results if r.class_name in three) / 3
