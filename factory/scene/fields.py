@@ -222,11 +222,19 @@ TABLES: tuple[Table, ...] = (
         _from(_RL, "edge_dropout_px", "pixels within this distance of an edge may lose their depth"),
         _from(_RL, "edge_dropout", "probability that they do"),
     )),
-    Table("distractors", "unlabelled clutter: pybullet_data's random shapes, sized and coloured from the seed", (
+    Table("distractors", "unlabelled clutter: pybullet_data's random shapes, sized and coloured from the seed, "
+          "and the models of a set named as in [objects_from]", (
         Field("count", "[min, max]", (2, 5), "distractors per scene, whole numbers"),
-        Field("shapes", "int", 24, "distinct random shapes to draw from"),
+        Field("shapes", "int", 24, "distinct random shapes to draw from (0: only the models)"),
         Field("size_m", "[min, max]", (0.06, 0.2), "longest side of a distractor"),
         Field("density_kg_m3", "float", 400.0, "their density"),
+        Field("bop", "string", None, "also every model of a BOP models/ folder, at its own size", path=True),
+        Field("apc", "string", None, "also every model of an APC objects folder, at its own size", path=True),
+        Field("folder", "string", None, "also every mesh file of a folder, at its own size", path=True),
+        Field("scale", "float or [3 numbers]", None, "the models' scale to metres (required with bop, apc or folder)"),
+        Field("names", "table", None, "BOP ids to names, as in [objects_from]"),
+        Field("only", "[names]", None, "keep only these models", default_text="all"),
+        Field("colors", "table", None, "{ name = [r, g, b, a] } for models that come without colours"),
     ), optional=True),
 )
 

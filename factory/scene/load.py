@@ -235,7 +235,7 @@ def parse_config(data: dict[str, Any], *, source: str = "<memory>", base_dir: Pa
         **_parse_cycles(re),
     )
     reality = _parse_reality(top.sub("reality"))
-    distractors = _parse_distractors(top.sub("distractors"), seed)
+    distractors = _parse_distractors(top.sub("distractors"), seed, base_dir)
     cfg = SceneConfig(
         name=top.string("name", Path(source).stem),
         seed=seed,
@@ -278,10 +278,12 @@ def _parse_cycles(f: _Fields) -> dict[str, Any]:
     return vals
 
 
-def _parse_distractors(f: _Fields, seed: int) -> Distractors:
-    """`[distractors]`: count = [min, max] per scene, shapes = how many distinct random shapes,
-    size_m = [min, max] longest side, density_kg_m3. Shapes, sizes and colours are drawn from
-    the run's seed, so they are part of the configuration, not of a job."""
+def _parse_distractors(f: _Fields, seed: int, base_dir: Path) -> Distractors:
+    """`[distractors]`: count = [min, max] per scene, drawn from `shapes` distinct random shapes
+    (size_m = [min, max] longest side; shapes, sizes and colours drawn from the run's seed, so
+    they are part of the configuration, not of a job) and from every model of a set named as
+    `[objects_from]` names one (`bop`, `apc` or `folder`, with `scale`, `names`, `only`,
+    `colors`): real, textured things at their own size, e.g. another dataset's models."""
     if not f.table:
         return Distractors()
     import colorsys
@@ -289,17 +291,25 @@ def _parse_distractors(f: _Fields, seed: int) -> Distractors:
     import pybullet_data
     import trimesh
 
-    f.unknown({"count", "shapes", "size_m", "density_kg_m3"})
+    model_keys = {"bop", "apc", "folder", "scale", "names", "only", "colors"}
+    f.unknown({"count", "shapes", "size_m", "density_kg_m3"} | model_keys)
     lo, hi = f.vector("count", 2, (2, 5))
     if not (0 <= lo <= hi) or lo != int(lo) or hi != int(hi):
         raise f.error("count", f"must be [min, max] whole numbers with 0 <= min <= max, got {f.given('count', [lo, hi])}")
-    n = f.integer("shapes", 24, minimum=1)
+    n = f.integer("shapes", 24, minimum=0)
     if n > RANDOM_SHAPES:
         raise f.error("shapes", f"at most {RANDOM_SHAPES} random shapes exist, got {n}")
     size = f.vector("size_m", 2, (0.06, 0.2))
     if not (0 < size[0] <= size[1] <= 1.0):
         raise f.error("size_m", f"must be [min, max] sizes in metres, 0 < min <= max <= 1, got {f.given('size_m', list(size))}")
     density = f.number("density_kg_m3", 400.0, positive=True)
+    models: list[ObjectSpec] = []
+    if any(k in f.table for k in ("bop", "apc", "folder")):
+        models = [replace(o, name=f"distractor-{o.name}", class_name="", density_kg_m3=density) for o in _objects_from(f, base_dir)]
+    elif set(f.table) & model_keys:
+        raise f.error("bop/apc/folder", f"{', '.join(sorted(set(f.table) & model_keys))} given without a set of models to draw from")
+    if n == 0 and not models:
+        raise f.error("shapes", "is 0 and no models are given (bop, apc or folder): nothing to draw distractors from")
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 31]))
     root = Path(pybullet_data.getDataPath()) / "random_urdfs"
     specs = []
@@ -311,7 +321,7 @@ def _parse_distractors(f: _Fields, seed: int) -> Distractors:
             name=f"distractor-{i:03d}", path=str(path), class_name="", scale=(rng.uniform(*size) / extent,) * 3,
             density_kg_m3=density, collision="hull", color=(*colorsys.hsv_to_rgb(hue, sat, val), 1.0),
         ))
-    return Distractors(count=(int(lo), int(hi)), specs=tuple(specs))
+    return Distractors(count=(int(lo), int(hi)), specs=tuple(specs + models))
 
 
 def _parse_reality(f: _Fields) -> RealitySettings:

@@ -72,6 +72,27 @@ def test_distractor_sizes_follow_size_m():
         assert 0.05 - 1e-3 <= longest <= 0.1 + 1e-3, f"{spec.name}: longest side {longest:.3f} m"
 
 
+def test_distractors_drawn_from_another_set_of_models_keep_their_size_and_no_class(shared_data):
+    apc = str(shared_data / "apc" / "objects")
+    only = ["kleenex_tissue_box", "rawlings_baseball", "dasani_water_bottle"]
+    cfg = parse_config(_with(distractors={"count": [1, 2], "shapes": 0, "apc": apc, "scale": 1.0, "only": only,
+                                          "colors": {"rawlings_baseball": [0.9, 0.9, 0.85, 1.0]}}))
+    specs = {s.name: s for s in cfg.distractors.specs}
+    assert sorted(specs) == sorted(f"distractor-{n}" for n in only) and cfg.distractors.enabled
+    assert all(s.class_name == "" and s.scale == (1.0, 1.0, 1.0) for s in specs.values())
+    assert specs["distractor-kleenex_tissue_box"].color is None  # its own texture
+    assert specs["distractor-rawlings_baseball"].color == (0.9, 0.9, 0.85, 1.0)
+    assert cfg.class_names == parse_config(table_config()).class_names  # no class of their own
+    assert SceneConfig.from_json(cfg.to_json()) == cfg
+    mixed = parse_config(_with(distractors={"shapes": 3, "apc": apc, "scale": 1.0, "only": only[:1]}))
+    assert len(mixed.distractors.specs) == 4  # three random shapes and the tissue box
+    plain = parse_config(_with(distractors={"shapes": 3}))
+    assert mixed.distractors.specs[:3] == plain.distractors.specs  # models leave the shapes' draws as they were
+    with pytest.raises(ConfigError) as err:
+        parse_config(_with(distractors={"apc": apc}), source="bad.toml")
+    assert err.value.field == "distractors.scale" and "required" in str(err.value)
+
+
 @pytest.mark.parametrize(
     ("tables", "field", "needle"),
     [
@@ -79,6 +100,8 @@ def test_distractor_sizes_follow_size_m():
         ({"distractors": {"shapes": 5000}}, "distractors.shapes", "at most 1000"),
         ({"distractors": {"size_m": [0.2, 0.1]}}, "distractors.size_m", "min <= max"),
         ({"distractors": {"colour": "red"}}, "distractors.colour", "unknown field"),
+        ({"distractors": {"shapes": 0}}, "distractors.shapes", "nothing to draw"),
+        ({"distractors": {"scale": 1.0}}, "distractors.bop/apc/folder", "without a set of models"),
         ({"scene": {"upright_fraction": 1.5}}, "scene.upright_fraction", "between 0 and 1"),
         ({"scene": {"upright_tilt_deg": 120.0}}, "scene.upright_tilt_deg", "at most 90"),
         ({"render": {"texture_pool": 0}}, "render.texture_pool", ">="),
