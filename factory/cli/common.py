@@ -20,7 +20,7 @@ from factory.errors import FactoryError
 # table row or a path stays one line to grep and copy.
 console = Console(stderr=True, width=None if sys.stderr.isatty() else 10_000)
 
-ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")  # factory.backends.detector.model.ARCHS, without importing torch
+ARCHS = ("efficientnet_lite0_fpn", "efficientnet_lite1_fpn", "efficientnet_lite2_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")  # factory.backends.detector.model.ARCHS, without importing torch
 REGISTER_METHODS = ("pca-icp", "ransac-fpfh-icp", "fgr-icp", "lcp-hypotheses")  # factory.geometry.registration.METHODS
 
 

@@ -52,7 +52,7 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     tr.add_argument("--out", required=True, help="training run folder (checkpoints are its MCAP attachments); resumes if it exists")
     tr.add_argument("--arch", default="efficientnet_lite0_fpn", choices=list(ARCHS), help="the detector's backbone")
     tr.add_argument("--pretrained", default="imagenet", choices=["imagenet", "none"],
-                    help="imagenet: weights shipped in a PyPI wheel (efficientnet_lite0_fpn); none: from scratch")
+                    help="imagenet: weights shipped in a PyPI wheel (efficientnet_lite0/1/2_fpn); none: from scratch")
     tr.add_argument("--steps", type=at_least(1), default=2000, help="optimiser steps")
     tr.add_argument("--batch", type=at_least(1), default=4, help="images per step")
     tr.add_argument("--lr", type=float, default=4e-4, help="heads (FPN, RPN, box head)")

@@ -21,7 +21,7 @@ from factory.backends.detector.model import ARCHS, build_detector, device  # noq
 def bench(arch: str, min_size: int, max_size: int, iters: int) -> dict:
     dev = device()
     rng = np.random.default_rng(0)
-    pretrained = "imagenet" if arch == "efficientnet_lite0_fpn" else "none"
+    pretrained = "imagenet" if arch.startswith("efficientnet_lite") else "none"
     model = build_detector(arch, 9, min_size=min_size, max_size=max_size, pretrained=pretrained).to(dev)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     images = [to_tensor(rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)).to(dev) for _ in range(4)]

@@ -1,7 +1,7 @@
 """torchvision Faster R-CNN detectors, built without downloading any weights.
 
-`efficientnet_lite0_fpn` (the default) starts from ImageNet weights that ship inside a PyPI
-wheel; the torchvision archs have no shipped weights here and train from scratch unless
+`efficientnet_lite0_fpn` (the default), `efficientnet_lite1_fpn` and `efficientnet_lite2_fpn`
+start from ImageNet weights that ship inside PyPI wheels; the torchvision archs have no shipped weights here and train from scratch unless
 `backbone_weights` names a state dict of their backbone body.
 """
 
@@ -16,10 +16,11 @@ from torchvision.ops import MultiScaleRoIAlign
 
 from factory.errors import ConfigError
 
-ARCHS = ("efficientnet_lite0_fpn", "mobilenet_v3_large_fpn", "resnet50_fpn")
+LITE_ARCHS = {"efficientnet_lite0_fpn": "lite0", "efficientnet_lite1_fpn": "lite1", "efficientnet_lite2_fpn": "lite2"}
+ARCHS = (*LITE_ARCHS, "mobilenet_v3_large_fpn", "resnet50_fpn")
 
 PRETRAINED = ("imagenet", "none")
-SHIPPED_WEIGHTS = {"efficientnet_lite0_fpn": "imagenet"}  # arch -> what a wheel ships for it
+SHIPPED_WEIGHTS = dict.fromkeys(LITE_ARCHS, "imagenet")  # arch -> what a wheel ships for it
 
 
 def check_arch(arch: str, pretrained: str) -> None:
@@ -30,7 +31,7 @@ def check_arch(arch: str, pretrained: str) -> None:
         raise ConfigError("<args>", "pretrained", f"must be one of {', '.join(PRETRAINED)}; got {pretrained!r}")
     if pretrained != "none" and SHIPPED_WEIGHTS.get(arch) != pretrained:
         raise ConfigError("<args>", "pretrained", f"no {pretrained} weights ship for {arch} (nothing is downloaded); "
-                          f"use --pretrained none, --backbone-weights FILE, or --arch efficientnet_lite0_fpn")
+                          f"use --pretrained none, --backbone-weights FILE, or --arch {' / '.join(LITE_ARCHS)}")
 
 
 def build_detector(arch: str, num_classes: int, *, min_size: int = 480, max_size: int = 640,
@@ -41,10 +42,10 @@ def build_detector(arch: str, num_classes: int, *, min_size: int = 480, max_size
     kwargs = {"num_classes": num_classes, "min_size": min_size, "max_size": max_size}
     if cpu_sane:
         kwargs.update(box_batch_size_per_image=128, rpn_post_nms_top_n_train=600, rpn_pre_nms_top_n_train=1200)
-    if arch == "efficientnet_lite0_fpn":
-        from factory.backends.detector.backbones import FEATURE_NAMES, INPUT_MEAN, INPUT_STD, Lite0FPN
+    if arch in LITE_ARCHS:
+        from factory.backends.detector.backbones import FEATURE_NAMES, INPUT_MEAN, INPUT_STD, LiteFPN
 
-        backbone = Lite0FPN(pretrained=pretrained == "imagenet", trainable_from_block=trainable_from_block)
+        backbone = LiteFPN(pretrained=pretrained == "imagenet", trainable_from_block=trainable_from_block, variant=LITE_ARCHS[arch])
         anchors = AnchorGenerator(sizes=((24, 32), (48, 64), (96, 128), (192, 256)), aspect_ratios=((0.5, 1.0, 2.0),) * 4)
         pooler = MultiScaleRoIAlign(featmap_names=list(FEATURE_NAMES), output_size=7, sampling_ratio=2)
         model: torch.nn.Module = FasterRCNN(backbone, rpn_anchor_generator=anchors, box_roi_pool=pooler,
