@@ -17,6 +17,8 @@ from factory.errors import Fatal
 from factory.store.reader import iter_messages
 from schemas import physim_pb2 as pbm
 
+PER_IMAGE_MAX = 5000  # held-out views whose hits a train result carries
+
 
 def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
     req = pbm.TrainJob.FromString(job.payload)
@@ -45,7 +47,9 @@ def handle(job: pbm.Job, ctx: dict[str, Any]) -> bytes:
 
             model, classes = model_from_checkpoint(slim)
             report = evaluate(model, classes, RemoteRun(session, req.evaluate_run), score_threshold=0.5)
-            summary["evaluation"] = {k: v for k, v in report.items() if k != "per_image"}
+            # per-view hits make a paired interval between rounds; a large split's are left out (the result stays small)
+            small = len(report.get("per_image", {})) <= PER_IMAGE_MAX
+            summary["evaluation"] = {k: v for k, v in report.items() if k != "per_image" or small}
         res = pbm.TrainResult(checkpoint=buf.getvalue(), summary_json=json.dumps(summary))
         res.metrics.extend(pbm.TrainMetrics.FromString(m.data) for m in iter_messages(out, {"/train/metrics"}, decode=False))
     return res.SerializeToString()

@@ -170,6 +170,7 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
 
     from factory.geometry.labels import match_boxes
     from factory.geometry.registration import pose_errors, pose_success
+    from factory.metrics import bootstrap_difference
     from factory.store.dataset import read_views
     from factory.store.reader import iter_messages
 
@@ -179,7 +180,7 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
         ev = s.get("evaluation", {})
         rounds[m.message.round] = {"round": m.message.round, "train_images": s.get("images"), "steps": s.get("steps"),
                                    "holdout_success": ev.get("success_rate"), "holdout_AP50": ev.get("AP50"),
-                                   "holdout_objects": ev.get("objects")}
+                                   "holdout_objects": ev.get("objects"), "holdout_per_image": ev.get("per_image")}
     truth = read_views(Path(spec.captures))
     labelled = read_views(folder)
     gt_poses: dict[tuple[int, str], dict[int, np.ndarray]] = {}  # (scene, class) -> instance -> pose (every view has them)
@@ -215,6 +216,10 @@ def round_report(folder: Path, spec: SelfLearnSpec, class_names: list[str]) -> d
         row.update({"poses_kept": kept, "poses_rejected": rejected, "auto_labels": n_auto,
                     "label_precision": tp / n_auto if n_auto else None, "label_recall": tp / n_gt if n_gt else None,
                     "pose_success": pose_ok / pose_n if pose_n else None, "poses_with_truth": pose_n})
+    first = rounds.get(min(rounds)) if rounds else None
+    for r, row in rounds.items():  # each round against the synthetic-only detector, on the same held-out views
+        if first is not None and r != first["round"] and row["holdout_per_image"] and first["holdout_per_image"]:
+            row["lift"] = bootstrap_difference(row["holdout_per_image"], first["holdout_per_image"])
     return {"run": folder.name, "captures": Path(spec.captures).name, "holdout": Path(spec.holdout).name,
             "rounds": [rounds[r] for r in sorted(rounds)]}
 
@@ -232,6 +237,10 @@ def write_round_report(report: dict[str, Any], out: Path) -> list[Path]:
     lines = [f"# Self-learning on {report['captures']} (held out: {report['holdout']})", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(f(r.get(c)) for c in cols) + " |" for r in report["rounds"]]
+    lifts = [(r["round"], r["lift"]) for r in report["rounds"] if r.get("lift")]
+    if lifts:
+        lines += ["", "Held-out success against round 0 (95% paired bootstrap over the held-out views):", ""]
+        lines += [f"- round {k}: {d['difference']:+.3f} ({d['low']:+.3f} .. {d['high']:+.3f}, {d['frames']} views)" for k, d in lifts]
     (out / "selflearn.md").write_text("\n".join(lines) + "\n")
     (out / "selflearn.json").write_text(json.dumps(report, indent=2))
     img = np.full((260, 80 + 90 * max(1, len(report["rounds"])), 3), 255, np.uint8)

@@ -202,6 +202,8 @@ TABLES: tuple[Table, ...] = (
     )),
     Table("reality", "the `reality` generator's domain gap (appearance only; labels stay exact)", (
         _from(_RL, "rgb_renderer", "tiny: RGB by TinyRenderer (its own shading); same: the label renderer"),
+        Field("world_seed", "int", None, "the objects' looks come from it: runs of other seeds (captures, a held-out split) "
+              "share a world by it", default_text="the run's seed"),
         _from(_RL, "light_elevation_deg", "light elevation"),
         _from(_RL, "light_temperature_k", "colour temperature"),
         _from(_RL, "light_intensity", "light intensity"),

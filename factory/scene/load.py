@@ -330,7 +330,8 @@ def _parse_reality(f: _Fields) -> RealitySettings:
     known = set(RealitySettings.__dataclass_fields__) - {"enabled"}  # the generator turns it on
     f.unknown(known)
     vals: dict[str, Any] = {"rgb_renderer": f.string("rgb_renderer", base.rgb_renderer, ("tiny", "same")),
-                            "edge_dropout_px": f.integer("edge_dropout_px", base.edge_dropout_px)}
+                            "edge_dropout_px": f.integer("edge_dropout_px", base.edge_dropout_px),
+                            "world_seed": f.integer("world_seed") if "world_seed" in f.table else None}
     for k in sorted(known - set(vals)):
         default = getattr(base, k)
         if isinstance(default, tuple):

@@ -102,6 +102,9 @@ class RealitySettings:
 
     enabled: bool = False
     rgb_renderer: str = "tiny"  # tiny: RGB by TinyRenderer (its own shading); same: the label renderer
+    # what the objects look like in this world (the per-class looks) is drawn from this seed, the
+    # run's own when None: two runs with other seeds (captures, a held-out split) share a world by it
+    world_seed: int | None = None
     light_elevation_deg: tuple[float, float] = (15.0, 60.0)
     light_temperature_k: tuple[float, float] = (2700.0, 10000.0)
     light_intensity: tuple[float, float] = (0.7, 1.5)

@@ -38,6 +38,10 @@ def test_self_learn_smoke_run(captures: tuple[Path, Path, Path], tmp_path: Path)
     assert [r["round"] for r in rounds] == [0, 1]
     assert all(r["holdout_objects"] and r["holdout_success"] is not None for r in rounds)
     assert rounds[0]["train_images"] == 8  # 4 synthetic scenes x 2 cameras; round 1 adds the labelled views it kept
+    # round 1 against round 0 on the same held-out views (2 scenes x 2 cameras), with its paired interval
+    lift = rounds[1]["lift"]
+    assert lift["frames"] == 4 and lift["low"] <= lift["difference"] <= lift["high"] and "lift" not in rounds[0]
+    assert lift["difference"] == pytest.approx(rounds[1]["holdout_success"] - rounds[0]["holdout_success"])
     # one register job per capture scene ran with round 0's detector, its verdicts stored
     registered = [m.message for m in iter_messages(run, {"/register/objects"})]
     assert len({m.class_name for m in registered}) == 3 and len(registered) == 3 * 2
@@ -50,6 +54,7 @@ def test_self_learn_smoke_run(captures: tuple[Path, Path, Path], tmp_path: Path)
     assert names == ["checkpoint-0000000.pt", "checkpoint-0000001.pt"]
     for f in ("selflearn.md", "selflearn.json", "selflearn.png"):
         assert (run / f).stat().st_size > 0
+    assert "round 1: " in (run / "selflearn.md").read_text() and "paired bootstrap" in (run / "selflearn.md").read_text()
     assert json.loads((run / "selflearn.json").read_text())["rounds"][1]["round"] == 1
 
 

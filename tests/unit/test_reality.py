@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import table_config
 
-from factory.backends.render.reality import apply_reality, depth_edge_band, motion_kernel
+from factory.backends.render.reality import apply_reality, depth_edge_band, motion_kernel, world_looks
 from factory.errors import ConfigError
 from factory.pipelines.generate import GENERATORS, generator_config
 from factory.scene.load import parse_config
@@ -142,9 +142,19 @@ def test_reality_settings_parse_round_trip_and_default_off():
     assert parse_config(table_config()).reality == RealitySettings()
 
 
+def test_runs_of_other_seeds_share_a_world_by_its_seed():
+    caps, hold = (parse_config({**table_config(reality={"world_seed": 40}), "seed": s}) for s in (31, 32))
+    assert caps.reality.world_seed == 40 and SceneConfig.from_json(caps.to_json()) == caps
+    assert world_looks(caps) == world_looks(hold)  # the same off-model colours in the captures and the held-out split
+    a, b = (parse_config({**table_config(), "seed": s}) for s in (31, 32))
+    assert world_looks(a) != world_looks(b)  # without it, each run's seed is its own world
+    assert world_looks(parse_config({**table_config(reality={"world_seed": 31}), "seed": 5})) == world_looks(a)
+
+
 @pytest.mark.parametrize(
     ("table", "field", "needle"),
     [
+        ({"world_seed": -1}, "reality.world_seed", "integer"),
         ({"gamma": [0.0, 1.2]}, "reality.gamma", "positive"),
         ({"blur_sigma_px": [2.0, 1.0]}, "reality.blur_sigma_px", "min <= max"),
         ({"edge_dropout": 1.5}, "reality.edge_dropout", "probability"),

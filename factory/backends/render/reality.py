@@ -109,6 +109,13 @@ def apply_reality(rgb: np.ndarray, depth_mm: np.ndarray, mask: np.ndarray, setti
     return out_rgb, depth
 
 
+def world_looks(cfg: SceneConfig) -> list[Look]:
+    """One look per class for the whole world (index 0: the surface): a real duck is one
+    off-model yellow in every capture of it, whatever the run's seed, given `world_seed`."""
+    s = cfg.reality
+    return sample_looks(rng_for(cfg.seed if s.world_seed is None else s.world_seed, STAGE_REALITY), s, len(cfg.class_names) + 1)
+
+
 def render_reality(cfg: SceneConfig, scene_index: int, objects: tuple[PlacedObject, ...], renderer: Renderer,
                    rgb_renderer: Renderer | None = None, *, camera_poses: list[np.ndarray] | None = None) -> list[ViewRender]:
     """Every view of a settled scene as a capture: labels, mask and ground-truth depth from
@@ -120,8 +127,7 @@ def render_reality(cfg: SceneConfig, scene_index: int, objects: tuple[PlacedObje
     lights = [sample_light(rng_for(cfg.seed, STAGE_REALITY, scene_index, v, 0), ranges) for v in range(len(poses))]
     truth = renderer.render_scene(cfg, scene_index, objects, lights, camera_poses=poses)
     shaded = truth if rgb_renderer is None else rgb_renderer.render_scene(cfg, scene_index, objects, lights, camera_poses=poses)
-    # one look per class for the whole run (index 0: the surface): a real duck is one off-model yellow
-    per_class = sample_looks(rng_for(cfg.seed, STAGE_REALITY), s, len(cfg.class_names) + 1)
+    per_class = world_looks(cfg)
     looks = {0: per_class[0], **{o.instance_id: per_class[o.class_id] for o in objects}}
     out = []
     for t, a in zip(truth, shaded, strict=True):
