@@ -357,6 +357,32 @@ def test_vhacd_collision_of_a_millimetre_model_has_its_real_size(shared_data):
     assert 0.05 < sizes["vhacd"].max() < 0.3
 
 
+def test_model_distractors_fall_with_the_pile_in_their_own_texture_and_get_no_label(renderer, shared_data):
+    """Distractors drawn from another set of models (the APC objects on a table of built-ins):
+    simulated at their own size, drawn with their own texture, never labelled."""
+    apc = str(shared_data / "apc" / "objects")
+    data = table_config(num_scenes=1, scene={"objects": [2, 2]},
+                        distractors={"count": [2, 2], "shapes": 0, "apc": apc, "scale": 1.0,
+                                     "only": ["kleenex_tissue_box", "folgers_classic_roast_coffee"]})
+    cfg = parse_config(data)
+    scene = settle(cfg, 0)
+    clutter = [o for o in scene.objects if o.class_id == 0]
+    assert clutter and {o.asset for o in clutter} <= {"distractor-kleenex_tissue_box", "distractor-folgers_classic_roast_coffee"}
+    assert all(o.class_name == "" for o in clutter)
+    labelled = tuple(o for o in scene.objects if o.class_id > 0)
+    views, plain = renderer.render_scene(cfg, 0, scene.objects), renderer.render_scene(cfg, 0, labelled)
+    seen = 0
+    for v, p in zip(views, plain):
+        assert {lab.instance_id for lab in v.labels} <= {o.instance_id for o in labelled}
+        assert not set(np.unique(v.mask)) & {o.instance_id for o in clutter}
+        changed = np.any(v.rgb != p.rgb, axis=2) & (p.mask == 0)
+        if changed.sum() > 200:
+            seen += 1
+            # their own textures (about 36-40 grey levels of spread here; drawn in one flat colour, about 13)
+            assert v.rgb[changed].std() > 25.0, f"view {v.view_index}: the distractors are drawn flat, not in their textures"
+    assert seen >= 2
+
+
 def test_distractors_and_textures_render_unlabelled_clutter(renderer):
     data = table_config(num_scenes=2, scene={"objects": [3, 4], "upright_fraction": 1.0},
                         distractors={"count": [3, 3], "shapes": 4, "size_m": [0.05, 0.08]},
