@@ -52,6 +52,11 @@ def test_examples_load(shared_data):
     assert len(apc.cameras) == 15 and apc.surface.kind == "shelf_bin" and apc.render.textures
     colored = {o.name: o.color for o in apc.objects if o.color is not None}
     assert colored == {"laugh_out_loud_joke_book": (0.8, 0.1, 0.1, 1.0)}
+    # the wide-gap self-learning example: one world for the captures and the held-out split, other scenes
+    syn, caps, hold = (load_config(ROOT / "examples" / "wide_gap" / f"{n}.toml") for n in ("synthetic", "captures", "holdout"))
+    assert syn.objects == caps.objects == hold.objects and syn.cameras == caps.cameras
+    assert caps.reality == hold.reality and caps.reality.world_seed == 77 and caps.reality.hue_shift_deg == 100.0
+    assert len({syn.seed, caps.seed, hold.seed}) == 3 and syn.reality.world_seed is None
 
 
 def test_objects_from_colors_and_only_name_their_objects(shared_data):
