@@ -249,6 +249,12 @@ def write_round_report(report: dict[str, Any], out: Path) -> list[Path]:
         x = 60 + 90 * i
         cv2.rectangle(img, (x, 220 - int(200 * v)), (x + 60, 220), (200, 120, 40), -1)
         cv2.putText(img, f"r{r['round']} {v:.2f}", (x, 245), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        if r.get("lift") and report["rounds"][0].get("holdout_success") is not None:  # its 95% interval, from round 0's success
+            base = report["rounds"][0]["holdout_success"]
+            lo, hi = (220 - int(200 * min(1.0, max(0.0, base + r["lift"][k]))) for k in ("low", "high"))
+            cv2.line(img, (x + 30, lo), (x + 30, hi), (0, 0, 0), 1)
+            for y in (lo, hi):
+                cv2.line(img, (x + 24, y), (x + 36, y), (0, 0, 0), 1)
     cv2.putText(img, "held-out success (IoU > 0.5)", (10, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.imwrite(str(out / "selflearn.png"), img)
     return [out / "selflearn.md", out / "selflearn.json", out / "selflearn.png"]
