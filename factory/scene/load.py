@@ -305,7 +305,7 @@ def _parse_distractors(f: _Fields, seed: int, base_dir: Path) -> Distractors:
     density = f.number("density_kg_m3", 400.0, positive=True)
     models: list[ObjectSpec] = []
     if any(k in f.table for k in ("bop", "apc", "folder")):
-        models = [replace(o, name=f"distractor-{o.name}", class_name="", density_kg_m3=density) for o in _objects_from(f, base_dir)]
+        models = [replace(o, name=f"distractor-{o.name}", class_name="") for o in _objects_from(f, base_dir)]  # its density_kg_m3 is this table's
     elif set(f.table) & model_keys:
         raise f.error("bop/apc/folder", f"{', '.join(sorted(set(f.table) & model_keys))} given without a set of models to draw from")
     if n == 0 and not models:

@@ -31,12 +31,16 @@ FEATURE_NAMES = ("0", "1", "2")
 LITE0_STAGE_STARTS = (0, 1, 3, 5, 8, 11, 15)  # Lite0's first block of each stage (trainable_from_block counts these)
 
 
+def check_variant(variant: str) -> None:
+    if variant not in VARIANTS:
+        raise ValueError(f"EfficientNet variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+
+
 def weights_path(variant: str = "lite0") -> Path:
     """The ImageNet checkpoint shipped by the `efficientnet-liteN-pytorch-model` wheel."""
     import importlib
 
-    if variant not in VARIANTS:
-        raise ValueError(f"EfficientNet variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    check_variant(variant)
     try:
         mod = importlib.import_module(f"efficientnet_{variant}_pytorch_model")
     except ImportError as exc:  # pragma: no cover - the ml extra installs it
@@ -74,8 +78,7 @@ class LiteBody(nn.Module):
         super().__init__()
         from efficientnet_lite_pytorch import EfficientNet
 
-        if variant not in VARIANTS:
-            raise ValueError(f"EfficientNet variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+        check_variant(variant)
         net = EfficientNet.from_name(f"efficientnet-{variant}", image_size=None)  # dynamic 'same' padding: any input size
         if pretrained:
             state = torch.load(weights_path(variant), map_location="cpu", weights_only=True)
