@@ -23,7 +23,7 @@ def check_same_config(table: JobTable, pipeline: Pipeline, folder: Path) -> None
     stored = table.get_meta("config_json")
 
     def essence(text: str) -> dict[str, Any]:  # where the file lives does not change the run
-        d = json.loads(text)
+        d = without_nulls(json.loads(text))
         d.pop("source", None)
         return d
 
@@ -48,6 +48,20 @@ def check_same_config(table: JobTable, pipeline: Pipeline, folder: Path) -> None
                           "use another --runs folder or run name")
 
 
+def without_nulls(value: Any) -> Any:
+    """A configuration (as JSON) without its null fields: a field added to the configuration
+    after a run was started is absent from the run's stored configuration, and its default is
+    null (e.g. `reality.world_seed`), so the two mean the same run."""
+    if isinstance(value, dict):
+        return {k: without_nulls(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [without_nulls(v) for v in value]
+    return value
+
+
+_ABSENT = object()
+
+
 def config_differences(run: Any, asked: Any, path: str = "", most: int = 3) -> list[str]:
     """The first `most` fields in which two configurations (as JSON values) differ, e.g.
     `num_scenes: the run has 8, this command asks 4`."""
@@ -55,7 +69,7 @@ def config_differences(run: Any, asked: Any, path: str = "", most: int = 3) -> l
         out: list[str] = []
         for k in sorted(set(run) | set(asked)):
             sub = f"{path}.{k}" if path else k
-            out += config_differences(run.get(k), asked.get(k), sub, most - len(out)) if len(out) < most else []
+            out += config_differences(run.get(k, _ABSENT), asked.get(k, _ABSENT), sub, most - len(out)) if len(out) < most else []
         return out
     if isinstance(run, list) and isinstance(asked, list) and len(run) == len(asked):
         out = []
@@ -66,6 +80,8 @@ def config_differences(run: Any, asked: Any, path: str = "", most: int = 3) -> l
         return []
 
     def shown(v: Any) -> str:
+        if v is _ABSENT:
+            return "no such field"
         text = json.dumps(v)
         return text if len(text) <= 80 else f"{text[:77]}..."
     return [f"{path}: the run has {shown(run)}, this command asks {shown(asked)}"]

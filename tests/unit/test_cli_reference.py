@@ -182,6 +182,32 @@ def test_config_differences_name_the_field():
     assert config_differences(run, asked) == ['num_scenes: the run has 8, this command asks 4',
                                               'objects[1].name: the run has "mug", this command asks "cup"']
     assert len(config_differences({f"k{i}": i for i in range(9)}, {f"k{i}": -i - 1 for i in range(9)})) == 3
+    # a field only one side has is named as such (it once made an empty list: "different configuration: ;")
+    assert config_differences({"reality": {}}, {"reality": {"world_seed": 7}}) == \
+        ['reality.world_seed: the run has no such field, this command asks 7']
+
+
+def test_a_run_started_before_a_null_default_field_existed_continues(tmp_path):
+    """A run folder whose stored configuration lacks a field added since, whose default is null,
+    continues; a real difference is still refused, by its field."""
+    from factory.coordinator.recovery import check_same_config
+    from factory.pipelines.generate import make_pipeline
+    from factory.queue.jobs import JobTable
+    from factory.scene.load import load_config
+
+    cfg = load_config(ROOT / "examples" / "tabletop.toml")
+    _, pipe = make_pipeline(cfg, "physics")
+    old = json.loads(pipe.config_json)
+    assert old["reality"]["world_seed"] is None
+    del old["reality"]["world_seed"]
+    table = JobTable(tmp_path / "jobs.sqlite")
+    check_same_config(table, pipe, tmp_path)  # stores this command's settings
+    table.set_meta("config_json", json.dumps(old))
+    check_same_config(table, pipe, tmp_path)  # the older run's configuration continues
+    old["num_scenes"] = cfg.num_scenes + 1
+    table.set_meta("config_json", json.dumps(old))
+    with pytest.raises(ConfigError, match=f"num_scenes: the run has {cfg.num_scenes + 1}"):
+        check_same_config(table, pipe, tmp_path)
 
 
 def _command(p: argparse.ArgumentParser, name: str) -> argparse.ArgumentParser:
