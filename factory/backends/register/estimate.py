@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from factory.backends.register.cloud import CloudStats, Environment, exclusive, finish, fuse
 from factory.backends.register.methods import Registration
@@ -200,6 +201,60 @@ def refine(reg: Registration, T_world_obj: np.ndarray, scene: np.ndarray, radii_
     return T, seg
 
 
+@njit(cache=True, nogil=True)
+def _agreement(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: np.ndarray, depth: np.ndarray, has_box: np.ndarray,
+               boxes: np.ndarray, T_world_obj: np.ndarray, visible_tol: float, surface_tol: float) -> tuple[float, float, float]:
+    """ViewAgreement's three terms of one pose, sample by sample (compiled: the search judges
+    thousands of poses, and numpy's whole-array passes cost fifty times this loop)."""
+    V, H, W = depth.shape
+    both = viol = seen = agree = 0.0
+    iou_sum, n_box = 0.0, 0
+    for k in range(V):
+        M = T_cw[k] @ T_world_obj  # the object in camera k
+        fx, cx, fy, cy = K[k, 0, 0], K[k, 0, 2], K[k, 1, 1], K[k, 1, 2]
+        x1, y1, x2, y2, shown = np.inf, np.inf, -np.inf, -np.inf, 0
+        for i in range(points.shape[0]):
+            a, b, c = points[i, 0], points[i, 1], points[i, 2]
+            px = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c + M[0, 3]
+            py = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c + M[1, 3]
+            z = M[2, 0] * a + M[2, 1] * b + M[2, 2] * c + M[2, 3]
+            a, b, c = normals[i, 0], normals[i, 1], normals[i, 2]
+            nx = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c
+            ny = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c
+            nz = M[2, 0] * a + M[2, 1] * b + M[2, 2] * c
+            cos = -(px * nx + py * ny + z * nz) / np.sqrt(max(1e-18, px * px + py * py + z * z))
+            if not (z > 1e-3 and cos > 0):  # behind the camera or facing away
+                continue
+            uf, vf = fx * px / z + cx, fy * py / z + cy
+            u, v = np.floor(uf), np.floor(vf)
+            if u < 0 or u >= W or v < 0 or v >= H:
+                continue
+            obs = depth[k, int(v), int(u)]
+            show = obs <= 0  # where the sensor has no depth, the sample counts as shown
+            if obs > 0:
+                wt = cos / max(1e-6, z) ** 2  # the image area a sample covers
+                both += wt
+                if obs - z > visible_tol:
+                    viol += wt
+                if z <= obs + visible_tol:
+                    seen += wt
+                    show = True
+                    if abs(obs - z) < surface_tol:
+                        agree += wt
+            if show and has_box[k]:
+                x1, x2, y1, y2 = min(x1, uf), max(x2, uf), min(y1, vf), max(y2, vf)
+                shown += 1
+        if has_box[k]:  # the visible samples' box against the box used (box_iou's arithmetic)
+            n_box += 1
+            bx1, by1, bx2, by2 = boxes[k, 0], boxes[k, 1], boxes[k, 2], boxes[k, 3]
+            if shown >= 3:
+                inter = max(0.0, min(x2, bx2) - max(x1, bx1)) * max(0.0, min(y2, by2) - max(y1, by1))
+                union = (x2 - x1) * (y2 - y1) + (bx2 - bx1) * (by2 - by1) - inter
+                if union > 0:
+                    iou_sum += inter / union
+    return (agree / seen if seen else 0.0), (viol / both if both else 1.0), (iou_sum / n_box if n_box else 0.0)
+
+
 class ViewAgreement:
     """A fast judge of a posed model against every view's depth and boxes, from surface samples
     rather than ray casting: per view, the samples facing the camera are projected, each weighted
@@ -211,56 +266,20 @@ class ViewAgreement:
     def __init__(self, model: Any, views: dict[int, View], boxes: dict[int, list[Box]], params: RegisterParams,
                  samples: int = 1000) -> None:
         step = max(1, len(model.points) // samples)
-        self.points, self.normals = model.points[::step], model.normals[::step]
+        self.points = np.ascontiguousarray(model.points[::step], np.float64)
+        self.normals = np.ascontiguousarray(model.normals[::step], np.float64)
         order = sorted(views)
         self.T_cw = np.stack([invert(views[i].T_world_cam) for i in order])  # V x 4 x 4
-        self.K = np.stack([views[i].K for i in order])
-        self.depth = np.stack([views[i].depth_m for i in order])  # V x H x W
-        self.depth_flat = self.depth.reshape(-1)
+        self.K = np.stack([views[i].K for i in order]).astype(np.float64)
+        self.depth = np.ascontiguousarray(np.stack([views[i].depth_m for i in order]), np.float32)  # V x H x W
         first = [(boxes.get(i) or [None])[0] for i in order]
         self.has_box = np.array([b is not None for b in first])
-        self.box_views = np.flatnonzero(self.has_box)
         self.boxes = np.array([b if b is not None else (0.0, 0.0, 0.0, 0.0) for b in first], float)
         self.visible_tol, self.surface_tol = params.visible_tol_m, params.surface_tol_m
 
     def __call__(self, T_world_obj: np.ndarray) -> tuple[float, float, float]:
-        T = self.T_cw @ T_world_obj  # V x 4 x 4: the object in every camera
-        Rt = T[:, :3, :3].transpose(0, 2, 1)
-        p = self.points[None] @ Rt + T[:, None, :3, 3]  # V x N x 3 (batched BLAS: einsum is ten times slower here)
-        n = self.normals[None] @ Rt
-        z = p[..., 2]
-        cos = -(p * n).sum(axis=2) / np.sqrt(np.maximum(1e-18, (p * p).sum(axis=2)))
-        ok = (z > 1e-3) & (cos > 0)  # in front of the camera, facing it
-        zs = np.where(ok, z, 1.0)
-        wt = np.where(ok, cos / np.maximum(1e-6, zs) ** 2, 0.0)  # the image area a sample covers
-        uf = self.K[:, None, 0, 0] * p[..., 0] / zs + self.K[:, None, 0, 2]
-        vf = self.K[:, None, 1, 1] * p[..., 1] / zs + self.K[:, None, 1, 2]
-        V, h, w = self.depth.shape
-        u, v = np.floor(uf).astype(np.int64), np.floor(vf).astype(np.int64)
-        inside = ok & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        at = (np.arange(V)[:, None] * h + np.clip(v, 0, h - 1)) * w + np.clip(u, 0, w - 1)
-        obs = np.where(inside, self.depth_flat[at], 0.0)
-        valid = obs > 0
-        both = float(wt[valid].sum())
-        viol = float(wt[valid & (obs - z > self.visible_tol)].sum())
-        vis = valid & (z <= obs + self.visible_tol)
-        seen = float(wt[vis].sum())
-        agree = float(wt[vis & (np.abs(obs - z) < self.surface_tol)].sum())
-        iou = 0.0  # the visible samples' box against the box used, in each view with one (box_iou's arithmetic, all views at once)
-        J = self.box_views
-        if len(J):
-            sh = vis[J] | (inside[J] & ~valid[J])  # shown: visible, or where the sensor has no depth
-            u, v = uf[J], vf[J]
-            x1, x2 = np.where(sh, u, np.inf).min(axis=1), np.where(sh, u, -np.inf).max(axis=1)
-            y1, y2 = np.where(sh, v, np.inf).min(axis=1), np.where(sh, v, -np.inf).max(axis=1)
-            b = self.boxes[J]
-            inter = (np.maximum(0.0, np.minimum(x2, b[:, 2]) - np.maximum(x1, b[:, 0]))
-                     * np.maximum(0.0, np.minimum(y2, b[:, 3]) - np.maximum(y1, b[:, 1])))
-            ok3 = sh.sum(axis=1) >= 3
-            union = np.where(ok3, (x2 - x1) * (y2 - y1), 0.0) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - np.where(ok3, inter, 0.0)
-            good = ok3 & (union > 0)
-            iou = float(np.mean(np.where(good, inter / np.where(good, union, 1.0), 0.0)))
-        return (agree / seen if seen else 0.0), (viol / both if both else 1.0), iou
+        return _agreement(self.points, self.normals, self.T_cw, self.K, self.depth, self.has_box, self.boxes,
+                          np.ascontiguousarray(T_world_obj, np.float64), self.visible_tol, self.surface_tol)
 
     def key(self, T_world_obj: np.ndarray) -> float:
         surface, violation, iou = self(T_world_obj)
