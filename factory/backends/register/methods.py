@@ -90,6 +90,7 @@ class Scorer:
 
 COARSE = ((6.0, 3.0, 20), (3.0, 2.0, 20))  # (max distance, Tukey k) in voxels, iterations
 FINE = ((1.5, 1.0, 40),)
+POLISH_POINTS = 2000  # Registration.polish: a larger cloud is thinned for the coarse stages
 
 
 def icp(cloud: o3d.geometry.PointCloud, model: o3d.geometry.PointCloud, T_init: np.ndarray, voxel_m: float,
@@ -151,7 +152,13 @@ class Registration:
         return src, self._hypotheses(src, cloud_world, seed, keep=keep)
 
     def polish(self, src: o3d.geometry.PointCloud, cloud_world: np.ndarray, T_model_world: np.ndarray) -> np.ndarray:
-        """One candidate through the coarse ICP stages and `settle`: T_model_world."""
+        """One candidate through the coarse ICP stages and `settle`: T_model_world. A cloud of
+        more than POLISH_POINTS points goes through the coarse stages (6 and 3 voxels) thinned to
+        one point in 2 x 2 x 2 voxels (a shelf object's part: a quarter of its points, a third of
+        the time); `settle` then fits every point. A small object's cloud is fitted whole: thinned,
+        it loses poses."""
+        if len(src.points) > POLISH_POINTS:
+            src = src.voxel_down_sample(2 * self.voxel_m)
         return self.settle(cloud_world, icp(src, self.model_pcd, T_model_world, self.voxel_m, COARSE))
 
     def settle(self, cloud: np.ndarray, T_model_world: np.ndarray, iterations: int = 3) -> np.ndarray:
