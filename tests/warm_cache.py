@@ -3,7 +3,8 @@ processes start: each model's pybullet asset, its decimated render and label mes
 it, on a fresh clone, every test process and every worker process it starts that meets a model
 first prepares it at the same time as the others (the LM-O scans take seconds each).
 
-`python tests/warm_cache.py K N`: the models with index k mod N == K (a share for one process)."""
+`python tests/warm_cache.py K N`: the models with index k mod N == K (a share for one process);
+the last share also compiles the registration search's numba kernel into its cache."""
 
 from __future__ import annotations
 
@@ -43,6 +44,20 @@ def warm(share: int, shares: int) -> None:
             asset = prepare_asset(spec)
             render_visual_obj(asset, render_tol)
             label_raster_mesh(asset, label_tol)
+    if share == shares - 1:
+        compile_kernels()
+
+
+def compile_kernels() -> None:
+    """The registration search's compiled key (numba), compiled once into its cache beside the
+    module, so that the test processes and their register workers load it instead of each
+    compiling it (4 s)."""
+    import numpy as np
+
+    from factory.backends.register.estimate import _agreement
+
+    _agreement(np.zeros((1, 3)), np.zeros((1, 3)), np.eye(4)[None], np.eye(3)[None], np.zeros((1, 2, 2), np.float32),
+               np.zeros(1, bool), np.zeros((1, 4)), np.eye(4), 0.01, 0.01)
 
 
 if __name__ == "__main__":
