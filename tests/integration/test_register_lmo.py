@@ -39,7 +39,7 @@ CROPS = ("none", "auto")
 # the default method labels all eight boxes, the others four (the ape in the driller's box among them)
 LABELLINGS = [("auto", m) for m in METHODS] + [("none", "lcp-hypotheses")]
 FEW = ("ape", "can", "duck", "glue")
-MIN_SUCCESS = {"none": 5, "auto": 6}  # of 8, best method; measured 6 and 6 (lcp-hypotheses: not the ape in the driller's box, nor the eggbox)
+MIN_SUCCESS = {"none": 5, "auto": 7}  # of 8, best method; measured 6 and 7 (lcp-hypotheses: all but the ape in the driller's box)
 
 
 @pytest.fixture(scope="module")
@@ -132,10 +132,10 @@ def test_ground_truth_boxes_give_correct_poses(lmo: dict[str, Any], crop: str) -
         can = next(r for r in results if r.class_name == "can")
         rot, trans = _errors(lmo, can)
         assert can.accepted and rot < 5.0 and trans < 0.01, (rot, trans)
-        # the eggbox's box holds an unannotated occluder: the pose the one view allows is turned, and
-        # its visible surface matches the depth too little for a pose no other view corroborates
+        # the eggbox's box holds an unannotated occluder: the search's first draws find only a turned
+        # pose there, which the one-view check refuses; the wider one-view search finds the right one
         eggbox = next(r for r in results if r.class_name == "eggbox")
-        assert not eggbox.accepted and "(one view)" in eggbox.reason, eggbox.reason
+        assert eggbox.accepted and pose_success(*_errors(lmo, eggbox)), (eggbox.reason, _errors(lmo, eggbox))
 
 
 @pytest.mark.parametrize("crop", CROPS)

@@ -292,6 +292,11 @@ HYPOTHESES_JUDGED = 60  # lcp-hypotheses: the best by the cloud's LCP, then judg
 HYPOTHESES_FITTED = 6  # ... and the best of those by the views through ICP
 SETTLE_SLACK = 0.02  # the views' key a pose may lose to sit exactly on its cloud
 SEARCH_KEEP = 4  # candidate poses (all parts, draws and half-turns) fitted again to the scene
+# an object boxed in one view only: its key is one view's, cheap, and nothing else corroborates the
+# pose, so the search draws and refits more (on the real LM-O frame from ground-truth boxes, 7 of
+# 8 objects posed against 6 with the multi-view numbers; docs/results/labelling.md)
+ONE_VIEW_SEEDS = 6
+ONE_VIEW_KEEP = 10
 SEGMENT_MARGIN_M = 0.02  # the object's cloud may lie this far outside the posed model's extent (noise, parts the mesh lacks)
 
 
@@ -342,9 +347,10 @@ def _climb(judge: ViewAgreement, T: np.ndarray, key: float, axes: np.ndarray, ce
 
 def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, list[Box]], parts: list[np.ndarray],
                     params: RegisterParams, env: Environment, projected: Any, free_space: Any) -> tuple[np.ndarray, int, dict[int, Projection], np.ndarray]:
-    """Every cloud part registered (SEARCH_SEEDS draws each); every candidate pose of those
-    searches, and each turned half a turn about each model axis, judged against the views
-    (ViewAgreement: surface agreement less depth violation); the best SEARCH_KEEP fitted again to
+    """Every cloud part registered (SEARCH_SEEDS draws each, ONE_VIEW_SEEDS when one view holds
+    its boxes); every candidate pose of those searches, and each turned half a turn about each model
+    axis, judged against the views (ViewAgreement: surface agreement less depth violation); the best
+    SEARCH_KEEP (ONE_VIEW_KEEP) fitted again to
     the scene near them, and the one the views agree with most kept. The views judge, not the
     cloud: a loose box's cloud holds clutter that a wrong pose may fit better than the right one.
     Returns the pose, its segment's size, its projections and the part it came from."""
@@ -364,10 +370,12 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
         return scene
 
     cands: list[tuple[float, int, np.ndarray, int]] = []  # (key, order, pose, part)
+    one_view = sum(1 for bs in boxes.values() if bs) == 1
+    seeds, keep = (ONE_VIEW_SEEDS, ONE_VIEW_KEEP) if one_view else (SEARCH_SEEDS, SEARCH_KEEP)
     turns = _half_turns(c, axes)
     usable = [p for p in parts if len(p) >= params.min_points]
     for k, part in enumerate(usable):
-        for i in range(SEARCH_SEEDS):  # global registration is a random search: more than one draw, the views decide
+        for i in range(seeds):  # global registration is a random search: more than one draw, the views decide
             if params.method == "lcp-hypotheses":  # its many hypotheses judged by the views before any ICP
                 src, hyps = reg.hypotheses(part, params.seed + i, HYPOTHESES_JUDGED)
                 hyps.sort(key=lambda T: -judge.key(invert(T)))
@@ -382,7 +390,7 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     assert cands
     cands.sort(key=lambda x: (-x[0], x[1]))
     best: tuple[tuple[float, int], np.ndarray, int, int] | None = None
-    for key0, order, T0, k in cands[:SEARCH_KEEP]:
+    for key0, order, T0, k in cands[:keep]:
         T0, key0 = _climb(judge, T0, key0, axes, c, usable[k].mean(axis=0))
         T, seg = refine(reg, T0, near(T0), REFINE_RADII_M, params.min_points)
         key = judge.key(T)
