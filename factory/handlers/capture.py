@@ -4,12 +4,13 @@ RegisterOutput: the poses with their scores, the fused clouds and the auto label
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from factory.backends.register.cloud import Environment
+from factory.backends.register.cloud import Environment, occluding_depth, scan_spacing
 from factory.backends.register.estimate import ObjectResult, RegisterParams, View, object_clouds, register_object, view_labels
 from factory.backends.register.methods import Model, Registration, model_from_mesh
 from factory.backends.register.projection import Caster
@@ -136,6 +137,10 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
     if detections is None:  # a detector's boxes went through the consensus already (detector_boxes), split by instance there
         boxes = instance_boxes(boxes, views, models)
     env = environment(cfg, list(views.values()), params, background)
+    if env.background_world is not None and len(env.background_world):  # the known surface hides what the sensor missed
+        spacing = scan_spacing(env.background_world)
+        views = {i: replace(v, occlusion_m=occluding_depth(v.depth_m, v.K, v.T_world_cam, env.background_world, spacing))
+                 for i, v in views.items()}
     t0 = time.perf_counter()
     keys = [k for c in models.models for k in [c, *sorted((k for k in boxes if k != c and class_of(k) == c), key=instance_of)]]
     clouds = object_clouds({k: models.reg[class_of(k)] for k in keys}, views, boxes, env, params)

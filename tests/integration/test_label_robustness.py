@@ -35,3 +35,11 @@ def test_loose_boxes_label_almost_every_pair_and_never_the_book(capture, iou: fl
     assert s["right"] >= 0.9 * s["pairs"], s
     assert s["wrong"] <= 2, s  # counts any label of the unmodelled book too
     assert set(s["accepted"]) | set(s["rejected"]) == set(APC_MODELLED)
+
+
+def test_the_bins_scan_hides_what_the_sensor_missed_behind_its_lip(capture) -> None:  # type: ignore[no-untyped-def]
+    # at IoU 0.6, seed 2, the chenille pack's pose is a few centimetres off, and its lower part,
+    # where the sensor returned no depth, counted visible: 3 views' labels fell to IoU 0.45-0.49
+    # with the truth. The empty bin's scan drawn into each view hides that part behind the lip.
+    s = label_level(capture, 0.6, 2)
+    assert s["right"] == 45 and s["wrong"] == 0, s

@@ -124,3 +124,39 @@ def finish(cloud: np.ndarray, env: Environment, *, voxel_m: float, raw: int, kee
     n_bg = len(cloud)
     parts = clusters(cloud, voxel_m, keep)
     return parts, CloudStats(raw, n_consistent, n_region, n_bg, len(parts[0]))
+
+
+def scan_spacing(points: np.ndarray) -> float:
+    """A scan's typical point spacing: the median distance to the nearest other point (of up to
+    2,000 points)."""
+    if len(points) < 2:
+        return 0.0
+    return float(np.median(cKDTree(points).query(points[:: max(1, len(points) // 2000)], k=2)[0][:, 1]))
+
+
+def occluding_depth(depth_m: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, background_world: np.ndarray,
+                    spacing_m: float) -> np.ndarray:
+    """One view's depth with the sensor's holes filled by the empty surface's scan drawn into it:
+    where a shelf bin's lip hides part of an object and the sensor returned nothing there (dark
+    or glancing surfaces), a label must not count that part visible. Each scan point is spread
+    over the pixels its spacing (`scan_spacing`) covers at the scan's median distance (the scan is
+    sparser than the image), the nearest winning."""
+    from scipy.ndimage import minimum_filter
+
+    h, w = depth_m.shape
+    p = transform_points(invert(T_world_cam), background_world)
+    p = p[p[:, 2] > 0.05]
+    if len(p) < 2:
+        return depth_m
+    u = np.floor(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(np.int64)
+    v = np.floor(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(np.int64)
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    scan = np.full((h, w), np.inf)
+    np.minimum.at(scan, (v[ok], u[ok]), p[ok, 2])
+    r = int(round(K[0, 0] * spacing_m / float(np.median(p[ok, 2])))) if ok.any() else 0
+    if r > 0:
+        scan = minimum_filter(scan, size=2 * r + 1)
+    out = depth_m.copy()
+    hole = (out <= 0) & np.isfinite(scan)
+    out[hole] = scan[hole]
+    return out

@@ -28,6 +28,9 @@ class View:
     depth_m: np.ndarray
     width: int
     height: int
+    # what hides a posed model in this view: the sensor's depth, and where it has none the known
+    # empty surface's (its scan drawn into the view, cloud.occluding_depth); None: the sensor's alone
+    occlusion_m: np.ndarray | None = None
 
 
 @dataclass
@@ -433,7 +436,8 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
     free_space = lambda pts: free_space_violation(pts, geo, params.visible_tol_m)  # noqa: E731
 
     def projected(T: np.ndarray) -> dict[int, Projection]:
-        return {i: project(caster, v.K, v.T_world_cam, T, v.depth_m, params.visible_tol_m) for i, v in views.items()}
+        return {i: project(caster, v.K, v.T_world_cam, T, v.depth_m if v.occlusion_m is None else v.occlusion_m, params.visible_tol_m)
+                for i, v in views.items()}
 
     res.refined = params.refine
     if res.refined:

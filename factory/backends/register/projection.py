@@ -59,7 +59,8 @@ class Caster:
 
 def project(caster: Caster, K: np.ndarray, T_world_cam: np.ndarray, T_world_obj: np.ndarray, observed_m: np.ndarray,
             tol_m: float) -> Projection:
-    """The posed model in one view; model pixels with no observed depth count as visible."""
+    """The posed model in one view; model pixels with no observed depth count as visible (a View's
+    `occlusion_m` fills the sensor's holes with the known surface where it has a scan)."""
     h, w = observed_m.shape
     T_cam_obj = invert(T_world_cam) @ T_world_obj
     depth = caster.depth(K, T_cam_obj, w, h)
