@@ -354,8 +354,8 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     its boxes); every candidate pose of those searches, and each turned half a turn about each model
     axis, judged against the views (ViewAgreement: surface agreement less depth violation); the best
     SEARCH_KEEP (ONE_VIEW_KEEP) fitted again to the scene near them, and the one the views agree
-    with most kept. The views judge, not the
-    cloud: a loose box's cloud holds clutter that a wrong pose may fit better than the right one.
+    with most kept. The views judge, not the cloud: a loose box's cloud holds clutter that a wrong
+    pose may fit better than the right one.
     Returns the pose, its segment's size, its projections and the part it came from."""
     from factory.backends.register.cloud import consistency
 
