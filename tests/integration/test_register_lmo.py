@@ -39,7 +39,9 @@ CROPS = ("none", "auto")
 # the default method labels all eight boxes, the others four (the ape in the driller's box among them)
 LABELLINGS = [("auto", m) for m in METHODS] + [("none", "lcp-hypotheses")]
 FEW = ("ape", "can", "duck", "glue")
-MIN_SUCCESS = {"none": 5, "auto": 7}  # of 8, best method; measured 6 and 7 (lcp-hypotheses: all but the ape in the driller's box)
+# of 8, best method; measured 5 and 7 (lcp-hypotheses: with the table plane all but the ape in the driller's
+# box; without it the one-view search also refuses the eggbox and accepts the glue 83 deg and 10 cm off)
+MIN_SUCCESS = {"none": 5, "auto": 7}
 
 
 @pytest.fixture(scope="module")
