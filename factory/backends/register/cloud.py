@@ -9,6 +9,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from factory.backends.register.methods import to_pcd
+from factory.geometry.camera import pixel_index, project_points
 from factory.geometry.registration import Box, ViewGeometry, box_consistency, box_depth_points
 from factory.geometry.transforms import invert, transform_points
 
@@ -148,8 +149,7 @@ def occluding_depth(depth_m: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
     p = p[p[:, 2] > 0.05]
     if len(p) < 2:
         return depth_m
-    u = np.floor(K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2]).astype(np.int64)
-    v = np.floor(K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]).astype(np.int64)
+    u, v = pixel_index(project_points(K, p)).T
     ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     scan = np.full((h, w), np.inf)
     np.minimum.at(scan, (v[ok], u[ok]), p[ok, 2])
