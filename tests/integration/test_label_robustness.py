@@ -30,8 +30,8 @@ def test_loose_boxes_label_almost_every_pair_and_never_the_book(capture, iou: fl
     s = label_level(capture, iou, 0, drop=drop, false_book=false_book)
     assert s["pairs"] == 45 and s["right"] + s["wrong"] + s["missed"] == 45
     # seed 0 labels 44-45 of the 45 pairs right at these levels; the benchmark's three seeds give
-    # 89-100% right and, from IoU 0.6 down, a few near misses of the half-hidden chenille pack
-    # (its projected box at IoU 0.4-0.5 with the truth's in 1-6 of 15 views)
+    # 89-100% right and, at IoU 0.5, a few near misses of the half-hidden chenille pack (its
+    # projected box at IoU 0.4-0.5 with the truth's in 3 of 15 views)
     assert s["right"] >= 0.9 * s["pairs"], s
     assert s["wrong"] <= 2, s  # counts any label of the unmodelled book too
     assert set(s["accepted"]) | set(s["rejected"]) == set(APC_MODELLED)
@@ -42,4 +42,12 @@ def test_the_bins_scan_hides_what_the_sensor_missed_behind_its_lip(capture) -> N
     # where the sensor returned no depth, counted visible: 3 views' labels fell to IoU 0.45-0.49
     # with the truth. The empty bin's scan drawn into each view hides that part behind the lip.
     s = label_level(capture, 0.6, 2)
+    assert s["right"] == 45 and s["wrong"] == 0, s
+
+
+def test_the_search_finds_the_chenille_packs_pose_from_boxes_at_iou_0_9(capture) -> None:  # type: ignore[no-untyped-def]
+    # at IoU 0.9, seed 2, the four best candidates of the search missed the pack's pose (the one
+    # found was turned 174 degrees, and 3 views' labels were wrong); six find it, and a candidate
+    # that floats over the pack's sensor holes, on no cloud part, cannot win on the views' key
+    s = label_level(capture, 0.9, 2)
     assert s["right"] == 45 and s["wrong"] == 0, s

@@ -294,7 +294,8 @@ SEARCH_SEEDS = 2  # global-registration draws per cloud part (seed, seed + 1, ..
 HYPOTHESES_JUDGED = 60  # lcp-hypotheses: the best by the cloud's LCP, then judged by the views
 HYPOTHESES_FITTED = 6  # ... and the best of those by the views through ICP
 SETTLE_SLACK = 0.02  # the views' key a pose may lose to sit exactly on its cloud
-SEARCH_KEEP = 4  # candidate poses (all parts, draws and half-turns) fitted again to the scene
+SEARCH_KEEP = 6  # candidate poses (all parts, draws and half-turns) fitted again to the scene (4 missed the chenille
+# pack's pose from boxes at IoU 0.9 of the truth: docs/results/labelling.md)
 # an object boxed in one view only: its key is one view's, cheap, and nothing else corroborates the
 # pose, so the search draws and refits more (on the real LM-O frame from ground-truth boxes, 7 of
 # 8 objects posed against 6 with the multi-view numbers; docs/results/labelling.md)
@@ -354,8 +355,9 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     its boxes); every candidate pose of those searches, and each turned half a turn about each model
     axis, judged against the views (ViewAgreement: surface agreement less depth violation); the best
     SEARCH_KEEP (ONE_VIEW_KEEP) fitted again to the scene near them, and the one the views agree
-    with most kept. The views judge, not the cloud: a loose box's cloud holds clutter that a wrong
-    pose may fit better than the right one.
+    with most kept among those that some cloud part lies on. The views judge, not the cloud: a
+    loose box's cloud holds clutter that a wrong pose may fit better than the right one; the
+    cloud only vetoes a pose that floats free of it.
     Returns the pose, its segment's size, its projections and the part it came from."""
     from factory.backends.register.cloud import consistency
 
@@ -392,22 +394,26 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
                     cands.append((judge.key(T), len(cands), T, k))
     assert cands
     cands.sort(key=lambda x: (-x[0], x[1]))
-    best: tuple[tuple[float, int], np.ndarray, int, int] | None = None
+    # (supported, key, -order): a pose that no cloud part lies on (its LCP below the verdict's
+    # minimum) loses to any that one does, whatever the views' key says; over the chenille pack's
+    # sensor holes a pose in empty space can out-score it
+    best: tuple[tuple[bool, float, int], np.ndarray, int, int] | None = None
     for key0, order, T0, k in cands[:keep]:
         T0, key0 = _climb(judge, T0, key0, axes, c, usable[k].mean(axis=0))
         T, seg = refine(reg, T0, near(T0), REFINE_RADII_M, params.min_points)
         key = judge.key(T)
         if key < key0:  # the scene near a pose holds its neighbours too: a fit that the views like less is not kept
             T, key = T0, key0
-        if best is None or (key, -order) > best[0]:
-            best = ((key, -order), T, len(seg), k)
+        supported = max(reg.score(p, invert(T))[0] for p in usable) >= params.min_lcp_refined
+        if best is None or (supported, key, -order) > best[0]:
+            best = ((supported, key, -order), T, len(seg), k)
     assert best is not None
     _, T, n_seg, k = best
     # the cloud part the pose explains best (it may have slid off the part it came from), and the
     # pose settled on it where the views like that as well
     k = max(range(len(usable)), key=lambda j: (reg.score(usable[j], invert(T))[0], -j))
     T_settled = invert(reg.settle(usable[k], invert(T)))
-    if judge.key(T_settled) >= best[0][0] - SETTLE_SLACK:
+    if judge.key(T_settled) >= best[0][1] - SETTLE_SLACK:
         T = T_settled
     return T, n_seg, projected(T), usable[k]
 
