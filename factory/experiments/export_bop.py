@@ -33,7 +33,7 @@ import numpy as np
 
 from factory.experiments.export import Progress, fresh_out, image_suffix, iter_views, refuse_non_empty, run_scenes
 from factory.experiments.export_models import RunModel, models_info_entry, run_models, write_model_ply
-from factory.geometry.labels import project_mesh, rasterize
+from factory.geometry.labels import project_mesh, rasterize, unclipped_box
 from factory.geometry.transforms import invert
 from factory.store.messages import PNG_PARAMS, label_pose
 from schemas import physim_pb2 as pbm
@@ -75,7 +75,12 @@ def _object(o: pbm.ObjectLabel, obj_id: int, gt_id: int, im: int, mask: np.ndarr
     gt = {"cam_R_m2c": [float(x) for x in o.R_cam_obj], "cam_t_m2c": [float(x) for x in o.t_cam_obj_mm], "obj_id": obj_id}
     h, w = mask.shape
     visible = mask == o.instance_id
-    box = o.amodal_box_unclipped if o.HasField("amodal_box_unclipped") else o.amodal_box if o.HasField("amodal_box") else None
+    box: Any = o.amodal_box_unclipped if o.HasField("amodal_box_unclipped") else None
+    if box is None and model is not None and o.HasField("amodal_box"):  # labels with the clipped box only: the model's whole projection
+        b = unclipped_box(project_mesh(model.vertices_m, model.faces, T, K, NEAR_M)[0])
+        box = None if b is None else pbm.Box2D(x1=b[0], y1=b[1], x2=b[2], y2=b[3])
+    elif box is None and o.HasField("amodal_box"):
+        box = o.amodal_box
     if model is not None:
         sil = silhouette(model, T, K, w, h)
         _write_png(scene_dir / "mask" / f"{im:06d}_{gt_id:06d}.png", sil.astype(np.uint8) * 255)

@@ -132,3 +132,48 @@ def test_a_remote_worker_killed_mid_job_through_a_router_changes_nothing(capture
         assert got[key].labels.SerializeToString() == want[key].labels.SerializeToString()
         assert got[key].mask == want[key].mask
     assert _messages(out) == _messages(reference)
+
+
+def test_the_auto_labelled_run_exports_to_bop_and_yolo(labelled: tuple[Path, dict], tmp_path: Path) -> None:
+    """The auto labels of the real APC scene, as the formats read them: BOP with the configuration's
+    models, the registered poses, and `bbox_obj` that re-projecting those models gives; YOLO boxes
+    within a pixel of the labels' visible boxes."""
+    import numpy as np
+    from format_readers import projected_box, read_bop, read_yolo
+
+    from factory.cli import main
+    from factory.store import open_run
+
+    out, _ = labelled
+    r = open_run(out)
+    assert main(["export", "bop", str(out), str(tmp_path / "bop")]) == 0
+    bop = read_bop(tmp_path / "bop", "train")
+    assert bop["classes"] == {i + 1: n for i, n in enumerate(r.class_names)} and len(bop["models"]) == 3
+    reprojected = 0
+    for view in r:
+        img = bop["scenes"][view.scene][view.view]
+        np.testing.assert_array_equal(img["K"], view.K)
+        assert len(img["objects"]) == len(view.objects) >= 2
+        for o, b in zip(view.objects, img["objects"], strict=True):
+            assert bop["classes"][b["obj_id"]] == o.class_name != "i_am_a_bunny_book"
+            np.testing.assert_allclose(b["R"], o.T_cam_obj[:3, :3], atol=1e-6)
+            np.testing.assert_allclose(b["t_mm"] / 1000.0, o.T_cam_obj[:3, 3], atol=1e-6)
+            assert b["px_count_visib"] == o.px_count_visib == int(b["mask_visib"].sum())
+            if b["bbox_obj"] != [-1, -1, -1, -1]:
+                box = projected_box(bop["models"][b["obj_id"]], b["R"], b["t_mm"], img["K"])
+                np.testing.assert_allclose(b["bbox_obj"], box, atol=2.0)
+                reprojected += 1
+    assert reprojected >= 40
+    assert main(["export", "yolo", str(out), str(tmp_path / "yolo")]) == 0
+    data, images = read_yolo(tmp_path / "yolo")
+    boxes = 0
+    for view in r:
+        im, rows = images[f"scene{view.scene:06d}_view{view.view:02d}"]
+        h, w = im.shape[:2]
+        objs = [o for o in view.objects if o.px_count_visib > 0]
+        assert len(rows) == len(objs)
+        for o, (cls, cx, cy, bw, bh) in zip(objs, rows, strict=True):
+            assert data["names"][int(cls)] == o.class_name
+            np.testing.assert_allclose(((cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h), o.visible_box, atol=1.0)
+            boxes += 1
+    assert boxes >= 40

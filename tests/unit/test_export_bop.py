@@ -1,8 +1,8 @@
 """`factory export bop` of a tiny synthetic run (2 scenes of 2 views at 160x120, real pybullet
-piles and renders) and of an imported LM-O frame, read back by a BOP reader written here from the
-format's documentation (bop_toolkit's docs/bop_datasets_format.md), not from the exporter: json
-and cv2 only. The poses, cameras, depth and masks are the run's, re-projecting the models gives
-`bbox_obj`, and `factory import bop` of the export gives the run's labels back."""
+piles and renders) and of an imported LM-O frame, read back by a BOP reader written from the
+format's documentation, not from the exporter (format_readers.read_bop). The poses, cameras,
+depth and masks are the run's, re-projecting the models gives `bbox_obj`, and `factory import
+bop` of the export gives the run's labels back."""
 
 from __future__ import annotations
 
@@ -10,11 +10,10 @@ import json
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pytest
-import trimesh
 from conftest import table_config
+from format_readers import projected_box, read_bop
 from run_in_process import write_rendered_run
 
 from factory.cli import main
@@ -30,63 +29,6 @@ def make_synthetic_run(folder: Path, renderer: Any, scenes: int = 2) -> Path:
 
     cfg = parse_config(table_config(num_scenes=scenes, camera=CAMERA, scene={"objects": [3, 3], "min_visible_px": 10}))
     return write_rendered_run(folder, cfg, renderer)
-
-
-# ---------------------------------------------------------------- a BOP reader, from the format's docs
-class LazyModels(dict):  # type: ignore[type-arg]
-    """obj_id -> the model's vertices (mm), read from models/obj_<id>.ply when first asked for."""
-
-    def __init__(self, folder: Path, ids: Any) -> None:
-        super().__init__()
-        self.folder, self.ids = folder, sorted(ids)
-
-    def __missing__(self, obj_id: int) -> np.ndarray:
-        v = np.asarray(trimesh.load(self.folder / f"obj_{obj_id:06d}.ply", process=False).vertices, float)
-        self[obj_id] = v
-        return v
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    def items(self) -> Any:  # type: ignore[override]
-        return ((i, self[i]) for i in self.ids)
-
-
-def read_bop(root: Path, split: str) -> dict[str, Any]:
-    """{"models": {obj_id: vertices mm}, "models_info", "scenes": {scene_id: {im_id: {...}}}}."""
-    models_info = {int(k): v for k, v in json.loads((root / "models" / "models_info.json").read_text()).items()}
-    models = LazyModels(root / "models", models_info)
-    scenes: dict[int, dict[int, dict[str, Any]]] = {}
-    for d in sorted((root / split).iterdir()):
-        gt = json.loads((d / "scene_gt.json").read_text())
-        info = json.loads((d / "scene_gt_info.json").read_text())
-        cams = json.loads((d / "scene_camera.json").read_text())
-        images = {}
-        for im in sorted(gt, key=int):
-            cam = cams[im]
-            depth = cv2.imread(str(d / "depth" / f"{int(im):06d}.png"), cv2.IMREAD_UNCHANGED).astype(float) * cam["depth_scale"]
-            objs = []
-            for k, (g, inf) in enumerate(zip(gt[im], info[im], strict=True)):
-                m = d / "mask" / f"{int(im):06d}_{k:06d}.png"
-                mv = d / "mask_visib" / f"{int(im):06d}_{k:06d}.png"
-                objs.append({"obj_id": g["obj_id"], "R": np.asarray(g["cam_R_m2c"], float).reshape(3, 3),
-                             "t_mm": np.asarray(g["cam_t_m2c"], float), **inf,
-                             "mask": cv2.imread(str(m), cv2.IMREAD_GRAYSCALE) > 0 if m.is_file() else None,
-                             "mask_visib": cv2.imread(str(mv), cv2.IMREAD_GRAYSCALE) > 0 if mv.is_file() else None})
-            images[int(im)] = {"K": np.asarray(cam["cam_K"], float).reshape(3, 3), "depth_mm": depth, "objects": objs,
-                               "R_w2c": np.asarray(cam["cam_R_w2c"], float).reshape(3, 3), "t_w2c_mm": np.asarray(cam["cam_t_w2c"], float),
-                               "rgb": cv2.imread(str(d / "rgb" / f"{int(im):06d}.png"), cv2.IMREAD_COLOR)[..., ::-1]}
-        scenes[int(d.name)] = images
-    return {"models": models, "models_info": models_info, "scenes": scenes,
-            "classes": {int(k): v for k, v in json.loads((root / "classes.json").read_text()).items()}}
-
-
-def projected_box(vertices_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """[x, y, w, h] of the projected model points (OpenCV pixel centres at integers), pixels."""
-    p = (K @ (vertices_mm @ R.T + t_mm).T).T
-    uv = p[:, :2] / p[:, 2:]
-    lo, hi = uv.min(axis=0), uv.max(axis=0)
-    return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]])
 
 
 # ---------------------------------------------------------------- fixtures

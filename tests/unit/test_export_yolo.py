@@ -1,68 +1,21 @@
-"""`factory export yolo` of a tiny synthetic run, read by a YOLO-format reader written here from
-Ultralytics' dataset docs (images/<split>/X.png beside labels/<split>/X.txt, one `class cx cy w h`
-line per object normalised by the image size, or `class x1 y1 ...` polygons; data.yaml with
-path, train, val, names): the boxes are the run's visible boxes to within a pixel."""
+"""`factory export yolo` of a tiny synthetic run, read by a YOLO-format reader written from
+Ultralytics' dataset docs (format_readers.read_yolo): the boxes are the run's visible boxes to
+within a pixel."""
 
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import pytest
+from format_readers import largest_part, read_yolo
 from test_export_bop import make_synthetic_run
 
 from factory.cli import main
 from factory.store import open_run
-
-
-def _scalar(text: str) -> Any:
-    text = text.split(" #", 1)[0].strip()
-    if text.startswith(('"', "'")):
-        return json.loads(text) if text[0] == '"' else text[1:-1]
-    return int(text) if text.lstrip("-").isdigit() else text
-
-
-def read_data_yaml(path: Path) -> dict[str, Any]:
-    """The block-style YAML of a data.yaml (PyYAML is not installed here): `key: value` lines
-    and `names:` as an indented `index: name` map or a `- name` list."""
-    data: dict[str, Any] = {}
-    last = ""
-    for line in path.read_text().splitlines():
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        key, _, value = line.strip().partition(":") if not line.lstrip().startswith("- ") else ("-", "", line.strip()[2:])
-        if line.startswith((" ", "\t")):  # an entry of the last key's block
-            block = data.setdefault(last, {})
-            block[len(block) if key == "-" else int(key)] = _scalar(value)
-        else:
-            last = key
-            if value.strip():
-                data[key] = _scalar(value)
-    return data
-
-
-def read_yolo(root: Path) -> tuple[dict[str, Any], dict[str, tuple[np.ndarray, list[list[float]]]]]:
-    """(data.yaml, {image stem: (image, label rows)}); a label file is found as Ultralytics does
-    (img2label_paths: the image's path with /images/ replaced by /labels/, suffix .txt)."""
-    data = read_data_yaml(root / "data.yaml")
-    out = {}
-    for img_path in sorted((Path(data["path"]) / data["train"]).iterdir()):
-        label = Path(str(img_path).replace(f"{os.sep}images{os.sep}", f"{os.sep}labels{os.sep}")).with_suffix(".txt")
-        rows = [[float(x) for x in line.split()] for line in label.read_text().splitlines() if line]
-        out[img_path.stem] = (cv2.imread(str(img_path), cv2.IMREAD_COLOR), rows)
-    return data, out
-
-
-def largest_part(mask: np.ndarray) -> tuple[np.ndarray, tuple[int, int, int, int]]:
-    """The largest 8-connected part of a mask and its pixel box (x1, y1, x2, y2)."""
-    _, parts, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    x, y, w, h = stats[k, :4]
-    return parts == k, (int(x), int(y), int(x + w), int(y + h))
 
 
 @pytest.fixture(scope="module")

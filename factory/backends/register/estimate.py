@@ -488,6 +488,9 @@ def view_labels(scene_index: int, view: View, results: list[ObjectResult], param
                             t_cam_obj_mm=(T_cam_obj[:3, 3] * 1000.0).tolist(), in_view=pr.amodal_box is not None)
         if pr.amodal_box is not None:
             o.amodal_box.x1, o.amodal_box.y1, o.amodal_box.x2, o.amodal_box.y2 = pr.amodal_box
+        if pr.amodal_box_unclipped is not None:  # BOP's bbox_obj
+            u = o.amodal_box_unclipped
+            u.x1, u.y1, u.x2, u.y2 = pr.amodal_box_unclipped
         ys, xs = np.nonzero(own)
         if n_vis >= params.min_visible_px:
             o.px_count_visib = n_vis

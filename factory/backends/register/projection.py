@@ -10,7 +10,7 @@ import open3d as o3d
 
 from factory.backends.register.methods import Model
 from factory.geometry.camera import project_points
-from factory.geometry.labels import amodal_box, mask_box
+from factory.geometry.labels import amodal_box, mask_box, unclipped_box
 from factory.geometry.transforms import invert, transform_points
 
 
@@ -22,6 +22,7 @@ class Projection:
     visible_box: tuple[float, float, float, float] | None
     px_all: int
     px_visible: int
+    amodal_box_unclipped: tuple[float, float, float, float] | None = None  # the whole projection, past the image's edges too
 
     @property
     def visib_fract(self) -> float:
@@ -68,5 +69,7 @@ def project(caster: Caster, K: np.ndarray, T_world_cam: np.ndarray, T_world_obj:
     visible = hit & ((observed_m <= 0) | (depth <= observed_m + tol_m))
     v_cam = transform_points(T_cam_obj, caster.model.vertices)
     front = v_cam[:, 2] > 1e-3
-    amodal = amodal_box(project_points(K, v_cam[front]), w, h) if front.any() else None
-    return Projection(depth, visible, amodal, mask_box(visible), int(hit.sum()), int(visible.sum()))
+    uv = project_points(K, v_cam[front]) if front.any() else np.zeros((0, 2))
+    amodal = amodal_box(uv, w, h)
+    return Projection(depth, visible, amodal, mask_box(visible), int(hit.sum()), int(visible.sum()),
+                      unclipped_box(uv) if amodal is not None else None)
