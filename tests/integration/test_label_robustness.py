@@ -19,8 +19,7 @@ def capture(shared_data: Path, tmp_path_factory: pytest.TempPathFactory):  # typ
     return apc_capture(shared_data, tmp_path_factory.mktemp("robust"))
 
 
-@pytest.mark.parametrize(("iou", "drop", "false_book"), [
-    (0.9, 0.0, False),
+@pytest.mark.parametrize(("iou", "drop", "false_book"), [  # IoU 0.9: the chenille test below
     # a fifth of the boxes missing (the poses still project into every view) and a false box on
     # the book, named as a modelled class and scored above the true box, in one labelling
     (0.6, 0.2, True),
