@@ -13,12 +13,26 @@ TEST_JOBS ?= -n 4 --dist loadscope
 CYCLES_VENV ?= .venv-cycles
 BPY        := bpy==5.0.1
 CYCLES_STAMP := $(CYCLES_VENV)/.installed-$(subst ==,-,$(BPY))
+# Ultralytics' own YOLO dataset loader, for the YOLO export's test only (not a dependency: its
+# requirements would move the project's torch and OpenCV): the few packages its loader imports,
+# unpacked beside the project without their dependencies; the test runs it with the venv's torch
+ULTRA_DIR  ?= .ultralytics
+ULTRA_PKGS := ultralytics==8.4.190 pyyaml==6.0.5 matplotlib==3.11.2 contourpy==1.3.3 cycler==0.12.1 fonttools==4.69.1 \
+              kiwisolver==1.5.1 pyparsing==3.3.4 python-dateutil==4.0.0 six==1.17.0 psutil==7.2.2
+ULTRA_STAMP := $(ULTRA_DIR)/.installed-$(shell echo '$(ULTRA_PKGS)' | sha1sum | cut -c1-12)
 
 .PHONY: setup demo test bench schemas check-schemas lint clean
 
 # the two interpreters install side by side (mostly unpacking wheels from disk)
 setup:
 	@$(MAKE) --no-print-directory -j2 $(STAMP) $(CYCLES_STAMP)
+	@$(MAKE) --no-print-directory $(ULTRA_STAMP)
+
+$(ULTRA_STAMP): $(STAMP)
+	@rm -rf $(ULTRA_DIR)
+	$(PY) -m pip install -q --no-compile --no-deps --target $(ULTRA_DIR) $(ULTRA_PKGS) \
+	  || (rm -rf $(ULTRA_DIR); echo "could not install Ultralytics into $(ULTRA_DIR); the YOLO export's Ultralytics test will skip")
+	@test ! -d $(ULTRA_DIR) || touch $@
 
 $(CYCLES_STAMP):
 	@test -x $(CYCLES_VENV)/bin/python || python3 -m venv $(CYCLES_VENV)

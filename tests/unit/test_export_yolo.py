@@ -1,10 +1,13 @@
 """`factory export yolo` of a tiny synthetic run, read by a YOLO-format reader written from
 Ultralytics' dataset docs (format_readers.read_yolo): the boxes are the run's visible boxes to
-within a pixel."""
+within a pixel; Ultralytics' own loader, where `make setup` installed it, reads the same."""
 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -79,3 +82,47 @@ def test_a_non_empty_out_is_refused(run, tmp_path, capsys) -> None:  # type: ign
     assert main(["export", "yolo", str(run), str(out)]) == 2
     assert str(out) in capsys.readouterr().err
     assert [p.name for p in out.iterdir()] == ["images"] and not any((out / "images").iterdir())
+
+
+LOADER = """
+import json, sys
+from ultralytics.data.dataset import YOLODataset
+from ultralytics.data.utils import check_det_dataset
+d = check_det_dataset(sys.argv[1])
+ds = YOLODataset(img_path=d["train"], data=d, augment=False, imgsz=640, rect=False, task="detect")
+print(json.dumps({"names": {int(k): v for k, v in d["names"].items()}, "labels": [
+    {"im_file": lab["im_file"], "shape": list(lab["shape"]), "cls": lab["cls"].ravel().tolist(), "bboxes": lab["bboxes"].tolist(),
+     "normalized": lab["normalized"], "bbox_format": lab["bbox_format"]} for lab in ds.labels]}))
+"""
+
+
+def test_ultralytics_own_loader_reads_the_export(run, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Ultralytics' check_det_dataset and YOLODataset (no training), from `make setup`'s
+    .ultralytics folder, run with this interpreter's torch in a process of their own."""
+    from conftest import ROOT
+
+    ultra = ROOT / ".ultralytics"
+    if not (ultra / "ultralytics").is_dir():
+        pytest.skip(f"{ultra}: no Ultralytics (make setup installs it)")
+    assert main(["export", "yolo", str(run), str(tmp_path / "yolo")]) == 0
+    env = {**os.environ, "PYTHONPATH": str(ultra), "YOLO_OFFLINE": "1", "YOLO_CONFIG_DIR": str(tmp_path / "cfg")}
+    res = subprocess.run([sys.executable, "-c", LOADER, str(tmp_path / "yolo" / "data.yaml")], env=env, capture_output=True,
+                         text=True, timeout=300, check=False)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    r = open_run(run)
+    assert [out["names"][str(i)] for i in range(len(out["names"]))] == r.class_names
+    labels = {Path(lab["im_file"]).stem: lab for lab in out["labels"]}
+    assert len(labels) == len(r)
+    n = 0
+    for view in r:
+        lab = labels[f"scene{view.scene:06d}_view{view.view:02d}"]
+        assert lab["normalized"] and lab["bbox_format"] == "xywh"
+        h, w = lab["shape"]
+        objs = _visible(view)
+        assert len(lab["cls"]) == len(objs)
+        for o, cls, (cx, cy, bw, bh) in zip(objs, lab["cls"], lab["bboxes"], strict=True):
+            assert out["names"][str(int(cls))] == o.class_name
+            np.testing.assert_allclose(((cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h), o.visible_box, atol=1.0)
+            n += 1
+    assert n >= 4
