@@ -56,12 +56,6 @@ def _camera(lab: pbm.ViewLabels) -> dict[str, Any]:
             "cam_t_w2c": (T_cam_world[:3, 3] * 1000.0).tolist(), "depth_scale": DEPTH_SCALE}
 
 
-def silhouette(model: RunModel, T_cam_obj: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """The posed model's silhouette in the image, occluded parts included (BOP's mask/)."""
-    _, faces, uv = project_mesh(model.vertices_m, model.faces, T_cam_obj, K, NEAR_M)
-    return rasterize(uv, faces, width, height)
-
-
 def _write_png(path: Path, image: np.ndarray) -> None:
     if not cv2.imwrite(str(path), image, PNG_PARAMS):
         raise OSError(f"{path}: could not be written")
@@ -75,14 +69,13 @@ def _object(o: pbm.ObjectLabel, obj_id: int, gt_id: int, im: int, mask: np.ndarr
     gt = {"cam_R_m2c": [float(x) for x in o.R_cam_obj], "cam_t_m2c": [float(x) for x in o.t_cam_obj_mm], "obj_id": obj_id}
     h, w = mask.shape
     visible = mask == o.instance_id
-    box: Any = o.amodal_box_unclipped if o.HasField("amodal_box_unclipped") else None
-    if box is None and model is not None and o.HasField("amodal_box"):  # labels with the clipped box only: the model's whole projection
-        b = unclipped_box(project_mesh(model.vertices_m, model.faces, T, K, NEAR_M)[0])
-        box = None if b is None else pbm.Box2D(x1=b[0], y1=b[1], x2=b[2], y2=b[3])
-    elif box is None and o.HasField("amodal_box"):
-        box = o.amodal_box
+    b = o.amodal_box_unclipped if o.HasField("amodal_box_unclipped") else o.amodal_box if o.HasField("amodal_box") else None
+    box = (b.x1, b.y1, b.x2, b.y2) if b is not None else None
     if model is not None:
-        sil = silhouette(model, T, K, w, h)
+        front_uv, faces, uv = project_mesh(model.vertices_m, model.faces, T, K, NEAR_M)
+        sil = rasterize(uv, faces, w, h)  # the posed model's silhouette, occluded parts included (BOP's mask/)
+        if box is not None and not o.HasField("amodal_box_unclipped"):  # a label with the clipped box only: the model's whole projection
+            box = unclipped_box(front_uv)
         _write_png(scene_dir / "mask" / f"{im:06d}_{gt_id:06d}.png", sil.astype(np.uint8) * 255)
         valid = int((sil & (depth > 0)).sum())
         valid = min(valid, int(o.px_count_all)) if o.px_count_all else valid  # (the labels' count is the renderer's)
@@ -91,7 +84,7 @@ def _object(o: pbm.ObjectLabel, obj_id: int, gt_id: int, im: int, mask: np.ndarr
     if has_masks:
         _write_png(scene_dir / "mask_visib" / f"{im:06d}_{gt_id:06d}.png", visible.astype(np.uint8) * 255)
     vb = o.visible_box
-    info = {"bbox_obj": pixel_box(box.x1, box.y1, box.x2, box.y2) if box is not None and box.x2 > box.x1 else NO_BOX,
+    info = {"bbox_obj": pixel_box(*box) if box is not None and box[2] > box[0] else NO_BOX,
             "bbox_visib": pixel_box(vb.x1, vb.y1, vb.x2, vb.y2) if o.px_count_visib > 0 and vb.x2 > vb.x1 else NO_BOX,
             "px_count_all": int(o.px_count_all), "px_count_valid": valid, "px_count_visib": int(o.px_count_visib),
             "visib_fract": float(o.visib_fract)}

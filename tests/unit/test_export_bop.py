@@ -177,3 +177,38 @@ def test_an_imported_lmo_frame_exports_with_the_datasets_models(shared_data, tmp
             np.testing.assert_allclose(o["bbox_obj"], box, atol=2.5)
             reprojected.append(o["obj_id"])
     assert len(reprojected) == 2
+
+
+def test_a_label_with_the_clipped_box_only_gets_bbox_obj_from_its_model(exported, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Auto labels made before they carried the whole projection: `bbox_obj` is the model's whole
+    projection, past the image's edge, not the box cut there. The camera's centre is moved half an
+    image to the left, so that the models cross the right edge."""
+    from factory.experiments.export import iter_views, run_scenes
+    from factory.experiments.export_bop import _object
+    from factory.experiments.export_models import run_models
+
+    run, _, _ = exported
+    scenes, _, names = run_scenes(run)
+    models, _ = run_models(run, names)
+    for sub in ("mask", "mask_visib"):
+        (tmp_path / sub).mkdir()
+    past_the_edge = 0
+    for _, views in iter_views(run, scenes):
+        for im, v in views:
+            lab = v.labels
+            mask = np.frombuffer(v.mask, "<u2").reshape(lab.height, lab.width)
+            depth = np.frombuffer(v.depth_mm, "<u2").reshape(lab.height, lab.width)
+            K = np.asarray(lab.K, float).reshape(3, 3)
+            K[0, 2] += lab.width / 2
+            for k, o in enumerate(lab.objects):
+                if not o.HasField("amodal_box"):
+                    continue
+                clipped = type(o)()
+                clipped.CopyFrom(o)
+                clipped.ClearField("amodal_box_unclipped")
+                gt, info = _object(clipped, 1, k, im, mask, depth, K, models[o.class_name], tmp_path, True)
+                want = projected_box(models[o.class_name].vertices_m * 1000.0, np.asarray(gt["cam_R_m2c"]).reshape(3, 3),
+                                     np.asarray(gt["cam_t_m2c"]), K)
+                np.testing.assert_allclose(info["bbox_obj"], want, atol=2.0)
+                past_the_edge += want[0] + want[2] > lab.width
+    assert past_the_edge >= 3
