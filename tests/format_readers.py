@@ -111,6 +111,11 @@ def read_yolo(root: Path) -> tuple[dict[str, Any], dict[str, tuple[np.ndarray, l
     return data, out
 
 
+def yolo_box(cx: float, cy: float, bw: float, bh: float, width: int, height: int) -> tuple[float, float, float, float]:
+    """(x1, y1, x2, y2) in pixels of a YOLO box normalised by the image's width and height."""
+    return ((cx - bw / 2) * width, (cy - bh / 2) * height, (cx + bw / 2) * width, (cy + bh / 2) * height)
+
+
 def largest_part(mask: np.ndarray) -> tuple[np.ndarray, tuple[int, int, int, int]]:
     """The largest 8-connected part of a mask and its pixel box (x1, y1, x2, y2)."""
     _, parts, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)

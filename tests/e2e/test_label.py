@@ -139,7 +139,7 @@ def test_the_auto_labelled_run_exports_to_bop_and_yolo(labelled: tuple[Path, dic
     models, the registered poses, and `bbox_obj` that re-projecting those models gives; YOLO boxes
     within a pixel of the labels' visible boxes."""
     import numpy as np
-    from format_readers import projected_box, read_bop, read_yolo
+    from format_readers import projected_box, read_bop, read_yolo, yolo_box
 
     from factory.cli import main
     from factory.store import open_run
@@ -174,6 +174,6 @@ def test_the_auto_labelled_run_exports_to_bop_and_yolo(labelled: tuple[Path, dic
         assert len(rows) == len(objs)
         for o, (cls, cx, cy, bw, bh) in zip(objs, rows, strict=True):
             assert data["names"][int(cls)] == o.class_name
-            np.testing.assert_allclose(((cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h), o.visible_box, atol=1.0)
+            np.testing.assert_allclose(yolo_box(cx, cy, bw, bh, w, h), o.visible_box, atol=1.0)
             boxes += 1
     assert boxes >= 40

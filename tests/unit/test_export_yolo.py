@@ -14,7 +14,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
-from format_readers import largest_part, read_yolo
+from format_readers import largest_part, read_yolo, yolo_box
 from test_export_bop import make_synthetic_run
 
 from factory.cli import main
@@ -48,8 +48,7 @@ def test_boxes_are_the_runs_visible_boxes(run, tmp_path, capsys) -> None:  # typ
         assert len(rows) == len(objs)
         for o, (cls, cx, cy, bw, bh) in zip(objs, rows, strict=True):
             assert names[int(cls)] == o.class_name
-            box = ((cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h)
-            np.testing.assert_allclose(box, o.visible_box, atol=1.0)
+            np.testing.assert_allclose(yolo_box(cx, cy, bw, bh, w, h), o.visible_box, atol=1.0)
             n += 1
     assert n == res["objects"] and n >= 4
 
@@ -123,6 +122,6 @@ def test_ultralytics_own_loader_reads_the_export(run, tmp_path) -> None:  # type
         assert len(lab["cls"]) == len(objs)
         for o, cls, (cx, cy, bw, bh) in zip(objs, lab["cls"], lab["bboxes"], strict=True):
             assert out["names"][str(int(cls))] == o.class_name
-            np.testing.assert_allclose(((cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h), o.visible_box, atol=1.0)
+            np.testing.assert_allclose(yolo_box(cx, cy, bw, bh, w, h), o.visible_box, atol=1.0)
             n += 1
     assert n >= 4
