@@ -1,5 +1,5 @@
 """Registration math that needs no point-cloud library: pose errors, PCA frames, depth
-segments inside boxes, and multi-view box consistency of fused points."""
+segments inside boxes, and the views fused points are checked against."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from factory.geometry.camera import backproject, in_box, pixel_index, project_points
+from factory.geometry.camera import backproject, pixel_index, project_points
 from factory.geometry.transforms import invert, make_transform, rotation_angle_deg, transform_points
 
 Box = tuple[float, float, float, float]
@@ -191,26 +191,6 @@ def observed_depth(points_world: np.ndarray, g: ViewGeometry) -> tuple[np.ndarra
     obs = np.zeros(len(p))
     obs[ok] = g.depth_m[v[ok], u[ok]]
     return p, uv, ok, obs
-
-
-def box_consistency(points_world: np.ndarray, views: list[ViewGeometry], depth_tol_m: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
-    """Per point: (views that see it inside one of its class's boxes, views that see it outside
-    every box, as `camera.in_box` judges). A view sees a point when it projects into the image
-    and the observed depth there matches its depth; views where the class has no box do not
-    vote (a missed detection is not evidence against)."""
-    inside = np.zeros(len(points_world), int)
-    outside = np.zeros(len(points_world), int)
-    for g in views:
-        if not g.boxes:
-            continue
-        p, uv, ok, obs = observed_depth(points_world, g)
-        seen = ok & (obs > 0) & (np.abs(obs - p[:, 2]) < depth_tol_m)
-        in_any = np.zeros(len(p), bool)
-        for b in g.boxes:
-            in_any |= in_box(uv, b)
-        inside += seen & in_any
-        outside += seen & ~in_any
-    return inside, outside
 
 
 def depth_violation(model_depth_m: np.ndarray, observed_depth_m: np.ndarray, tol_m: float) -> float:

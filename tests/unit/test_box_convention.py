@@ -1,7 +1,7 @@
 """One box convention for every judge of "this point lies in that box": the labels' (as COCO, pixel
 column i covers [i, i + 1), x2 excluded; an OpenCV pixel coordinate u lies at u + 0.5). A point
 is inside a box made from a mask (`labels.mask_box`) exactly when the pixel it falls in is in the
-mask, for the multi-view box check of fused clouds (`registration.box_consistency`) and for the
+mask, for the multi-view box check of fused clouds (`cloud.box_consistency`) and for the
 cross-view box consensus alike."""
 
 from __future__ import annotations
@@ -9,10 +9,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from factory.backends.register.cloud import box_consistency
 from factory.backends.register.consensus import _inside
 from factory.backends.register.estimate import View
 from factory.geometry.labels import mask_box
-from factory.geometry.registration import ViewGeometry, box_consistency
+from factory.geometry.registration import ViewGeometry
 
 W = H = 64
 F, C = 128.0, 31.5  # powers of two: a point made for pixel coordinate u projects to exactly u

@@ -4,13 +4,15 @@ the views in the world frame, and clean the result with what is known of the env
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from factory.backends.register.methods import to_pcd
 from factory.geometry.camera import pixel_index, project_points
-from factory.geometry.registration import Box, ViewGeometry, box_consistency, box_depth_points
+from factory.geometry.registration import Box, ViewGeometry, box_depth_points
 from factory.geometry.transforms import invert, transform_points
 
 
@@ -26,6 +28,12 @@ class Environment:
     floor_clearance_m: float = 0.008  # points this close above the surface are the surface
     background_world: np.ndarray | None = None  # a scan of the empty surface (e.g. an APC bin)
     background_tol_m: float = 0.01
+
+    @cached_property
+    def background_tree(self) -> cKDTree:
+        """The scan's k-d tree, built once: a capture's search asks it about every candidate's scene."""
+        assert self.background_world is not None
+        return cKDTree(self.background_world)
 
 
 @dataclass(frozen=True)
@@ -50,6 +58,52 @@ def fuse(views: list[ViewGeometry], depth_span_m: float, *, stride: int = 2) -> 
     pts = [view_points(g.depth_m, g.K, g.T_world_cam, list(g.boxes), depth_span_m)[::stride] for g in views if g.boxes]
     cloud = np.concatenate(pts) if pts else np.zeros((0, 3))
     return cloud, consistency(cloud, views)
+
+
+@njit(cache=True, nogil=True)
+def _view_votes(points: np.ndarray, T_cw: np.ndarray, K: np.ndarray, depth: np.ndarray, boxes: np.ndarray, tol: float,
+                inside: np.ndarray, outside: np.ndarray) -> None:
+    """One view's votes (box_consistency), point by point."""
+    h, w = depth.shape
+    for i in range(points.shape[0]):
+        a, b, c = points[i, 0], points[i, 1], points[i, 2]
+        z = T_cw[2, 0] * a + T_cw[2, 1] * b + T_cw[2, 2] * c + T_cw[2, 3]
+        if not z > 1e-3:
+            continue
+        x = T_cw[0, 0] * a + T_cw[0, 1] * b + T_cw[0, 2] * c + T_cw[0, 3]
+        y = T_cw[1, 0] * a + T_cw[1, 1] * b + T_cw[1, 2] * c + T_cw[1, 3]
+        bu, bv = x / z * K[0, 0] + K[0, 2] + 0.5, y / z * K[1, 1] + K[1, 2] + 0.5  # box coordinates (camera.in_box)
+        u, v = np.floor(bu), np.floor(bv)  # the pixel it falls in (camera.pixel_index)
+        if u < 0 or u >= w or v < 0 or v >= h:
+            continue
+        obs = np.float64(depth[int(v), int(u)])
+        if not (obs > 0 and abs(obs - z) < tol):
+            continue
+        hit = False
+        for k in range(boxes.shape[0]):
+            if boxes[k, 0] <= bu < boxes[k, 2] and boxes[k, 1] <= bv < boxes[k, 3]:
+                hit = True
+                break
+        if hit:
+            inside[i] += 1
+        else:
+            outside[i] += 1
+
+
+def box_consistency(points_world: np.ndarray, views: list[ViewGeometry], depth_tol_m: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Per point: (views that see it inside one of its class's boxes, views that see it outside
+    every box, as `camera.in_box` judges). A view sees a point when it projects into the image
+    and the observed depth there matches its depth; views where the class has no box do not
+    vote (a missed detection is not evidence against). Compiled: the search asks it about the
+    scene around every candidate pose."""
+    inside = np.zeros(len(points_world), np.int64)
+    outside = np.zeros(len(points_world), np.int64)
+    pts = np.ascontiguousarray(points_world, np.float64)
+    for g in views:
+        if g.boxes:
+            _view_votes(pts, np.ascontiguousarray(invert(g.T_world_cam), np.float64), np.asarray(g.K, np.float64),
+                        np.ascontiguousarray(g.depth_m), np.array(g.boxes, np.float64).reshape(-1, 4), depth_tol_m, inside, outside)
+    return inside, outside
 
 
 def consistency(points_world: np.ndarray, views: list[ViewGeometry]) -> np.ndarray:
@@ -91,7 +145,7 @@ def in_region(points_world: np.ndarray, env: Environment) -> np.ndarray:
 def off_background(points_world: np.ndarray, env: Environment) -> np.ndarray:
     if env.background_world is None or not len(points_world):
         return np.ones(len(points_world), bool)
-    d, _ = cKDTree(env.background_world).query(points_world, distance_upper_bound=env.background_tol_m)
+    d, _ = env.background_tree.query(points_world, distance_upper_bound=env.background_tol_m)
     return ~np.isfinite(d)
 
 

@@ -147,6 +147,17 @@ def _core(b: Box, share: float) -> Box:
     return (cx - hw, cy - hh, cx + hw, cy + hh)
 
 
+def first_per_voxel(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """The indices (ascending) of each voxel's first point: np.unique over the voxel rows,
+    with the rows packed into one integer each (a row-wise unique sorts 3-column rows, many
+    times slower)."""
+    v = np.floor(points / voxel_m).astype(np.int64)
+    v -= v.min(axis=0)
+    span = v.max(axis=0) + 1
+    _, first = np.unique((v[:, 0] * span[1] + v[:, 1]) * span[2] + v[:, 2], return_index=True)
+    return np.sort(first)
+
+
 def scene_near(views: dict[int, View], env: Environment, center: np.ndarray, radius_m: float, *, stride: int = 2,
                voxel_m: float = 0.0) -> np.ndarray:
     """Every view's depth points (world) within `radius_m` of `center`, inside the environment's
@@ -178,8 +189,7 @@ def scene_near(views: dict[int, View], env: Environment, center: np.ndarray, rad
     pts = pts[in_region(pts, env)]
     pts = pts[off_background(pts, env)]
     if voxel_m > 0 and len(pts):  # one point a voxel: the views overlap, and ICP needs no more
-        _, first = np.unique(np.floor(pts / voxel_m).astype(np.int64), axis=0, return_index=True)
-        pts = pts[np.sort(first)]
+        pts = pts[first_per_voxel(pts, voxel_m)]
     return pts
 
 
@@ -379,26 +389,47 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     seeds, keep = (ONE_VIEW_SEEDS, ONE_VIEW_KEEP) if one_view else (SEARCH_SEEDS, SEARCH_KEEP)
     turns = _half_turns(c, axes)
     usable = [p for p in parts if len(p) >= params.min_points]
+    # every draw holds the same PCA hypotheses: each is judged, fitted and turned once per part
+    keys: dict[bytes, float] = {}
+    turned: dict[tuple[int, bytes], list[tuple[float, np.ndarray]]] = {}
+
+    def key_of(T_model_world: np.ndarray) -> float:
+        b = T_model_world.tobytes()
+        if b not in keys:
+            keys[b] = judge.key(invert(T_model_world))
+        return keys[b]
+
+    def candidates(part: np.ndarray, T0: np.ndarray) -> list[tuple[float, np.ndarray]]:
+        out = []
+        for f in turns:  # each turned pose settled on its part's final correspondences: reruns agree exactly
+            T = invert(reg.settle(part, invert(T0 @ f))) if f is not turns[0] else T0
+            out.append((judge.key(T), T))
+        return out
+
     for k, part in enumerate(usable):
         for i in range(seeds):  # global registration is a random search: more than one draw, the views decide
             if params.method == "lcp-hypotheses":  # its many hypotheses judged by the views before any ICP
                 src, hyps = reg.hypotheses(part, params.seed + i, HYPOTHESES_JUDGED)
-                hyps.sort(key=lambda T: -judge.key(invert(T)))
-                starts = [invert(reg.polish(src, part, T)) for T in hyps[:HYPOTHESES_FITTED]]
+                hyps.sort(key=lambda T: -key_of(T))
+                for T in hyps[:HYPOTHESES_FITTED]:
+                    if (k, T.tobytes()) not in turned:
+                        turned[k, T.tobytes()] = candidates(part, invert(reg.polish(src, part, T)))
+                    cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(turned[k, T.tobytes()])]
             else:
                 fit = reg.run(part, params.method, params.seed + i, free_space)
-                starts = [fit.T_world_obj, *(invert(reg.settle(part, invert(T))) for T in fit.coarse)]
-            for T0 in starts:
-                for f in turns:  # each turned pose settled on its part's final correspondences: reruns agree exactly
-                    T = invert(reg.settle(part, invert(T0 @ f))) if f is not turns[0] else T0
-                    cands.append((judge.key(T), len(cands), T, k))
+                for T0 in [fit.T_world_obj, *(invert(reg.settle(part, invert(T))) for T in fit.coarse)]:
+                    cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(candidates(part, T0))]
     assert cands
     cands.sort(key=lambda x: (-x[0], x[1]))
     # (supported, key, -order): a pose that no cloud part lies on (its LCP below the verdict's
     # minimum) loses to any that one does, whatever the views' key says; over the chenille pack's
     # sensor holes a pose in empty space can out-score it
     best: tuple[tuple[bool, float, int], np.ndarray, int, int] | None = None
+    done: list[tuple[int, np.ndarray]] = []
     for key0, order, T0, k in cands[:keep]:
+        if any(j == k and np.array_equal(T0, P) for j, P in done):  # the same start ends the same, and loses the tie
+            continue
+        done.append((k, T0))
         T0, key0 = _climb(judge, T0, key0, axes, c, usable[k].mean(axis=0))
         T, seg = refine(reg, T0, near(T0), REFINE_RADII_M, params.min_points)
         key = judge.key(T)
