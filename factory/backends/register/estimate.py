@@ -224,25 +224,27 @@ def _agreement(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: np.
     iou_sum, n_box = 0.0, 0
     for k in range(V):
         M = T_cw[k] @ T_world_obj  # the object in camera k
+        m00, m01, m02, m03, m10, m11, m12, m13 = M[0, 0], M[0, 1], M[0, 2], M[0, 3], M[1, 0], M[1, 1], M[1, 2], M[1, 3]
+        m20, m21, m22, m23 = M[2, 0], M[2, 1], M[2, 2], M[2, 3]
         fx, cx, fy, cy = K[k, 0, 0], K[k, 0, 2], K[k, 1, 1], K[k, 1, 2]
         x1, y1, x2, y2, shown = np.inf, np.inf, -np.inf, -np.inf, 0
+        boxed = has_box[k]
         for i in range(points.shape[0]):
             a, b, c = points[i, 0], points[i, 1], points[i, 2]
-            px = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c + M[0, 3]
-            py = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c + M[1, 3]
-            z = M[2, 0] * a + M[2, 1] * b + M[2, 2] * c + M[2, 3]
+            z = m20 * a + m21 * b + m22 * c + m23
+            if not z > 1e-3:  # behind the camera
+                continue
+            px = m00 * a + m01 * b + m02 * c + m03
+            py = m10 * a + m11 * b + m12 * c + m13
             a, b, c = normals[i, 0], normals[i, 1], normals[i, 2]
-            nx = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c
-            ny = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c
-            nz = M[2, 0] * a + M[2, 1] * b + M[2, 2] * c
+            nx, ny, nz = m00 * a + m01 * b + m02 * c, m10 * a + m11 * b + m12 * c, m20 * a + m21 * b + m22 * c
             cos = -(px * nx + py * ny + z * nz) / np.sqrt(max(1e-18, px * px + py * py + z * z))
-            if not (z > 1e-3 and cos > 0):  # behind the camera or facing away
+            if not cos > 0:  # facing away
                 continue
             uf, vf = fx * px / z + cx, fy * py / z + cy
-            u, v = np.floor(uf), np.floor(vf)
-            if u < 0 or u >= W or v < 0 or v >= H:
+            if not (uf >= 0 and uf < W and vf >= 0 and vf < H):
                 continue
-            obs = depth[k, int(v), int(u)]
+            obs = depth[k, int(vf), int(uf)]  # int() floors what is not negative
             show = obs <= 0  # where the sensor has no depth, the sample counts as shown
             if obs > 0:
                 wt = cos / max(1e-6, z) ** 2  # the image area a sample covers
@@ -254,10 +256,10 @@ def _agreement(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: np.
                     show = True
                     if abs(obs - z) < surface_tol:
                         agree += wt
-            if show and has_box[k]:
+            if show and boxed:
                 x1, x2, y1, y2 = min(x1, uf), max(x2, uf), min(y1, vf), max(y2, vf)
                 shown += 1
-        if has_box[k]:  # the visible samples' box against the box used (box_iou's arithmetic)
+        if boxed:  # the visible samples' box against the box used (box_iou's arithmetic)
             n_box += 1
             bx1, by1, bx2, by2 = boxes[k, 0], boxes[k, 1], boxes[k, 2], boxes[k, 3]
             if shown >= 3:
@@ -407,9 +409,10 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
         return out
 
     for k, part in enumerate(usable):
+        prepared = reg.prepare(part) if params.method == "lcp-hypotheses" else None
         for i in range(seeds):  # global registration is a random search: more than one draw, the views decide
-            if params.method == "lcp-hypotheses":  # its many hypotheses judged by the views before any ICP
-                src, hyps = reg.hypotheses(part, params.seed + i, HYPOTHESES_JUDGED)
+            if prepared is not None:  # its many hypotheses judged by the views before any ICP
+                src, hyps = prepared.src, reg.hypotheses(prepared, params.seed + i, HYPOTHESES_JUDGED)
                 hyps.sort(key=lambda T: -key_of(T))
                 for T in hyps[:HYPOTHESES_FITTED]:
                     if (k, T.tobytes()) not in turned:

@@ -104,6 +104,16 @@ def icp(cloud: o3d.geometry.PointCloud, model: o3d.geometry.PointCloud, T_init: 
     return np.asarray(T)
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """A cloud (world) with what lcp-hypotheses needs of it: normals, voxel grid, FPFH."""
+
+    points: np.ndarray
+    src: o3d.geometry.PointCloud
+    down: o3d.geometry.PointCloud
+    fpfh: Any
+
+
 class Registration:
     """One object's model, ready to be registered to clouds with any method."""
 
@@ -143,13 +153,18 @@ class Registration:
         lcp, rmse = self.score(cloud_world, T)
         return Fit(invert(T), lcp, rmse, len(inits), tuple(invert(T) for T in coarse))
 
-    def hypotheses(self, cloud_world: np.ndarray, seed: int, keep: int) -> tuple[o3d.geometry.PointCloud, list[np.ndarray]]:
-        """lcp-hypotheses' candidates before ICP (T_model_world), the best `keep` by LCP of a
-        subsample, with the cloud (normals estimated) that `polish` fits them to."""
-        o3d.utility.random.seed(seed)
+    def prepare(self, cloud_world: np.ndarray) -> Prepared:
+        """A cloud ready for `hypotheses`: normals, and its voxel grid's FPFH features (the same
+        for every draw)."""
         src = to_pcd(cloud_world)
         src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.voxel_m, max_nn=30))
-        return src, self._hypotheses(src, cloud_world, seed, keep=keep)
+        return Prepared(cloud_world, src, *preprocess(src, self.voxel_m))
+
+    def hypotheses(self, prepared: Prepared, seed: int, keep: int) -> list[np.ndarray]:
+        """lcp-hypotheses' candidates before ICP (T_model_world), the best `keep` by LCP of a
+        subsample; `polish` fits them to `prepared.src`."""
+        o3d.utility.random.seed(seed)
+        return self._hypotheses(prepared.src, prepared.points, seed, keep=keep, features=(prepared.down, prepared.fpfh))
 
     def polish(self, src: o3d.geometry.PointCloud, cloud_world: np.ndarray, T_model_world: np.ndarray) -> np.ndarray:
         """One candidate through the coarse ICP stages and `settle`: T_model_world. A cloud of
@@ -186,11 +201,13 @@ class Registration:
                 reg.RANSACConvergenceCriteria(100000, 0.999))
         return np.asarray(res.transformation)
 
-    def _hypotheses(self, src: o3d.geometry.PointCloud, cloud: np.ndarray, seed: int, n: int = 3000, keep: int = 6) -> list[np.ndarray]:
+    def _hypotheses(self, src: o3d.geometry.PointCloud, cloud: np.ndarray, seed: int, n: int = 3000, keep: int = 6,
+                    features: tuple[o3d.geometry.PointCloud, Any] | None = None) -> list[np.ndarray]:
         """Many rigid hypotheses from triplets of FPFH correspondences (plus the PCA ones),
-        ranked by the LCP fraction of a subsample; the best few go on to ICP."""
+        ranked by the LCP fraction of a subsample; the best few go on to ICP. `features`: the
+        source's (voxel grid, FPFH), when already computed."""
         rng = np.random.default_rng(seed)
-        down, fpfh = preprocess(src, self.voxel_m)
+        down, fpfh = features or preprocess(src, self.voxel_m)
         a = np.asarray(down.points)
         b = np.asarray(self.model_down.points)
         fa, fb = np.asarray(fpfh.data).T, np.asarray(self.model_fpfh.data).T
