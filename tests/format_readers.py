@@ -72,7 +72,6 @@ def projected_box(vertices_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray, K: n
     return np.array([lo[0], lo[1], hi[0] - lo[0], hi[1] - lo[1]])
 
 
-
 def _scalar(text: str) -> Any:
     text = text.split(" #", 1)[0].strip()
     if text.startswith(('"', "'")):

@@ -415,9 +415,10 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
                 src, hyps = prepared.src, reg.hypotheses(prepared, params.seed + i, HYPOTHESES_JUDGED)
                 hyps.sort(key=lambda T: -key_of(T))
                 for T in hyps[:HYPOTHESES_FITTED]:
-                    if (k, T.tobytes()) not in turned:
-                        turned[k, T.tobytes()] = candidates(part, invert(reg.polish(src, part, T)))
-                    cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(turned[k, T.tobytes()])]
+                    h = (k, T.tobytes())
+                    if h not in turned:
+                        turned[h] = candidates(part, invert(reg.polish(src, part, T)))
+                    cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(turned[h])]
             else:
                 fit = reg.run(part, params.method, params.seed + i, free_space)
                 for T0 in [fit.T_world_obj, *(invert(reg.settle(part, invert(T))) for T in fit.coarse)]:
@@ -427,7 +428,7 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     # (supported, key, -order): a pose that no cloud part lies on (its LCP below the verdict's
     # minimum) loses to any that one does, whatever the views' key says; over the chenille pack's
     # sensor holes a pose in empty space can out-score it
-    best: tuple[tuple[bool, float, int], np.ndarray, int, int] | None = None
+    best: tuple[tuple[bool, float, int], np.ndarray, int, list[float]] | None = None
     done: list[tuple[int, np.ndarray]] = []
     for key0, order, T0, k in cands[:keep]:
         if any(j == k and np.array_equal(T0, P) for j, P in done):  # the same start ends the same, and loses the tie
@@ -438,14 +439,15 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
         key = judge.key(T)
         if key < key0:  # the scene near a pose holds its neighbours too: a fit that the views like less is not kept
             T, key = T0, key0
-        supported = max(reg.score(p, invert(T))[0] for p in usable) >= params.min_lcp_refined
+        lcps = [reg.score(p, invert(T))[0] for p in usable]
+        supported = max(lcps) >= params.min_lcp_refined
         if best is None or (supported, key, -order) > best[0]:
-            best = ((supported, key, -order), T, len(seg), k)
+            best = ((supported, key, -order), T, len(seg), lcps)
     assert best is not None
-    _, T, n_seg, k = best
+    _, T, n_seg, lcps = best
     # the cloud part the pose explains best (it may have slid off the part it came from), and the
     # pose settled on it where the views like that as well
-    k = max(range(len(usable)), key=lambda j: (reg.score(usable[j], invert(T))[0], -j))
+    k = max(range(len(usable)), key=lambda j: (lcps[j], -j))
     T_settled = invert(reg.settle(usable[k], invert(T)))
     if judge.key(T_settled) >= best[0][1] - SETTLE_SLACK:
         T = T_settled
