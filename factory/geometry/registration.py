@@ -34,7 +34,7 @@ class RegisterParams:
     # the observed one nearly everywhere, and its box agree with the box used (min_box_agreement)
     min_surface_agreement_one_view: float = 0.8
     min_box_inside: float = 0.5  # mean share of each projected visible box inside the box used
-    min_segment_inside: float = 0.75  # share of the object's cloud inside the posed model's extent (2 cm margin)
+    min_segment_inside: float = 0.765  # share of the object's cloud that no views carve away inside the posed model's extent (1 cm margin)
     clusters: int = 3  # with refine: the cloud's largest clusters each registered, the best kept
     core: float = 0.6  # with refine: the cloud of the boxes' central parts (this share of width and height) registered too
     visible_tol_m: float = 0.02  # z-buffer test tolerance
@@ -251,6 +251,22 @@ def plane_frame(normal: np.ndarray, offset: float, towards: np.ndarray) -> np.nd
     x = np.cross(normal, [1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.cross(normal, [0.0, 1.0, 0.0])
     x /= np.linalg.norm(x)
     return make_transform(np.stack([x, np.cross(normal, x), normal], axis=1), -offset * normal)
+
+
+def seen_through(points_world: np.ndarray, views: list[ViewGeometry], tol_m: float) -> np.ndarray:
+    """Per observed point, whether the views carve it away: at least two of them saw through it
+    (observed depth more than `tol_m` behind it), and more than saw it (within `tol_m`). A real
+    surface is seen by most of the views it faces; a stray run of points that one view returned
+    off the object's side (the APC tissue box's cloud has 17 cm of them) lies in space the other
+    views looked through."""
+    seen = np.zeros(len(points_world), np.int64)
+    through = np.zeros(len(points_world), np.int64)
+    for g in views:
+        p, _, ok, obs = observed_depth(points_world, g)
+        ok &= obs > 0
+        seen += ok & (np.abs(obs - p[:, 2]) <= tol_m)
+        through += ok & (obs > p[:, 2] + tol_m)
+    return (through >= 2) & (through > seen)
 
 
 def free_space_violation(points_world: np.ndarray, views: list[ViewGeometry], tol_m: float) -> float:

@@ -50,3 +50,12 @@ def test_the_search_finds_the_chenille_packs_pose_from_boxes_at_iou_0_9(capture)
     # that floats over the pack's sensor holes, on no cloud part, cannot win on the views' key
     s = label_level(capture, 0.9, 2)
     assert s["right"] == 45 and s["wrong"] == 0, s
+
+
+def test_one_views_stray_points_do_not_refuse_the_tissue_box_at_iou_0_7(capture) -> None:  # type: ignore[no-untyped-def]
+    # at IoU 0.7, seed 1, the tissue box's pose is right, but a quarter of its cloud was a 17 cm
+    # run of points off its side that one view returned and six others looked through: counted,
+    # only 74% of the cloud lay inside the model's extent, and the box was refused (30 of 45)
+    s = label_level(capture, 0.7, 1)
+    assert "kleenex_tissue_box" in s["accepted"], s["rejected"]
+    assert s["right"] == 45 and s["wrong"] == 0, s

@@ -74,11 +74,15 @@ def test_ground_truth_boxes_give_accepted_poses_whose_projections_match_the_segm
     assert out.objects[0].cloud_xyz and len(out.objects[0].cloud_xyz) == 12 * out.objects[0].cloud_points
 
 
-@pytest.mark.parametrize("seed", range(5))  # before the segment check, seeds 0-3 accepted it (lcp ~0.6)
-def test_a_wrong_model_is_rejected_and_labels_nothing(apc, seed: int) -> None:  # type: ignore[no-untyped-def]
+# before the segment check, seeds 0-3 accepted it from exact boxes (lcp ~0.6); from boxes at IoU
+# 0.6, seed 1, the share inside its extent comes closest to the check (0.748 against 0.765)
+@pytest.mark.parametrize(("iou", "seed"), [(1.0, 0), (1.0, 1), (0.8, 1), (0.6, 1)])
+def test_a_wrong_model_is_rejected_and_labels_nothing(apc, iou: float, seed: int) -> None:  # type: ignore[no-untyped-def]
+    from factory.geometry.perturb import perturb_boxes
     from factory.handlers.capture import Models
 
     cfg, views, params, models, background, boxes = apc
+    boxes = perturb_boxes(boxes, iou, seed, (views[0].labels.width, views[0].labels.height))
     wrong = Models.__new__(Models)  # the tissue box's cloud against the flat book's model
     wrong.models = {"kleenex_tissue_box": models.models["laugh_out_loud_joke_book"]}
     wrong.reg = {"kleenex_tissue_box": models.reg["laugh_out_loud_joke_book"]}

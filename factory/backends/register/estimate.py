@@ -15,7 +15,7 @@ from factory.backends.register.cloud import CloudStats, Environment, exclusive, 
 from factory.backends.register.methods import Registration
 from factory.backends.register.projection import Caster, Projection, project
 from factory.geometry.labels import box_iou
-from factory.geometry.registration import Box, RegisterParams, ViewGeometry, extent_share, free_space_violation
+from factory.geometry.registration import Box, RegisterParams, ViewGeometry, extent_share, free_space_violation, seen_through
 from factory.geometry.transforms import invert
 from schemas import physim_pb2 as pbm
 
@@ -313,7 +313,7 @@ SEARCH_KEEP = 6  # candidate poses (all parts, draws and half-turns) fitted agai
 # 8 objects posed against 6 with the multi-view numbers; docs/results/labelling.md)
 ONE_VIEW_SEEDS = 6
 ONE_VIEW_KEEP = 10
-SEGMENT_MARGIN_M = 0.02  # the object's cloud may lie this far outside the posed model's extent (noise, parts the mesh lacks)
+SEGMENT_MARGIN_M = 0.01  # the object's cloud may lie this far outside the posed model's extent (noise, parts the mesh lacks)
 
 
 def _half_turns(centre: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
@@ -486,7 +486,10 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
         T, res.segment_points, projections, res.cloud = _refined_search(reg, views, boxes, parts, params, env or Environment(),
                                                                          projected, free_space)
         res.lcp, res.rmse_m = reg.score(res.cloud, invert(T))
-        res.segment_inside = extent_share(res.cloud, reg.model.points, T, SEGMENT_MARGIN_M)
+        # judged on the points no views carve away: another view's stray points off the object's
+        # side would count against the right model
+        kept = res.cloud[~seen_through(res.cloud, geo, params.visible_tol_m)]
+        res.segment_inside = extent_share(kept, reg.model.points, T, SEGMENT_MARGIN_M)
     else:  # one view: the pose of the box's cloud, judged with the box as it is
         fit = reg.run(res.cloud, params.method, params.seed, free_space)
         T, res.lcp, res.rmse_m = fit.T_world_obj, fit.lcp, fit.rmse_m
