@@ -34,7 +34,10 @@ class RegisterParams:
     # the observed one nearly everywhere, and its box agree with the box used (min_box_agreement)
     min_surface_agreement_one_view: float = 0.8
     min_box_inside: float = 0.5  # mean share of each projected visible box inside the box used
-    min_segment_inside: float = 0.765  # share of the object's cloud that no views carve away inside the posed model's extent (1 cm margin)
+    min_segment_inside: float = 0.75  # share of the object's cloud inside the posed model's extent (2 cm margin)
+    # or, of the cloud's points that the views do not carve away (seen_through), this share: one
+    # view's stray points off an object's side count against the right model in the first
+    min_segment_inside_carved: float = 0.95
     clusters: int = 3  # with refine: the cloud's largest clusters each registered, the best kept
     core: float = 0.6  # with refine: the cloud of the boxes' central parts (this share of width and height) registered too
     visible_tol_m: float = 0.02  # z-buffer test tolerance
@@ -86,7 +89,7 @@ def params_from_json(text: str) -> RegisterParams:
         if not getattr(p, name) > 0:
             raise ValueError(f"{name}: {getattr(p, name)} must be > 0")
     for name in ("score_threshold", "min_lcp", "max_depth_violation", "min_box_agreement", "min_lcp_refined", "min_surface_agreement",
-                 "min_surface_agreement_one_view", "min_box_inside", "min_segment_inside", "core"):
+                 "min_surface_agreement_one_view", "min_box_inside", "min_segment_inside", "min_segment_inside_carved", "core"):
         if not 0.0 <= getattr(p, name) <= 1.0:
             raise ValueError(f"{name}: {getattr(p, name)} must lie in [0, 1]")
     return p

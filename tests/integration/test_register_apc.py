@@ -74,8 +74,8 @@ def test_ground_truth_boxes_give_accepted_poses_whose_projections_match_the_segm
     assert out.objects[0].cloud_xyz and len(out.objects[0].cloud_xyz) == 12 * out.objects[0].cloud_points
 
 
-# before the segment check, seeds 0-3 accepted it from exact boxes (lcp ~0.6); from boxes at IoU
-# 0.6, seed 1, the share inside its extent comes closest to the check (0.748 against 0.765)
+# before the segment check, seeds 0-3 accepted it from exact boxes (lcp ~0.6); of the points the
+# views do not carve away, 80-93% lie inside its extent, highest from boxes at IoU 0.6 or exact
 @pytest.mark.parametrize(("iou", "seed"), [(1.0, 0), (1.0, 1), (0.8, 1), (0.6, 1)])
 def test_a_wrong_model_is_rejected_and_labels_nothing(apc, iou: float, seed: int) -> None:  # type: ignore[no-untyped-def]
     from factory.geometry.perturb import perturb_boxes
@@ -94,6 +94,7 @@ def test_a_wrong_model_is_rejected_and_labels_nothing(apc, iou: float, seed: int
     (r,) = results
     assert not r.accepted and r.reason != "accepted"
     assert r.segment_inside < params.min_segment_inside, r.reason  # the box's top and sides lie outside the flat book
+    assert r.segment_inside_carved < params.min_segment_inside_carved, r.reason
     assert all(not v.labels.objects for v in out.views)
 
 
@@ -109,7 +110,7 @@ def test_an_empty_cloud_is_rejected_without_a_pose(apc) -> None:  # type: ignore
 
 def test_register_params_are_validated_with_the_field_named() -> None:
     assert params_from_json('{"method": "fgr-icp"}').method == "fgr-icp"
-    for bad, field in (('{"method": "icp"}', "method"), ('{"voxel_m": 0}', "voxel_m"), ('{"min_lcp": 2}', "min_lcp"), ('{"min_segment_inside": 2}', "min_segment_inside"),
+    for bad, field in (('{"method": "icp"}', "method"), ('{"voxel_m": 0}', "voxel_m"), ('{"min_lcp": 2}', "min_lcp"), ('{"min_segment_inside": 2}', "min_segment_inside"), ('{"min_segment_inside_carved": -1}', "min_segment_inside_carved"),
                        ('{"crop": "x"}', "crop"), ('{"voxl_m": 1}', "voxl_m"), ('{"background_T_world": [1, 2]}', "background_T_world")):
         with pytest.raises(ValueError, match=field):
             params_from_json(bad)

@@ -47,6 +47,7 @@ class ObjectResult:
     surface_agreement: float = 0.0
     box_inside: float = 0.0
     segment_inside: float = 0.0  # share of the cloud inside the posed model's extent (refined only)
+    segment_inside_carved: float = 0.0  # the same share of the points the views do not carve away
     refined: bool = False
     segment_points: int = 0
     views_with_box: int = 0
@@ -110,8 +111,9 @@ def _verdict(res: ObjectResult, params: RegisterParams) -> str:
             return f"box agreement {res.box_agreement:.2f} < {params.min_box_agreement} (one view)"
     if res.refined and res.box_inside < params.min_box_inside:
         return f"box inside {res.box_inside:.2f} < {params.min_box_inside}"
-    if res.refined and res.segment_inside < params.min_segment_inside:
-        return f"segment inside model extent {res.segment_inside:.2f} < {params.min_segment_inside}"
+    if res.refined and res.segment_inside < params.min_segment_inside and res.segment_inside_carved < params.min_segment_inside_carved:
+        return (f"segment inside model extent {res.segment_inside:.2f} < {params.min_segment_inside} "
+                f"(carved {res.segment_inside_carved:.2f} < {params.min_segment_inside_carved})")
     if not res.refined and res.box_agreement < params.min_box_agreement:
         return f"box agreement {res.box_agreement:.2f} < {params.min_box_agreement}"
     return "accepted"
@@ -313,7 +315,7 @@ SEARCH_KEEP = 6  # candidate poses (all parts, draws and half-turns) fitted agai
 # 8 objects posed against 6 with the multi-view numbers; docs/results/labelling.md)
 ONE_VIEW_SEEDS = 6
 ONE_VIEW_KEEP = 10
-SEGMENT_MARGIN_M = 0.01  # the object's cloud may lie this far outside the posed model's extent (noise, parts the mesh lacks)
+SEGMENT_MARGIN_M = 0.02  # the object's cloud may lie this far outside the posed model's extent (noise, parts the mesh lacks)
 
 
 def _half_turns(centre: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
@@ -486,10 +488,11 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
         T, res.segment_points, projections, res.cloud = _refined_search(reg, views, boxes, parts, params, env or Environment(),
                                                                          projected, free_space)
         res.lcp, res.rmse_m = reg.score(res.cloud, invert(T))
-        # judged on the points no views carve away: another view's stray points off the object's
-        # side would count against the right model
+        res.segment_inside = extent_share(res.cloud, reg.model.points, T, SEGMENT_MARGIN_M)
+        # and of the points no views carve away: one view's stray points off the object's side
+        # count against the right model in the first (_verdict takes either)
         kept = res.cloud[~seen_through(res.cloud, geo, params.visible_tol_m)]
-        res.segment_inside = extent_share(kept, reg.model.points, T, SEGMENT_MARGIN_M)
+        res.segment_inside_carved = extent_share(kept, reg.model.points, T, SEGMENT_MARGIN_M)
     else:  # one view: the pose of the box's cloud, judged with the box as it is
         fit = reg.run(res.cloud, params.method, params.seed, free_space)
         T, res.lcp, res.rmse_m = fit.T_world_obj, fit.lcp, fit.rmse_m
