@@ -4,7 +4,7 @@ where the whole silhouette is in view and the renderer's own mask counts it."""
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -50,39 +50,3 @@ def test_the_truncation_of_a_rendered_object_is_the_share_a_wider_image_shows_ou
     assert a.amodal_box is not None and a.amodal_box[2] == W  # clipped, as every consumer uses it
     assert a.amodal_box_unclipped is not None and b.amodal_box is not None
     np.testing.assert_allclose(np.add(a.amodal_box_unclipped, (W, 0, W, 0)), b.amodal_box, atol=1e-6)
-
-
-def test_an_empty_frame_where_the_model_lies_in_view_is_rendered_again(renderer, monkeypatch, caplog) -> None:  # type: ignore[no-untyped-def]
-    # under load, Mesa's EGL has returned a frame that hit nothing (this module's wide view of
-    # the duck): its labels would say the duck is hidden. The renderer draws such a view again.
-    import factory.backends.render.renderer as rmod
-
-    cfg = parse_config(table_config(objects=[{"builtin": "duck"}], scene={"objects": [1, 1]},
-                                    camera={"fx": F, "fy": F, "cx": (W - 1) / 2, "cy": (H - 1) / 2, "width": W, "height": H,
-                                            "near": 0.05, "far": 3.0}))
-    spec = cfg.objects[0]
-    obj = PlacedObject(1, spec.name, spec.class_name, cfg.class_id(spec.class_name), make_transform(np.eye(3), np.zeros(3)))
-    T_world_cam = make_transform(DOWN, np.array([0.0, 0.0, 0.5]))
-    (good,) = renderer.render_scene(cfg, 0, (obj,), camera_poses=[T_world_cam], with_surface=False)
-    real, calls = rmod.pb.getCameraImage, []
-
-    def first_empty(w, h, *args, **kw):  # type: ignore[no-untyped-def]
-        calls.append(w)
-        if len(calls) == 1:
-            return w, h, np.zeros(w * h * 4, np.uint8), np.ones(w * h), np.full(w * h, -1, np.int32)
-        return real(w, h, *args, **kw)
-
-    monkeypatch.setattr(rmod.pb, "getCameraImage", first_empty)
-    (again,) = renderer.render_scene(cfg, 0, (obj,), camera_poses=[T_world_cam], with_surface=False)
-    assert len(calls) == 2 and "empty frame" in caplog.text
-    assert good.labels[0].px_count_visib > 300
-    (a,), (b,) = again.labels, good.labels
-    for f in fields(a):
-        assert np.array_equal(getattr(a, f.name), getattr(b, f.name)), f.name
-    np.testing.assert_array_equal(again.mask, good.mask)
-    np.testing.assert_array_equal(again.rgb, good.rgb)
-
-    calls.clear()
-    far = make_transform(DOWN, np.array([2.0, 0.0, 0.5]))  # the duck out of view: an empty frame is right, drawn once
-    (out,) = renderer.render_scene(cfg, 0, (obj,), camera_poses=[far], with_surface=False)
-    assert len(calls) == 1 and not out.mask.any()

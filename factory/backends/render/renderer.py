@@ -16,7 +16,7 @@ import pybullet as pb
 from factory.backends.native import quiet_native, quiet_native_stdout
 from factory.backends.physics.bodies import create_object, create_surface, set_object_pose
 from factory.geometry.camera import gl_projection, gl_view, linearize_depth, to_gl_list
-from factory.geometry.labels import ObjectViewLabel, label_object
+from factory.geometry.labels import label_object
 from factory.geometry.noise import jitter_color, noisy_depth
 from factory.geometry.sampling import STAGE_RENDER, STAGE_TEXTURE_POOL, STAGE_TEXTURES, Light, rng_for, sample_light
 from factory.geometry.surface import SurfaceSpec, surface_boxes
@@ -27,21 +27,6 @@ from factory.scene.spec import SceneConfig
 from factory.scene.state import PlacedObject, ViewRender
 
 log = logging.getLogger(__name__)
-EMPTY_FRAME_TRIES = 3  # renders of a view that came back empty while models lie in it
-
-
-def empty_frame(seg: np.ndarray, labels: list[ObjectViewLabel]) -> bool:
-    """Whether a frame hit nothing (no body anywhere in the segmentation) although a labelled
-    model's silhouette covers at least 100 px of the image: under load, Mesa's EGL has returned
-    such a frame (a 600 x 150 view of one duck), and a label from it would say the object is
-    hidden. A model beyond the far plane reads so too, and keeps its empty frame after the tries."""
-    if (seg >= 0).any():
-        return False
-    for lab in labels:
-        b = lab.amodal_box
-        if b is not None and (b[2] - b[0]) * (b[3] - b[1]) >= 100 and lab.truncation < 0.99:
-            return True
-    return False
 
 
 
@@ -228,29 +213,15 @@ class Renderer:
             rng = rng_for(cfg.seed, STAGE_RENDER, scene_index, v)
             light = lights[v] if lights is not None else sample_light(rng, cfg.lighting)
             color = np.clip(np.array(light.color) * light.intensity, 0, None)
-            for attempt in range(EMPTY_FRAME_TRIES):
-                _, _, rgba, zbuf, seg = pb.getCameraImage(
-                    intr.width, intr.height, to_gl_list(gl_view(T_world_cam)), proj,
-                    lightDirection=list(light.direction), lightColor=color.tolist(), lightDistance=3.0,
-                    lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse, lightSpecularCoeff=light.specular,
-                    shadow=int(cfg.render.shadows), renderer=self._renderer_flag, physicsClientId=c,
-                )
-                seg = np.asarray(seg, np.int64).reshape(intr.height, intr.width)
-                labels = [label_object(
-                    instance_id=obj.instance_id, class_name=obj.class_name, class_id=obj.class_id,
-                    vertices=asset.vertices, faces=asset.faces, T_world_obj=obj.T_world_obj,
-                    T_world_cam=T_world_cam, K=intr.K, width=intr.width, height=intr.height, near=intr.near,
-                    seg=seg, body=body, min_visible_fraction=cfg.scene.min_visible_fraction,
-                    min_visible_px=cfg.scene.min_visible_px,
-                    raster_mesh=label_raster_mesh(asset, cfg.render.label_mesh_tolerance_mm),
-                    extremes=extreme_vertices(asset),
-                ) for obj, asset, body in bodies if obj.class_id != 0]  # a distractor: rendered, never labelled
-                if not empty_frame(seg, labels):
-                    break
-                log.warning("the %s renderer returned an empty frame for view %d of scene %d, where the models lie in "
-                            "view (try %d of %d)", self.backend, v, scene_index, attempt + 1, EMPTY_FRAME_TRIES)
+            _, _, rgba, zbuf, seg = pb.getCameraImage(
+                intr.width, intr.height, to_gl_list(gl_view(T_world_cam)), proj,
+                lightDirection=list(light.direction), lightColor=color.tolist(), lightDistance=3.0,
+                lightAmbientCoeff=light.ambient, lightDiffuseCoeff=light.diffuse, lightSpecularCoeff=light.specular,
+                shadow=int(cfg.render.shadows), renderer=self._renderer_flag, physicsClientId=c,
+            )
             rgb = cv2.cvtColor(np.asarray(rgba, np.uint8).reshape(intr.height, intr.width, 4), cv2.COLOR_RGBA2RGB)
             depth_m = linearize_depth(np.asarray(zbuf, np.float64).reshape(intr.height, intr.width), intr.near, intr.far)
+            seg = np.asarray(seg, np.int64).reshape(intr.height, intr.width)
             depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
             if cfg.render.textures and with_surface:  # nothing hit: a textured far background
                 trng = rng_for(cfg.seed, STAGE_TEXTURES, scene_index, v)
@@ -258,9 +229,20 @@ class Renderer:
                 empty = seg < 0
                 rgb[empty] = background_fill(trng, tex_rgb, intr.height, intr.width)[empty]
             mask = np.zeros((intr.height, intr.width), np.uint16)
-            for obj, _, body in bodies:
-                if obj.class_id != 0:
-                    mask[seg == body] = obj.instance_id
+            labels = []
+            for obj, asset, body in bodies:
+                if obj.class_id == 0:
+                    continue  # a distractor: rendered, never labelled
+                mask[seg == body] = obj.instance_id
+                labels.append(label_object(
+                    instance_id=obj.instance_id, class_name=obj.class_name, class_id=obj.class_id,
+                    vertices=asset.vertices, faces=asset.faces, T_world_obj=obj.T_world_obj,
+                    T_world_cam=T_world_cam, K=intr.K, width=intr.width, height=intr.height, near=intr.near,
+                    seg=seg, body=body, min_visible_fraction=cfg.scene.min_visible_fraction,
+                    min_visible_px=cfg.scene.min_visible_px,
+                    raster_mesh=label_raster_mesh(asset, cfg.render.label_mesh_tolerance_mm),
+                    extremes=extreme_vertices(asset),
+                ))
             if cfg.render.depth_noise:
                 depth_mm = noisy_depth(depth_mm, rng)
             if cfg.render.color_jitter:
