@@ -19,8 +19,14 @@ CYCLES = "cycles"
 
 def renderer_for(ctx: dict[str, Any], backend: str) -> Renderer:
     """One renderer per worker process and backend (the EGL plugin is slow to load); the
-    cycles backend's labels come from the `auto` one."""
+    cycles backend's labels come from the `auto` one. `egl` and `auto` share one renderer
+    where EGL loaded: a second EGL renderer in the process leaves the first one's frames
+    without its own bodies (a test module's renderer drew another client's scene)."""
     backend = "auto" if backend == CYCLES else backend
+    if backend in ("auto", "egl"):
+        for r in (ctx.get("renderer:egl"), ctx.get("renderer:auto")):
+            if r is not None and r.backend == "egl":
+                return r
     key = f"renderer:{backend}"
     if key not in ctx:
         ctx[key] = Renderer(backend)

@@ -14,7 +14,6 @@ from conftest import ROOT
 from factory.backends.blender import BlenderProcess
 from factory.backends.physics.settle import settle
 from factory.backends.render.cycles import render_cycles
-from factory.backends.render.renderer import Renderer
 from factory.geometry.camera import Intrinsics
 from factory.scene.cameras import scene_camera_poses
 from factory.scene.load import load_config
@@ -34,8 +33,9 @@ def tiny(cfg: SceneConfig, width: int = 96, samples: int = 4, **render: object) 
 
 
 @pytest.fixture(scope="module")
-def renderers():  # type: ignore[no-untyped-def]
-    with Renderer("auto") as renderer, BlenderProcess() as blender:
+def renderers(renderer):  # type: ignore[no-untyped-def]
+    # the session's renderer: a second EGL renderer in this process would spoil its frames
+    with BlenderProcess() as blender:
         yield renderer, blender
 
 

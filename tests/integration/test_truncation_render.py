@@ -50,3 +50,17 @@ def test_the_truncation_of_a_rendered_object_is_the_share_a_wider_image_shows_ou
     assert a.amodal_box is not None and a.amodal_box[2] == W  # clipped, as every consumer uses it
     assert a.amodal_box_unclipped is not None and b.amodal_box is not None
     np.testing.assert_allclose(np.add(a.amodal_box_unclipped, (W, 0, W, 0)), b.amodal_box, atol=1e-6)
+
+
+def test_a_worker_keeps_one_egl_renderer_for_its_egl_auto_and_cycles_jobs(renderer) -> None:  # type: ignore[no-untyped-def]
+    # a second EGL renderer in one process leaves the first one's frames without its bodies:
+    # after another module's renderer came and went, this module's duck rendered as 0 pixels
+    from factory.handlers.render import renderer_for
+
+    if renderer.backend != "egl":
+        pytest.skip("the EGL plugin did not load here: nothing to share")
+    for held in ("renderer:auto", "renderer:egl"):
+        ctx = {held: renderer}
+        assert renderer_for(ctx, "egl") is renderer and renderer_for(ctx, "auto") is renderer
+        assert renderer_for(ctx, "cycles") is renderer  # its labels come from the EGL renderer
+        assert list(ctx) == [held]
