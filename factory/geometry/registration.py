@@ -256,12 +256,10 @@ def plane_frame(normal: np.ndarray, offset: float, towards: np.ndarray) -> np.nd
     return make_transform(np.stack([x, np.cross(normal, x), normal], axis=1), -offset * normal)
 
 
-def seen_through(points_world: np.ndarray, views: list[ViewGeometry], tol_m: float) -> np.ndarray:
-    """Per observed point, whether the views carve it away: at least two of them saw through it
-    (observed depth more than `tol_m` behind it), and more than saw it (within `tol_m`). A real
-    surface is seen by most of the views it faces; a stray run of points that one view returned
-    off the object's side (the APC tissue box's cloud has 17 cm of them) lies in space the other
-    views looked through."""
+def depth_votes(points_world: np.ndarray, views: list[ViewGeometry], tol_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, the views that saw it (observed depth within `tol_m` of it) and the views that
+    saw through it (observed depth more than `tol_m` behind it); views without depth there, or
+    where something lies in front of it, vote neither way."""
     seen = np.zeros(len(points_world), np.int64)
     through = np.zeros(len(points_world), np.int64)
     for g in views:
@@ -269,14 +267,19 @@ def seen_through(points_world: np.ndarray, views: list[ViewGeometry], tol_m: flo
         ok &= obs > 0
         seen += ok & (np.abs(obs - p[:, 2]) <= tol_m)
         through += ok & (obs > p[:, 2] + tol_m)
+    return seen, through
+
+
+def seen_through(points_world: np.ndarray, views: list[ViewGeometry], tol_m: float) -> np.ndarray:
+    """Per observed point, whether the views carve it away: at least two of them saw through it,
+    and more than saw it (depth_votes). A real surface is seen by most of the views it faces; a
+    stray run of points that one view returned off the object's side (the APC tissue box's
+    cloud has 17 cm of them) lies in space the other views looked through."""
+    seen, through = depth_votes(points_world, views, tol_m)
     return (through >= 2) & (through > seen)
 
 
 def free_space_violation(points_world: np.ndarray, views: list[ViewGeometry], tol_m: float) -> float:
     """Share of (posed model) points that some view saw through: they project into its image
     where the observed depth lies more than `tol_m` behind them."""
-    seen_through = np.zeros(len(points_world), bool)
-    for g in views:
-        p, _, ok, obs = observed_depth(points_world, g)
-        seen_through |= ok & (obs > 0) & (obs > p[:, 2] + tol_m)
-    return float(seen_through.mean()) if len(points_world) else 0.0
+    return float((depth_votes(points_world, views, tol_m)[1] > 0).mean()) if len(points_world) else 0.0
