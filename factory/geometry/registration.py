@@ -38,6 +38,9 @@ class RegisterParams:
     # or, of the cloud's points that the views do not carve away (seen_through), this share: one
     # view's stray points off an object's side count against the right model in the first
     min_segment_inside_carved: float = 0.95
+    # share of the posed model beyond a bin's side or back walls by more than 2 cm (cloud.beyond_walls):
+    # an object cannot pass through them, though the walls hide it there from every view
+    max_wall_share: float = 0.05
     clusters: int = 3  # with refine: the cloud's largest clusters each registered, the best kept
     core: float = 0.6  # with refine: the cloud of the boxes' central parts (this share of width and height) registered too
     visible_tol_m: float = 0.02  # z-buffer test tolerance
@@ -89,7 +92,7 @@ def params_from_json(text: str) -> RegisterParams:
         if not getattr(p, name) > 0:
             raise ValueError(f"{name}: {getattr(p, name)} must be > 0")
     for name in ("score_threshold", "min_lcp", "max_depth_violation", "min_box_agreement", "min_lcp_refined", "min_surface_agreement",
-                 "min_surface_agreement_one_view", "min_box_inside", "min_segment_inside", "min_segment_inside_carved", "core"):
+                 "min_surface_agreement_one_view", "min_box_inside", "min_segment_inside", "min_segment_inside_carved", "max_wall_share", "core"):
         if not 0.0 <= getattr(p, name) <= 1.0:
             raise ValueError(f"{name}: {getattr(p, name)} must lie in [0, 1]")
     return p

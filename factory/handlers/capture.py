@@ -53,7 +53,8 @@ def environment(cfg: SceneConfig, views: list[View], params: RegisterParams, bac
         height = inner_height(s)
         return Environment(T_world_region=s.T, region_half_xy=(s.size[0] / 2, s.size[1] / 2),
                            region_height_m=height - 0.005 if np.isfinite(height) else 0.5, background_world=background,
-                           wall_inset_m=0.005 if s.kind != "table" else 0.0, open_front_m=0.03 if s.kind == "shelf_bin" else 0.0)
+                           wall_inset_m=0.005 if s.kind != "table" else 0.0, open_front_m=0.03 if s.kind == "shelf_bin" else 0.0,
+                           walls=s.kind != "table")
     return Environment(background_world=background)
 
 

@@ -1,6 +1,7 @@
 """The views' key of the registration search (ViewAgreement), a compiled loop over surface
 samples: equal to the whole-array arithmetic it replaced, written here from its definition, and
-right on a scene whose answer is known."""
+right on a scene whose answer is known; and the bin's walls, which no posed object may pass
+through (cloud.beyond_walls, the key's fourth term and the verdict's first check)."""
 
 from __future__ import annotations
 
@@ -10,16 +11,17 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from factory.backends.register.estimate import View, ViewAgreement
-from factory.geometry.registration import RegisterParams
-from factory.geometry.transforms import invert, look_at
+from factory.backends.register.cloud import WALL_MARGIN_M, Environment, beyond_walls
+from factory.backends.register.estimate import ObjectResult, View, ViewAgreement, _verdict
+from factory.geometry.registration import RegisterParams, params_from_json
+from factory.geometry.transforms import invert, look_at, make_transform, transform_points
 
 W, H = 160, 120
 K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
 
 
-def reference(judge: ViewAgreement, T_world_obj: np.ndarray) -> tuple[float, float, float]:
-    """Surface agreement, depth violation and box IoU by whole-array numpy."""
+def reference(judge: ViewAgreement, T_world_obj: np.ndarray) -> tuple[float, float, float, float]:
+    """Surface agreement, depth violation, box IoU and the share beyond the walls by whole-array numpy."""
     T = judge.T_cw @ T_world_obj
     Rt = T[:, :3, :3].transpose(0, 2, 1)
     p = judge.points[None] @ Rt + T[:, None, :3, 3]
@@ -50,7 +52,11 @@ def reference(judge: ViewAgreement, T_world_obj: np.ndarray) -> tuple[float, flo
         inter = max(0.0, min(x2, b[2]) - max(x1, b[0])) * max(0.0, min(y2, b[3]) - max(y1, b[1]))
         union = (x2 - x1) * (y2 - y1) + (b[2] - b[0]) * (b[3] - b[1]) - inter
         ious.append(inter / union if union > 0 else 0.0)
-    return (agree / seen if seen else 0.0), (viol / both if both else 1.0), (float(np.mean(ious)) if ious else 0.0)
+    walled = 0.0
+    if judge.walls.size:
+        q = transform_points(judge.T_region_world @ T_world_obj, judge.points)
+        walled = float(((np.abs(q[:, 0]) > judge.walls[0]) | (q[:, 1] > judge.walls[1])).mean())
+    return (agree / seen if seen else 0.0), (viol / both if both else 1.0), (float(np.mean(ious)) if ious else 0.0), walled
 
 
 def patch_scene() -> tuple[SimpleNamespace, dict[int, View], dict[int, list]]:
@@ -75,32 +81,72 @@ def patch_scene() -> tuple[SimpleNamespace, dict[int, View], dict[int, list]]:
     return model, views, boxes
 
 
-def test_the_compiled_key_equals_the_whole_array_arithmetic():
+def small_bin(half_xy: tuple[float, float] = (0.04, 0.05)) -> Environment:
+    """A bin around the patch (8 cm wide and 10 cm deep: the patch's corners reach through its
+    walls), its floor turned a little off the world's."""
+    T = make_transform(Rotation.from_rotvec([0.1, -0.05, 0.3]).as_matrix(), np.array([0.005, -0.01, -0.02]))
+    return Environment(T_world_region=T, region_half_xy=half_xy, walls=True)
+
+
+@pytest.mark.parametrize("env", [None, small_bin()], ids=["no walls", "walls"])
+def test_the_compiled_key_equals_the_whole_array_arithmetic(env):
     model, views, boxes = patch_scene()
-    judge = ViewAgreement(model, views, {0: boxes[0]}, RegisterParams())  # one view with a box, one without
+    judge = ViewAgreement(model, views, {0: boxes[0]}, RegisterParams(), env=env)  # one view with a box, one without
     rng = np.random.default_rng(3)
-    checked = 0
+    checked = crossing = 0
     for k in range(300):
         T = np.eye(4)
         T[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.5, 3)).as_matrix()
         T[:3, 3] = rng.normal(0, 0.02, 3) + [0, 0, rng.uniform(-0.05, 0.3)]
         got, want = judge(T), reference(judge, T)
         assert got == pytest.approx(want, abs=1e-12), (k, got, want)
+        if env is not None:  # the kernel's walls are cloud.beyond_walls'
+            assert got[3] == pytest.approx(beyond_walls(transform_points(T, judge.points), env).mean(), abs=1e-12)
         checked += want[0] > 0
+        crossing += 0 < want[3] < 1
     assert checked > 30  # poses that the views see, not only misses
+    assert (crossing > 30) == (env is not None)  # poses partly through the walls, where there are walls
 
 
 def test_the_key_reads_the_scene():
     model, views, boxes = patch_scene()
     judge = ViewAgreement(model, views, boxes, RegisterParams())
-    surface, violation, iou = judge(np.eye(4))  # where it is: on the observed surface, inside its boxes
-    assert surface > 0.99 and violation < 0.01 and iou > 0.9
+    surface, violation, iou, walled = judge(np.eye(4))  # where it is: on the observed surface, inside its boxes
+    assert surface > 0.99 and violation < 0.01 and iou > 0.9 and walled == 0.0
     front = np.eye(4)
     front[2, 3] = 0.05  # 5 cm toward the cameras: the sensors saw through where it would be
-    surface, violation, _ = judge(front)
+    surface, violation, _, _ = judge(front)
     assert surface < 0.01 and violation > 0.99
     behind = np.eye(4)
     behind[2, 3] = -0.05  # behind the observed patch: hidden, so neither seen nor seen through
-    surface, violation, _ = judge(behind)
+    surface, violation, _, _ = judge(behind)
     assert violation < 0.01 and surface == 0.0
     assert judge.key(np.eye(4)) > judge.key(front) + 1.5
+
+
+def test_the_walls_are_the_sides_and_the_back_not_the_open_front_or_the_floor():
+    env = Environment(T_world_region=make_transform(np.eye(3), np.array([1.0, 2.0, 0.5])), region_half_xy=(0.15, 0.21), walls=True)
+    m = WALL_MARGIN_M
+    local = np.array([[0.0, 0.0, 0.05],  # inside
+                      [0.15 + m / 2, 0.0, 0.05], [-0.15 - m / 2, 0.1, 0.05], [0.0, 0.21 + m / 2, 0.05],  # within the margin
+                      [0.15 + 2 * m, 0.0, 0.05], [-0.15 - 2 * m, 0.0, 0.05], [0.0, 0.21 + 2 * m, 0.05],  # through a side, the back
+                      [0.0, -0.21 - 0.2, 0.05],  # out of the open front
+                      [0.0, 0.0, -0.1], [0.0, 0.0, 0.6]])  # below the nominal floor, above the walls
+    got = beyond_walls(local + [1.0, 2.0, 0.5], env)
+    assert got.tolist() == [False, False, False, False, True, True, True, False, False, False]
+    assert not beyond_walls(local + [1.0, 2.0, 0.5], Environment(T_world_region=env.T_world_region, region_half_xy=(0.15, 0.21))).any()  # a table
+
+
+def test_a_pose_through_the_walls_loses_its_share_of_the_key_and_is_refused():
+    model, views, boxes = patch_scene()
+    env = small_bin((0.06, 0.07))  # the patch fits
+    plain, walled = ViewAgreement(model, views, boxes, RegisterParams()), ViewAgreement(model, views, boxes, RegisterParams(), env=env)
+    assert walled.key(np.eye(4)) == pytest.approx(plain.key(np.eye(4)))  # inside: the walls cost nothing
+    through = make_transform(np.eye(3), env.T_world_region[:3, :3] @ [0.1, 0.0, 0.0])  # slid 10 cm along the bin's width
+    share = walled(through)[3]
+    assert 0.2 < share < 0.8 and walled.key(through) == pytest.approx(plain.key(through) - share)
+    res = ObjectResult("patch", 1, False, "", wall_share=share, lcp=1.0, refined=True)
+    assert _verdict(res, RegisterParams()).startswith(f"beyond the bin's walls {share:.2f} > 0.05")
+    assert not _verdict(res, RegisterParams(max_wall_share=1.0)).startswith("beyond")
+    with pytest.raises(ValueError, match="max_wall_share: 1.5"):
+        params_from_json('{"max_wall_share": 1.5}')

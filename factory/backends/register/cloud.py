@@ -26,6 +26,7 @@ class Environment:
     wall_inset_m: float = 0.005  # points this close to the region's sides are walls
     open_front_m: float = 0.0  # a shelf bin opens towards -y: objects may stick out this far
     floor_clearance_m: float = 0.008  # points this close above the surface are the surface
+    walls: bool = False  # the region's sides and back are walls (a shelf bin, a tote): no object passes through them
     background_world: np.ndarray | None = None  # a scan of the empty surface (e.g. an APC bin)
     background_tol_m: float = 0.01
 
@@ -140,6 +141,21 @@ def in_region(points_world: np.ndarray, env: Environment) -> np.ndarray:
         hx, hy = env.region_half_xy
         keep &= (np.abs(p[:, 0]) < hx - env.wall_inset_m) & (p[:, 1] < hy - env.wall_inset_m) & (p[:, 1] > -hy - env.open_front_m)
     return keep
+
+
+WALL_MARGIN_M = 0.02  # a real bin's walls may stand this far out of the configured ones (the APC bin's: 1-2 cm)
+
+
+def beyond_walls(points_world: np.ndarray, env: Environment, margin_m: float = WALL_MARGIN_M) -> np.ndarray:
+    """Per point: beyond the region's side or back walls by more than `margin_m` (False for all
+    without walls). The open front is not a wall, and the floor is not judged: its height is
+    the configuration's nominal one, and the real APC bin's floor lies up to 4 cm below it."""
+    out = np.zeros(len(points_world), bool)
+    if not env.walls or env.T_world_region is None or env.region_half_xy is None or not len(points_world):
+        return out
+    p = transform_points(invert(env.T_world_region), points_world)
+    hx, hy = env.region_half_xy
+    return (np.abs(p[:, 0]) > hx + margin_m) | (p[:, 1] > hy + margin_m)
 
 
 def off_background(points_world: np.ndarray, env: Environment) -> np.ndarray:

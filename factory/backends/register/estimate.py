@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from factory.backends.register.cloud import CloudStats, Environment, exclusive, finish, fuse
+from factory.backends.register.cloud import WALL_MARGIN_M, CloudStats, Environment, beyond_walls, exclusive, finish, fuse
 from factory.backends.register.methods import Registration
 from factory.backends.register.projection import Caster, Projection, project
 from factory.geometry.labels import box_iou
@@ -48,6 +48,7 @@ class ObjectResult:
     box_inside: float = 0.0
     segment_inside: float = 0.0  # share of the cloud inside the posed model's extent (refined only)
     segment_inside_carved: float = 0.0  # the same share of the points the views do not carve away
+    wall_share: float = 0.0  # share of the posed model beyond the bin's walls (cloud.beyond_walls)
     refined: bool = False
     segment_points: int = 0
     views_with_box: int = 0
@@ -94,6 +95,8 @@ def _share_inside(a: Box, b: Box) -> float:
 
 
 def _verdict(res: ObjectResult, params: RegisterParams) -> str:
+    if res.wall_share > params.max_wall_share:
+        return f"beyond the bin's walls {res.wall_share:.2f} > {params.max_wall_share}"
     min_lcp = params.min_lcp_refined if res.refined else params.min_lcp
     if res.lcp < min_lcp:
         return f"lcp {res.lcp:.2f} < {min_lcp}"
@@ -218,10 +221,22 @@ def refine(reg: Registration, T_world_obj: np.ndarray, scene: np.ndarray, radii_
 
 @njit(cache=True, nogil=True)
 def _agreement(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: np.ndarray, depth: np.ndarray, has_box: np.ndarray,
-               boxes: np.ndarray, T_world_obj: np.ndarray, visible_tol: float, surface_tol: float) -> tuple[float, float, float]:
-    """ViewAgreement's three terms of one pose, sample by sample (compiled: the search judges
-    thousands of poses, and numpy's whole-array passes cost fifty times this loop)."""
+               boxes: np.ndarray, T_world_obj: np.ndarray, visible_tol: float, surface_tol: float,
+               T_region_world: np.ndarray, walls: np.ndarray) -> tuple[float, float, float, float]:
+    """ViewAgreement's four terms of one pose, sample by sample (compiled: the search judges
+    thousands of poses, and numpy's whole-array passes cost fifty times this loop). `walls`:
+    (half width + margin, half depth + margin), or empty without walls (cloud.beyond_walls'
+    arithmetic)."""
     V, H, W = depth.shape
+    beyond = 0
+    if walls.shape[0] == 2:
+        M = T_region_world @ T_world_obj
+        for i in range(points.shape[0]):
+            a, b, c = points[i, 0], points[i, 1], points[i, 2]
+            x = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c + M[0, 3]
+            y = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c + M[1, 3]
+            if abs(x) > walls[0] or y > walls[1]:
+                beyond += 1
     both = viol = seen = agree = 0.0
     iou_sum, n_box = 0.0, 0
     for k in range(V):
@@ -269,7 +284,8 @@ def _agreement(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: np.
                 union = (x2 - x1) * (y2 - y1) + (bx2 - bx1) * (by2 - by1) - inter
                 if union > 0:
                     iou_sum += inter / union
-    return (agree / seen if seen else 0.0), (viol / both if both else 1.0), (iou_sum / n_box if n_box else 0.0)
+    return ((agree / seen if seen else 0.0), (viol / both if both else 1.0), (iou_sum / n_box if n_box else 0.0),
+            beyond / max(1, points.shape[0]))
 
 
 class ViewAgreement:
@@ -278,10 +294,13 @@ class ViewAgreement:
     by the image area it covers (cos / z^2), and compared with the observed depth there. Gives
     _score's surface agreement and depth violation, and the mean IoU of the visible samples' box
     with the box used: close enough to rank hundreds of poses, while the verdict on the one kept
-    is _score's."""
+    is _score's. With a walled environment (a bin) the key also loses the share of the samples
+    beyond its walls: the walls hide such a pose's wrong part from every view, so that the views
+    alone cannot tell it (on the real APC bin, the chenille pack turned end for end half through
+    the side wall out-scored its pose from loose boxes)."""
 
     def __init__(self, model: Any, views: dict[int, View], boxes: dict[int, list[Box]], params: RegisterParams,
-                 samples: int = 1000) -> None:
+                 samples: int = 1000, env: Environment | None = None) -> None:
         step = max(1, len(model.points) // samples)
         self.points = np.ascontiguousarray(model.points[::step], np.float64)
         self.normals = np.ascontiguousarray(model.normals[::step], np.float64)
@@ -293,14 +312,18 @@ class ViewAgreement:
         self.has_box = np.array([b is not None for b in first])
         self.boxes = np.array([b if b is not None else (0.0, 0.0, 0.0, 0.0) for b in first], float)
         self.visible_tol, self.surface_tol = params.visible_tol_m, params.surface_tol_m
+        walled = env is not None and env.walls and env.T_world_region is not None and env.region_half_xy is not None
+        self.T_region_world = np.ascontiguousarray(invert(env.T_world_region) if walled else np.eye(4), np.float64)  # type: ignore[union-attr,arg-type]
+        self.walls = np.array([h + WALL_MARGIN_M for h in env.region_half_xy] if walled else [], np.float64)  # type: ignore[union-attr]
 
-    def __call__(self, T_world_obj: np.ndarray) -> tuple[float, float, float]:
+    def __call__(self, T_world_obj: np.ndarray) -> tuple[float, float, float, float]:
+        """(surface agreement, depth violation, box IoU, share beyond the walls)."""
         return _agreement(self.points, self.normals, self.T_cw, self.K, self.depth, self.has_box, self.boxes,
-                          np.ascontiguousarray(T_world_obj, np.float64), self.visible_tol, self.surface_tol)
+                          np.ascontiguousarray(T_world_obj, np.float64), self.visible_tol, self.surface_tol, self.T_region_world, self.walls)
 
     def key(self, T_world_obj: np.ndarray) -> float:
-        surface, violation, iou = self(T_world_obj)
-        return surface - violation + iou
+        surface, violation, iou, walled = self(T_world_obj)
+        return surface - violation + iou - walled
 
 
 REFINE_RADII_M = (0.02, 0.01)  # the segment around the posed model, nearer each round
@@ -379,7 +402,7 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     m = reg.model
     c = m.points.mean(axis=0)
     _, axes = np.linalg.eigh(np.cov((m.points - c).T))  # the model's principal axes
-    judge = ViewAgreement(m, views, boxes, params)
+    judge = ViewAgreement(m, views, boxes, params, env=env)
 
     def near(T: np.ndarray) -> np.ndarray:
         """The scene around a posed object; without a known surface (crop none) only what its boxes hold."""
@@ -498,6 +521,7 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
         T, res.lcp, res.rmse_m = fit.T_world_obj, fit.lcp, fit.rmse_m
         projections = projected(T)
     res.T_world_obj = T
+    res.wall_share = float(beyond_walls(reg.model.points @ T[:3, :3].T + T[:3, 3], env or Environment()).mean())
     _score(res, projections, views, boxes, params)
     res.reason = _verdict(res, params)
     res.accepted = res.reason == "accepted"
