@@ -14,20 +14,26 @@ from factory.geometry.camera import Intrinsics
 from factory.geometry.transforms import make_transform
 from factory.scene.load import parse_config
 from factory.scene.meshes import prepare_asset
+from factory.scene.spec import SceneConfig
 from factory.scene.state import PlacedObject
 
 W, H, F = 200, 150, 220.0
 DOWN = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # an OpenCV camera looking down the world's -z
 
 
-def test_the_truncation_of_a_rendered_object_is_the_share_a_wider_image_shows_outside(renderer) -> None:  # type: ignore[no-untyped-def]
+def duck_scene() -> tuple[SceneConfig, PlacedObject]:
+    """The duck alone, centred on the world's origin, seen by a W x H camera."""
     cfg = parse_config(table_config(objects=[{"builtin": "duck"}], scene={"objects": [1, 1]},
                                     camera={"fx": F, "fy": F, "cx": (W - 1) / 2, "cy": (H - 1) / 2, "width": W, "height": H,
                                             "near": 0.05, "far": 3.0}))
     spec = cfg.objects[0]
     v = prepare_asset(spec).vertices
     centre = (v.min(axis=0) + v.max(axis=0)) / 2
-    obj = PlacedObject(1, spec.name, spec.class_name, cfg.class_id(spec.class_name), make_transform(np.eye(3), -centre))
+    return cfg, PlacedObject(1, spec.name, spec.class_name, cfg.class_id(spec.class_name), make_transform(np.eye(3), -centre))
+
+
+def test_the_truncation_of_a_rendered_object_is_the_share_a_wider_image_shows_outside(renderer) -> None:  # type: ignore[no-untyped-def]
+    cfg, obj = duck_scene()
     d = 0.5
     cam_x = -(W - 0.5 - cfg.intrinsics.cx) * d / F  # the object's centre on the right border
     T_world_cam = make_transform(DOWN, np.array([cam_x, 0.0, d]))
@@ -64,3 +70,20 @@ def test_a_worker_keeps_one_egl_renderer_for_its_egl_auto_and_cycles_jobs(render
         assert renderer_for(ctx, "egl") is renderer and renderer_for(ctx, "auto") is renderer
         assert renderer_for(ctx, "cycles") is renderer  # its labels come from the EGL renderer
         assert list(ctx) == [held]
+
+
+def test_a_second_egl_renderer_in_the_process_is_refused_and_the_first_still_draws(renderer) -> None:  # type: ignore[no-untyped-def]
+    from factory.backends.render.renderer import Renderer
+
+    if renderer.backend != "egl":
+        pytest.skip("the EGL plugin did not load here: nothing to guard")
+    cfg, obj = duck_scene()
+    pose = make_transform(DOWN, np.array([0.0, 0.0, 0.5]))
+    (before,) = renderer.render_scene(cfg, 0, (obj,), camera_poses=[pose], with_surface=False)
+    for backend in ("auto", "egl"):
+        with pytest.raises(RuntimeError, match=f"Renderer\\('{backend}'\\): this process already holds an open EGL renderer"):
+            Renderer(backend)
+    with Renderer("tiny") as tiny:  # TinyRenderer shares nothing with it
+        assert tiny.backend == "tiny"
+    (after,) = renderer.render_scene(cfg, 0, (obj,), camera_poses=[pose], with_surface=False)
+    assert (before.mask == 1).sum() > 300 and np.array_equal(after.mask, before.mask) and np.array_equal(after.rgb, before.rgb)

@@ -28,6 +28,8 @@ from factory.scene.state import PlacedObject, ViewRender
 
 log = logging.getLogger(__name__)
 
+_EGL_OPEN: set[int] = set()  # the process's open EGL Renderer (its id): at most one
+
 
 
 
@@ -90,11 +92,16 @@ class Renderer:
     re-created: the EGL plugin never frees the graphics of removed bodies (memory would grow
     by megabytes per scene) and re-parsing meshes per scene is slow. One EGL renderer to a
     process: the plugin's GL programs are shared by a process's EGL clients and freed when any
-    of them closes, leaving the others drawing nothing."""
+    of them closes, leaving the others drawing nothing: a second one while one is open is
+    refused (one after another is fine)."""
 
     def __init__(self, backend: str = "auto") -> None:
         if backend not in ("auto", "egl", "tiny"):
             raise ValueError(f"pybullet renders with auto, egl or tiny, not {backend!r} (cycles: backends/render/cycles.py)")
+        if backend in ("auto", "egl") and _EGL_OPEN:
+            raise RuntimeError(f"Renderer({backend!r}): this process already holds an open EGL renderer, and a second one "
+                               "would leave its frames without their bodies; share that one (handlers.render.renderer_for), "
+                               "close it first, or ask for 'tiny'")
         self.client = pb.connect(pb.DIRECT)
         self.backend = "tiny"
         self._plugin = -1
@@ -105,6 +112,7 @@ class Renderer:
             self._plugin = self._load_egl()
             if self._plugin >= 0:
                 self.backend = "egl"
+                _EGL_OPEN.add(id(self))
             elif backend == "egl":
                 self.close()
                 raise RuntimeError("EGL renderer requested but the eglRenderer plugin could not be loaded")
@@ -165,6 +173,7 @@ class Renderer:
         return pb.ER_BULLET_HARDWARE_OPENGL if self.backend == "egl" else pb.ER_TINY_RENDERER
 
     def close(self) -> None:
+        _EGL_OPEN.discard(id(self))
         if self.client is not None and pb.isConnected(self.client):
             with quiet_native_stdout():
                 if self._plugin >= 0:
