@@ -445,7 +445,7 @@ class RegisterJob(_message.Message):
     def __init__(self, capture_run: _Optional[str] = ..., scene_index: _Optional[int] = ..., view_indices: _Optional[_Iterable[int]] = ..., boxes: _Optional[str] = ..., model_run: _Optional[str] = ..., params_json: _Optional[str] = ..., config_json: _Optional[str] = ...) -> None: ...
 
 class RegisteredObject(_message.Message):
-    __slots__ = ("class_name", "class_id", "accepted", "reason", "T_world_obj", "lcp", "rmse_m", "box_agreement", "depth_violation", "views_with_box", "cloud_points", "seconds", "cloud_xyz", "surface_agreement", "segment_points", "box_inside", "instance")
+    __slots__ = ("class_name", "class_id", "accepted", "reason", "T_world_obj", "lcp", "rmse_m", "box_agreement", "depth_violation", "views_with_box", "cloud_points", "seconds", "cloud_xyz", "surface_agreement", "segment_points", "box_inside", "instance", "segment_inside", "segment_inside_carved", "wall_share")
     CLASS_NAME_FIELD_NUMBER: _ClassVar[int]
     CLASS_ID_FIELD_NUMBER: _ClassVar[int]
     ACCEPTED_FIELD_NUMBER: _ClassVar[int]
@@ -463,6 +463,9 @@ class RegisteredObject(_message.Message):
     SEGMENT_POINTS_FIELD_NUMBER: _ClassVar[int]
     BOX_INSIDE_FIELD_NUMBER: _ClassVar[int]
     INSTANCE_FIELD_NUMBER: _ClassVar[int]
+    SEGMENT_INSIDE_FIELD_NUMBER: _ClassVar[int]
+    SEGMENT_INSIDE_CARVED_FIELD_NUMBER: _ClassVar[int]
+    WALL_SHARE_FIELD_NUMBER: _ClassVar[int]
     class_name: str
     class_id: int
     accepted: bool
@@ -480,7 +483,10 @@ class RegisteredObject(_message.Message):
     segment_points: int
     box_inside: float
     instance: int
-    def __init__(self, class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., T_world_obj: _Optional[_Iterable[float]] = ..., lcp: _Optional[float] = ..., rmse_m: _Optional[float] = ..., box_agreement: _Optional[float] = ..., depth_violation: _Optional[float] = ..., views_with_box: _Optional[int] = ..., cloud_points: _Optional[int] = ..., seconds: _Optional[float] = ..., cloud_xyz: _Optional[bytes] = ..., surface_agreement: _Optional[float] = ..., segment_points: _Optional[int] = ..., box_inside: _Optional[float] = ..., instance: _Optional[int] = ...) -> None: ...
+    segment_inside: float
+    segment_inside_carved: float
+    wall_share: float
+    def __init__(self, class_name: _Optional[str] = ..., class_id: _Optional[int] = ..., accepted: _Optional[bool] = ..., reason: _Optional[str] = ..., T_world_obj: _Optional[_Iterable[float]] = ..., lcp: _Optional[float] = ..., rmse_m: _Optional[float] = ..., box_agreement: _Optional[float] = ..., depth_violation: _Optional[float] = ..., views_with_box: _Optional[int] = ..., cloud_points: _Optional[int] = ..., seconds: _Optional[float] = ..., cloud_xyz: _Optional[bytes] = ..., surface_agreement: _Optional[float] = ..., segment_points: _Optional[int] = ..., box_inside: _Optional[float] = ..., instance: _Optional[int] = ..., segment_inside: _Optional[float] = ..., segment_inside_carved: _Optional[float] = ..., wall_share: _Optional[float] = ...) -> None: ...
 
 class Detection2D(_message.Message):
     __slots__ = ("view_index", "class_name", "box", "score")

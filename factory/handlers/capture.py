@@ -160,6 +160,7 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
                             lcp=r.lcp, rmse_m=r.rmse_m if np.isfinite(r.rmse_m) else -1.0, box_agreement=r.box_agreement,
                             depth_violation=r.depth_violation, surface_agreement=r.surface_agreement,
                             segment_points=r.segment_points, box_inside=r.box_inside, views_with_box=r.views_with_box, cloud_points=len(r.cloud),
+                            segment_inside=r.segment_inside, segment_inside_carved=r.segment_inside_carved, wall_share=r.wall_share,
                             seconds=r.seconds, cloud_xyz=np.asarray(r.cloud, "<f4").tobytes())
         if r.T_world_obj is not None:
             o.T_world_obj.extend(r.T_world_obj.reshape(-1).tolist())

@@ -254,7 +254,8 @@ def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou:
     objects = [{"scene": scene_of(m.log_time_ns), "class": o.class_name, "instance": max(1, o.instance), "accepted": o.accepted, "reason": o.reason,
                 "lcp": round(o.lcp, 3), "rmse_mm": round(o.rmse_m * 1000, 2), "box_agreement": round(o.box_agreement, 3),
                 "depth_violation": round(o.depth_violation, 3), "surface_agreement": round(o.surface_agreement, 3), "box_inside": round(o.box_inside, 3),
-                "segment_points": o.segment_points, "views_with_box": o.views_with_box,
+                "segment_points": o.segment_points, "segment_inside": round(o.segment_inside, 3),
+                "segment_inside_carved": round(o.segment_inside_carved, 3), "wall_share": round(o.wall_share, 3), "views_with_box": o.views_with_box,
                 "cloud_points": o.cloud_points, "seconds": round(o.seconds, 3)}
                for m in iter_messages(labelled, {"/register/objects"}) for o in [m.message]]
     return {"capture": capture.name, "pairs": len(pairs), "iou_over_0.5": hits, "share": hits / len(pairs) if pairs else 0.0,

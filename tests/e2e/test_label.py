@@ -43,6 +43,8 @@ def test_label_writes_a_run_of_auto_labels_clouds_and_poses(capture: Path, label
     assert report["pairs"] == 45 and report["share"] >= 0.9, report["per_class"]
     assert report["false_labels"] == 0
     assert [o["accepted"] for o in report["objects"]] == [True, True, True]
+    for o in report["objects"]:  # the checks' numbers, as the register worker recorded them: inside the bin, the cloud inside the pose
+        assert o["wall_share"] <= 0.05 and max(o["segment_inside"], o["segment_inside_carved"]) > 0.75, o
     views = read_views(out)
     real = read_views(capture)
     assert sorted(views) == sorted(real)  # every capture view, under its own index
