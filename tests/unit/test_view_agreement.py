@@ -150,3 +150,12 @@ def test_a_pose_through_the_walls_loses_its_share_of_the_key_and_is_refused():
     assert not _verdict(res, RegisterParams(max_wall_share=1.0)).startswith("beyond")
     with pytest.raises(ValueError, match="max_wall_share: 1.5"):
         params_from_json('{"max_wall_share": 1.5}')
+
+
+def test_the_suites_warm_up_compiles_the_key_with_the_signature_the_search_calls():
+    # tests/warm_cache.py compiles the kernel into numba's cache before the suite starts; a call
+    # that no longer matches its signature fails there without failing the suite, and every
+    # test process then compiles the kernel itself
+    import warm_cache
+
+    warm_cache.compile_kernels()
