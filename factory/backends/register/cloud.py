@@ -149,7 +149,7 @@ WALL_MARGIN_M = 0.02  # a real bin's walls may stand this far out of the configu
 def beyond_walls(points_world: np.ndarray, env: Environment, margin_m: float = WALL_MARGIN_M) -> np.ndarray:
     """Per point: beyond the region's side or back walls by more than `margin_m` (False for all
     without walls). The open front is not a wall, and the floor is not judged: its height is
-    the configuration's nominal one, and the real APC bin's floor lies up to 4 cm below it."""
+    the configuration's nominal one, and the right APC poses reach 3.6 cm below it."""
     out = np.zeros(len(points_world), bool)
     if not env.walls or env.T_world_region is None or env.region_half_xy is None or not len(points_world):
         return out

@@ -296,8 +296,9 @@ class ViewAgreement:
     with the box used: close enough to rank hundreds of poses, while the verdict on the one kept
     is _score's. With a walled environment (a bin) the key also loses the share of the samples
     beyond its walls: the walls hide such a pose's wrong part from every view, so that the views
-    alone cannot tell it (on the real APC bin, the chenille pack turned end for end half through
-    the side wall out-scored its pose from loose boxes)."""
+    alone cannot tell it (on the real APC bin, from a detector's loose boxes, the search kept the
+    chenille pack turned end for end with a quarter of it through the side wall: its key was just
+    below the right pose's, which no candidate reached)."""
 
     def __init__(self, model: Any, views: dict[int, View], boxes: dict[int, list[Box]], params: RegisterParams,
                  samples: int = 1000, env: Environment | None = None) -> None:
