@@ -217,6 +217,22 @@ def point_cloud(points: np.ndarray, ns: int, frame: str = "world") -> Any:
     return pc
 
 
+LATER_FIELDS = ("segment_inside", "segment_inside_carved", "wall_share")  # not in the schema of older label runs
+
+
+def object_row(o: Any, scene: int) -> dict[str, Any]:
+    """One registered object's verdict and scores, as a label report lists it. `o`: a
+    RegisteredObject as decoded from a run's MCAP, by the schema the run was written with: the
+    checks that older workers did not record are None."""
+    row = {"scene": scene, "class": o.class_name, "instance": max(1, o.instance), "accepted": o.accepted, "reason": o.reason,
+           "lcp": round(o.lcp, 3), "rmse_mm": round(o.rmse_m * 1000, 2), "box_agreement": round(o.box_agreement, 3),
+           "depth_violation": round(o.depth_violation, 3), "surface_agreement": round(o.surface_agreement, 3), "box_inside": round(o.box_inside, 3),
+           "segment_points": o.segment_points, "views_with_box": o.views_with_box, "cloud_points": o.cloud_points, "seconds": round(o.seconds, 3)}
+    for name in LATER_FIELDS:
+        row[name] = round(getattr(o, name), 3) if name in o.DESCRIPTOR.fields_by_name else None
+    return row
+
+
 def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou: float = 0.5,
                  views: Collection[int] | None = None) -> dict[str, Any]:
     """Auto labels against the capture's own ground truth, where it has some: per (object, view)
@@ -251,13 +267,7 @@ def label_report(capture: Path, labelled: Path, class_names: list[str], min_iou:
             per_class.setdefault(c, [0, 0])
             per_class[c][0] += iou > min_iou
             per_class[c][1] += 1
-    objects = [{"scene": scene_of(m.log_time_ns), "class": o.class_name, "instance": max(1, o.instance), "accepted": o.accepted, "reason": o.reason,
-                "lcp": round(o.lcp, 3), "rmse_mm": round(o.rmse_m * 1000, 2), "box_agreement": round(o.box_agreement, 3),
-                "depth_violation": round(o.depth_violation, 3), "surface_agreement": round(o.surface_agreement, 3), "box_inside": round(o.box_inside, 3),
-                "segment_points": o.segment_points, "segment_inside": round(o.segment_inside, 3),
-                "segment_inside_carved": round(o.segment_inside_carved, 3), "wall_share": round(o.wall_share, 3), "views_with_box": o.views_with_box,
-                "cloud_points": o.cloud_points, "seconds": round(o.seconds, 3)}
-               for m in iter_messages(labelled, {"/register/objects"}) for o in [m.message]]
+    objects = [object_row(m.message, scene_of(m.log_time_ns)) for m in iter_messages(labelled, {"/register/objects"})]
     return {"capture": capture.name, "pairs": len(pairs), "iou_over_0.5": hits, "share": hits / len(pairs) if pairs else 0.0,
             "labels": labels, "precision": hits / labels if labels else 0.0,
             "per_class": {c: {"hits": h, "pairs": n, "share": h / n} for c, (h, n) in sorted(per_class.items())},
