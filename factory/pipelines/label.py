@@ -224,12 +224,14 @@ def object_row(o: Any, scene: int) -> dict[str, Any]:
     """One registered object's verdict and scores, as a label report lists it. `o`: a
     RegisteredObject as decoded from a run's MCAP, by the schema the run was written with: the
     checks that older workers did not record are None."""
-    row = {"scene": scene, "class": o.class_name, "instance": max(1, o.instance), "accepted": o.accepted, "reason": o.reason,
+    fields = o.DESCRIPTOR.fields_by_name
+    row = {"scene": scene, "class": o.class_name, "instance": max(1, o.instance) if "instance" in fields else 1,  # 0 or none: older workers'
+           "accepted": o.accepted, "reason": o.reason,
            "lcp": round(o.lcp, 3), "rmse_mm": round(o.rmse_m * 1000, 2), "box_agreement": round(o.box_agreement, 3),
            "depth_violation": round(o.depth_violation, 3), "surface_agreement": round(o.surface_agreement, 3), "box_inside": round(o.box_inside, 3),
            "segment_points": o.segment_points, "views_with_box": o.views_with_box, "cloud_points": o.cloud_points, "seconds": round(o.seconds, 3)}
     for name in LATER_FIELDS:
-        row[name] = round(getattr(o, name), 3) if name in o.DESCRIPTOR.fields_by_name else None
+        row[name] = round(getattr(o, name), 3) if name in fields else None
     return row
 
 
