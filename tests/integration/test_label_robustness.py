@@ -1,6 +1,6 @@
 """Pose-estimation labels from boxes as loose as a detector's, on the real APC shelf scene: the
 ground-truth visible boxes loosened to a chosen IoU with the truth (seeded), some missing, a false
-box per view on the unmodelled book. Down to IoU 0.5 nearly every visible (object, view) pair is labelled
+box per view on the unmodelled book. Down to IoU 0.5 every visible (object, view) pair is labelled
 right and the book never. tests/bench/bench_label_robustness.py draws the curve."""
 
 from __future__ import annotations
@@ -28,11 +28,9 @@ def capture(shared_data: Path, tmp_path_factory: pytest.TempPathFactory):  # typ
 def test_loose_boxes_label_almost_every_pair_and_never_the_book(capture, iou: float, drop: float, false_book: bool) -> None:  # type: ignore[no-untyped-def]
     s = label_level(capture, iou, 0, drop=drop, false_book=false_book)
     assert s["pairs"] == 45 and s["right"] + s["wrong"] + s["missed"] == 45
-    # seed 0 labels 44-45 of the 45 pairs right at these levels; the benchmark's three seeds give
-    # 89-100% right and, at IoU 0.5, a few near misses of the half-hidden chenille pack (its
-    # projected box at IoU 0.4-0.5 with the truth's in 3 of 15 views)
+    # the benchmark's three seeds label every pair right at every level (docs/results/labelling.md)
     assert s["right"] >= 0.9 * s["pairs"], s
-    assert s["wrong"] <= 2, s  # counts any label of the unmodelled book too
+    assert s["wrong"] == 0, s  # counts any label of the unmodelled book too
     assert set(s["accepted"]) | set(s["rejected"]) == set(APC_MODELLED)
 
 
@@ -49,6 +47,14 @@ def test_the_search_finds_the_chenille_packs_pose_from_boxes_at_iou_0_9(capture)
     # found was turned 174 degrees, and 3 views' labels were wrong); six find it, and a candidate
     # that floats over the pack's sensor holes, on no cloud part, cannot win on the views' key
     s = label_level(capture, 0.9, 2)
+    assert s["right"] == 45 and s["wrong"] == 0, s
+
+
+def test_the_chenille_pack_is_not_posed_through_the_bins_wall_at_iou_0_5(capture) -> None:  # type: ignore[no-untyped-def]
+    # at IoU 0.5, seed 2, the search kept the pack turned end for end, part of it through the bin's
+    # side wall, where no view sees it: 3 views' labels were wrong (IoU 0.4-0.5 with the truth).
+    # With the walls in the views' key the pose stays inside the bin
+    s = label_level(capture, 0.5, 2)
     assert s["right"] == 45 and s["wrong"] == 0, s
 
 
