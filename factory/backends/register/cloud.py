@@ -146,16 +146,24 @@ def in_region(points_world: np.ndarray, env: Environment) -> np.ndarray:
 WALL_MARGIN_M = 0.02  # a real bin's walls may stand this far out of the configured ones (the APC bin's: 1-2 cm)
 
 
+def wall_limits(env: Environment, margin_m: float = WALL_MARGIN_M) -> tuple[np.ndarray, np.ndarray] | None:
+    """T_region_world and the limits (|x|, y) that a point in the region's frame passes the side
+    or back walls beyond; None without walls."""
+    if not env.walls or env.T_world_region is None or env.region_half_xy is None:
+        return None
+    return invert(env.T_world_region), np.array([h + margin_m for h in env.region_half_xy], np.float64)
+
+
 def beyond_walls(points_world: np.ndarray, env: Environment, margin_m: float = WALL_MARGIN_M) -> np.ndarray:
     """Per point: beyond the region's side or back walls by more than `margin_m` (False for all
     without walls). The open front is not a wall, and the floor is not judged: its height is
     the configuration's nominal one, and the right APC poses reach 3.6 cm below it."""
-    out = np.zeros(len(points_world), bool)
-    if not env.walls or env.T_world_region is None or env.region_half_xy is None or not len(points_world):
-        return out
-    p = transform_points(invert(env.T_world_region), points_world)
-    hx, hy = env.region_half_xy
-    return (np.abs(p[:, 0]) > hx + margin_m) | (p[:, 1] > hy + margin_m)
+    limits = wall_limits(env, margin_m)
+    if limits is None or not len(points_world):
+        return np.zeros(len(points_world), bool)
+    T_region_world, (x, y) = limits
+    p = transform_points(T_region_world, points_world)
+    return (np.abs(p[:, 0]) > x) | (p[:, 1] > y)
 
 
 def off_background(points_world: np.ndarray, env: Environment) -> np.ndarray:

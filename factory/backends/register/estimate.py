@@ -11,12 +11,12 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from factory.backends.register.cloud import WALL_MARGIN_M, CloudStats, Environment, beyond_walls, exclusive, finish, fuse
+from factory.backends.register.cloud import CloudStats, Environment, beyond_walls, exclusive, finish, fuse, wall_limits
 from factory.backends.register.methods import Registration
 from factory.backends.register.projection import Caster, Projection, project
 from factory.geometry.labels import box_iou
 from factory.geometry.registration import Box, RegisterParams, ViewGeometry, extent_share, free_space_violation, seen_through
-from factory.geometry.transforms import invert
+from factory.geometry.transforms import invert, transform_points
 from schemas import physim_pb2 as pbm
 
 
@@ -313,9 +313,9 @@ class ViewAgreement:
         self.has_box = np.array([b is not None for b in first])
         self.boxes = np.array([b if b is not None else (0.0, 0.0, 0.0, 0.0) for b in first], float)
         self.visible_tol, self.surface_tol = params.visible_tol_m, params.surface_tol_m
-        walled = env is not None and env.walls and env.T_world_region is not None and env.region_half_xy is not None
-        self.T_region_world = np.ascontiguousarray(invert(env.T_world_region) if walled else np.eye(4), np.float64)  # type: ignore[union-attr,arg-type]
-        self.walls = np.array([h + WALL_MARGIN_M for h in env.region_half_xy] if walled else [], np.float64)  # type: ignore[union-attr]
+        limits = wall_limits(env) if env is not None else None
+        self.T_region_world = np.ascontiguousarray(limits[0] if limits else np.eye(4), np.float64)
+        self.walls = limits[1] if limits else np.zeros(0)
 
     def __call__(self, T_world_obj: np.ndarray) -> tuple[float, float, float, float]:
         """(surface agreement, depth violation, box IoU, share beyond the walls)."""
@@ -522,7 +522,7 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
         T, res.lcp, res.rmse_m = fit.T_world_obj, fit.lcp, fit.rmse_m
         projections = projected(T)
     res.T_world_obj = T
-    res.wall_share = float(beyond_walls(reg.model.points @ T[:3, :3].T + T[:3, 3], env or Environment()).mean())
+    res.wall_share = float(beyond_walls(transform_points(T, reg.model.points), env or Environment()).mean())
     _score(res, projections, views, boxes, params)
     res.reason = _verdict(res, params)
     res.accepted = res.reason == "accepted"
