@@ -56,7 +56,7 @@ def compile_kernels() -> None:
 
     from factory.backends.register.estimate import _agreement
 
-    _agreement(np.zeros((1, 3)), np.zeros((1, 3)), np.eye(4)[None], np.eye(3)[None], np.zeros((1, 2, 2), np.float32),
+    _agreement(np.zeros((3, 1)), np.zeros((3, 1)), np.eye(4)[None], np.eye(3)[None], np.zeros((1, 2, 2), np.float32),
                np.zeros(1, bool), np.zeros((1, 4)), np.eye(4), 0.01, 0.01, np.eye(4), np.zeros(0))
 
 

@@ -198,67 +198,65 @@ def scene_near(views: dict[int, View], env: Environment, center: np.ndarray, rad
     return pts
 
 
-def refine(reg: Registration, T_world_obj: np.ndarray, scene: np.ndarray, radii_m: tuple[float, ...], min_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """The pose fitted again to the scene points near its posed model, nearer each round: the
-    object's points come from the pose, not from a box that may be loose. Returns the pose and
-    the last segment."""
+def segment(reg: Registration, T_world_obj: np.ndarray, scene: np.ndarray, radius_m: float) -> np.ndarray:
+    """The scene points within `radius_m` of the posed model: the object's points as the pose
+    sees them, whatever its boxes held."""
     from scipy.spatial import cKDTree
 
-    from factory.backends.register.methods import icp, to_pcd
-
-    T, seg = T_world_obj, np.zeros((0, 3))
-    for r in radii_m:
-        posed = reg.model.points @ T[:3, :3].T + T[:3, 3]
-        d, _ = cKDTree(posed).query(scene, distance_upper_bound=r)
-        near = scene[np.isfinite(d)]
-        if len(near) < min_points:
-            break
-        seg = near
-        T_mw = icp(to_pcd(seg), reg.model_pcd, invert(T), reg.voxel_m, ((r / reg.voxel_m, 1.0, 20),))  # point to plane: the model's normals
-        T = invert(reg.settle(seg, T_mw))
-    return T, seg
+    d, _ = cKDTree(transform_points(T_world_obj, reg.model.points)).query(scene, distance_upper_bound=radius_m)
+    return scene[np.isfinite(d)]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _agreement(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: np.ndarray, depth: np.ndarray, has_box: np.ndarray,
                boxes: np.ndarray, T_world_obj: np.ndarray, visible_tol: float, surface_tol: float,
                T_region_world: np.ndarray, walls: np.ndarray) -> tuple[float, float, float, float]:
     """ViewAgreement's four terms of one pose, sample by sample (compiled: the search judges
-    thousands of poses, and numpy's whole-array passes cost fifty times this loop). `walls`:
-    (half width + margin, half depth + margin), or empty without walls (cloud.beyond_walls'
+    thousands of poses, and numpy's whole-array passes cost fifty times this loop). `points`,
+    `normals`: 3 x N (a row per coordinate, so that the first pass over a view's samples, free
+    of branches, runs on vector units: half the time of one branching pass; a division by a
+    z <= 0 there gives inf, not an error, and the second pass skips the sample). `walls`: (half
+    width + margin, half depth + margin), or empty without walls (cloud.beyond_walls'
     arithmetic)."""
     V, H, W = depth.shape
+    N = points.shape[1]
+    P0, P1, P2, N0, N1, N2 = points[0], points[1], points[2], normals[0], normals[1], normals[2]
     beyond = 0
     if walls.shape[0] == 2:
         M = T_region_world @ T_world_obj
-        for i in range(points.shape[0]):
-            a, b, c = points[i, 0], points[i, 1], points[i, 2]
-            x = M[0, 0] * a + M[0, 1] * b + M[0, 2] * c + M[0, 3]
-            y = M[1, 0] * a + M[1, 1] * b + M[1, 2] * c + M[1, 3]
+        for i in range(N):
+            x = M[0, 0] * P0[i] + M[0, 1] * P1[i] + M[0, 2] * P2[i] + M[0, 3]
+            y = M[1, 0] * P0[i] + M[1, 1] * P1[i] + M[1, 2] * P2[i] + M[1, 3]
             if abs(x) > walls[0] or y > walls[1]:
                 beyond += 1
     both = viol = seen = agree = 0.0
     iou_sum, n_box = 0.0, 0
+    zs, cs, us, vs = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
     for k in range(V):
         M = T_cw[k] @ T_world_obj  # the object in camera k
         m00, m01, m02, m03, m10, m11, m12, m13 = M[0, 0], M[0, 1], M[0, 2], M[0, 3], M[1, 0], M[1, 1], M[1, 2], M[1, 3]
         m20, m21, m22, m23 = M[2, 0], M[2, 1], M[2, 2], M[2, 3]
         fx, cx, fy, cy = K[k, 0, 0], K[k, 0, 2], K[k, 1, 1], K[k, 1, 2]
-        x1, y1, x2, y2, shown = np.inf, np.inf, -np.inf, -np.inf, 0
-        boxed = has_box[k]
-        for i in range(points.shape[0]):
-            a, b, c = points[i, 0], points[i, 1], points[i, 2]
+        for i in range(N):  # every sample in the camera: depth, facing (cos), pixel
+            a, b, c = P0[i], P1[i], P2[i]
             z = m20 * a + m21 * b + m22 * c + m23
-            if not z > 1e-3:  # behind the camera
-                continue
             px = m00 * a + m01 * b + m02 * c + m03
             py = m10 * a + m11 * b + m12 * c + m13
-            a, b, c = normals[i, 0], normals[i, 1], normals[i, 2]
+            a, b, c = N0[i], N1[i], N2[i]
             nx, ny, nz = m00 * a + m01 * b + m02 * c, m10 * a + m11 * b + m12 * c, m20 * a + m21 * b + m22 * c
-            cos = -(px * nx + py * ny + z * nz) / np.sqrt(max(1e-18, px * px + py * py + z * z))
+            zs[i] = z
+            cs[i] = -(px * nx + py * ny + z * nz) / np.sqrt(max(1e-18, px * px + py * py + z * z))
+            us[i] = fx * px / z + cx
+            vs[i] = fy * py / z + cy
+        x1, y1, x2, y2, shown = np.inf, np.inf, -np.inf, -np.inf, 0
+        boxed = has_box[k]
+        for i in range(N):
+            z, cos = zs[i], cs[i]
+            if not z > 1e-3:  # behind the camera
+                continue
             if not cos > 0:  # facing away
                 continue
-            uf, vf = fx * px / z + cx, fy * py / z + cy
+            uf, vf = us[i], vs[i]
             if not (uf >= 0 and uf < W and vf >= 0 and vf < H):
                 continue
             obs = depth[k, int(vf), int(uf)]  # int() floors what is not negative
@@ -285,7 +283,7 @@ def _agreement(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: np.
                 if union > 0:
                     iou_sum += inter / union
     return ((agree / seen if seen else 0.0), (viol / both if both else 1.0), (iou_sum / n_box if n_box else 0.0),
-            beyond / max(1, points.shape[0]))
+            beyond / max(1, N))
 
 
 class ViewAgreement:
@@ -305,6 +303,7 @@ class ViewAgreement:
         step = max(1, len(model.points) // samples)
         self.points = np.ascontiguousarray(model.points[::step], np.float64)
         self.normals = np.ascontiguousarray(model.normals[::step], np.float64)
+        self._points_rows, self._normals_rows = np.ascontiguousarray(self.points.T), np.ascontiguousarray(self.normals.T)  # the kernel's layout
         order = sorted(views)
         self.T_cw = np.stack([invert(views[i].T_world_cam) for i in order])  # V x 4 x 4
         self.K = np.stack([views[i].K for i in order]).astype(np.float64)
@@ -319,7 +318,7 @@ class ViewAgreement:
 
     def __call__(self, T_world_obj: np.ndarray) -> tuple[float, float, float, float]:
         """(surface agreement, depth violation, box IoU, share beyond the walls)."""
-        return _agreement(self.points, self.normals, self.T_cw, self.K, self.depth, self.has_box, self.boxes,
+        return _agreement(self._points_rows, self._normals_rows, self.T_cw, self.K, self.depth, self.has_box, self.boxes,
                           np.ascontiguousarray(T_world_obj, np.float64), self.visible_tol, self.surface_tol, self.T_region_world, self.walls)
 
     def key(self, T_world_obj: np.ndarray) -> float:
@@ -327,7 +326,7 @@ class ViewAgreement:
         return surface - violation + iou - walled
 
 
-REFINE_RADII_M = (0.02, 0.01)  # the segment around the posed model, nearer each round
+SEGMENT_RADIUS_M = 0.01  # the object's segment: the scene points this near its posed model
 SEARCH_SEEDS = 2  # global-registration draws per cloud part (seed, seed + 1, ...)
 HYPOTHESES_JUDGED = 60  # lcp-hypotheses: the best by the cloud's LCP, then judged by the views
 HYPOTHESES_FITTED = 6  # ... and the best of those by the views through ICP
@@ -407,7 +406,7 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
 
     def near(T: np.ndarray) -> np.ndarray:
         """The scene around a posed object; without a known surface (crop none) only what its boxes hold."""
-        scene = scene_near(views, env, T[:3, :3] @ c + T[:3, 3], m.diameter_m / 2 + REFINE_RADII_M[0] + 0.01, voxel_m=params.voxel_m / 2)
+        scene = scene_near(views, env, T[:3, :3] @ c + T[:3, 3], m.diameter_m / 2 + SEGMENT_RADIUS_M + 0.01, voxel_m=params.voxel_m / 2)
         if env.T_world_region is None and len(scene):
             scene = scene[consistency(scene, box_geo) >= 0.5]
         return scene
@@ -454,30 +453,29 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     # (supported, key, -order): a pose that no cloud part lies on (its LCP below the verdict's
     # minimum) loses to any that one does, whatever the views' key says; over the chenille pack's
     # sensor holes a pose in empty space can out-score it
-    best: tuple[tuple[bool, float, int], np.ndarray, int, list[float]] | None = None
+    # The climbed pose is final: fitting it again by ICP to the scene points near it never raised
+    # the views' key over the robustness benchmark's 454 climbed candidates (the scene near a pose
+    # holds its neighbours too), and cost a third of the search (docs/results/labelling.md)
+    best: tuple[tuple[bool, float, int], np.ndarray, list[float]] | None = None
     done: list[tuple[int, np.ndarray]] = []
     for key0, order, T0, k in cands[:keep]:
         if any(j == k and np.array_equal(T0, P) for j, P in done):  # the same start ends the same, and loses the tie
             continue
         done.append((k, T0))
-        T0, key0 = _climb(judge, T0, key0, axes, c, usable[k].mean(axis=0))
-        T, seg = refine(reg, T0, near(T0), REFINE_RADII_M, params.min_points)
-        key = judge.key(T)
-        if key < key0:  # the scene near a pose holds its neighbours too: a fit that the views like less is not kept
-            T, key = T0, key0
+        T, key = _climb(judge, T0, key0, axes, c, usable[k].mean(axis=0))
         lcps = [reg.score(p, invert(T))[0] for p in usable]
         supported = max(lcps) >= params.min_lcp_refined
         if best is None or (supported, key, -order) > best[0]:
-            best = ((supported, key, -order), T, len(seg), lcps)
+            best = ((supported, key, -order), T, lcps)
     assert best is not None
-    _, T, n_seg, lcps = best
+    _, T, lcps = best
     # the cloud part the pose explains best (it may have slid off the part it came from), and the
     # pose settled on it where the views like that as well
     k = max(range(len(usable)), key=lambda j: (lcps[j], -j))
     T_settled = invert(reg.settle(usable[k], invert(T)))
     if judge.key(T_settled) >= best[0][1] - SETTLE_SLACK:
         T = T_settled
-    return T, n_seg, projected(T), usable[k]
+    return T, len(segment(reg, T, near(T), SEGMENT_RADIUS_M)), projected(T), usable[k]
 
 
 def register_object(class_name: str, class_id: int, reg: Registration, caster: Caster, views: dict[int, View],
