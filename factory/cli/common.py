@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -288,7 +289,8 @@ def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] =
         return done
     with coord:
         cmd = [sys.executable, "-m", "factory.cli", *verbosity_flags(), "worker", "--connect", endpoint,
-               "--kinds", ",".join(coord.pipeline.kinds), "--exit-when-done", "--run", coord.run, *worker_args]
+               "--kinds", ",".join(coord.pipeline.kinds), "--exit-when-done", "--run", coord.run,
+               "--threads", str(max(1, (os.cpu_count() or 1) // max(1, n_workers))), *worker_args]  # the host's cores shared among them
         for i in range(n_workers):
             workers.append(subprocess.Popen(cmd + ["--id", f"local-{coord.run}-{i}"], stdin=subprocess.DEVNULL))
         try:

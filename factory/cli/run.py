@@ -105,7 +105,7 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 
         procs = []
         for i in range(args.n):
-            a = argparse.Namespace(**{**vars(args), "n": 1, "id": f"{args.id}-{i}" if args.id else None})
+            a = argparse.Namespace(**{**vars(args), "n": 1, "processes": args.n, "id": f"{args.id}-{i}" if args.id else None})
             p = mp.get_context("spawn").Process(target=_cmd_worker, args=(a,))
             p.start()
             procs.append(p)
@@ -126,8 +126,9 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         if failed:
             console.print(f"[red]{len(failed)} of {len(procs)} worker processes failed[/] (exit codes {failed})")
         return 1 if failed else 0
+    threads = args.threads or max(1, (os.cpu_count() or 1) // args.processes)
     w = Worker(args.connect, kinds, run=args.run, worker_id=args.id, handlers=handlers, exit_when_done=args.exit_when_done,
-               zenoh_config=args.zenoh_config, batch_max=args.batch_max)
+               zenoh_config=args.zenoh_config, batch_max=args.batch_max, threads=threads)
     w.install_signal_handlers()
     return w.serve()
 
@@ -319,7 +320,10 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
     wk.add_argument("--zenoh-config", help="zenoh JSON5 file (see deploy/worker.json5)")
     wk.add_argument("--batch-max", type=int, default=32,
                     help="most jobs claimed and acknowledged at once (jobs under 50 ms are batched; 1: never)")
-    wk.set_defaults(func=_cmd_worker)
+    wk.add_argument("--threads", type=at_least(1), default=None,
+                    help="threads per job where its handler can use them: the register search (the same labels on any number); "
+                         "default: the host's cores shared among the -n processes")
+    wk.set_defaults(func=_cmd_worker, processes=1)
     stp = sub.add_parser("status", help="per kind: queued, leased, done, failed; workers; images/s")
     stp.add_argument("--connect", default=None,
                      help="the coordinator's (or router's) endpoint; default: the coordinators running for the run folders "

@@ -128,10 +128,11 @@ def instance_boxes(boxes: Boxes, views: dict[int, View], models: Models) -> Boxe
 def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list[pbm.ViewImages], boxes: Boxes,
                 params: RegisterParams, background: np.ndarray | None = None,
                 detections: list[tuple[int, str, Box, float]] | None = None,
-                views: dict[int, View] | None = None) -> tuple[list[ObjectResult], pbm.RegisterOutput]:
+                views: dict[int, View] | None = None, threads: int = 1) -> tuple[list[ObjectResult], pbm.RegisterOutput]:
     """Register every modelled class of one capture; `detections` (all of them, with scores) are
     recorded instead of `boxes` when the boxes came from a detector; `views`: `images` already
-    decoded (to_view), when the caller has them."""
+    decoded (to_view), when the caller has them; `threads`: each object's search on this many
+    (the same labels on any number)."""
     from factory.backends.register.consensus import class_of, instance_of
 
     views = views or {v.view_index: to_view(v) for v in images}
@@ -149,7 +150,7 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
     results = []
     for k in keys:
         c = class_of(k)
-        r = register_object(c, cfg.class_id(c), models.reg[c], models.casters[c], views, boxes.get(k, {}), *clouds[k], params, env)
+        r = register_object(c, cfg.class_id(c), models.reg[c], models.casters[c], views, boxes.get(k, {}), *clouds[k], params, env, threads)
         r.instance = instance_of(k)
         results.append(r)
     for r in results:

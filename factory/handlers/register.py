@@ -85,7 +85,7 @@ def label(req: pbm.RegisterJob, ctx: dict[str, Any], capture: Any, model_source:
                                             models.caps)
     else:
         raise Fatal(f"register job boxes {req.boxes!r}: expected gt or model")
-    _, out = label_views(cfg, models, req.scene_index, images, boxes, params, background, detections, views)
+    _, out = label_views(cfg, models, req.scene_index, images, boxes, params, background, detections, views, int(ctx.get("threads", 1)))
     return out
 
 

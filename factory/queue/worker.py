@@ -54,7 +54,7 @@ class Worker:
     def __init__(self, connect: list[str], kinds: list[str], *, run: str = "*", worker_id: str | None = None,
                  handlers: dict[str, str] | None = None, idle_max_s: float = 0.5, exit_when_done: bool = False,
                  max_jobs: int | None = None, zenoh_config: str | None = None, batch_max: int = 32,
-                 batch_target_s: float = 0.05) -> None:
+                 batch_target_s: float = 0.05, threads: int = 1) -> None:
         self.zenoh_config = zenoh_config
         self.connect = connect
         self.kinds = kinds
@@ -87,7 +87,8 @@ class Worker:
         self.idle_max_s = idle_max_s
         self.exit_when_done = exit_when_done
         self.max_jobs = max_jobs
-        self.ctx: dict[str, Any] = {}
+        # threads a job may use where its handler can (the register search: the same labels on any number)
+        self.ctx: dict[str, Any] = {"threads": max(1, threads)}
         self.stop = threading.Event()
         self.jobs_done = 0
         self._tokens: dict[tuple[str, str], Any] = {}

@@ -4,7 +4,12 @@ fusion share + registration + scoring + projection into every view) on the real 
 label-projection time: ray-casting one accepted pose into one view, and building one view's
 auto labels and mask.
 
-    OMP_NUM_THREADS=1 .venv/bin/python tests/bench/bench_register.py [--method lcp-hypotheses] [--skip-apc]
+    OMP_NUM_THREADS=1 .venv/bin/python tests/bench/bench_register.py [--method lcp-hypotheses] [--skip-apc] [--threads 2] [--repeat 2]
+
+`--threads`: each object's search on this many threads (a register worker's `--threads`);
+`--repeat`: label each capture this many times in the process and report each pass (the first
+pays the process's one-off costs: numba's cache load, open3d's first calls), as a long-lived
+worker meets them only once.
 """
 
 from __future__ import annotations
@@ -60,6 +65,9 @@ def projection_times(models: Models, images: list[Any], results: list[ObjectResu
             "view_labels_ms_per_view": round(1000 * float(np.median(lab)), 2)}
 
 
+THREADS, REPEAT = 1, 1  # main() sets them from the command line
+
+
 def bench_capture(name: str, cfg: SceneConfig, images: list[Any], boxes: dict, params: RegisterParams, methods: list[str],
                   background: np.ndarray | None, truth: dict[str, tuple[np.ndarray, ...]] | None,
                   symmetries: dict[str, list[np.ndarray]] | None = None) -> dict[str, Any]:
@@ -69,10 +77,14 @@ def bench_capture(name: str, cfg: SceneConfig, images: list[Any], boxes: dict, p
                            "models_s": round(time.perf_counter() - t, 2), "methods": []}
     for m in methods:
         p = replace(params, method=m)
-        t = time.perf_counter()
-        results, _ = label_views(cfg, models, 0, images, boxes, p, background)
-        wall = time.perf_counter() - t
-        row: dict[str, Any] = {"method": m, "wall_s": round(wall, 2), "s_per_object_mean": round(float(np.mean([r.seconds for r in results])), 3),
+        passes = []
+        for _ in range(REPEAT):
+            t = time.perf_counter()
+            results, _ = label_views(cfg, models, 0, images, boxes, p, background, threads=THREADS)
+            passes.append(time.perf_counter() - t)
+        wall = passes[-1]
+        row: dict[str, Any] = {"method": m, "threads": THREADS, "wall_s": round(wall, 2), "wall_s_per_pass": [round(x, 2) for x in passes],
+                               "s_per_object_mean": round(float(np.mean([r.seconds for r in results])), 3),
                                "accepted": sum(r.accepted for r in results),
                                "per_object": {r.class_name: {"s": round(r.seconds, 3), "accepted": r.accepted, "points": len(r.cloud)} for r in results}}
         if truth:
@@ -115,7 +127,11 @@ def main() -> None:
     ap.add_argument("--lmo-crop", default="auto", help="crop for the LM-O frame (auto = plane: no camera poses)")
     ap.add_argument("--skip-apc", action="store_true")
     ap.add_argument("--skip-lmo", action="store_true")
+    ap.add_argument("--threads", type=int, default=1, help="each object's search on this many threads")
+    ap.add_argument("--repeat", type=int, default=1, help="label each capture this many times; the last pass is reported")
     a = ap.parse_args()
+    global THREADS, REPEAT
+    THREADS, REPEAT = max(1, a.threads), max(1, a.repeat)
     import open3d as o3d
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # RANSAC warnings would go to stdout, into the JSON

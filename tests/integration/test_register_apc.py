@@ -114,3 +114,22 @@ def test_register_params_are_validated_with_the_field_named() -> None:
                        ('{"crop": "x"}', "crop"), ('{"voxl_m": 1}', "voxl_m"), ('{"background_T_world": [1, 2]}', "background_T_world")):
         with pytest.raises(ValueError, match=field):
             params_from_json(bad)
+
+
+def test_the_search_on_two_threads_gives_the_poses_and_labels_of_one(apc) -> None:  # type: ignore[no-untyped-def]
+    # loose boxes (IoU 0.7 with the truth), so that every stage of the search has candidates to
+    # split: the fits of the hypotheses and the climbs run on two threads, in any interleaving
+    from factory.geometry.perturb import perturb_boxes
+    from factory.handlers.capture import label_views
+
+    cfg, views, params, models, background, boxes = apc
+    lab = views[0].labels
+    loose = perturb_boxes(boxes, 0.7, 0, (lab.width, lab.height))
+    (one, out_one), (two, out_two) = (label_views(cfg, models, 0, views, loose, params, background, threads=n) for n in (1, 2))
+    assert [r.accepted for r in one] == [True] * 3, [(r.class_name, r.reason) for r in one]
+    for a, b in zip(one, two):
+        assert a.class_name == b.class_name and a.reason == b.reason
+        assert np.array_equal(a.T_world_obj, b.T_world_obj), a.class_name
+        assert (a.surface_agreement, a.depth_violation, a.segment_points) == (b.surface_agreement, b.depth_violation, b.segment_points)
+    assert [v.labels.SerializeToString() for v in out_one.views] == [v.labels.SerializeToString() for v in out_two.views]
+    assert [v.mask for v in out_one.views] == [v.mask for v in out_two.views]

@@ -5,6 +5,8 @@ every view. A registration that fails its thresholds yields no label, never a de
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -329,7 +331,7 @@ class ViewAgreement:
 SEGMENT_RADIUS_M = 0.01  # the object's segment: the scene points this near its posed model
 SEARCH_SEEDS = 2  # global-registration draws per cloud part (seed, seed + 1, ...)
 HYPOTHESES_JUDGED = 60  # lcp-hypotheses: the best by the cloud's LCP, then judged by the views
-HYPOTHESES_FITTED = 6  # ... and the best of those by the views through ICP
+HYPOTHESES_FITTED = 4  # ... and the best of those by the views through ICP (2 gave 8 wrong labels in the robustness cases, 3 and 4 none)
 SETTLE_SLACK = 0.02  # the views' key a pose may lose to sit exactly on its cloud
 SEARCH_KEEP = 6  # candidate poses (all parts, draws and half-turns) fitted again to the scene (4 missed the chenille
 # pack's pose from boxes at IoU 0.9 of the truth: docs/results/labelling.md)
@@ -352,6 +354,18 @@ def _half_turns(centre: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
         flip[:3, 3] = centre - flip[:3, :3] @ centre
         out.append(flip)
     return out
+
+
+START_APART_M, START_APART_DEG = 0.01, 10.0  # starts nearer than this (model centre, turn) climb as one
+
+
+def _near_pose(A: np.ndarray, B: np.ndarray, centre: np.ndarray) -> bool:
+    """Whether two poses put the model's centre within START_APART_M and differ by a turn under
+    START_APART_DEG."""
+    if np.linalg.norm((A[:3, :3] - B[:3, :3]) @ centre + A[:3, 3] - B[:3, 3]) >= START_APART_M:
+        return False
+    cos = (np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2
+    return bool(cos > np.cos(np.radians(START_APART_DEG)))
 
 
 def _climb(judge: ViewAgreement, T: np.ndarray, key: float, axes: np.ndarray, centre: np.ndarray, pivot: np.ndarray,
@@ -386,15 +400,32 @@ def _climb(judge: ViewAgreement, T: np.ndarray, key: float, axes: np.ndarray, ce
     return T, key
 
 
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _map(fn: Callable[[Any], Any], items: list[Any], threads: int) -> list[Any]:
+    """fn over items, in order; on a process-wide pool of `threads` threads when more than one
+    (the search's compiled key, ICP and k-d tree queries release the GIL)."""
+    if threads <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="register-search")
+    return list(_POOLS[threads].map(fn, items))
+
+
 def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, list[Box]], parts: list[np.ndarray],
-                    params: RegisterParams, env: Environment, projected: Any, free_space: Any) -> tuple[np.ndarray, int, dict[int, Projection], np.ndarray]:
+                    params: RegisterParams, env: Environment, projected: Any, free_space: Any,
+                    threads: int = 1) -> tuple[np.ndarray, int, dict[int, Projection], np.ndarray]:
     """Every cloud part registered (SEARCH_SEEDS draws each, ONE_VIEW_SEEDS when one view holds
     its boxes); every candidate pose of those searches, and each turned half a turn about each model
     axis, judged against the views (ViewAgreement: surface agreement less depth violation); the best
-    SEARCH_KEEP (ONE_VIEW_KEEP) fitted again to the scene near them, and the one the views agree
-    with most kept among those that some cloud part lies on. The views judge, not the cloud: a
-    loose box's cloud holds clutter that a wrong pose may fit better than the right one; the
-    cloud only vetoes a pose that floats free of it.
+    SEARCH_KEEP (ONE_VIEW_KEEP) that lie apart moved by a pattern search of that key (_climb), the
+    best of those turned again and climbed, and the one the views agree with most kept among
+    those that some cloud part lies on. The views judge, not the
+    cloud: a loose box's cloud holds clutter that a wrong pose may fit better than the right one;
+    the cloud only vetoes a pose that floats free of it. `threads`: the hypotheses' fits and the
+    candidates' climbs, each independent of the others, run on this many threads (the same
+    result on any number: the work is split, never its order of sums).
     Returns the pose, its segment's size, its projections and the part it came from."""
     from factory.backends.register.cloud import consistency
 
@@ -433,6 +464,8 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
             out.append((judge.key(T), T))
         return out
 
+    fits: list[tuple[tuple[int, bytes], np.ndarray, Any, np.ndarray]] = []  # (hypothesis, part, its prepared cloud, T_model_world)
+    drawn: list[tuple[int, Any]] = []  # in the search's order: (part, a hypothesis to fit, or the candidates of another method)
     for k, part in enumerate(usable):
         prepared = reg.prepare(part) if params.method == "lcp-hypotheses" else None
         for i in range(seeds):  # global registration is a random search: more than one draw, the views decide
@@ -442,12 +475,17 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
                 for T in hyps[:HYPOTHESES_FITTED]:
                     h = (k, T.tobytes())
                     if h not in turned:
-                        turned[h] = candidates(part, invert(reg.polish(src, part, T)))
-                    cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(turned[h])]
-            else:
+                        turned[h] = []
+                        fits.append((h, part, src, T))
+                    drawn.append((k, h))
+            else:  # open3d's global registration draws from its one process-wide generator: in order, on this thread
                 fit = reg.run(part, params.method, params.seed + i, free_space)
-                for T0 in [fit.T_world_obj, *(invert(reg.settle(part, invert(T))) for T in fit.coarse)]:
-                    cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(candidates(part, T0))]
+                drawn.append((k, [c for T0 in [fit.T_world_obj, *(invert(reg.settle(part, invert(T))) for T in fit.coarse)]
+                                  for c in candidates(part, T0)]))
+    for (h, *_), out in zip(fits, _map(lambda f: candidates(f[1], invert(reg.polish(f[2], f[1], f[3]))), fits, threads)):
+        turned[h] = out
+    for k, d in drawn:
+        cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(turned[d] if isinstance(d, tuple) else d)]
     assert cands
     cands.sort(key=lambda x: (-x[0], x[1]))
     # (supported, key, -order): a pose that no cloud part lies on (its LCP below the verdict's
@@ -456,18 +494,35 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     # The climbed pose is final: fitting it again by ICP to the scene points near it never raised
     # the views' key over the robustness benchmark's 454 climbed candidates (the scene near a pose
     # holds its neighbours too), and cost a third of the search (docs/results/labelling.md)
-    best: tuple[tuple[bool, float, int], np.ndarray, list[float]] | None = None
-    done: list[tuple[int, np.ndarray]] = []
-    for key0, order, T0, k in cands[:keep]:
-        if any(j == k and np.array_equal(T0, P) for j, P in done):  # the same start ends the same, and loses the tie
-            continue
-        done.append((k, T0))
+    # the best `keep` starts that lie apart: a start near a better one climbs to the same pose
+    starts: list[tuple[float, int, np.ndarray, int]] = []
+    for key0, order, T0, k in cands:
+        if len(starts) == keep:
+            break
+        if not any(_near_pose(T0, P, c) for _, _, P, _ in starts):
+            starts.append((key0, order, T0, k))
+
+    def climbed(start: tuple[float, int, np.ndarray, int]) -> tuple[np.ndarray, float, list[float]]:
+        key0, _, T0, k = start
         T, key = _climb(judge, T0, key0, axes, c, usable[k].mean(axis=0))
-        lcps = [reg.score(p, invert(T))[0] for p in usable]
+        return T, key, [reg.score(p, invert(T))[0] for p in usable]
+
+    best: tuple[tuple[bool, float, int], np.ndarray, list[float]] | None = None
+    for (_, order, _, _), (T, key, lcps) in zip(starts, _map(climbed, starts, threads)):
         supported = max(lcps) >= params.min_lcp_refined
         if best is None or (supported, key, -order) > best[0]:
             best = ((supported, key, -order), T, lcps)
     assert best is not None
+    # the best pose turned half a turn about each model axis, settled and climbed too: a flip that
+    # no start reached (a mug of a reality pile upside down, its key 1.77 against the right pose's
+    # 1.84, whenever four or five hypotheses a draw were fitted instead of three or six)
+    (_, _, order0), T_best, lcps0 = best
+    k0 = int(np.argmax(lcps0))
+    flips = [invert(reg.settle(usable[k0], invert(T_best @ f))) for f in turns[1:]]
+    for T, key, lcps in _map(climbed, [(judge.key(Tf), order0, Tf, k0) for Tf in flips], threads):
+        supported = max(lcps) >= params.min_lcp_refined
+        if (supported, key, order0) > best[0]:
+            best = ((supported, key, order0), T, lcps)
     _, T, lcps = best
     # the cloud part the pose explains best (it may have slid off the part it came from), and the
     # pose settled on it where the views like that as well
@@ -480,12 +535,11 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
 
 def register_object(class_name: str, class_id: int, reg: Registration, caster: Caster, views: dict[int, View],
                     boxes: dict[int, list[Box]], parts: list[np.ndarray], stats: CloudStats | None, params: RegisterParams,
-                    env: Environment | None = None) -> ObjectResult:
+                    env: Environment | None = None, threads: int = 1) -> ObjectResult:
     """Register one object's cloud and judge the pose. `parts`: the cloud's clusters, largest
     first (and the boxes' cores). With `params.refine`, the pose is searched for by the views
-    and fitted again to every view's points near it (`env` crops them: surface bounds, background
-    scan), so that neither a loose box's clutter nor a neighbour's cluster holds it
-    (_refined_search), and judged by the views with its boxes taken as loose; a pose seen in one
+    (`env`: surface bounds, background scan, walls), so that neither a loose box's clutter nor a
+    neighbour's cluster holds it (_refined_search, on `threads` threads), and judged by the views with its boxes taken as loose; a pose seen in one
     view alone is judged more strictly (_verdict). Projections only when the pose is accepted."""
     cloud = parts[0]
     t0 = time.perf_counter()
@@ -508,7 +562,7 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
     res.refined = params.refine
     if res.refined:
         T, res.segment_points, projections, res.cloud = _refined_search(reg, views, boxes, parts, params, env or Environment(),
-                                                                         projected, free_space)
+                                                                         projected, free_space, threads)
         res.lcp, res.rmse_m = reg.score(res.cloud, invert(T))
         res.segment_inside = extent_share(res.cloud, reg.model.points, T, SEGMENT_MARGIN_M)
         # and of the points no views carve away: one view's stray points off the object's side

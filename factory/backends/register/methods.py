@@ -106,12 +106,14 @@ def icp(cloud: o3d.geometry.PointCloud, model: o3d.geometry.PointCloud, T_init: 
 
 @dataclass(frozen=True)
 class Prepared:
-    """A cloud (world) with what lcp-hypotheses needs of it: normals, voxel grid, FPFH."""
+    """A cloud (world) with what lcp-hypotheses needs of it: normals, voxel grid, FPFH, and each
+    grid point's three nearest model points in FPFH space (the same for every draw)."""
 
     points: np.ndarray
     src: o3d.geometry.PointCloud
     down: o3d.geometry.PointCloud
     fpfh: Any
+    nn: np.ndarray
 
 
 class Registration:
@@ -122,6 +124,13 @@ class Registration:
         self.model_pcd = to_pcd(model.points, model.normals)
         self.model_down, self.model_fpfh = preprocess(self.model_pcd, voxel_m)
         self.score = Scorer(model, 2.0 * voxel_m)
+        self._fpfh_tree: cKDTree | None = None
+
+    def feature_matches(self, fpfh: Any) -> np.ndarray:
+        """Each of a cloud's FPFH features' three nearest model features (indices, N x 3)."""
+        if self._fpfh_tree is None:  # the model's features' tree, built once
+            self._fpfh_tree = cKDTree(np.asarray(self.model_fpfh.data).T)
+        return self._fpfh_tree.query(np.asarray(fpfh.data).T, k=3)[1].reshape(-1, 3)
 
     def run(self, cloud_world: np.ndarray, method: str, seed: int, free_space: FreeSpace | None = None) -> Fit:
         """Candidates from `method`, each refined by ICP; the best by LCP fraction, less the share
@@ -158,13 +167,14 @@ class Registration:
         for every draw)."""
         src = to_pcd(cloud_world)
         src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.voxel_m, max_nn=30))
-        return Prepared(cloud_world, src, *preprocess(src, self.voxel_m))
+        down, fpfh = preprocess(src, self.voxel_m)
+        return Prepared(cloud_world, src, down, fpfh, self.feature_matches(fpfh))
 
     def hypotheses(self, prepared: Prepared, seed: int, keep: int) -> list[np.ndarray]:
         """lcp-hypotheses' candidates before ICP (T_model_world), the best `keep` by LCP of a
         subsample; `polish` fits them to `prepared.src`."""
         o3d.utility.random.seed(seed)
-        return self._hypotheses(prepared.src, prepared.points, seed, keep=keep, features=(prepared.down, prepared.fpfh))
+        return self._hypotheses(prepared.src, prepared.points, seed, keep=keep, features=(prepared.down, prepared.fpfh), nn=prepared.nn)
 
     def polish(self, src: o3d.geometry.PointCloud, cloud_world: np.ndarray, T_model_world: np.ndarray) -> np.ndarray:
         """One candidate through the coarse ICP stages and `settle`: T_model_world. A cloud of
@@ -202,16 +212,16 @@ class Registration:
         return np.asarray(res.transformation)
 
     def _hypotheses(self, src: o3d.geometry.PointCloud, cloud: np.ndarray, seed: int, n: int = 3000, keep: int = 6,
-                    features: tuple[o3d.geometry.PointCloud, Any] | None = None) -> list[np.ndarray]:
+                    features: tuple[o3d.geometry.PointCloud, Any] | None = None, nn: np.ndarray | None = None) -> list[np.ndarray]:
         """Many rigid hypotheses from triplets of FPFH correspondences (plus the PCA ones),
         ranked by the LCP fraction of a subsample; the best few go on to ICP. `features`: the
-        source's (voxel grid, FPFH), when already computed."""
+        source's (voxel grid, FPFH), and `nn` its feature_matches, when already computed."""
         rng = np.random.default_rng(seed)
         down, fpfh = features or preprocess(src, self.voxel_m)
         a = np.asarray(down.points)
         b = np.asarray(self.model_down.points)
-        fa, fb = np.asarray(fpfh.data).T, np.asarray(self.model_fpfh.data).T
-        _, nn = cKDTree(fb).query(fa, k=3)
+        if nn is None:
+            nn = self.feature_matches(fpfh)
         corr_a = np.repeat(np.arange(len(a)), 3)
         corr_b = nn.reshape(-1)
         hyps = list(pca_alignments(cloud, self.model.points))
