@@ -25,7 +25,7 @@ class RegisterParams:
     max_rmse_m: float = 0.006
     max_depth_violation: float = 0.25  # share of model pixels in front of the observed surface
     min_box_agreement: float = 0.6  # mean IoU of projected visible boxes with the boxes used
-    # The pose is searched for by the views and fitted again to all the views' points near it, and
+    # The pose is searched for by the views (candidates from the cloud, moved by the views' key) and
     # judged by them, its boxes only as loosely as a detector's allow (backends.register.estimate):
     refine: bool = True
     min_lcp_refined: float = 0.3  # share of the box cloud's points on the posed model (a loose box holds clutter)

@@ -333,10 +333,10 @@ SEARCH_SEEDS = 2  # global-registration draws per cloud part (seed, seed + 1, ..
 HYPOTHESES_JUDGED = 60  # lcp-hypotheses: the best by the cloud's LCP, then judged by the views
 HYPOTHESES_FITTED = 4  # ... and the best of those by the views through ICP (2 gave 8 wrong labels in the robustness cases, 3 and 4 none)
 SETTLE_SLACK = 0.02  # the views' key a pose may lose to sit exactly on its cloud
-SEARCH_KEEP = 6  # candidate poses (all parts, draws and half-turns) fitted again to the scene (4 missed the chenille
+SEARCH_KEEP = 6  # candidate poses (all parts, draws and half-turns) that lie apart, climbed (4 missed the chenille
 # pack's pose from boxes at IoU 0.9 of the truth: docs/results/labelling.md)
 # an object boxed in one view only: its key is one view's, cheap, and nothing else corroborates the
-# pose, so the search draws and refits more (on the real LM-O frame from ground-truth boxes, 7 of
+# pose, so the search draws and climbs more (on the real LM-O frame from ground-truth boxes, 7 of
 # 8 objects posed against 6 with the multi-view numbers; docs/results/labelling.md)
 ONE_VIEW_SEEDS = 6
 ONE_VIEW_KEEP = 10

@@ -1,6 +1,6 @@
 """Model-to-cloud registration: PCA + ICP, open3d global registration (RANSAC on FPFH, FGR) +
 ICP, and many hypotheses scored by the largest common pointset. Within these methods every
-radius and threshold comes from one voxel size (the cloud cleaning and refinement around them
+radius and threshold comes from one voxel size (the cloud cleaning and the search around them
 use fixed metres: docs/labelling.md); the observed cloud is the source, the model the target,
 so a partial view is matched into the whole model."""
 
