@@ -276,6 +276,12 @@ def summary_if_complete(coord) -> dict | None:  # type: ignore[no-untyped-def]
         coord.close()
 
 
+def cores_each(processes: int) -> int:
+    """The host's cores shared among `processes` worker processes, at least one each: the
+    threads a job of each may use (factory worker --threads)."""
+    return max(1, (os.cpu_count() or 1) // max(1, processes))
+
+
 def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] = ()) -> dict:  # type: ignore[no-untyped-def]
     """Run a coordinator until its run is done, with `n_workers` local worker processes (0: only
     workers that connect from elsewhere; `worker_args`: e.g. their --zenoh-config); the run's summary."""
@@ -290,7 +296,7 @@ def serve_locally(coord, n_workers: int, endpoint: str, worker_args: list[str] =
     with coord:
         cmd = [sys.executable, "-m", "factory.cli", *verbosity_flags(), "worker", "--connect", endpoint,
                "--kinds", ",".join(coord.pipeline.kinds), "--exit-when-done", "--run", coord.run,
-               "--threads", str(max(1, (os.cpu_count() or 1) // max(1, n_workers))), *worker_args]  # the host's cores shared among them
+               "--threads", str(cores_each(n_workers)), *worker_args]
         for i in range(n_workers):
             workers.append(subprocess.Popen(cmd + ["--id", f"local-{coord.run}-{i}"], stdin=subprocess.DEVNULL))
         try:

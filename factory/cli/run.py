@@ -19,6 +19,7 @@ from factory.cli.common import (
     config_user,
     console,
     coordinator_from_args,
+    cores_each,
     free_port,
     listening,
     log_level,
@@ -126,9 +127,9 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         if failed:
             console.print(f"[red]{len(failed)} of {len(procs)} worker processes failed[/] (exit codes {failed})")
         return 1 if failed else 0
-    threads = args.threads or max(1, (os.cpu_count() or 1) // args.processes)
     w = Worker(args.connect, kinds, run=args.run, worker_id=args.id, handlers=handlers, exit_when_done=args.exit_when_done,
-               zenoh_config=args.zenoh_config, batch_max=args.batch_max, threads=threads)
+               zenoh_config=args.zenoh_config, batch_max=args.batch_max,
+               threads=args.threads or cores_each(args.processes))
     w.install_signal_handlers()
     return w.serve()
 

@@ -65,12 +65,9 @@ def projection_times(models: Models, images: list[Any], results: list[ObjectResu
             "view_labels_ms_per_view": round(1000 * float(np.median(lab)), 2)}
 
 
-THREADS, REPEAT = 1, 1  # main() sets them from the command line
-
-
 def bench_capture(name: str, cfg: SceneConfig, images: list[Any], boxes: dict, params: RegisterParams, methods: list[str],
                   background: np.ndarray | None, truth: dict[str, tuple[np.ndarray, ...]] | None,
-                  symmetries: dict[str, list[np.ndarray]] | None = None) -> dict[str, Any]:
+                  symmetries: dict[str, list[np.ndarray]] | None = None, threads: int = 1, repeat: int = 1) -> dict[str, Any]:
     t = time.perf_counter()
     models = Models(cfg, params.voxel_m, params.seed)
     out: dict[str, Any] = {"capture": name, "views": len(images), "objects": len(models.models),
@@ -78,12 +75,12 @@ def bench_capture(name: str, cfg: SceneConfig, images: list[Any], boxes: dict, p
     for m in methods:
         p = replace(params, method=m)
         passes = []
-        for _ in range(REPEAT):
+        for _ in range(repeat):
             t = time.perf_counter()
-            results, _ = label_views(cfg, models, 0, images, boxes, p, background, threads=THREADS)
+            results, _ = label_views(cfg, models, 0, images, boxes, p, background, threads=threads)
             passes.append(time.perf_counter() - t)
         wall = passes[-1]
-        row: dict[str, Any] = {"method": m, "threads": THREADS, "wall_s": round(wall, 2), "wall_s_per_pass": [round(x, 2) for x in passes],
+        row: dict[str, Any] = {"method": m, "threads": threads, "wall_s": round(wall, 2), "wall_s_per_pass": [round(x, 2) for x in passes],
                                "s_per_object_mean": round(float(np.mean([r.seconds for r in results])), 3),
                                "accepted": sum(r.accepted for r in results),
                                "per_object": {r.class_name: {"s": round(r.seconds, 3), "accepted": r.accepted, "points": len(r.cloud)} for r in results}}
@@ -97,7 +94,7 @@ def bench_capture(name: str, cfg: SceneConfig, images: list[Any], boxes: dict, p
     return out
 
 
-def apc(tmp: Path, params: RegisterParams, methods: list[str]) -> dict[str, Any]:
+def apc(tmp: Path, params: RegisterParams, methods: list[str], **timing: int) -> dict[str, Any]:
     run = tmp / "apc-real"
     import_apc(SHARED / "apc" / "shelf-scene-0000", run)
     cfg = load_config(ROOT / "examples" / "apc_shelf.toml")
@@ -106,10 +103,11 @@ def apc(tmp: Path, params: RegisterParams, methods: list[str]) -> dict[str, Any]
     T_bin = tuple(json.loads(read_metadata(run)["physim.run"]["T_world_bin"]))
     p = replace(params, background_cloud=str(SHARED / "apc" / "bins" / "binB.ply"), background_T_world=T_bin)
     background = load_background(p.background_cloud, p.background_T_world)
-    return bench_capture("apc shelf-scene-0000", cfg, images, gt_boxes(images, list(APC_MODELLED)), p, methods, background, None)
+    return bench_capture("apc shelf-scene-0000", cfg, images, gt_boxes(images, list(APC_MODELLED)), p, methods, background, None,
+                         **timing)
 
 
-def lmo(tmp: Path, params: RegisterParams, methods: list[str]) -> dict[str, Any]:
+def lmo(tmp: Path, params: RegisterParams, methods: list[str], **timing: int) -> dict[str, Any]:
     run = tmp / "lmo-real"
     import_bop(SHARED / "lmo" / "test" / "000002", run)
     cfg = load_config(ROOT / "examples" / "lmo.toml")
@@ -117,7 +115,7 @@ def lmo(tmp: Path, params: RegisterParams, methods: list[str]) -> dict[str, Any]
     images = list(cap.views)
     sym = bop_symmetries(SHARED / "lmo" / "models" / "models_info.json", LMO_NAMES)
     return bench_capture(f"lmo 000002 scene {cap.scene_index}", cfg, images, gt_boxes(images, cfg.class_names), params, methods, None,
-                         dict(cap.poses_world), sym)
+                         dict(cap.poses_world), sym, **timing)
 
 
 def main() -> None:
@@ -130,8 +128,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="each object's search on this many threads")
     ap.add_argument("--repeat", type=int, default=1, help="label each capture this many times; the last pass is reported")
     a = ap.parse_args()
-    global THREADS, REPEAT
-    THREADS, REPEAT = max(1, a.threads), max(1, a.repeat)
+    timing = {"threads": max(1, a.threads), "repeat": max(1, a.repeat)}
     import open3d as o3d
 
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)  # RANSAC warnings would go to stdout, into the JSON
@@ -140,9 +137,9 @@ def main() -> None:
     out: dict[str, Any] = {"omp_threads": os.environ.get("OMP_NUM_THREADS", ""), "cpus": os.cpu_count(), "results": []}
     with tempfile.TemporaryDirectory() as d:
         if not a.skip_apc:
-            out["results"].append(apc(Path(d), params, methods))
+            out["results"].append(apc(Path(d), params, methods, **timing))
         if not a.skip_lmo:
-            out["results"].append(lmo(Path(d), replace(params, crop=a.lmo_crop), methods))
+            out["results"].append(lmo(Path(d), replace(params, crop=a.lmo_crop), methods, **timing))
     print(json.dumps(out))
 
 

@@ -421,9 +421,9 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     axis, judged against the views (ViewAgreement: surface agreement less depth violation); the best
     SEARCH_KEEP (ONE_VIEW_KEEP) that lie apart moved by a pattern search of that key (_climb), the
     best of those turned again and climbed, and the one the views agree with most kept among
-    those that some cloud part lies on. The views judge, not the
-    cloud: a loose box's cloud holds clutter that a wrong pose may fit better than the right one;
-    the cloud only vetoes a pose that floats free of it. `threads`: the hypotheses' fits and the
+    those that some cloud part lies on. The views judge, not the cloud: a loose box's cloud
+    holds clutter that a wrong pose may fit better than the right one; the cloud only vetoes a
+    pose that floats free of it. `threads`: the hypotheses' fits and the
     candidates' climbs, each independent of the others, run on this many threads (the same
     result on any number: the work is split, never its order of sums).
     Returns the pose, its segment's size, its projections and the part it came from."""
@@ -449,7 +449,7 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     usable = [p for p in parts if len(p) >= params.min_points]
     # every draw holds the same PCA hypotheses: each is judged, fitted and turned once per part
     keys: dict[bytes, float] = {}
-    turned: dict[tuple[int, bytes], list[tuple[float, np.ndarray]]] = {}
+    turned: dict[tuple[int, bytes], list[tuple[float, np.ndarray]]] = {}  # a hypothesis' candidates, once per part
 
     def key_of(T_model_world: np.ndarray) -> float:
         b = T_model_world.tobytes()
@@ -464,8 +464,9 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
             out.append((judge.key(T), T))
         return out
 
-    fits: list[tuple[tuple[int, bytes], np.ndarray, Any, np.ndarray]] = []  # (hypothesis, part, its prepared cloud, T_model_world)
-    drawn: list[tuple[int, Any]] = []  # in the search's order: (part, a hypothesis to fit, or the candidates of another method)
+    # the fits, in any order on the threads; each fills its hypothesis' slot in `drawn`, which keeps the search's order
+    fits: list[tuple[list[tuple[float, np.ndarray]], np.ndarray, Any, np.ndarray]] = []  # (slot, part, prepared cloud, T_model_world)
+    drawn: list[tuple[int, list[tuple[float, np.ndarray]]]] = []  # (part, its candidates)
     for k, part in enumerate(usable):
         prepared = reg.prepare(part) if params.method == "lcp-hypotheses" else None
         for i in range(seeds):  # global registration is a random search: more than one draw, the views decide
@@ -476,24 +477,18 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
                     h = (k, T.tobytes())
                     if h not in turned:
                         turned[h] = []
-                        fits.append((h, part, src, T))
-                    drawn.append((k, h))
+                        fits.append((turned[h], part, src, T))
+                    drawn.append((k, turned[h]))
             else:  # open3d's global registration draws from its one process-wide generator: in order, on this thread
                 fit = reg.run(part, params.method, params.seed + i, free_space)
                 drawn.append((k, [c for T0 in [fit.T_world_obj, *(invert(reg.settle(part, invert(T))) for T in fit.coarse)]
                                   for c in candidates(part, T0)]))
-    for (h, *_), out in zip(fits, _map(lambda f: candidates(f[1], invert(reg.polish(f[2], f[1], f[3]))), fits, threads)):
-        turned[h] = out
-    for k, d in drawn:
-        cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(turned[d] if isinstance(d, tuple) else d)]
+    for (slot, *_), out in zip(fits, _map(lambda f: candidates(f[1], invert(reg.polish(f[2], f[1], f[3]))), fits, threads)):
+        slot.extend(out)
+    for k, found in drawn:
+        cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(found)]
     assert cands
     cands.sort(key=lambda x: (-x[0], x[1]))
-    # (supported, key, -order): a pose that no cloud part lies on (its LCP below the verdict's
-    # minimum) loses to any that one does, whatever the views' key says; over the chenille pack's
-    # sensor holes a pose in empty space can out-score it
-    # The climbed pose is final: fitting it again by ICP to the scene points near it never raised
-    # the views' key over the robustness benchmark's 454 climbed candidates (the scene near a pose
-    # holds its neighbours too), and cost a third of the search (docs/results/labelling.md)
     # the best `keep` starts that lie apart: a start near a better one climbs to the same pose
     starts: list[tuple[float, int, np.ndarray, int]] = []
     for key0, order, T0, k in cands:
@@ -502,31 +497,31 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
         if not any(_near_pose(T0, P, c) for _, _, P, _ in starts):
             starts.append((key0, order, T0, k))
 
-    def climbed(start: tuple[float, int, np.ndarray, int]) -> tuple[np.ndarray, float, list[float]]:
-        key0, _, T0, k = start
+    # The climbed pose is final: fitting it again by ICP to the scene points near it never raised
+    # the views' key over the robustness benchmark's 454 climbed candidates (the scene near a pose
+    # holds its neighbours too), and cost a third of the search (docs/results/labelling.md)
+    def climbed(start: tuple[float, int, np.ndarray, int]) -> tuple[tuple[bool, float, int], np.ndarray, list[float]]:
+        """The start climbed, ranked by (supported, key, -order): a pose that no cloud part lies
+        on (its LCP below the verdict's minimum) loses to any that one does, whatever the views'
+        key says (over the chenille pack's sensor holes a pose in empty space can out-score it)."""
+        key0, order, T0, k = start
         T, key = _climb(judge, T0, key0, axes, c, usable[k].mean(axis=0))
-        return T, key, [reg.score(p, invert(T))[0] for p in usable]
+        lcps = [reg.score(p, invert(T))[0] for p in usable]
+        return (max(lcps) >= params.min_lcp_refined, key, -order), T, lcps
 
-    best: tuple[tuple[bool, float, int], np.ndarray, list[float]] | None = None
-    for (_, order, _, _), (T, key, lcps) in zip(starts, _map(climbed, starts, threads)):
-        supported = max(lcps) >= params.min_lcp_refined
-        if best is None or (supported, key, -order) > best[0]:
-            best = ((supported, key, -order), T, lcps)
-    assert best is not None
-    # the best pose turned half a turn about each model axis, settled and climbed too: a flip that
-    # no start reached (a mug of a reality pile upside down, its key 1.77 against the right pose's
-    # 1.84, whenever four or five hypotheses a draw were fitted instead of three or six)
-    (_, _, order0), T_best, lcps0 = best
-    k0 = int(np.argmax(lcps0))
-    flips = [invert(reg.settle(usable[k0], invert(T_best @ f))) for f in turns[1:]]
-    for T, key, lcps in _map(climbed, [(judge.key(Tf), order0, Tf, k0) for Tf in flips], threads):
-        supported = max(lcps) >= params.min_lcp_refined
-        if (supported, key, order0) > best[0]:
-            best = ((supported, key, order0), T, lcps)
+    best = max(_map(climbed, starts, threads), key=lambda r: r[0])  # the first of equals
+    # the best pose turned half a turn about each model axis, settled and climbed too, in its
+    # rank's order (a tie keeps it): a flip that no start reached (a mug of a reality pile upside
+    # down, its key 1.77 against the right pose's 1.84, whenever four or five hypotheses a draw
+    # were fitted instead of three or six)
+    (_, _, neg_order), T_best, lcps = best
+    k = int(np.argmax(lcps))  # the part it explains best
+    flips = [invert(reg.settle(usable[k], invert(T_best @ f))) for f in turns[1:]]
+    best = max([best, *_map(climbed, [(judge.key(Tf), -neg_order, Tf, k) for Tf in flips], threads)], key=lambda r: r[0])
     _, T, lcps = best
     # the cloud part the pose explains best (it may have slid off the part it came from), and the
     # pose settled on it where the views like that as well
-    k = max(range(len(usable)), key=lambda j: (lcps[j], -j))
+    k = int(np.argmax(lcps))
     T_settled = invert(reg.settle(usable[k], invert(T)))
     if judge.key(T_settled) >= best[0][1] - SETTLE_SLACK:
         T = T_settled
@@ -539,8 +534,9 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
     """Register one object's cloud and judge the pose. `parts`: the cloud's clusters, largest
     first (and the boxes' cores). With `params.refine`, the pose is searched for by the views
     (`env`: surface bounds, background scan, walls), so that neither a loose box's clutter nor a
-    neighbour's cluster holds it (_refined_search, on `threads` threads), and judged by the views with its boxes taken as loose; a pose seen in one
-    view alone is judged more strictly (_verdict). Projections only when the pose is accepted."""
+    neighbour's cluster holds it (_refined_search, on `threads` threads), and judged by the views
+    with its boxes taken as loose; a pose seen in one view alone is judged more strictly
+    (_verdict). Projections only when the pose is accepted."""
     cloud = parts[0]
     t0 = time.perf_counter()
     res = ObjectResult(class_name, class_id, False, "", views_with_box=sum(1 for i in views if boxes.get(i)), cloud=cloud, stats=stats,
