@@ -49,15 +49,17 @@ def warm(share: int, shares: int) -> None:
 
 
 def compile_kernels() -> None:
-    """The registration search's compiled key (numba), compiled once into its cache beside the
+    """The registration search's compiled key and climb (numba), compiled once into its cache beside the
     module, so that the test processes and their register workers load it instead of each
     compiling it (4 s)."""
     import numpy as np
 
-    from factory.backends.register.estimate import _agreement
+    from factory.backends.register.estimate import _agreement, _climb_kernel
 
-    _agreement(np.zeros((3, 1)), np.zeros((3, 1)), np.eye(4)[None], np.eye(3)[None], np.zeros((1, 2, 2), np.float32),
-               np.zeros(1, bool), np.zeros((1, 4)), np.eye(4), 0.01, 0.01, np.eye(4), np.zeros(0))
+    view = (np.zeros((3, 1)), np.zeros((3, 1)), np.eye(4)[None], np.eye(3)[None], np.zeros((1, 2, 2), np.float32), np.zeros(1, bool),
+            np.zeros((1, 4)))
+    _agreement(*view, np.eye(4), 0.01, 0.01, np.eye(4), np.zeros(0))
+    _climb_kernel(*view, 0.01, 0.01, np.eye(4), np.zeros(0), np.eye(4), 0.0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros((1, 2)), 1)
 
 
 if __name__ == "__main__":

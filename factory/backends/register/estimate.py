@@ -288,6 +288,20 @@ def _agreement(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: np.
             beyond / max(1, N))
 
 
+def _morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """The points' order along a Z-order curve through their bounding cube: points near each
+    other in space mostly near each other in the order (the compiled key then reads each view's
+    depth where it just read, and its branches mostly go the way they last went: a third less
+    time a pose)."""
+    span = float(np.ptp(points, axis=0).max()) if len(points) else 0.0
+    q = ((points - points.min(axis=0)) / (span or 1.0) * (2 ** bits - 1)).astype(np.int64) if len(points) else np.zeros((0, 3), np.int64)
+    code = np.zeros(len(points), np.int64)
+    for b in range(bits):
+        for d in range(3):
+            code |= ((q[:, d] >> b) & 1) << (3 * b + d)
+    return np.argsort(code, kind="stable")
+
+
 class ViewAgreement:
     """A fast judge of a posed model against every view's depth and boxes, from surface samples
     rather than ray casting: per view, the samples facing the camera are projected, each weighted
@@ -303,8 +317,9 @@ class ViewAgreement:
     def __init__(self, model: Any, views: dict[int, View], boxes: dict[int, list[Box]], params: RegisterParams,
                  samples: int = 1000, env: Environment | None = None) -> None:
         step = max(1, len(model.points) // samples)
-        self.points = np.ascontiguousarray(model.points[::step], np.float64)
-        self.normals = np.ascontiguousarray(model.normals[::step], np.float64)
+        near = _morton_order(model.points[::step])  # neighbours on the surface next to each other: a view's depth read in runs
+        self.points = np.ascontiguousarray(model.points[::step][near], np.float64)
+        self.normals = np.ascontiguousarray(model.normals[::step][near], np.float64)
         self._points_rows, self._normals_rows = np.ascontiguousarray(self.points.T), np.ascontiguousarray(self.normals.T)  # the kernel's layout
         order = sorted(views)
         self.T_cw = np.stack([invert(views[i].T_world_cam) for i in order])  # V x 4 x 4
@@ -317,6 +332,11 @@ class ViewAgreement:
         limits = wall_limits(env) if env is not None else None
         self.T_region_world = np.ascontiguousarray(limits[0] if limits else np.eye(4), np.float64)
         self.walls = limits[1] if limits else np.zeros(0)
+
+    def kernel_args(self) -> tuple[Any, ...]:
+        """What the compiled key takes but the pose: _agreement's arguments bar the pose, in _climb_kernel's order."""
+        return (self._points_rows, self._normals_rows, self.T_cw, self.K, self.depth, self.has_box, self.boxes, self.visible_tol,
+                self.surface_tol, self.T_region_world, self.walls)
 
     def __call__(self, T_world_obj: np.ndarray) -> tuple[float, float, float, float]:
         """(surface agreement, depth violation, box IoU, share beyond the walls)."""
@@ -374,29 +394,71 @@ def _climb(judge: ViewAgreement, T: np.ndarray, key: float, axes: np.ndarray, ce
     turns about them through the model's centre and through `pivot` (the seen part's centre, a
     world point: turning there keeps what was seen in place), the best move taken while it
     helps, then smaller moves. Loose boxes leave a flat or long object's pose free to slide or
-    swing where the search put it."""
-    from scipy.spatial.transform import Rotation
+    swing where the search put it. Compiled whole (_climb_kernel): one call, free of the GIL,
+    per climb."""
+    T, key = _climb_kernel(*judge.kernel_args(), np.ascontiguousarray(T, np.float64), float(key), np.ascontiguousarray(axes, np.float64),
+                           np.ascontiguousarray(centre, np.float64), np.ascontiguousarray(pivot, np.float64), np.array(steps, np.float64).reshape(-1, 2),
+                           int(rounds))
+    return T, float(key)
 
-    from factory.geometry.transforms import make_transform
 
-    def moved(T: np.ndarray, j: int, sign: float, shift: float, turn: float) -> np.ndarray:
-        a = T[:3, :3] @ axes[:, j % 3]
-        if j < 3:
-            M = np.eye(4)
-            M[:3, 3] = sign * shift * a
-            return M @ T
-        R = Rotation.from_rotvec(sign * np.radians(turn) * a).as_matrix()
-        c = T[:3, :3] @ centre + T[:3, 3] if j < 6 else pivot
-        return make_transform(R, c - R @ c) @ T
-
-    for shift, turn in steps:
+@njit(cache=True, nogil=True, error_model="numpy")
+def _climb_kernel(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: np.ndarray, depth: np.ndarray, has_box: np.ndarray,
+                  boxes: np.ndarray, visible_tol: float, surface_tol: float, T_region_world: np.ndarray, walls: np.ndarray,
+                  T0: np.ndarray, key0: float, axes: np.ndarray, centre: np.ndarray, pivot: np.ndarray, steps: np.ndarray,
+                  rounds: int) -> tuple[np.ndarray, float]:
+    """_climb's search: per step (shift m, turn deg), up to `rounds` rounds of the 18 moves (a
+    shift either way along each axis, a turn either way about each axis through the centre and
+    through the pivot), the best (the first of equals) taken while it raises the key by more
+    than 1e-6. A turn by angle t about the unit axis a is Rodrigues' rotation."""
+    T = T0.copy()
+    key = key0
+    trial, best = np.empty((4, 4)), np.empty((4, 4))
+    a, c = np.empty(3), np.empty(3)
+    R = np.empty((3, 3))
+    for s in range(steps.shape[0]):
+        shift, turn = steps[s, 0], np.radians(steps[s, 1])
         for _ in range(rounds):
-            trials = [moved(T, j, sg, shift, turn) for j in range(9) for sg in (1.0, -1.0)]
-            keys = [judge.key(x) for x in trials]
-            b = int(np.argmax(keys))
-            if keys[b] <= key + 1e-6:
+            best_key = -np.inf
+            for j in range(9):
+                for r in range(3):
+                    a[r] = T[r, 0] * axes[0, j % 3] + T[r, 1] * axes[1, j % 3] + T[r, 2] * axes[2, j % 3]
+                for sg in (1.0, -1.0):
+                    trial[:, :] = T
+                    if j < 3:
+                        for r in range(3):
+                            trial[r, 3] = T[r, 3] + sg * shift * a[r]
+                    else:
+                        th = sg * turn
+                        ct, st = np.cos(th), np.sin(th)
+                        for r in range(3):
+                            for q in range(3):
+                                R[r, q] = (1.0 - ct) * a[r] * a[q] + (ct if r == q else 0.0)
+                        R[0, 1] -= st * a[2]
+                        R[0, 2] += st * a[1]
+                        R[1, 0] += st * a[2]
+                        R[1, 2] -= st * a[0]
+                        R[2, 0] -= st * a[1]
+                        R[2, 1] += st * a[0]
+                        if j < 6:
+                            for r in range(3):
+                                c[r] = T[r, 0] * centre[0] + T[r, 1] * centre[1] + T[r, 2] * centre[2] + T[r, 3]
+                        else:
+                            c[:] = pivot
+                        for r in range(3):  # [R, c - R c] @ T
+                            for q in range(3):
+                                trial[r, q] = R[r, 0] * T[0, q] + R[r, 1] * T[1, q] + R[r, 2] * T[2, q]
+                            trial[r, 3] = R[r, 0] * (T[0, 3] - c[0]) + R[r, 1] * (T[1, 3] - c[1]) + R[r, 2] * (T[2, 3] - c[2]) + c[r]
+                    sa, vi, iou, wl = _agreement(points, normals, T_cw, K, depth, has_box, boxes, trial, visible_tol, surface_tol,
+                                                 T_region_world, walls)
+                    k = sa - vi + iou - wl
+                    if k > best_key:
+                        best_key = k
+                        best[:, :] = trial
+            if best_key <= key + 1e-6:
                 break
-            T, key = trials[b], keys[b]
+            T[:, :] = best
+            key = best_key
     return T, key
 
 
