@@ -145,7 +145,7 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
                  for i, v in views.items()}
     t0 = time.perf_counter()
     keys = [k for c in models.models for k in [c, *sorted((k for k in boxes if k != c and class_of(k) == c), key=instance_of)]]
-    clouds = object_clouds({k: models.reg[class_of(k)] for k in keys}, views, boxes, env, params)
+    clouds = object_clouds({k: models.reg[class_of(k)] for k in keys}, views, boxes, env, params, threads)
     fuse_s = (time.perf_counter() - t0) / max(1, len(clouds))
     results = []
     for k in keys:

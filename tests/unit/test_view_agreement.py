@@ -1,6 +1,7 @@
 """The views' key of the registration search (ViewAgreement), a compiled loop over surface
 samples: equal to the whole-array arithmetic it replaced, written here from its definition, and
-right on a scene whose answer is known; and the bin's walls, which no posed object may pass
+right on a scene whose answer is known; the compiled climb of that key, equal to the pattern
+search written here in numpy and scipy; and the bin's walls, which no posed object may pass
 through (cloud.beyond_walls, the key's fourth term and the verdict's first check)."""
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from factory.backends.register.cloud import WALL_MARGIN_M, Environment, beyond_walls
-from factory.backends.register.estimate import ObjectResult, View, ViewAgreement, _verdict
+from factory.backends.register.estimate import ObjectResult, View, ViewAgreement, _climb, _verdict
 from factory.geometry.registration import RegisterParams, params_from_json
 from factory.geometry.transforms import invert, look_at, make_transform, transform_points
 
@@ -122,6 +123,46 @@ def test_the_key_reads_the_scene():
     surface, violation, _, _ = judge(behind)
     assert violation < 0.01 and surface == 0.0
     assert judge.key(np.eye(4)) > judge.key(front) + 1.5
+
+
+def reference_climb(judge: ViewAgreement, T: np.ndarray, key: float, axes: np.ndarray, centre: np.ndarray, pivot: np.ndarray,
+                    steps: tuple[tuple[float, float], ...], rounds: int) -> tuple[np.ndarray, float]:
+    """_climb's pattern search move by move: per step, the 18 moves (a shift either way along
+    each axis, a turn either way about each through the model's centre and through the pivot),
+    the best taken while it raises the key by more than 1e-6."""
+    for shift, turn in steps:
+        for _ in range(rounds):
+            trials = []
+            for j in range(9):
+                a = T[:3, :3] @ axes[:, j % 3]
+                for sg in (1.0, -1.0):
+                    if j < 3:
+                        trials.append(make_transform(np.eye(3), sg * shift * a) @ T)
+                        continue
+                    R = Rotation.from_rotvec(sg * np.radians(turn) * a).as_matrix()
+                    c = T[:3, :3] @ centre + T[:3, 3] if j < 6 else pivot
+                    trials.append(make_transform(R, c - R @ c) @ T)
+            keys = [judge.key(x) for x in trials]
+            b = int(np.argmax(keys))
+            if keys[b] <= key + 1e-6:
+                break
+            T, key = trials[b], keys[b]
+    return T, key
+
+
+def test_the_compiled_climb_takes_the_moves_of_the_pattern_search():
+    model, views, boxes = patch_scene()
+    judge = ViewAgreement(model, views, boxes, RegisterParams())
+    axes, centre = np.eye(3)[:, [2, 0, 1]], model.points.mean(axis=0)
+    steps = ((0.04, 20.0), (0.02, 10.0), (0.01, 5.0), (0.005, 2.5))
+    rng = np.random.default_rng(5)
+    for k in range(6):
+        T0 = make_transform(Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix(), rng.normal(0, 0.03, 3))
+        pivot = rng.normal(0, 0.02, 3)
+        got_T, got_key = _climb(judge, T0, judge.key(T0), axes, centre, pivot, steps, 6)
+        want_T, want_key = reference_climb(judge, T0, judge.key(T0), axes, centre, pivot, steps, 6)
+        assert np.allclose(got_T, want_T, atol=1e-9) and got_key == pytest.approx(want_key, abs=1e-9), k
+        assert got_key > judge.key(T0)  # it climbed
 
 
 def test_the_walls_are_the_sides_and_the_back_not_the_open_front_or_the_floor():

@@ -115,20 +115,24 @@ def consistency(points_world: np.ndarray, views: list[ViewGeometry]) -> np.ndarr
 
 
 def exclusive(clouds: dict[str, tuple[np.ndarray, np.ndarray]], views: dict[str, list[ViewGeometry]],
-              min_consistency: float = 0.5) -> dict[str, np.ndarray]:
+              min_consistency: float = 0.5, threads: int = 1) -> dict[str, np.ndarray]:
     """Each class keeps the points that agree with its boxes at least `min_consistency` of the
     time and at least as well as with any other class's boxes: where boxes overlap in every
-    view (an object leaning over another), the point goes to the object that explains it best."""
-    out = {}
-    for c, (pts, own) in clouds.items():
+    view (an object leaning over another), the point goes to the object that explains it best.
+    The classes on `threads` threads."""
+    from factory.backends.register.threads import pmap
+
+    def kept(c: str) -> np.ndarray:
+        pts, own = clouds[c]
         keep = own >= min_consistency
         for d, geo in views.items():
             if d != c and keep.any():
                 other = np.zeros(len(pts))
                 other[keep] = consistency(pts[keep], geo)
                 keep &= own >= other
-        out[c] = pts[keep]
-    return out
+        return pts[keep]
+
+    return dict(zip(clouds, pmap(kept, list(clouds), threads)))
 
 
 def in_region(points_world: np.ndarray, env: Environment) -> np.ndarray:

@@ -5,8 +5,6 @@ every view. A registration that fails its thresholds yields no label, never a de
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -14,8 +12,9 @@ import numpy as np
 from numba import njit
 
 from factory.backends.register.cloud import CloudStats, Environment, beyond_walls, exclusive, finish, fuse, wall_limits
-from factory.backends.register.methods import Registration
+from factory.backends.register.methods import POLISH_POINTS, Registration
 from factory.backends.register.projection import Caster, Projection, project
+from factory.backends.register.threads import pmap as _map
 from factory.geometry.labels import box_iou
 from factory.geometry.registration import Box, RegisterParams, ViewGeometry, extent_share, free_space_violation, seen_through
 from factory.geometry.transforms import invert, transform_points
@@ -129,21 +128,26 @@ def geometry(views: dict[int, View], boxes: dict[int, list[Box]]) -> list[ViewGe
 
 
 def object_clouds(regs: dict[str, Registration], views: dict[int, View], boxes: dict[str, dict[int, list[Box]]],
-                  env: Environment, params: RegisterParams) -> dict[str, tuple[list[np.ndarray], CloudStats | None]]:
+                  env: Environment, params: RegisterParams, threads: int = 1) -> dict[str, tuple[list[np.ndarray], CloudStats | None]]:
     """Every class's cleaned cloud as its largest clusters (largest first, `params.clusters` of
     them): fused box segments, each point to the class whose boxes explain it best, then the
-    environment's cleaning."""
+    environment's cleaning. The classes' fusions and box votes run on `threads` threads."""
     geo = {c: geometry(views, boxes.get(c, {})) for c in regs}
-    fused = {c: fuse(g, min(regs[c].model.diameter_m, 0.5)) for c, g in geo.items() if any(x.boxes for x in g)}
-    kept = exclusive(fused, {c: geo[c] for c in fused})
+
+    def fused_of(geo: dict[str, list[ViewGeometry]]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        cs = [c for c, g in geo.items() if any(x.boxes for x in g)]
+        return dict(zip(cs, _map(lambda c: fuse(geo[c], min(regs[c].model.diameter_m, 0.5)), cs, threads)))
+
+    fused = fused_of(geo)
+    kept = exclusive(fused, {c: geo[c] for c in fused}, threads=threads)
     out: dict[str, tuple[list[np.ndarray], CloudStats | None]] = {c: ([np.zeros((0, 3))], None) for c in regs}
     for c, pts in kept.items():
         out[c] = finish(pts, env, voxel_m=params.voxel_m, raw=len(fused[c][0]), keep=params.clusters if params.refine else 1)
     if params.refine and params.core < 1.0:  # the boxes' central parts: less of a loose box's clutter
         cores = {c: {i: [_core(b, params.core) for b in bs] for i, bs in boxes.get(c, {}).items()} for c in fused}
         geo_core = {c: geometry(views, cores[c]) for c in fused}
-        fused_core = {c: fuse(g, min(regs[c].model.diameter_m, 0.5)) for c, g in geo_core.items()}
-        for c, pts in exclusive(fused_core, geo_core).items():
+        fused_core = fused_of(geo_core)
+        for c, pts in exclusive(fused_core, geo_core, threads=threads).items():
             parts, _ = finish(pts, env, voxel_m=params.voxel_m, raw=len(fused_core[c][0]))
             out[c][0].extend(parts)
     return out
@@ -351,7 +355,7 @@ class ViewAgreement:
 SEGMENT_RADIUS_M = 0.01  # the object's segment: the scene points this near its posed model
 SEARCH_SEEDS = 2  # global-registration draws per cloud part (seed, seed + 1, ...)
 HYPOTHESES_JUDGED = 60  # lcp-hypotheses: the best by the cloud's LCP, then judged by the views
-HYPOTHESES_FITTED = 4  # ... and the best of those by the views through ICP (2 gave 8 wrong labels in the robustness cases, 3 and 4 none)
+HYPOTHESES_FITTED = 3  # ... and the best of those by the views through ICP (2 gave 8 wrong labels in the robustness cases, 3 to 6 none)
 SETTLE_SLACK = 0.02  # the views' key a pose may lose to sit exactly on its cloud
 SEARCH_KEEP = 6  # candidate poses (all parts, draws and half-turns) that lie apart, climbed (4 missed the chenille
 # pack's pose from boxes at IoU 0.9 of the truth: docs/results/labelling.md)
@@ -376,6 +380,10 @@ def _half_turns(centre: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
     return out
 
 
+# a cloud part of more than POLISH_POINTS points: its candidates settled on one point in each
+# voxel of this size (a shelf object's part: a quarter of its points); the kept pose on all of
+# them. A small object's part is settled whole: thinned, the LM-O holepuncher came out turned
+FIT_THIN_M = 0.01
 START_APART_M, START_APART_DEG = 0.01, 10.0  # starts nearer than this (model centre, turn) climb as one
 
 
@@ -462,19 +470,6 @@ def _climb_kernel(points: np.ndarray, normals: np.ndarray, T_cw: np.ndarray, K: 
     return T, key
 
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-
-
-def _map(fn: Callable[[Any], Any], items: list[Any], threads: int) -> list[Any]:
-    """fn over items, in order; on a process-wide pool of `threads` threads when more than one
-    (the search's compiled key, ICP and k-d tree queries release the GIL)."""
-    if threads <= 1 or len(items) <= 1:
-        return [fn(x) for x in items]
-    if threads not in _POOLS:
-        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="register-search")
-    return list(_POOLS[threads].map(fn, items))
-
-
 def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, list[Box]], parts: list[np.ndarray],
                     params: RegisterParams, env: Environment, projected: Any, free_space: Any,
                     threads: int = 1) -> tuple[np.ndarray, int, dict[int, Projection], np.ndarray]:
@@ -527,19 +522,22 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
         return out
 
     # the fits, in any order on the threads; each fills its hypothesis' slot in `drawn`, which keeps the search's order
-    fits: list[tuple[list[tuple[float, np.ndarray]], np.ndarray, Any, np.ndarray]] = []  # (slot, part, prepared cloud, T_model_world)
+    fits: list[tuple[list[tuple[float, np.ndarray]], np.ndarray, Any, np.ndarray]] = []  # (slot, points to settle on, prepared cloud, T_model_world)
     drawn: list[tuple[int, list[tuple[float, np.ndarray]]]] = []  # (part, its candidates)
     for k, part in enumerate(usable):
-        prepared = reg.prepare(part) if params.method == "lcp-hypotheses" else None
+        prepared = reg.prepare(part, workers=threads) if params.method == "lcp-hypotheses" else None
+        pts = part[first_per_voxel(part, FIT_THIN_M)] if len(part) > POLISH_POINTS else part  # what its candidates settle on
         for i in range(seeds):  # global registration is a random search: more than one draw, the views decide
             if prepared is not None:  # its many hypotheses judged by the views before any ICP
                 src, hyps = prepared.src, reg.hypotheses(prepared, params.seed + i, HYPOTHESES_JUDGED)
+                new = list({T.tobytes(): T for T in hyps if T.tobytes() not in keys}.values())
+                keys.update(zip((T.tobytes() for T in new), _map(lambda T: judge.key(invert(T)), new, threads)))
                 hyps.sort(key=lambda T: -key_of(T))
                 for T in hyps[:HYPOTHESES_FITTED]:
                     h = (k, T.tobytes())
                     if h not in turned:
                         turned[h] = []
-                        fits.append((turned[h], part, src, T))
+                        fits.append((turned[h], pts, src, T))
                     drawn.append((k, turned[h]))
             else:  # open3d's global registration draws from its one process-wide generator: in order, on this thread
                 fit = reg.run(part, params.method, params.seed + i, free_space)
@@ -578,8 +576,12 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     # were fitted instead of three or six)
     (_, _, neg_order), T_best, lcps = best
     k = int(np.argmax(lcps))  # the part it explains best
-    flips = [invert(reg.settle(usable[k], invert(T_best @ f))) for f in turns[1:]]
-    best = max([best, *_map(climbed, [(judge.key(Tf), -neg_order, Tf, k) for Tf in flips], threads)], key=lambda r: r[0])
+
+    def flipped(f: np.ndarray) -> tuple[tuple[bool, float, int], np.ndarray, list[float]]:
+        Tf = invert(reg.settle(usable[k], invert(T_best @ f)))
+        return climbed((judge.key(Tf), -neg_order, Tf, k))
+
+    best = max([best, *_map(flipped, turns[1:], threads)], key=lambda r: r[0])
     _, T, lcps = best
     # the cloud part the pose explains best (it may have slid off the part it came from), and the
     # pose settled on it where the views like that as well

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 import open3d as o3d
+from numba import njit
 from scipy.spatial import cKDTree
 
 from factory.geometry.registration import METHODS, pca_alignments
@@ -126,11 +127,12 @@ class Registration:
         self.score = Scorer(model, 2.0 * voxel_m)
         self._fpfh_tree: cKDTree | None = None
 
-    def feature_matches(self, fpfh: Any) -> np.ndarray:
-        """Each of a cloud's FPFH features' three nearest model features (indices, N x 3)."""
+    def feature_matches(self, fpfh: Any, workers: int = 1) -> np.ndarray:
+        """Each of a cloud's FPFH features' three nearest model features (indices, N x 3), the
+        query on `workers` threads."""
         if self._fpfh_tree is None:  # the model's features' tree, built once
             self._fpfh_tree = cKDTree(np.asarray(self.model_fpfh.data).T)
-        return self._fpfh_tree.query(np.asarray(fpfh.data).T, k=3)[1].reshape(-1, 3)
+        return self._fpfh_tree.query(np.asarray(fpfh.data).T, k=3, workers=max(1, workers))[1].reshape(-1, 3)
 
     def run(self, cloud_world: np.ndarray, method: str, seed: int, free_space: FreeSpace | None = None) -> Fit:
         """Candidates from `method`, each refined by ICP; the best by LCP fraction, less the share
@@ -162,13 +164,13 @@ class Registration:
         lcp, rmse = self.score(cloud_world, T)
         return Fit(invert(T), lcp, rmse, len(inits), tuple(invert(T) for T in coarse))
 
-    def prepare(self, cloud_world: np.ndarray) -> Prepared:
+    def prepare(self, cloud_world: np.ndarray, workers: int = 1) -> Prepared:
         """A cloud ready for `hypotheses`: normals, and its voxel grid's FPFH features (the same
-        for every draw)."""
+        for every draw), their model matches found on `workers` threads."""
         src = to_pcd(cloud_world)
         src.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.voxel_m, max_nn=30))
         down, fpfh = preprocess(src, self.voxel_m)
-        return Prepared(cloud_world, src, down, fpfh, self.feature_matches(fpfh))
+        return Prepared(cloud_world, src, down, fpfh, self.feature_matches(fpfh, workers))
 
     def hypotheses(self, prepared: Prepared, seed: int, keep: int) -> list[np.ndarray]:
         """lcp-hypotheses' candidates before ICP (T_model_world), the best `keep` by LCP of a
@@ -190,12 +192,13 @@ class Registration:
         """A few point-to-point steps on the inliers: the pose then depends only on the final
         correspondences, not on the last bits of open3d's parallel sums, so reruns agree exactly."""
         T = T_model_world
+        cloud = np.ascontiguousarray(cloud, np.float64)
         for _ in range(iterations):
-            d, idx = self.score.tree.query(transform_points(T, cloud), distance_upper_bound=self.score.inlier_m)
-            ok = np.isfinite(d)
-            if ok.sum() < 3:
+            _, idx = self.score.tree.query(_moved(T, cloud), distance_upper_bound=self.score.inlier_m)
+            T_next, n = _kabsch_matched(cloud, self.model.points, idx)  # compiled: the fits run on threads, free of the GIL
+            if n < 3:
                 return T
-            T = _kabsch(cloud[ok], self.model.points[idx[ok]])
+            T = T_next
         return T
 
     def _global(self, src: o3d.geometry.PointCloud, method: str) -> np.ndarray:
@@ -231,9 +234,11 @@ class Registration:
             la = np.linalg.norm(pa - pa[:, [1, 2, 0]], axis=2)
             lb = np.linalg.norm(pb - pb[:, [1, 2, 0]], axis=2)
             ok = np.all((np.abs(la - lb) < 0.1 * np.maximum(la, lb) + 0.5 * self.voxel_m) & (la > 2 * self.voxel_m), axis=1)
-            hyps += [_kabsch(x, y) for x, y in zip(pa[ok], pb[ok])]
+            hyps += list(_kabsch_many(np.ascontiguousarray(pa[ok]), np.ascontiguousarray(pb[ok])))
         sub = cloud[rng.choice(len(cloud), size=min(300, len(cloud)), replace=False)]
-        scores = [self.score(sub, T)[0] for T in hyps]
+        # every hypothesis' LCP of the subsample from one query of them all (Scorer's arithmetic)
+        d, _ = self.score.tree.query(np.concatenate([_moved(T, sub) for T in hyps]), distance_upper_bound=self.score.inlier_m)
+        scores = np.isfinite(d).reshape(len(hyps), len(sub)).mean(axis=1)
         order = np.argsort(scores)[::-1][:keep]
         return [hyps[i] for i in sorted(order)]
 
@@ -249,3 +254,77 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = cd - R @ cs
     return T
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _moved(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """transform_points, compiled (free of the GIL)."""
+    out = np.empty_like(points)
+    for i in range(points.shape[0]):
+        a, b, c = points[i, 0], points[i, 1], points[i, 2]
+        for r in range(3):
+            out[i, r] = T[r, 0] * a + T[r, 1] * b + T[r, 2] * c + T[r, 3]
+    return out
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _rigid(H: np.ndarray, cs: np.ndarray, cd: np.ndarray) -> np.ndarray:
+    """The rotation of the cross-covariance `H` (Kabsch, reflections excluded) and the shift
+    of centroid `cs` onto `cd`."""
+    U, _, Vt = np.linalg.svd(H)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cd - R @ cs
+    return T
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _kabsch_matched(src: np.ndarray, dst: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, int]:
+    """_kabsch of the points `src[i]` onto `dst[idx[i]]` that have a match (idx[i] < len(dst):
+    cKDTree's mark of none within its bound), and how many did; the identity under 3."""
+    m = dst.shape[0]
+    cs, cd, n = np.zeros(3), np.zeros(3), 0
+    for i in range(src.shape[0]):
+        j = idx[i]
+        if j < m:
+            n += 1
+            for r in range(3):
+                cs[r] += src[i, r]
+                cd[r] += dst[j, r]
+    if n < 3:
+        return np.eye(4), n
+    cs /= n
+    cd /= n
+    H = np.zeros((3, 3))
+    for i in range(src.shape[0]):
+        j = idx[i]
+        if j < m:
+            for r in range(3):
+                for q in range(3):
+                    H[r, q] += (src[i, r] - cs[r]) * (dst[j, q] - cd[q])
+    return _rigid(H, cs, cd), n
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _kabsch_many(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """_kabsch of each of M point sets (M x P x 3) onto its match: M x 4 x 4."""
+    out = np.empty((src.shape[0], 4, 4))
+    for k in range(src.shape[0]):
+        cs, cd = np.zeros(3), np.zeros(3)
+        P = src.shape[1]
+        for i in range(P):
+            for r in range(3):
+                cs[r] += src[k, i, r]
+                cd[r] += dst[k, i, r]
+        cs /= P
+        cd /= P
+        H = np.zeros((3, 3))
+        for i in range(P):
+            for r in range(3):
+                for q in range(3):
+                    H[r, q] += (src[k, i, r] - cs[r]) * (dst[k, i, q] - cd[q])
+        out[k] = _rigid(H, cs, cd)
+    return out
