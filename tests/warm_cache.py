@@ -49,7 +49,7 @@ def warm(share: int, shares: int) -> None:
 
 
 def compile_kernels() -> None:
-    """The registration search's compiled key and climb (numba), compiled once into its cache beside the
+    """The registration search's compiled key, climb and fits (numba), compiled once into its cache beside the
     module, so that the test processes and their register workers load it instead of each
     compiling it (4 s)."""
     import numpy as np
@@ -60,6 +60,11 @@ def compile_kernels() -> None:
             np.zeros((1, 4)))
     _agreement(*view, np.eye(4), 0.01, 0.01, np.eye(4), np.zeros(0))
     _climb_kernel(*view, 0.01, 0.01, np.eye(4), np.zeros(0), np.eye(4), 0.0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros((1, 2)), 1)
+    from factory.backends.register.methods import _kabsch_many, _kabsch_matched, _moved
+
+    _moved(np.eye(4), np.zeros((3, 3)))
+    _kabsch_matched(np.eye(3), np.eye(3), np.arange(3))
+    _kabsch_many(np.eye(3)[None], np.eye(3)[None])
 
 
 if __name__ == "__main__":

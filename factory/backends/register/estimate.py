@@ -384,6 +384,11 @@ def _half_turns(centre: np.ndarray, axes: np.ndarray) -> list[np.ndarray]:
 # voxel of this size (a shelf object's part: a quarter of its points); the kept pose on all of
 # them. A small object's part is settled whole: thinned, the LM-O holepuncher came out turned
 FIT_THIN_M = 0.01
+# the model surface samples the views judge a pose by: 500 in many views (the robustness cases
+# as right as with 1000, in 0.84 times the time), 1000 in one (with 500 the LM-O frame's eggbox
+# and holepuncher came out turned and the can was refused, from ground-truth boxes)
+KEY_SAMPLES = 500
+ONE_VIEW_KEY_SAMPLES = 1000
 START_APART_M, START_APART_DEG = 0.01, 10.0  # starts nearer than this (model centre, turn) climb as one
 
 
@@ -490,7 +495,8 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     m = reg.model
     c = m.points.mean(axis=0)
     _, axes = np.linalg.eigh(np.cov((m.points - c).T))  # the model's principal axes
-    judge = ViewAgreement(m, views, boxes, params, env=env)
+    one_view = sum(1 for bs in boxes.values() if bs) == 1
+    judge = ViewAgreement(m, views, boxes, params, samples=ONE_VIEW_KEY_SAMPLES if one_view else KEY_SAMPLES, env=env)
 
     def near(T: np.ndarray) -> np.ndarray:
         """The scene around a posed object; without a known surface (crop none) only what its boxes hold."""
@@ -500,7 +506,6 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
         return scene
 
     cands: list[tuple[float, int, np.ndarray, int]] = []  # (key, order, pose, part)
-    one_view = sum(1 for bs in boxes.values() if bs) == 1
     seeds, keep = (ONE_VIEW_SEEDS, ONE_VIEW_KEEP) if one_view else (SEARCH_SEEDS, SEARCH_KEEP)
     turns = _half_turns(c, axes)
     usable = [p for p in parts if len(p) >= params.min_points]
