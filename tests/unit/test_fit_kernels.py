@@ -1,14 +1,23 @@
 """The registration fits' compiled steps (methods.py): the rigid fit of matched points, of many
-point triplets at once, and the moved points, each equal to the numpy arithmetic it replaced;
-and `settle` on a model whose pose is known."""
+point triplets at once, and the moved points, each equal to the numpy arithmetic they replaced
+(written here from its definition); and `settle` on a model whose pose is known."""
 
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from factory.backends.register.methods import Model, Registration, _kabsch, _kabsch_many, _kabsch_matched, _moved
+from factory.backends.register.methods import Model, Registration, _kabsch_many, _kabsch_matched, _moved
 from factory.geometry.transforms import make_transform, transform_points
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The rigid transform that maps `src` points onto `dst` (least squares): the SVD of their
+    centred cross-covariance, reflections excluded."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    R = Vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))]) @ U.T
+    return make_transform(R, cd - R @ cs)
 
 
 def random_pose(rng: np.random.Generator, turn: float = 1.0, shift: float = 0.1) -> np.ndarray:

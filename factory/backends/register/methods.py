@@ -243,19 +243,6 @@ class Registration:
         return [hyps[i] for i in sorted(order)]
 
 
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """The rigid transform that maps `src` points onto `dst` (least squares)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    H = np.einsum("ni,nj->ij", src - cs, dst - cd)  # a fixed summation order (BLAS threads would vary it)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = cd - R @ cs
-    return T
-
-
 @njit(cache=True, nogil=True, error_model="numpy")
 def _moved(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """transform_points, compiled (free of the GIL)."""
@@ -283,8 +270,9 @@ def _rigid(H: np.ndarray, cs: np.ndarray, cd: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _kabsch_matched(src: np.ndarray, dst: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, int]:
-    """_kabsch of the points `src[i]` onto `dst[idx[i]]` that have a match (idx[i] < len(dst):
-    cKDTree's mark of none within its bound), and how many did; the identity under 3."""
+    """The rigid transform (least squares, Kabsch) that maps the points `src[i]` onto `dst[idx[i]]`
+    that have a match (idx[i] < len(dst): cKDTree's mark of none within its bound), and how many
+    did; the identity under 3. Sums in a fixed order: reruns agree exactly."""
     m = dst.shape[0]
     cs, cd, n = np.zeros(3), np.zeros(3), 0
     for i in range(src.shape[0]):
@@ -310,7 +298,8 @@ def _kabsch_matched(src: np.ndarray, dst: np.ndarray, idx: np.ndarray) -> tuple[
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _kabsch_many(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """_kabsch of each of M point sets (M x P x 3) onto its match: M x 4 x 4."""
+    """The rigid transform (least squares, Kabsch) of each of M point sets (M x P x 3) onto its
+    match: M x 4 x 4."""
     out = np.empty((src.shape[0], 4, 4))
     for k in range(src.shape[0]):
         cs, cd = np.zeros(3), np.zeros(3)
