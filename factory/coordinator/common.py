@@ -69,9 +69,9 @@ class Rejections:
         self._unlogged: Counter[str] = Counter()
 
     def reject(self, reason: str, detail: str) -> None:
-        self.stats.rejected[reason] += 1
         now = int(time.monotonic())
-        with self._lock:
+        with self._lock:  # zenoh's callbacks run on several threads: a count is a read and a write
+            self.stats.rejected[reason] += 1
             if now != self._second:
                 skipped, self._unlogged = self._unlogged, Counter()
                 self._second, self._logged = now, 0
@@ -93,7 +93,8 @@ class Rejections:
             try:
                 fn(arg)
             except Exception as exc:  # noqa: BLE001
-                self.stats.rejected[f"{what}_error"] += 1
+                with self._lock:
+                    self.stats.rejected[f"{what}_error"] += 1
                 log.exception("error in %s callback: %s", what, exc)
         return wrapped
 

@@ -609,8 +609,12 @@ def test_fuzzed_messages_on_every_key_are_refused_counted_and_harmless(tmp_path,
         assert least <= counted(rejected, "result") <= want, (counted(rejected, "result"), least, want)
         assert rejected.get("result_error", 0) == 0, rejected  # every refusal is one the handlers decide
         assert want >= len(results) > 2 * PER_KEY  # every result query refused and counted, a batch per result
-        asset_answers = sum(len(r.replies) for r in fz.sent["asset"])  # an asset refused is an error reply, and counted
-        assert counted(rejected, "asset") == asset_answers, (counted(rejected, "asset"), asset_answers)
+        # an asset refused is an error reply, and counted; zenoh's own "Timeout" (a loaded machine)
+        # says only that no reply came in time: the coordinator may have counted that query or not
+        replies = [x for r in fz.sent["asset"] for x in r.replies]
+        timeouts = sum(1 for x in replies if x == (False, b"Timeout"))
+        asset_answers = len(replies) - timeouts
+        assert asset_answers <= counted(rejected, "asset") <= asset_answers + timeouts, (counted(rejected, "asset"), asset_answers, timeouts)
         # a store read answers data or an error; the odd numbers it raises on instead are counted as store_error
         raised = sum(1 for r in fz.sent["store"] if reaches(r.key, "store/read") and store_read_raises(r.key))
         assert rejected.get("store_error", 0) == 0, (rejected, raised)  # odd numbers get an error reply
