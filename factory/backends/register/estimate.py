@@ -131,7 +131,7 @@ def object_clouds(regs: dict[str, Registration], views: dict[int, View], boxes: 
                   env: Environment, params: RegisterParams, threads: int = 1) -> dict[str, tuple[list[np.ndarray], CloudStats | None]]:
     """Every class's cleaned cloud as its largest clusters (largest first, `params.clusters` of
     them): fused box segments, each point to the class whose boxes explain it best, then the
-    environment's cleaning. The classes' fusions and box votes run on `threads` threads."""
+    environment's cleaning. The classes' fusions, box votes and cleaning run on `threads` threads."""
     geo = {c: geometry(views, boxes.get(c, {})) for c in regs}
 
     def fused_of(geo: dict[str, list[ViewGeometry]]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -141,14 +141,15 @@ def object_clouds(regs: dict[str, Registration], views: dict[int, View], boxes: 
     fused = fused_of(geo)
     kept = exclusive(fused, {c: geo[c] for c in fused}, threads=threads)
     out: dict[str, tuple[list[np.ndarray], CloudStats | None]] = {c: ([np.zeros((0, 3))], None) for c in regs}
-    for c, pts in kept.items():
-        out[c] = finish(pts, env, voxel_m=params.voxel_m, raw=len(fused[c][0]), keep=params.clusters if params.refine else 1)
+    keep = params.clusters if params.refine else 1
+    out.update(zip(kept, _map(lambda c: finish(kept[c], env, voxel_m=params.voxel_m, raw=len(fused[c][0]), keep=keep), list(kept), threads)))
     if params.refine and params.core < 1.0:  # the boxes' central parts: less of a loose box's clutter
         cores = {c: {i: [_core(b, params.core) for b in bs] for i, bs in boxes.get(c, {}).items()} for c in fused}
         geo_core = {c: geometry(views, cores[c]) for c in fused}
         fused_core = fused_of(geo_core)
-        for c, pts in exclusive(fused_core, geo_core, threads=threads).items():
-            parts, _ = finish(pts, env, voxel_m=params.voxel_m, raw=len(fused_core[c][0]))
+        kept_core = exclusive(fused_core, geo_core, threads=threads)
+        for c, (parts, _) in zip(kept_core, _map(lambda c: finish(kept_core[c], env, voxel_m=params.voxel_m, raw=len(fused_core[c][0])),
+                                                 list(kept_core), threads)):
             out[c][0].extend(parts)
     return out
 
