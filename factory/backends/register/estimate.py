@@ -5,6 +5,7 @@ every view. A registration that fails its thresholds yields no label, never a de
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,6 +16,7 @@ from factory.backends.register.cloud import CloudStats, Environment, beyond_wall
 from factory.backends.register.methods import POLISH_POINTS, Registration
 from factory.backends.register.projection import Caster, Projection, project
 from factory.backends.register.threads import pmap as _map
+from factory.backends.register.threads import started
 from factory.geometry.labels import box_iou
 from factory.geometry.registration import Box, RegisterParams, ViewGeometry, extent_share, free_space_violation, seen_through
 from factory.geometry.transforms import invert, transform_points
@@ -530,7 +532,10 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
     # the fits, in any order on the threads; each fills its hypothesis' slot in `drawn`, which keeps the search's order
     fits: list[tuple[list[tuple[float, np.ndarray]], np.ndarray, Any, np.ndarray]] = []  # (slot, points to settle on, prepared cloud, T_model_world)
     drawn: list[tuple[int, list[tuple[float, np.ndarray]]]] = []  # (part, its candidates)
+    fitted: list[Callable[[], list[Any]]] = []  # each part's fits, started on the threads once known: the next part's
+    # FPFH and hypotheses, which hold the GIL, go on meanwhile
     for k, part in enumerate(usable):
+        first = len(fits)
         prepared = reg.prepare(part, workers=threads) if params.method == "lcp-hypotheses" else None
         pts = part[first_per_voxel(part, FIT_THIN_M)] if len(part) > POLISH_POINTS else part  # what its candidates settle on
         for i in range(seeds):  # global registration is a random search: more than one draw, the views decide
@@ -549,7 +554,8 @@ def _refined_search(reg: Registration, views: dict[int, View], boxes: dict[int, 
                 fit = reg.run(part, params.method, params.seed + i, free_space)
                 drawn.append((k, [c for T0 in [fit.T_world_obj, *(invert(reg.settle(part, invert(T))) for T in fit.coarse)]
                                   for c in candidates(part, T0)]))
-    for (slot, *_), out in zip(fits, _map(lambda f: candidates(f[1], invert(reg.polish(f[2], f[1], f[3]))), fits, threads)):
+        fitted.append(started(lambda f: candidates(f[1], invert(reg.polish(f[2], f[1], f[3]))), fits[first:], threads))
+    for (slot, *_), out in zip(fits, [c for done in fitted for c in done()]):
         slot.extend(out)
     for k, found in drawn:
         cands += [(key, len(cands) + j, Tt, k) for j, (key, Tt) in enumerate(found)]

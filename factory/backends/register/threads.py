@@ -11,12 +11,26 @@ from typing import Any
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 
 
+def _pool(threads: int) -> ThreadPoolExecutor:
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="register")
+    return _POOLS[threads]
+
+
 def pmap(fn: Callable[[Any], Any], items: list[Any], threads: int) -> list[Any]:
     """fn over items, in order; on a pool of `threads` threads when more than one (the search's
     compiled key and fits, ICP and k-d tree queries release the GIL)."""
     items = list(items)
     if threads <= 1 or len(items) <= 1:
         return [fn(x) for x in items]
-    if threads not in _POOLS:
-        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="register")
-    return list(_POOLS[threads].map(fn, items))
+    return list(_pool(threads).map(fn, items))
+
+
+def started(fn: Callable[[Any], Any], items: list[Any], threads: int) -> Callable[[], list[Any]]:
+    """fn over items started on the pool now (on one thread: when asked), and what gives their
+    results in order: the caller goes on meanwhile with work that holds the GIL."""
+    items = list(items)
+    if threads <= 1 or not items:
+        return lambda: [fn(x) for x in items]
+    futures = [_pool(threads).submit(fn, x) for x in items]
+    return lambda: [f.result() for f in futures]
