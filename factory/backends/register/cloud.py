@@ -11,6 +11,7 @@ from numba import njit
 from scipy.spatial import cKDTree
 
 from factory.backends.register.methods import to_pcd
+from factory.backends.register.threads import pmap
 from factory.geometry.camera import pixel_index, project_points
 from factory.geometry.registration import Box, ViewGeometry, box_depth_points
 from factory.geometry.transforms import invert, transform_points
@@ -120,8 +121,6 @@ def exclusive(clouds: dict[str, tuple[np.ndarray, np.ndarray]], views: dict[str,
     time and at least as well as with any other class's boxes: where boxes overlap in every
     view (an object leaning over another), the point goes to the object that explains it best.
     The classes on `threads` threads."""
-    from factory.backends.register.threads import pmap
-
     def kept(c: str) -> np.ndarray:
         pts, own = clouds[c]
         keep = own >= min_consistency

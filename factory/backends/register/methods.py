@@ -298,22 +298,9 @@ def _kabsch_matched(src: np.ndarray, dst: np.ndarray, idx: np.ndarray) -> tuple[
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _kabsch_many(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """The rigid transform (least squares, Kabsch) of each of M point sets (M x P x 3) onto its
-    match: M x 4 x 4."""
+    """_kabsch_matched of each of M point sets (M x P x 3) onto its match, point by point: M x 4 x 4."""
     out = np.empty((src.shape[0], 4, 4))
+    every = np.arange(src.shape[1])
     for k in range(src.shape[0]):
-        cs, cd = np.zeros(3), np.zeros(3)
-        P = src.shape[1]
-        for i in range(P):
-            for r in range(3):
-                cs[r] += src[k, i, r]
-                cd[r] += dst[k, i, r]
-        cs /= P
-        cd /= P
-        H = np.zeros((3, 3))
-        for i in range(P):
-            for r in range(3):
-                for q in range(3):
-                    H[r, q] += (src[k, i, r] - cs[r]) * (dst[k, i, q] - cd[q])
-        out[k] = _rigid(H, cs, cd)
+        out[k] = _kabsch_matched(src[k], dst[k], every)[0]
     return out
