@@ -72,12 +72,13 @@ def _score(res: ObjectResult, projections: dict[int, Projection], views: dict[in
     may be loose, but holds its object)."""
     ious, inside, viol_px, both_px, agree_px, vis_px = [], [], 0, 0, 0, 0
     for vi, pr in projections.items():
-        d = views[vi].depth_m
-        both = (pr.depth_m > 0) & (d > 0)
-        viol_px += int(((d[both] - pr.depth_m[both]) > params.visible_tol_m).sum())
+        win = pr.slices()  # the pixels that hold the model's hits
+        d, z = views[vi].depth_m[win], pr.depth_m[win]
+        both = (z > 0) & (d > 0)
+        viol_px += int(((d[both] - z[both]) > params.visible_tol_m).sum())
         both_px += int(both.sum())
-        seen = pr.visible & (d > 0)
-        agree_px += int((np.abs(d[seen] - pr.depth_m[seen]) < params.surface_tol_m).sum())
+        seen = pr.visible[win] & (d > 0)
+        agree_px += int((np.abs(d[seen] - z[seen]) < params.surface_tol_m).sum())
         vis_px += int(seen.sum())
         for b in boxes.get(vi, [])[:1]:
             vb = pr.visible_box if pr.px_visible >= params.min_visible_px else None
@@ -627,9 +628,9 @@ def register_object(class_name: str, class_id: int, reg: Registration, caster: C
     geo = geometry(views, {})
     free_space = lambda pts: free_space_violation(pts, geo, params.visible_tol_m)  # noqa: E731
 
-    def projected(T: np.ndarray) -> dict[int, Projection]:
-        return {i: project(caster, v.K, v.T_world_cam, T, v.depth_m if v.occlusion_m is None else v.occlusion_m, params.visible_tol_m)
-                for i, v in views.items()}
+    def projected(T: np.ndarray) -> dict[int, Projection]:  # the views on the threads (the casts are compiled, free of the GIL)
+        return dict(zip(views, _map(lambda v: project(caster, v.K, v.T_world_cam, T, v.depth_m if v.occlusion_m is None else v.occlusion_m,
+                                                      params.visible_tol_m), list(views.values()), threads)))
 
     res.refined = params.refine
     if res.refined:
@@ -665,14 +666,17 @@ def view_labels(scene_index: int, view: View, results: list[ObjectResult], param
     accepted = [r for r in results if r.accepted]
     for k, r in enumerate(accepted):
         pr = r.projections[view.index]
-        near = pr.visible & (pr.depth_m < zbuf)
-        mask[near] = k + 1
-        zbuf[near] = pr.depth_m[near]
+        win = pr.slices()  # the pixels that hold its hits
+        z = pr.depth_m[win]
+        near = pr.visible[win] & (z < zbuf[win])
+        mask[win][near] = k + 1
+        zbuf[win][near] = z[near]
     for k, r in enumerate(accepted):
         pr = r.projections[view.index]
         assert r.T_world_obj is not None
         T_cam_obj = invert(view.T_world_cam) @ r.T_world_obj
-        own = mask == k + 1
+        win = pr.slices()
+        own = mask[win] == k + 1
         n_vis = int(own.sum())
         o = lab.objects.add(instance_id=k + 1, class_name=r.class_name, class_id=r.class_id, visib_fract=n_vis / pr.px_all if pr.px_all else 0.0,
                             px_count_all=pr.px_all, R_cam_obj=T_cam_obj[:3, :3].reshape(-1).tolist(),
@@ -684,9 +688,10 @@ def view_labels(scene_index: int, view: View, results: list[ObjectResult], param
             u.x1, u.y1, u.x2, u.y2 = pr.amodal_box_unclipped
         ys, xs = np.nonzero(own)
         if n_vis >= params.min_visible_px:
+            x0, y0 = win[1].start or 0, win[0].start or 0
             o.px_count_visib = n_vis
-            o.visible_box.x1, o.visible_box.y1 = float(xs.min()), float(ys.min())
-            o.visible_box.x2, o.visible_box.y2 = float(xs.max() + 1), float(ys.max() + 1)
+            o.visible_box.x1, o.visible_box.y1 = float(x0 + xs.min()), float(y0 + ys.min())
+            o.visible_box.x2, o.visible_box.y2 = float(x0 + xs.max() + 1), float(y0 + ys.max() + 1)
         o.low_visibility = n_vis < params.min_visible_px
     for r in results:  # seen but not labelled: neither an object nor background to a detector trained on this view
         if not r.accepted:
