@@ -15,6 +15,7 @@ import open3d as o3d
 from numba import njit
 from scipy.spatial import cKDTree
 
+from factory.backends.register.nearest import KDTree, nearest
 from factory.geometry.registration import METHODS, pca_alignments
 from factory.geometry.transforms import invert, transform_points
 
@@ -78,7 +79,7 @@ class Scorer:
     """The largest-common-pointset fraction of a cloud under a transform into the model."""
 
     def __init__(self, model: Model, inlier_m: float) -> None:
-        self.tree = cKDTree(model.points)
+        self.tree = KDTree(model.points)  # cKDTree's answers, compiled (nearest.py)
         self.inlier_m = inlier_m
 
     def __call__(self, cloud: np.ndarray, T_model_world: np.ndarray) -> tuple[float, float]:
@@ -125,6 +126,7 @@ class Registration:
         self.model_pcd = to_pcd(model.points, model.normals)
         self.model_down, self.model_fpfh = preprocess(self.model_pcd, voxel_m)
         self.score = Scorer(model, 2.0 * voxel_m)
+        self._model_points = np.ascontiguousarray(model.points, np.float64)
         self._fpfh_tree: cKDTree | None = None
 
     def feature_matches(self, fpfh: Any, workers: int = 1) -> np.ndarray:
@@ -191,15 +193,8 @@ class Registration:
     def settle(self, cloud: np.ndarray, T_model_world: np.ndarray, iterations: int = 3) -> np.ndarray:
         """A few point-to-point steps on the inliers: the pose then depends only on the final
         correspondences, not on the last bits of open3d's parallel sums, so reruns agree exactly."""
-        T = T_model_world
-        cloud = np.ascontiguousarray(cloud, np.float64)
-        for _ in range(iterations):
-            _, idx = self.score.tree.query(_moved(T, cloud), distance_upper_bound=self.score.inlier_m)
-            T_next, n = _kabsch_matched(cloud, self.model.points, idx)  # compiled: the fits run on threads, free of the GIL
-            if n < 3:
-                return T
-            T = T_next
-        return T
+        return _settle(*self.score.tree.arrays(), np.ascontiguousarray(cloud, np.float64), self._model_points,
+                       np.ascontiguousarray(T_model_world, np.float64), float(self.score.inlier_m), int(iterations))
 
     def _global(self, src: o3d.geometry.PointCloud, method: str) -> np.ndarray:
         down, fpfh = preprocess(src, self.voxel_m)
@@ -294,6 +289,21 @@ def _kabsch_matched(src: np.ndarray, dst: np.ndarray, idx: np.ndarray) -> tuple[
                 for q in range(3):
                     H[r, q] += (src[i, r] - cs[r]) * (dst[j, q] - cd[q])
     return _rigid(H, cs, cd), n
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _settle(sorted_pts: np.ndarray, order: np.ndarray, dim: np.ndarray, split: np.ndarray, left: np.ndarray, right: np.ndarray,
+            start: np.ndarray, end: np.ndarray, cloud: np.ndarray, model: np.ndarray, T: np.ndarray, bound: float,
+            iterations: int) -> np.ndarray:
+    """Registration.settle compiled whole (one call, free of the GIL): each step the cloud's
+    nearest model points within `bound` (the model's KDTree, its arrays first) and their rigid fit."""
+    for _ in range(iterations):
+        _, idx = nearest(sorted_pts, order, dim, split, left, right, start, end, _moved(T, cloud), bound)
+        T_next, n = _kabsch_matched(cloud, model, idx)
+        if n < 3:
+            return T
+        T = T_next
+    return T
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
