@@ -95,15 +95,97 @@ FINE = ((1.5, 1.0, 40),)
 POLISH_POINTS = 2000  # Registration.polish: a larger cloud is thinned for the coarse stages
 
 
-def icp(cloud: o3d.geometry.PointCloud, model: o3d.geometry.PointCloud, T_init: np.ndarray, voxel_m: float,
+def icp(tree: KDTree, normals: np.ndarray, cloud: np.ndarray, T_init: np.ndarray, voxel_m: float,
         stages: tuple[tuple[float, float, int], ...] = COARSE + FINE) -> np.ndarray:
-    """Point-to-plane ICP with a Tukey kernel, from coarse (6 voxels) to fine (1.5 voxels)."""
-    T = T_init
-    for dist, k, iterations in stages:
-        res = reg.registration_icp(cloud, model, dist * voxel_m, T, reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=k * voxel_m)),
-                                   reg.ICPConvergenceCriteria(max_iteration=iterations))
-        T = res.transformation
-    return np.asarray(T)
+    """Point-to-plane ICP with a Tukey kernel, from coarse (6 voxels) to fine (1.5 voxels): the
+    cloud's points (N x 3, world) onto the model's (`tree`, a KDTree over them, and their
+    `normals`), from T_init (T_model_world); returns T_model_world. Compiled (_icp_kernel): one
+    call, free of the GIL, so that candidates' fits run on the worker's threads."""
+    return _icp_kernel(*tree.arrays(), np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(cloud, np.float64),
+                       np.ascontiguousarray(T_init, np.float64), float(voxel_m), np.array(stages, np.float64).reshape(-1, 3))
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _fitness(d: np.ndarray) -> tuple[float, float]:
+    """The share of points with a match (finite distance) and the matches' RMS distance."""
+    n, ss = 0, 0.0
+    for i in range(d.shape[0]):
+        if d[i] < np.inf:
+            n += 1
+            ss += d[i] * d[i]
+    return n / max(1, d.shape[0]), (np.sqrt(ss / n) if n else 0.0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _point_to_plane(P: np.ndarray, idx: np.ndarray, target: np.ndarray, normals: np.ndarray, k: float) -> np.ndarray:
+    """One Gauss-Newton step of point-to-plane ICP with Tukey weights (width k): the 6 x 6 normal
+    equations of the residuals (p - q) . n, the small-angle solution (rotations about x, y, z
+    composed as Rz Ry Rx, then the shift). Directions the matches do not constrain (a flat face
+    slides along itself) are not moved: the solve leaves out eigenvalues under 1e-10 of the largest."""
+    m = target.shape[0]
+    A, b, J = np.zeros((6, 6)), np.zeros(6), np.empty(6)
+    for i in range(P.shape[0]):
+        j = idx[i]
+        if j >= m:
+            continue
+        sx, sy, sz = P[i, 0], P[i, 1], P[i, 2]
+        nx, ny, nz = normals[j, 0], normals[j, 1], normals[j, 2]
+        r = (sx - target[j, 0]) * nx + (sy - target[j, 1]) * ny + (sz - target[j, 2]) * nz
+        if abs(r) > k:
+            continue
+        w = (1.0 - (r / k) ** 2) ** 2
+        J[0], J[1], J[2] = sy * nz - sz * ny, sz * nx - sx * nz, sx * ny - sy * nx  # p x n
+        J[3], J[4], J[5] = nx, ny, nz
+        for a in range(6):
+            wa = w * J[a]
+            b[a] += wa * r
+            for c in range(6):
+                A[a, c] += wa * J[c]
+    T = np.eye(4)
+    ev, V = np.linalg.eigh(A)
+    if not ev[5] > 0:
+        return T
+    x = np.zeros(6)
+    for a in range(6):
+        if ev[a] > 1e-10 * ev[5]:
+            y = 0.0
+            for c in range(6):
+                y += V[c, a] * b[c]
+            for c in range(6):
+                x[c] -= V[c, a] * y / ev[a]
+    ca, sa, cb, sb, cg, sg = np.cos(x[0]), np.sin(x[0]), np.cos(x[1]), np.sin(x[1]), np.cos(x[2]), np.sin(x[2])
+    T[0, 0], T[0, 1], T[0, 2] = cg * cb, cg * sb * sa - sg * ca, cg * sb * ca + sg * sa
+    T[1, 0], T[1, 1], T[1, 2] = sg * cb, sg * sb * sa + cg * ca, sg * sb * ca - cg * sa
+    T[2, 0], T[2, 1], T[2, 2] = -sb, cb * sa, cb * ca
+    T[0, 3], T[1, 3], T[2, 3] = x[3], x[4], x[5]
+    return T
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _icp_kernel(sorted_pts: np.ndarray, order: np.ndarray, dim: np.ndarray, split: np.ndarray, left: np.ndarray, right: np.ndarray,
+                start: np.ndarray, end: np.ndarray, normals: np.ndarray, cloud: np.ndarray, T0: np.ndarray, voxel_m: float,
+                stages: np.ndarray) -> np.ndarray:
+    """icp's stages (max distance, Tukey width in voxels; iterations), each iterating until the
+    matches' share and RMS distance change by under 1e-6 (open3d's ICP criteria)."""
+    target = np.empty_like(sorted_pts)  # the model's points in their own order
+    for p in range(order.shape[0]):
+        target[order[p]] = sorted_pts[p]
+    T = T0.copy()
+    for s in range(stages.shape[0]):
+        bound, k = stages[s, 0] * voxel_m, stages[s, 1] * voxel_m
+        P = _moved(T, cloud)
+        d, idx = nearest(sorted_pts, order, dim, split, left, right, start, end, P, bound)
+        fit, rmse = _fitness(d)
+        for _ in range(int(stages[s, 2])):
+            U = _point_to_plane(P, idx, target, normals, k)
+            T = U @ T
+            P = _moved(U, P)
+            d, idx = nearest(sorted_pts, order, dim, split, left, right, start, end, P, bound)
+            fit_next, rmse_next = _fitness(d)
+            if abs(fit - fit_next) < 1e-6 and abs(rmse - rmse_next) < 1e-6:
+                break
+            fit, rmse = fit_next, rmse_next
+    return T
 
 
 @dataclass(frozen=True)
@@ -159,8 +241,8 @@ class Registration:
                 out.append((lcp - (free_space(transform_points(invert(T), probe)) if free_space else 0.0), -rmse, -i))
             return sorted(out, reverse=True)
 
-        coarse = [icp(src, self.model_pcd, T0, self.voxel_m, COARSE) for T0 in inits]  # the best three go on to the fine stage
-        fine = [icp(src, self.model_pcd, coarse[-i], self.voxel_m, FINE) for _, _, i in ranked(coarse, cloud_world)[:3]]
+        coarse = [self.icp(cloud_world, T0, COARSE) for T0 in inits]  # the best three go on to the fine stage
+        fine = [self.icp(cloud_world, coarse[-i], FINE) for _, _, i in ranked(coarse, cloud_world)[:3]]
         _, _, i = ranked(fine, cloud_world)[0]
         T = self.settle(cloud_world, fine[-i])
         lcp, rmse = self.score(cloud_world, T)
@@ -188,7 +270,11 @@ class Registration:
         it loses poses."""
         if len(src.points) > POLISH_POINTS:
             src = src.voxel_down_sample(2 * self.voxel_m)
-        return self.settle(cloud_world, icp(src, self.model_pcd, T_model_world, self.voxel_m, COARSE))
+        return self.settle(cloud_world, self.icp(np.asarray(src.points), T_model_world, COARSE))
+
+    def icp(self, cloud: np.ndarray, T_model_world: np.ndarray, stages: tuple[tuple[float, float, int], ...] = COARSE + FINE) -> np.ndarray:
+        """`icp` onto this model."""
+        return icp(self.score.tree, self.model.normals, cloud, T_model_world, self.voxel_m, stages)
 
     def settle(self, cloud: np.ndarray, T_model_world: np.ndarray, iterations: int = 3) -> np.ndarray:
         """A few point-to-point steps on the inliers: the pose then depends only on the final
