@@ -12,8 +12,9 @@ import numpy as np
 
 from factory.backends.register.cloud import Environment, occluding_depth, scan_spacing
 from factory.backends.register.estimate import ObjectResult, RegisterParams, View, object_clouds, register_object, view_labels
-from factory.backends.register.methods import Model, Registration, model_from_mesh
+from factory.backends.register.methods import SHARED_DRAWS, Model, Registration, model_from_mesh
 from factory.backends.register.projection import Caster
+from factory.backends.register.threads import each_object
 from factory.geometry.camera import backproject
 from factory.geometry.registration import Box, Boxes
 from factory.geometry.surface import inner_height
@@ -131,8 +132,8 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
                 views: dict[int, View] | None = None, threads: int = 1) -> tuple[list[ObjectResult], pbm.RegisterOutput]:
     """Register every modelled class of one capture; `detections` (all of them, with scores) are
     recorded instead of `boxes` when the boxes came from a detector; `views`: `images` already
-    decoded (to_view), when the caller has them; `threads`: each object's search on this many
-    (the same labels on any number)."""
+    decoded (to_view), when the caller has them; `threads`: this many objects searched at a time,
+    each on this many threads (the same labels on any number)."""
     from factory.backends.register.consensus import class_of, instance_of
 
     views = views or {v.view_index: to_view(v) for v in images}
@@ -146,15 +147,20 @@ def label_views(cfg: SceneConfig, models: Models, scene_index: int, images: list
     t0 = time.perf_counter()
     keys = [k for c in models.models for k in [c, *sorted((k for k in boxes if k != c and class_of(k) == c), key=instance_of)]]
     clouds = object_clouds({k: models.reg[class_of(k)] for k in keys}, views, boxes, env, params, threads)
-    fuse_s = (time.perf_counter() - t0) / max(1, len(clouds))
-    results = []
-    for k in keys:
+    fuse_s = time.perf_counter() - t0
+
+    def registered(k: str) -> ObjectResult:
         c = class_of(k)
         r = register_object(c, cfg.class_id(c), models.reg[c], models.casters[c], views, boxes.get(k, {}), *clouds[k], params, env, threads)
         r.instance = instance_of(k)
-        results.append(r)
-    for r in results:
-        r.seconds += fuse_s
+        return r
+
+    t0 = time.perf_counter()
+    # side by side, but where the method draws from open3d's one process-wide generator (in order, on one thread)
+    results = each_object(registered, keys, 1 if params.method in SHARED_DRAWS else threads)
+    wall, own = time.perf_counter() - t0, sum(r.seconds for r in results)
+    for r in results:  # the capture's registration time (fusion included) shared in proportion to the objects' own searches, which overlap
+        r.seconds = fuse_s / len(results) + (wall * r.seconds / own if own > 0 else wall / len(results))
     out = pbm.RegisterOutput(scene_index=scene_index, method=params.method)
     for r in results:
         o = out.objects.add(class_name=r.class_name, class_id=r.class_id, instance=r.instance, accepted=r.accepted, reason=r.reason,

@@ -90,6 +90,8 @@ class Scorer:
         return float(ok.mean()), float(np.sqrt(np.mean(d[ok] ** 2)))
 
 
+SHARED_DRAWS = ("ransac-fpfh-icp", "fgr-icp")  # the methods that draw from open3d's one process-wide generator
+
 COARSE = ((6.0, 3.0, 20), (3.0, 2.0, 20))  # (max distance, Tukey k) in voxels, iterations
 FINE = ((1.5, 1.0, 40),)
 POLISH_POINTS = 2000  # Registration.polish: a larger cloud is thinned for the coarse stages

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-LEAF = 8  # points per leaf
+LEAF = 16  # points per leaf (8: a quarter more time a query)
 
 
 class KDTree:

@@ -1,6 +1,9 @@
 """The registration's threads: work that is independent item by item (candidate poses' fits and
 climbs, the classes' clouds) mapped over a process-wide pool, the results in the items' order,
-so that any number of threads gives the same answer (the work is split, never its sums)."""
+so that any number of threads gives the same answer (the work is split, never its sums). A
+capture's objects, independent of each other too, are searched side by side on a second pool
+(`each_object`): one object's work that holds the GIL (open3d's features, numpy) runs while
+another's compiled work, free of it, fills the first pool."""
 
 from __future__ import annotations
 
@@ -9,6 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
+_OBJECT_POOLS: dict[int, ThreadPoolExecutor] = {}
 
 
 def _pool(threads: int) -> ThreadPoolExecutor:
@@ -34,3 +38,15 @@ def started(fn: Callable[[Any], Any], items: list[Any], threads: int) -> Callabl
         return lambda: [fn(x) for x in items]
     futures = [_pool(threads).submit(fn, x) for x in items]
     return lambda: [f.result() for f in futures]
+
+
+def each_object(fn: Callable[[Any], Any], items: list[Any], threads: int) -> list[Any]:
+    """fn over a capture's objects, in order; `threads` of them at a time when more than one, on
+    a pool of their own (each object's own work goes to pmap's pool: sharing it, an object
+    waiting for its part of the work could hold the thread that work needs)."""
+    items = list(items)
+    if threads <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    if threads not in _OBJECT_POOLS:
+        _OBJECT_POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="register-object")
+    return list(_OBJECT_POOLS[threads].map(fn, items))
