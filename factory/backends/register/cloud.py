@@ -62,19 +62,28 @@ def fuse(views: list[ViewGeometry], depth_span_m: float, *, stride: int = 2) -> 
     return cloud, consistency(cloud, views)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _view_votes(points: np.ndarray, T_cw: np.ndarray, K: np.ndarray, depth: np.ndarray, boxes: np.ndarray, tol: float,
                 inside: np.ndarray, outside: np.ndarray) -> None:
-    """One view's votes (box_consistency), point by point."""
+    """One view's votes (box_consistency), point by point: a first pass free of branches (each
+    point's depth and box coordinates, on vector units; a z <= 0 gives inf or nan there, not an
+    error, and the second pass skips the point), then the pass that reads the depth."""
     h, w = depth.shape
-    for i in range(points.shape[0]):
+    n = points.shape[0]
+    zs, bus, bvs = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
         a, b, c = points[i, 0], points[i, 1], points[i, 2]
         z = T_cw[2, 0] * a + T_cw[2, 1] * b + T_cw[2, 2] * c + T_cw[2, 3]
-        if not z > 1e-3:
-            continue
         x = T_cw[0, 0] * a + T_cw[0, 1] * b + T_cw[0, 2] * c + T_cw[0, 3]
         y = T_cw[1, 0] * a + T_cw[1, 1] * b + T_cw[1, 2] * c + T_cw[1, 3]
-        bu, bv = x / z * K[0, 0] + K[0, 2] + 0.5, y / z * K[1, 1] + K[1, 2] + 0.5  # box coordinates (camera.in_box)
+        zs[i] = z
+        bus[i] = x / z * K[0, 0] + K[0, 2] + 0.5  # box coordinates (camera.in_box)
+        bvs[i] = y / z * K[1, 1] + K[1, 2] + 0.5
+    for i in range(n):
+        z = zs[i]
+        if not z > 1e-3:
+            continue
+        bu, bv = bus[i], bvs[i]
         u, v = np.floor(bu), np.floor(bv)  # the pixel it falls in (camera.pixel_index)
         if u < 0 or u >= w or v < 0 or v >= h:
             continue
