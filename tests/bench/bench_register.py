@@ -6,7 +6,9 @@ auto labels and mask.
 
     OMP_NUM_THREADS=1 .venv/bin/python tests/bench/bench_register.py [--method lcp-hypotheses] [--skip-apc] [--threads 2] [--repeat 2]
 
-`--threads`: each object's search on this many threads (a register worker's `--threads`);
+`--threads`: the objects searched this many at a time, each on this many threads (a register
+worker's `--threads`); an object's seconds are then its share of the capture's registration
+wall time, so that their sum is that time;
 `--repeat`: label each capture this many times in the process and report each pass (the first
 pays the process's one-off costs: numba's cache load, open3d's first calls), as a long-lived
 worker meets them only once.
