@@ -72,3 +72,50 @@ def test_settle_brings_a_near_pose_onto_the_model():
     got = reg.settle(cloud, start)
     assert np.allclose(got @ T_true, np.eye(4), atol=1e-9) and not np.allclose(start @ T_true, np.eye(4), atol=1e-5)
     assert np.array_equal(reg.settle(cloud, start), reg.settle(cloud.copy(), start.copy()))  # reruns agree exactly
+
+
+def test_compiled_icp_is_open3ds_point_to_plane_icp():
+    """The compiled ICP (methods.icp over the model's k-d tree) against open3d's
+    registration_icp with the same stages, kernel and stopping rule, from a pose a little off."""
+    import open3d as o3d
+
+    from factory.backends.register.methods import COARSE, FINE, icp, to_pcd
+
+    rng = np.random.default_rng(7)
+    g = rng.uniform(-0.06, 0.06, (4000, 3))
+    g[:, 2] = 0.02 * np.sin(40 * g[:, 0]) + 0.015 * np.cos(25 * g[:, 1])  # a wavy sheet: every direction constrained
+    dz = np.stack([-0.8 * np.cos(40 * g[:, 0]), 0.375 * np.sin(25 * g[:, 1]), np.ones(len(g))], axis=1)
+    normals = dz / np.linalg.norm(dz, axis=1, keepdims=True)
+    model = Model("sheet", g, normals, np.zeros((0, 3)), np.zeros((0, 3), np.int64), 0.17)
+    reg = Registration(model, 0.005)
+    T_true = random_pose(rng, turn=0.5, shift=0.2)
+    cloud = transform_points(T_true, g[::4]) + rng.normal(0, 0.0005, (1000, 3))
+    start = np.linalg.inv(make_transform(Rotation.from_rotvec([0.03, -0.02, 0.04]).as_matrix(), np.array([0.004, -0.003, 0.002])) @ T_true)
+    T = start
+    ref = o3d.pipelines.registration
+    for dist, k, iterations in COARSE + FINE:
+        T = np.asarray(ref.registration_icp(to_pcd(cloud), to_pcd(g, normals), dist * 0.005, T,
+                                            ref.TransformationEstimationPointToPlane(ref.TukeyLoss(k=k * 0.005)),
+                                            ref.ICPConvergenceCriteria(max_iteration=iterations)).transformation)
+    got = icp(reg.score.tree, normals, cloud, start, 0.005)
+    assert np.allclose(got, T, atol=1e-9)
+    err = got @ T_true  # the identity at the true pose
+    assert np.degrees(np.arccos(np.clip((np.trace(err[:3, :3]) - 1) / 2, -1, 1))) < 1.0 and np.linalg.norm(err[:3, 3]) < 0.002
+    assert np.degrees(np.arccos(np.clip((np.trace((start @ T_true)[:3, :3]) - 1) / 2, -1, 1))) > 2.0  # from 3 degrees off
+
+
+def test_icp_leaves_the_directions_its_matches_do_not_constrain():
+    """On a flat square the matches hold the normal's shift and the tilts; the in-plane shifts
+    and the turn about the normal are free, and the compiled step does not move them."""
+    from factory.backends.register.methods import icp
+
+    rng = np.random.default_rng(8)
+    g = np.column_stack([rng.uniform(-0.05, 0.05, (3000, 2)), np.zeros(3000)])
+    model = Model("plate", g, np.tile([0.0, 0.0, 1.0], (3000, 1)), np.zeros((0, 3)), np.zeros((0, 3), np.int64), 0.15)
+    reg = Registration(model, 0.005)
+    start = make_transform(Rotation.from_rotvec([0.02, -0.01, 0.0]).as_matrix(), np.array([0.0, 0.0, 0.004]))  # tilted and lifted
+    got = icp(reg.score.tree, model.normals, g[::3] * [0.8, 0.8, 1.0], start, 0.005)
+    moved = transform_points(got, g[::3] * [0.8, 0.8, 1.0])
+    assert np.abs(moved[:, 2]).max() < 1e-6  # back onto the plane
+    # the free directions (in-plane shift, turn about z) did not move: the centre stays where the start put it
+    assert np.allclose(transform_points(got, np.zeros((1, 3)))[0, :2], transform_points(start, np.zeros((1, 3)))[0, :2], atol=1e-4)
