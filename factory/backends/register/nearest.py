@@ -1,6 +1,6 @@
 """Nearest model points, compiled: a k-d tree over a model's surface points that answers
 scipy's `cKDTree.query(points, distance_upper_bound=r)` (k = 1) with the same neighbours and
-distances, in 0.3-0.4 times its time, and that compiled loops (settle, ICP) can query without
+distances, in a quarter to a half of its time, and that compiled loops (settle, ICP) can query without
 the GIL. The registration asks it about every candidate pose's correspondences."""
 
 from __future__ import annotations
@@ -80,29 +80,38 @@ def _build(pts: np.ndarray, order: np.ndarray, dim: np.ndarray, split: np.ndarra
 @njit(cache=True, nogil=True, error_model="numpy")
 def nearest(sorted_pts: np.ndarray, order: np.ndarray, dim: np.ndarray, split: np.ndarray, left: np.ndarray, right: np.ndarray,
             start: np.ndarray, end: np.ndarray, Q: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
-    """KDTree.query, compiled: down to the query's leaf, the far sides left on a stack with the
-    squared distance to their splitting plane, each visited only while it could hold a point
-    nearer than the best so far (the bound to start with)."""
+    """KDTree.query, compiled: down to the query's leaf, the far sides left on a stack with a
+    lower bound of their squared distance (Arya and Mount's incremental distance: the offsets
+    from the query to each far cell along the axes split on the way), each visited only while it
+    could hold a point nearer than the best so far (the bound to start with)."""
     n = Q.shape[0]
     m = order.shape[0]
     out_d, out_i = np.full(n, np.inf), np.full(n, m)
-    stack, plane = np.empty(64, np.int64), np.empty(64)
+    stack, lower = np.empty(64, np.int64), np.empty(64)
+    offs = np.empty((64, 3))
+    off = np.empty(3)
     b2 = bound * bound
     for q in range(n):
         x0, x1, x2 = Q[q, 0], Q[q, 1], Q[q, 2]
         best, found = b2, -1
-        stack[0], plane[0], top = 0, 0.0, 1
+        stack[0], lower[0], top = 0, 0.0, 1
+        offs[0, 0] = offs[0, 1] = offs[0, 2] = 0.0
         while top > 0:
             top -= 1
             nd = stack[top]
-            if plane[top] >= best:
+            rd = lower[top]
+            if rd >= best:
                 continue
+            off[0], off[1], off[2] = offs[top, 0], offs[top, 1], offs[top, 2]
             while left[nd] >= 0:
                 k = dim[nd]
                 diff = (x0 if k == 0 else (x1 if k == 1 else x2)) - split[nd]
                 near, far = (left[nd], right[nd]) if diff < 0 else (right[nd], left[nd])
-                if diff * diff < best:
-                    stack[top], plane[top] = far, diff * diff
+                far_rd = rd - off[k] * off[k] + diff * diff
+                if far_rd < best:
+                    stack[top], lower[top] = far, far_rd
+                    offs[top, 0], offs[top, 1], offs[top, 2] = off[0], off[1], off[2]
+                    offs[top, k] = diff
                     top += 1
                 nd = near
             for p in range(start[nd], end[nd]):
