@@ -11,23 +11,23 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
-_POOLS: dict[int, ThreadPoolExecutor] = {}
-_OBJECT_POOLS: dict[int, ThreadPoolExecutor] = {}
+_POOLS: dict[tuple[str, int], ThreadPoolExecutor] = {}
+WORK, OBJECTS = "register", "register-object"  # the two pools' names
 
 
-def _pool(threads: int) -> ThreadPoolExecutor:
-    if threads not in _POOLS:
-        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="register")
-    return _POOLS[threads]
+def _pool(threads: int, name: str = WORK) -> ThreadPoolExecutor:
+    if (name, threads) not in _POOLS:
+        _POOLS[name, threads] = ThreadPoolExecutor(threads, thread_name_prefix=name)
+    return _POOLS[name, threads]
 
 
-def pmap(fn: Callable[[Any], Any], items: list[Any], threads: int) -> list[Any]:
+def pmap(fn: Callable[[Any], Any], items: list[Any], threads: int, pool: str = WORK) -> list[Any]:
     """fn over items, in order; on a pool of `threads` threads when more than one (the search's
     compiled key and fits, ICP and k-d tree queries release the GIL)."""
     items = list(items)
     if threads <= 1 or len(items) <= 1:
         return [fn(x) for x in items]
-    return list(_pool(threads).map(fn, items))
+    return list(_pool(threads, pool).map(fn, items))
 
 
 def started(fn: Callable[[Any], Any], items: list[Any], threads: int) -> Callable[[], list[Any]]:
@@ -44,9 +44,4 @@ def each_object(fn: Callable[[Any], Any], items: list[Any], threads: int) -> lis
     """fn over a capture's objects, in order; `threads` of them at a time when more than one, on
     a pool of their own (each object's own work goes to pmap's pool: sharing it, an object
     waiting for its part of the work could hold the thread that work needs)."""
-    items = list(items)
-    if threads <= 1 or len(items) <= 1:
-        return [fn(x) for x in items]
-    if threads not in _OBJECT_POOLS:
-        _OBJECT_POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="register-object")
-    return list(_OBJECT_POOLS[threads].map(fn, items))
+    return pmap(fn, items, threads, OBJECTS)
