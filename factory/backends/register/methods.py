@@ -103,7 +103,7 @@ def icp(tree: KDTree, normals: np.ndarray, cloud: np.ndarray, T_init: np.ndarray
     cloud's points (N x 3, world) onto the model's (`tree`, a KDTree over them, and their
     `normals`), from T_init (T_model_world); returns T_model_world. Compiled (_icp_kernel): one
     call, free of the GIL, so that candidates' fits run on the worker's threads."""
-    return _icp_kernel(*tree.arrays(), np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(cloud, np.float64),
+    return _icp_kernel(*tree.arrays(), tree.points, np.ascontiguousarray(normals, np.float64), np.ascontiguousarray(cloud, np.float64),
                        np.ascontiguousarray(T_init, np.float64), float(voxel_m), np.array(stages, np.float64).reshape(-1, 3))
 
 
@@ -165,13 +165,11 @@ def _point_to_plane(P: np.ndarray, idx: np.ndarray, target: np.ndarray, normals:
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _icp_kernel(sorted_pts: np.ndarray, order: np.ndarray, dim: np.ndarray, split: np.ndarray, left: np.ndarray, right: np.ndarray,
-                start: np.ndarray, end: np.ndarray, normals: np.ndarray, cloud: np.ndarray, T0: np.ndarray, voxel_m: float,
-                stages: np.ndarray) -> np.ndarray:
+                start: np.ndarray, end: np.ndarray, target: np.ndarray, normals: np.ndarray, cloud: np.ndarray, T0: np.ndarray,
+                voxel_m: float, stages: np.ndarray) -> np.ndarray:
     """icp's stages (max distance, Tukey width in voxels; iterations), each iterating until the
-    matches' share and RMS distance change by under 1e-6 (open3d's ICP criteria)."""
-    target = np.empty_like(sorted_pts)  # the model's points in their own order
-    for p in range(order.shape[0]):
-        target[order[p]] = sorted_pts[p]
+    matches' share and RMS distance change by under 1e-6 (open3d's ICP criteria). `target`: the
+    model's points in their own order, the tree's arrays before it."""
     T = T0.copy()
     for s in range(stages.shape[0]):
         bound, k = stages[s, 0] * voxel_m, stages[s, 1] * voxel_m
@@ -210,7 +208,6 @@ class Registration:
         self.model_pcd = to_pcd(model.points, model.normals)
         self.model_down, self.model_fpfh = preprocess(self.model_pcd, voxel_m)
         self.score = Scorer(model, 2.0 * voxel_m)
-        self._model_points = np.ascontiguousarray(model.points, np.float64)
         self._fpfh_tree: cKDTree | None = None
 
     def feature_matches(self, fpfh: Any, workers: int = 1) -> np.ndarray:
@@ -281,7 +278,7 @@ class Registration:
     def settle(self, cloud: np.ndarray, T_model_world: np.ndarray, iterations: int = 3) -> np.ndarray:
         """A few point-to-point steps on the inliers: the pose then depends only on the final
         correspondences, not on the last bits of open3d's parallel sums, so reruns agree exactly."""
-        return _settle(*self.score.tree.arrays(), np.ascontiguousarray(cloud, np.float64), self._model_points,
+        return _settle(*self.score.tree.arrays(), np.ascontiguousarray(cloud, np.float64), self.score.tree.points,
                        np.ascontiguousarray(T_model_world, np.float64), float(self.score.inlier_m), int(iterations))
 
     def _global(self, src: o3d.geometry.PointCloud, method: str) -> np.ndarray:

@@ -25,7 +25,8 @@ class KDTree:
         self.left, self.right = np.full(cap, -1, np.int64), np.full(cap, -1, np.int64)
         self.start, self.end = np.zeros(cap, np.int64), np.zeros(cap, np.int64)
         _build(pts, self.order, self.dim, self.split, self.left, self.right, self.start, self.end)
-        self.sorted = np.ascontiguousarray(pts[self.order])  # the points in leaf order
+        self.points = pts  # in their own order (what the indices answered name)
+        self.sorted = np.ascontiguousarray(pts[self.order])  # in leaf order
         self.n = n
 
     def arrays(self) -> tuple[np.ndarray, ...]:
