@@ -49,7 +49,7 @@ def warm(share: int, shares: int) -> None:
 
 
 def compile_kernels() -> None:
-    """The registration search's compiled key, climb, fits, k-d tree and caster (numba), compiled once into its cache beside the
+    """The registration search's compiled key, climb, fits, ICP, k-d tree and caster (numba), compiled once into its cache beside the
     module, so that the test processes and their register workers load it instead of each
     compiling it (4 s)."""
     import numpy as np
@@ -71,6 +71,7 @@ def compile_kernels() -> None:
     pts = np.random.default_rng(0).normal(size=(40, 3)) * 0.05
     reg = Registration(Model("warm", pts, pts / np.linalg.norm(pts, axis=1, keepdims=True), np.zeros((0, 3)), np.zeros((0, 3), np.int64), 0.2), 0.005)
     reg.settle(pts, np.eye(4))  # the k-d tree's build and query, and settle
+    reg.icp(pts, np.eye(4))  # ICP over the tree
     box = np.array([[-1, -1, 0], [1, -1, 0], [0, 1, 0]], float) * 0.05
     caster = Caster(Model("tri", box, np.zeros((3, 3)), box, np.array([[0, 1, 2]], np.int64), 0.1))
     T = np.eye(4)
