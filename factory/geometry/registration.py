@@ -31,8 +31,11 @@ class RegisterParams:
     min_lcp_refined: float = 0.3  # share of the box cloud's points on the posed model (a loose box holds clutter)
     min_surface_agreement: float = 0.35  # share of the model's visible pixels where the observed surface is the model's
     # with one view of the object nothing else corroborates the pose: its visible surface must be
-    # the observed one nearly everywhere, and its box agree with the box used (min_box_agreement)
+    # the observed one nearly everywhere, and its box agree with the box used: at a right
+    # detector box's IoU with its truth (0.5: the LM-O driller's box meets its truth at 0.53 and
+    # its right pose that box at 0.55; the ape's cloud, which is the driller's, meets its box at 0.31)
     min_surface_agreement_one_view: float = 0.8
+    min_box_agreement_one_view: float = 0.5
     min_box_inside: float = 0.5  # mean share of each projected visible box inside the box used
     min_segment_inside: float = 0.75  # share of the object's cloud inside the posed model's extent (2 cm margin)
     # or, of the cloud's points that the views do not carve away (seen_through), this share: one
@@ -92,7 +95,7 @@ def params_from_json(text: str) -> RegisterParams:
         if not getattr(p, name) > 0:
             raise ValueError(f"{name}: {getattr(p, name)} must be > 0")
     for name in ("score_threshold", "min_lcp", "max_depth_violation", "min_box_agreement", "min_lcp_refined", "min_surface_agreement",
-                 "min_surface_agreement_one_view", "min_box_inside", "min_segment_inside", "min_segment_inside_carved", "max_wall_share", "core"):
+                 "min_surface_agreement_one_view", "min_box_agreement_one_view", "min_box_inside", "min_segment_inside", "min_segment_inside_carved", "max_wall_share", "core"):
         if not 0.0 <= getattr(p, name) <= 1.0:
             raise ValueError(f"{name}: {getattr(p, name)} must lie in [0, 1]")
     return p

@@ -193,6 +193,24 @@ def test_a_pose_through_the_walls_loses_its_share_of_the_key_and_is_refused():
         params_from_json('{"max_wall_share": 1.5}')
 
 
+def test_a_pose_seen_in_one_view_is_held_to_its_own_box_agreement_and_surface_bounds():
+    # one view: the projected box must meet the box used at a right detector box's IoU with its
+    # truth (0.5), not the unrefined search's 0.6; many views judge the box by its inside share alone
+    res = ObjectResult("obj", 1, False, "", lcp=1.0, refined=True, views_with_box=1, depth_violation=0.0, surface_agreement=0.9,
+                       box_agreement=0.55, box_inside=0.9, segment_inside=1.0, segment_inside_carved=1.0)
+    assert _verdict(res, RegisterParams()) == "accepted"
+    assert _verdict(res, RegisterParams(min_box_agreement_one_view=0.6)) == "box agreement 0.55 < 0.6 (one view)"
+    assert _verdict(res, RegisterParams(min_box_agreement=0.99)) == "accepted"  # the unrefined search's bound
+    res.box_agreement = 0.45
+    assert _verdict(res, RegisterParams()) == "box agreement 0.45 < 0.5 (one view)"
+    res.views_with_box = 3
+    assert _verdict(res, RegisterParams()) == "accepted"
+    res.views_with_box, res.box_agreement, res.surface_agreement = 1, 0.9, 0.79
+    assert _verdict(res, RegisterParams()) == "surface agreement 0.79 < 0.8 (one view)"
+    with pytest.raises(ValueError, match="min_box_agreement_one_view: -0.1"):
+        params_from_json('{"min_box_agreement_one_view": -0.1}')
+
+
 def test_the_suites_warm_up_compiles_the_key_with_the_signature_the_search_calls():
     # tests/warm_cache.py compiles the kernel into numba's cache before the suite starts; a call
     # that no longer matches its signature fails there without failing the suite, and every

@@ -114,8 +114,8 @@ def _verdict(res: ObjectResult, params: RegisterParams) -> str:
     if res.refined and res.views_with_box == 1:  # one view: no other to corroborate the pose
         if res.surface_agreement < params.min_surface_agreement_one_view:
             return f"surface agreement {res.surface_agreement:.2f} < {params.min_surface_agreement_one_view} (one view)"
-        if res.box_agreement < params.min_box_agreement:
-            return f"box agreement {res.box_agreement:.2f} < {params.min_box_agreement} (one view)"
+        if res.box_agreement < params.min_box_agreement_one_view:
+            return f"box agreement {res.box_agreement:.2f} < {params.min_box_agreement_one_view} (one view)"
     if res.refined and res.box_inside < params.min_box_inside:
         return f"box inside {res.box_inside:.2f} < {params.min_box_inside}"
     if res.refined and res.segment_inside < params.min_segment_inside and res.segment_inside_carved < params.min_segment_inside_carved:
