@@ -178,10 +178,11 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 
 
 def _register(cap: Capture, models: Any, boxes: Boxes, params: RegisterParams, background: np.ndarray | None,
-              source: str, symmetries: Symmetries) -> list[dict[str, Any]]:
+              source: str, symmetries: Symmetries) -> tuple[list[dict[str, Any]], pbm.RegisterOutput]:
     from factory.handlers.capture import label_views
 
-    results, _ = label_views(cap.cfg, models, cap.scene_index, list(cap.views), boxes, params, background)
+    results, labelled = label_views(cap.cfg, models, cap.scene_index, list(cap.views), boxes, params, background)
+    mask_ids = {id(r): k + 1 for k, r in enumerate(r for r in results if r.accepted)}  # as view_labels numbers the masks
     out = []
     for r in results:
         if r.class_name not in cap.poses_world:
@@ -195,15 +196,60 @@ def _register(cap: Capture, models: Any, boxes: Boxes, params: RegisterParams, b
                     "success": bool(ok and r.accepted), "pose_success": bool(ok), "seconds": r.seconds,
                     "cloud_points": len(r.cloud), "lcp": r.lcp, "rmse_m": r.rmse_m if np.isfinite(r.rmse_m) else None,
                     "box_agreement": r.box_agreement, "depth_violation": r.depth_violation,
-                    "surface_agreement": r.surface_agreement})
-    return out
+                    "surface_agreement": r.surface_agreement, "instance": r.instance,
+                    "boxes": {str(i): [list(b) for b in bs] for i, bs in sorted(r.boxes.items())}, "mask_id": mask_ids.get(id(r), 0)})
+    return out, labelled
+
+
+RIGHT, WRONG, REFUSED = (60, 180, 75), (230, 25, 75), (150, 150, 150)  # sheet colours (RGB)
+
+
+def _tile(cap: Capture, objects: list[dict[str, Any]], labelled: pbm.RegisterOutput, title: str) -> tuple[np.ndarray, list[Any], str]:
+    """A capture's first view for table3.png: the accepted poses' projections tinted green where
+    the pose is right and red where it is wrong, and each object's box used, captioned with its
+    errors (dashed grey where the pose was refused)."""
+    from factory.sheet import DrawBox
+    from factory.store.messages import decode_rgb
+
+    view = min(cap.views, key=lambda v: v.view_index)
+    proj = next(pv for pv in labelled.views if pv.view_index == view.view_index)
+    h, w = view.labels.height, view.labels.width
+    mask = np.frombuffer(proj.mask, "<u2").reshape(h, w)
+    img = decode_rgb(view.rgb_png).astype(np.float32)
+    for o in objects:
+        if not o["mask_id"]:
+            continue
+        sel = mask == o["mask_id"]
+        img[sel] = 0.5 * img[sel] + 0.5 * np.asarray(RIGHT if o["success"] else WRONG, np.float32)
+    draw = []
+    for o in objects:
+        for b in o["boxes"].get(str(view.view_index), [])[:1]:
+            err = "" if o["rot_deg"] is None else f" {o['rot_deg']:.0f}deg {o['trans_m'] * 100:.0f}cm"
+            if o["accepted"]:
+                draw.append(DrawBox(tuple(b), f"{o['class_name'][:12]}{err}", RIGHT if o["success"] else WRONG))
+            else:
+                draw.append(DrawBox(tuple(b), f"{o['class_name'][:12]} refused", REFUSED, dashed=True))
+    return img.astype(np.uint8), draw, title
+
+
+def write_sheet(tiles: list[tuple[np.ndarray, list[Any], str]], path: Path) -> Path:
+    """table3.png: one tile per (source, method) (`_tile`), with a legend."""
+    from factory.sheet import LegendEntry, contact_sheet, draw_boxes, write_png
+
+    legend = [LegendEntry("right pose (< 15 deg, < 5 cm): its projection tinted, the box used, the errors", RIGHT),
+              LegendEntry("accepted but wrong pose: the same in red", WRONG),
+              LegendEntry("the box used, the pose refused", REFUSED, dashed=True)]
+    images = [draw_boxes(img, bs) for img, bs, _ in tiles]
+    return write_png(path, contact_sheet(images, [t for _, _, t in tiles], columns=2, legend=legend))
 
 
 def run_table3(captures: list[Capture], methods: Sequence[str], params: RegisterParams, out: Path, *,
                detector_boxes: BoxSource | None = None, symmetries: Symmetries | None = None) -> dict[str, Any]:
     """Register every capture's modelled classes with each method, from ground-truth visible boxes
     and (when `detector_boxes` is given) from the detector's; write table3.md and table3.json to
-    `out`. Objects are the (capture, class) pairs with a ground-truth pose and a visible instance."""
+    `out`, and table3.png: the first capture's first view per source and method, each object's
+    box used and its projected pose, right or wrong. Objects are the (capture, class) pairs with a
+    ground-truth pose and a visible instance."""
     from factory.handlers.capture import Models, gt_boxes, load_background
 
     if not captures:
@@ -214,15 +260,20 @@ def run_table3(captures: list[Capture], methods: Sequence[str], params: Register
     if detector_boxes is not None:
         sources.append((DETECTOR, detector_boxes))
     objects: list[dict[str, Any]] = []
+    tiles = []
     for source, box_source in sources:
         boxes = [box_source(c) for c in captures]
         for method in methods:
             p = replace(params, method=method)
-            for cap, b in zip(captures, boxes):
+            for n, (cap, b) in enumerate(zip(captures, boxes)):
                 key = cap.cfg.to_json()
                 if key not in models_by_cfg:
                     models_by_cfg[key] = Models(cap.cfg, p.voxel_m, p.seed)
-                objects += _register(cap, models_by_cfg[key], b, p, background, source, symmetries or {})
+                got, labelled = _register(cap, models_by_cfg[key], b, p, background, source, symmetries or {})
+                objects += got
+                if n == 0:
+                    right = sum(o["success"] for o in got)
+                    tiles.append(_tile(cap, got, labelled, f"{source}, {method}, scene {cap.scene_index}: {right} of {len(got)} right"))
     result = {"rows": summarize_rows(objects), "objects": objects, "params": json.loads(params.to_json()),
               "captures": [{"run": str(c.run), "scene": c.scene_index, "views": len(c.views), "classes": sorted(c.poses_world)}
                            for c in captures]}
@@ -230,4 +281,5 @@ def run_table3(captures: list[Capture], methods: Sequence[str], params: Register
     out.mkdir(parents=True, exist_ok=True)
     (out / "table3.json").write_text(json.dumps(result, indent=1))
     (out / "table3.md").write_text(markdown(result["rows"]))
+    write_sheet(tiles, out / "table3.png")
     return result

@@ -211,6 +211,34 @@ def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path:
     assert written["rows"] == json.loads(json.dumps(res["rows"]))
     md = (tmp_path / "table3.md").read_text().splitlines()
     assert sum(line.startswith(f"| {GROUND_TRUTH} |") or line.startswith(f"| {DETECTOR} |") for line in md) == 2
+    # table3.png: a tile per (source, method), the first one the ground-truth boxes' poses tinted
+    # green where right (red where wrong) inside the boxes used, a refused object's box left untinted
+    import cv2
+
+    from factory.store.messages import decode_rgb
+
+    png = cv2.imread(str(tmp_path / "table3.png"))[..., ::-1].astype(int)
+    (view,) = cap.views
+    h, w = view.labels.height, view.labels.width
+    assert png.shape[1] == 2 * w and png.shape[0] > h
+    tile, raw = png[22:22 + h, :w], decode_rgb(view.rgb_png).astype(int)
+
+    def tinted(img: np.ndarray, box: list[float], channel: int) -> int:
+        x1, y1, x2, y2 = (int(round(v)) for v in box)
+        inner = img[y1 + 3:y2 - 3, x1 + 3:x2 - 3]  # inside the drawn outline
+        others = [c for c in range(3) if c != channel]
+        return int(((inner[..., channel] > inner[..., others[0]] + 40) & (inner[..., channel] > inner[..., others[1]] + 40)).sum())
+
+    gt_objects = [o for o in res["objects"] if o["source"] == GROUND_TRUTH]
+    assert {o["class_name"] for o in gt_objects if o["success"]} >= {"can"}
+    for o in gt_objects:
+        assert (o["mask_id"] > 0) == o["accepted"]
+        box = o["boxes"]["0"][0]
+        if o["accepted"]:
+            channel = 1 if o["success"] else 0
+            assert tinted(tile, box, channel) > tinted(raw, box, channel) + 200, o["class_name"]
+        else:
+            assert tinted(tile, box, 1) == tinted(raw, box, 1) and tinted(tile, box, 0) == tinted(raw, box, 0), o["class_name"]
     for m in methods:  # the ground-truth rows are the module's own registrations of those objects
         row = next(r for r in res["rows"] if r["source"] == GROUND_TRUTH and r["method"] == m)
         assert row["success_rate"] == len([c for c in _successes(lmo, "none", m) if c in three]) / 3
