@@ -126,7 +126,7 @@ def _cmd_table3(args: argparse.Namespace, cfg, real: Path) -> int:  # type: igno
         from factory.experiments.importers import LM_NAMES
 
         sym = bop_symmetries(Path(args.symmetries), LM_NAMES)
-    report = run_table3(captures, methods, params, Path(args.out), detector_boxes=detector, symmetries=sym)
+    report = run_table3(captures, methods, params, Path(args.out), detector_boxes=detector, symmetries=sym, seeds=args.seeds)
     console.print((Path(args.out) / "table3.md").read_text())
     print_json(report["rows"], rounded=False)
     return 0
@@ -152,6 +152,9 @@ def add_parsers(sub) -> None:  # type: ignore[no-untyped-def]
                     help="table1: generators; table3: registration methods (default: all four)")
     xp.add_argument("--model", help="table3: a training run whose detector gives the second segmentation source")
     xp.add_argument("--symmetries", help="table3: BOP models_info.json (errors modulo the objects' symmetries)")
+    xp.add_argument("--seeds", type=at_least(1), default=1,
+                    help="table3: each row run with this many seeds of the search (the register seed, seed + 1, ...): "
+                         "its rates are their mean, each seed's success beside them")
     xp.add_argument("--param", action="append", default=[], help="table3, selflearn-real: register parameter KEY=VALUE")
     xp.add_argument("--background", default="", help="table3, selflearn-real: scan of the empty surface (PLY)")
     xp.add_argument("--folds", type=at_least(2), default=3,

@@ -138,7 +138,9 @@ def _mean(xs: list[float]) -> float | None:
 
 
 def summarize_rows(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (source, method), in first-seen order."""
+    """One row per (source, method), in first-seen order, over every seed of the search its
+    objects were registered with (each seed registers the same objects): the rates are the
+    seeds' means, and `success_rate_by_seed` gives each seed's."""
     keys: list[tuple[str, str]] = []
     for o in objects:
         if (o["source"], o["method"]) not in keys:
@@ -158,6 +160,9 @@ def summarize_rows(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "success_rate_all": sum(o["pose_success"] for o in objs) / len(objs),
             "seconds_per_object": float(np.mean([o["seconds"] for o in objs])),
         })
+        seeds = sorted({o.get("seed", 0) for o in objs})
+        rows[-1]["seeds"] = seeds
+        rows[-1]["success_rate_by_seed"] = [float(np.mean([o["success"] for o in objs if o.get("seed", 0) == sd])) for sd in seeds]
     return rows
 
 
@@ -166,14 +171,20 @@ def _fmt(x: float | None, spec: str) -> str:
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    head = ("| Segmentation | Method | Objects | Rot. err. (deg) | Trans. err. (m) | Success | Accepted | Precision | s/object |\n"
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|\n")
+    seeded = any(len(r.get("seeds", [0])) > 1 for r in rows)
+    head = ("| Segmentation | Method | Objects | Rot. err. (deg) | Trans. err. (m) | Success | Accepted | Precision | s/object |"
+            + (" Success by seed |\n" if seeded else "\n") + "|---|---|---:|---:|---:|---:|---:|---:|---:|" + ("---|\n" if seeded else "\n"))
     body = "".join(
         f"| {r['source']} | {r['method']} | {r['objects']} | {_fmt(r['rot_deg_mean'], '.1f')} | {_fmt(r['trans_m_mean'], '.3f')} "
-        f"| {r['success_rate']:.0%} | {r['acceptance_rate']:.0%} | {_fmt(r['precision'], '.0%')} | {r['seconds_per_object']:.2f} |\n"
+        f"| {r['success_rate']:.0%} | {r['acceptance_rate']:.0%} | {_fmt(r['precision'], '.0%')} | {r['seconds_per_object']:.2f} |"
+        + (" " + ", ".join(f"{x:.0%}" for x in r["success_rate_by_seed"]) + " |" if seeded else "") + "\n"
         for r in rows)
     note = (f"\nErrors are means over accepted poses (modulo model symmetries where known); success: an accepted pose within "
             f"{SUCCESS_ROT_DEG:g} deg and {SUCCESS_TRANS_M * 100:g} cm, over all objects; precision: successes among accepted poses.\n")
+    if seeded:
+        n = len(rows[0]["seeds"])
+        note += (f"Each row ran the search with {n} seeds ({rows[0]['seeds'][0]} to {rows[0]['seeds'][-1]}); its rates and errors "
+                 f"are over all of them, its objects counted once per seed; \"success by seed\" gives each seed's success.\n")
     return head + body + note
 
 
@@ -195,7 +206,7 @@ def _register(cap: Capture, models: Any, boxes: Boxes, params: RegisterParams, b
                     "method": params.method, "accepted": r.accepted, "reason": r.reason, "rot_deg": rot, "trans_m": trans,
                     "success": bool(ok and r.accepted), "pose_success": bool(ok), "seconds": r.seconds,
                     "cloud_points": len(r.cloud), "lcp": r.lcp, "rmse_m": r.rmse_m if np.isfinite(r.rmse_m) else None,
-                    "box_agreement": r.box_agreement, "depth_violation": r.depth_violation,
+                    "seed": params.seed, "box_agreement": r.box_agreement, "depth_violation": r.depth_violation,
                     "surface_agreement": r.surface_agreement, "instance": r.instance,
                     "boxes": {str(i): [list(b) for b in bs] for i, bs in sorted(r.boxes.items())}, "mask_id": mask_ids.get(id(r), 0)})
     return out, labelled
@@ -244,17 +255,21 @@ def write_sheet(tiles: list[tuple[np.ndarray, list[Any], str]], path: Path) -> P
 
 
 def run_table3(captures: list[Capture], methods: Sequence[str], params: RegisterParams, out: Path, *,
-               detector_boxes: BoxSource | None = None, symmetries: Symmetries | None = None) -> dict[str, Any]:
+               detector_boxes: BoxSource | None = None, symmetries: Symmetries | None = None, seeds: int = 1) -> dict[str, Any]:
     """Register every capture's modelled classes with each method, from ground-truth visible boxes
     and (when `detector_boxes` is given) from the detector's; write table3.md and table3.json to
     `out`, and table3.png: the first capture's first view per source and method, each object's
     box used and its projected pose, right or wrong. Objects are the (capture, class) pairs with a
-    ground-truth pose and a visible instance."""
+    ground-truth pose and a visible instance. `seeds`: each (source, method) registered with the
+    search's seeds params.seed, params.seed + 1, ... (a random search: one view's outcome moves
+    with it), the rows over all of them (summarize_rows)."""
     from factory.handlers.capture import Models, gt_boxes, load_background
 
     if not captures:
         raise ValueError("run_table3: no captures (no scene whose labels carry 6D poses)")
-    models_by_cfg: dict[str, Any] = {}
+    if seeds < 1:
+        raise ValueError(f"run_table3: seeds {seeds} must be >= 1")
+    models_by_cfg: dict[tuple[str, int], Any] = {}
     background = load_background(params.background_cloud, params.background_T_world)
     sources: list[tuple[str, BoxSource]] = [(GROUND_TRUTH, lambda c: gt_boxes(list(c.views), list(c.poses_world)))]
     if detector_boxes is not None:
@@ -264,16 +279,17 @@ def run_table3(captures: list[Capture], methods: Sequence[str], params: Register
     for source, box_source in sources:
         boxes = [box_source(c) for c in captures]
         for method in methods:
-            p = replace(params, method=method)
-            for n, (cap, b) in enumerate(zip(captures, boxes)):
-                key = cap.cfg.to_json()
-                if key not in models_by_cfg:
-                    models_by_cfg[key] = Models(cap.cfg, p.voxel_m, p.seed)
-                got, labelled = _register(cap, models_by_cfg[key], b, p, background, source, symmetries or {})
-                objects += got
-                if n == 0:
-                    right = sum(o["success"] for o in got)
-                    tiles.append(_tile(cap, got, labelled, f"{source}, {method}, scene {cap.scene_index}: {right} of {len(got)} right"))
+            for i in range(seeds):
+                p = replace(params, method=method, seed=params.seed + i)
+                for n, (cap, b) in enumerate(zip(captures, boxes)):
+                    key = (cap.cfg.to_json(), p.seed)
+                    if key not in models_by_cfg:  # the models' surface samples drawn with the seed too: as --param seed=N
+                        models_by_cfg[key] = Models(cap.cfg, p.voxel_m, p.seed)
+                    got, labelled = _register(cap, models_by_cfg[key], b, p, background, source, symmetries or {})
+                    objects += got
+                    if n == 0 and i == 0:
+                        right = sum(o["success"] for o in got)
+                        tiles.append(_tile(cap, got, labelled, f"{source}, {method}, scene {cap.scene_index}: {right} of {len(got)} right"))
     result = {"rows": summarize_rows(objects), "objects": objects, "params": json.loads(params.to_json()),
               "captures": [{"run": str(c.run), "scene": c.scene_index, "views": len(c.views), "classes": sorted(c.poses_world)}
                            for c in captures]}

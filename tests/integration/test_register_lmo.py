@@ -190,7 +190,7 @@ def test_an_empty_cloud_is_rejected_without_a_pose(lmo: dict[str, Any]) -> None:
     assert "duck" not in {o.class_name for o in out.views[0].labels.objects}
 
 
-@pytest.mark.slow  # 6 registrations of the frame (~10 s)
+@pytest.mark.slow  # 12 registrations of the frame (~20 s)
 def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path: Path) -> None:
     three = ("ape", "can", "duck")  # the frame's objects as far as Table III knows: a refusal and two poses
     cap = replace(lmo["capture"], poses_world={c: T for c, T in lmo["capture"].poses_world.items() if c in three})
@@ -204,13 +204,20 @@ def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path:
 
     params = RegisterParams(crop="none")
     methods = ("lcp-hypotheses",)
-    res = run_table3([cap], methods, params, tmp_path, detector_boxes=shifted_boxes, symmetries=lmo["symmetries"])
+    res = run_table3([cap], methods, params, tmp_path, detector_boxes=shifted_boxes, symmetries=lmo["symmetries"], seeds=2)
     assert [(r["source"], r["method"]) for r in res["rows"]] == [(s, m) for s in (GROUND_TRUTH, DETECTOR) for m in methods]
-    assert all(r["objects"] == 3 for r in res["rows"])
+    assert all(r["objects"] == 6 and r["seeds"] == [0, 1] for r in res["rows"])  # three objects, once per seed
+    for r in res["rows"]:  # each seed's success, and the row's the mean of theirs
+        objs = [o for o in res["objects"] if o["source"] == r["source"] and o["method"] == r["method"]]
+        by_seed = [sum(o["success"] for o in objs if o["seed"] == sd) / 3 for sd in (0, 1)]
+        assert r["success_rate_by_seed"] == by_seed and r["success_rate"] == pytest.approx(sum(by_seed) / 2)
+    with pytest.raises(ValueError, match="seeds 0 must be >= 1"):
+        run_table3([cap], methods, params, tmp_path, seeds=0)
     written = json.loads((tmp_path / "table3.json").read_text())
     assert written["rows"] == json.loads(json.dumps(res["rows"]))
     md = (tmp_path / "table3.md").read_text().splitlines()
     assert sum(line.startswith(f"| {GROUND_TRUTH} |") or line.startswith(f"| {DETECTOR} |") for line in md) == 2
+    assert md[0].endswith("| Success by seed |") and "2 seeds (0 to 1)" in "\n".join(md)
     # table3.png: a tile per (source, method), the first one the ground-truth boxes' poses tinted
     # green where right (red where wrong) inside the boxes used, a refused object's box left untinted
     import cv2
@@ -229,7 +236,7 @@ def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path:
         others = [c for c in range(3) if c != channel]
         return int(((inner[..., channel] > inner[..., others[0]] + 40) & (inner[..., channel] > inner[..., others[1]] + 40)).sum())
 
-    gt_objects = [o for o in res["objects"] if o["source"] == GROUND_TRUTH]
+    gt_objects = [o for o in res["objects"] if o["source"] == GROUND_TRUTH and o["seed"] == 0]  # the tiles show the first seed
     assert {o["class_name"] for o in gt_objects if o["success"]} >= {"can"}
     for o in gt_objects:
         assert (o["mask_id"] > 0) == o["accepted"]
@@ -239,8 +246,9 @@ def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path:
             assert tinted(tile, box, channel) > tinted(raw, box, channel) + 200, o["class_name"]
         else:
             assert tinted(tile, box, 1) == tinted(raw, box, 1) and tinted(tile, box, 0) == tinted(raw, box, 0), o["class_name"]
-    for m in methods:  # the ground-truth rows are the module's own registrations of those objects
+    for m in methods:  # the ground-truth rows' first seed is the module's own registrations of those objects
         row = next(r for r in res["rows"] if r["source"] == GROUND_TRUTH and r["method"] == m)
-        assert row["success_rate"] == len([c for c in _successes(lmo, "none", m) if c in three]) / 3
+        assert row["success_rate_by_seed"][0] == len([c for c in _successes(lmo, "none", m) if c in three]) / 3
         results, _ = lmo["results"][("none", m)]
-        assert row["acceptance_rate"] == sum(r.accepted for r in results if r.class_name in three) / 3
+        first = [o for o in res["objects"] if o["source"] == GROUND_TRUTH and o["method"] == m and o["seed"] == 0]
+        assert sum(o["accepted"] for o in first) == sum(r.accepted for r in results if r.class_name in three)
