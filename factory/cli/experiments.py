@@ -126,7 +126,8 @@ def _cmd_table3(args: argparse.Namespace, cfg, real: Path) -> int:  # type: igno
         from factory.experiments.importers import LM_NAMES
 
         sym = bop_symmetries(Path(args.symmetries), LM_NAMES)
-    report = run_table3(captures, methods, params, Path(args.out), detector_boxes=detector, symmetries=sym, seeds=args.seeds)
+    report = run_table3(captures, methods, params, Path(args.out), detector_boxes=detector, symmetries=sym, seeds=args.seeds,
+                        progress=lambda m: console.print(f"[bold]table3[/]: {m}"))
     console.print((Path(args.out) / "table3.md").read_text())
     print_json(report["rows"], rounded=False)
     return 0

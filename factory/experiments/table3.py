@@ -255,14 +255,16 @@ def write_sheet(tiles: list[tuple[np.ndarray, list[Any], str]], path: Path) -> P
 
 
 def run_table3(captures: list[Capture], methods: Sequence[str], params: RegisterParams, out: Path, *,
-               detector_boxes: BoxSource | None = None, symmetries: Symmetries | None = None, seeds: int = 1) -> dict[str, Any]:
+               detector_boxes: BoxSource | None = None, symmetries: Symmetries | None = None, seeds: int = 1,
+               progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Register every capture's modelled classes with each method, from ground-truth visible boxes
     and (when `detector_boxes` is given) from the detector's; write table3.md and table3.json to
     `out`, and table3.png: the first capture's first view per source and method, each object's
     box used and its projected pose, right or wrong. Objects are the (capture, class) pairs with a
     ground-truth pose and a visible instance. `seeds`: each (source, method) registered with the
     search's seeds params.seed, params.seed + 1, ... (a random search: one view's outcome moves
-    with it), the rows over all of them (summarize_rows)."""
+    with it), the rows over all of them (summarize_rows). `progress`: told each (source, method,
+    seed)'s successes as it ends."""
     from factory.handlers.capture import Models, gt_boxes, load_background
 
     if not captures:
@@ -281,6 +283,7 @@ def run_table3(captures: list[Capture], methods: Sequence[str], params: Register
         for method in methods:
             for i in range(seeds):
                 p = replace(params, method=method, seed=params.seed + i)
+                done = len(objects)
                 for n, (cap, b) in enumerate(zip(captures, boxes)):
                     key = (cap.cfg.to_json(), p.seed)
                     if key not in models_by_cfg:  # the models' surface samples drawn with the seed too: as --param seed=N
@@ -290,6 +293,10 @@ def run_table3(captures: list[Capture], methods: Sequence[str], params: Register
                     if n == 0 and i == 0:
                         right = sum(o["success"] for o in got)
                         tiles.append(_tile(cap, got, labelled, f"{source}, {method}, scene {cap.scene_index}: {right} of {len(got)} right"))
+                if progress is not None:
+                    new = objects[done:]
+                    progress(f"{source}, {method}, seed {p.seed}: {sum(o['success'] for o in new)} of {len(new)} posed right, "
+                             f"{sum(o['accepted'] for o in new)} accepted")
     result = {"rows": summarize_rows(objects), "objects": objects, "params": json.loads(params.to_json()),
               "captures": [{"run": str(c.run), "scene": c.scene_index, "views": len(c.views), "classes": sorted(c.poses_world)}
                            for c in captures]}

@@ -204,7 +204,10 @@ def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path:
 
     params = RegisterParams(crop="none")
     methods = ("lcp-hypotheses",)
-    res = run_table3([cap], methods, params, tmp_path, detector_boxes=shifted_boxes, symmetries=lmo["symmetries"], seeds=2)
+    told: list[str] = []
+    res = run_table3([cap], methods, params, tmp_path, detector_boxes=shifted_boxes, symmetries=lmo["symmetries"], seeds=2,
+                     progress=told.append)
+    assert [m.split(":")[0] for m in told] == [f"{s}, lcp-hypotheses, seed {sd}" for s in (GROUND_TRUTH, DETECTOR) for sd in (0, 1)]
     assert [(r["source"], r["method"]) for r in res["rows"]] == [(s, m) for s in (GROUND_TRUTH, DETECTOR) for m in methods]
     assert all(r["objects"] == 6 and r["seeds"] == [0, 1] for r in res["rows"])  # three objects, once per seed
     for r in res["rows"]:  # each seed's success, and the row's the mean of theirs
