@@ -16,6 +16,7 @@ import numpy as np
 
 from factory.geometry.registration import SUCCESS_ROT_DEG, SUCCESS_TRANS_M, Boxes, RegisterParams, pose_errors, pose_success
 from factory.scene.spec import SceneConfig
+from factory.sheet import color_for
 from factory.store.messages import label_pose
 from schemas import physim_pb2 as pbm
 
@@ -160,9 +161,9 @@ def summarize_rows(objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "success_rate_all": sum(o["pose_success"] for o in objs) / len(objs),
             "seconds_per_object": float(np.mean([o["seconds"] for o in objs])),
         })
-        seeds = sorted({o.get("seed", 0) for o in objs})
+        seeds = sorted({o["seed"] for o in objs})
         rows[-1]["seeds"] = seeds
-        rows[-1]["success_rate_by_seed"] = [float(np.mean([o["success"] for o in objs if o.get("seed", 0) == sd])) for sd in seeds]
+        rows[-1]["success_rate_by_seed"] = [float(np.mean([o["success"] for o in objs if o["seed"] == sd])) for sd in seeds]
     return rows
 
 
@@ -171,7 +172,7 @@ def _fmt(x: float | None, spec: str) -> str:
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    seeded = any(len(r.get("seeds", [0])) > 1 for r in rows)
+    seeded = any(len(r["seeds"]) > 1 for r in rows)
     head = ("| Segmentation | Method | Objects | Rot. err. (deg) | Trans. err. (m) | Success | Accepted | Precision | s/object |"
             + (" Success by seed |\n" if seeded else "\n") + "|---|---|---:|---:|---:|---:|---:|---:|---:|" + ("---|\n" if seeded else "\n"))
     body = "".join(
@@ -189,15 +190,18 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 
 
 def _register(cap: Capture, models: Any, boxes: Boxes, params: RegisterParams, background: np.ndarray | None,
-              source: str, symmetries: Symmetries) -> tuple[list[dict[str, Any]], pbm.RegisterOutput]:
+              source: str, symmetries: Symmetries) -> tuple[list[dict[str, Any]], pbm.RegisterOutput, list[int]]:
+    """The capture registered: a row per object with a ground-truth pose, the RegisterOutput, and
+    each row's value in the output's instance masks (0: refused)."""
     from factory.handlers.capture import label_views
 
     results, labelled = label_views(cap.cfg, models, cap.scene_index, list(cap.views), boxes, params, background)
     mask_ids = {id(r): k + 1 for k, r in enumerate(r for r in results if r.accepted)}  # as view_labels numbers the masks
-    out = []
+    out, ids = [], []
     for r in results:
         if r.class_name not in cap.poses_world:
             continue
+        ids.append(mask_ids.get(id(r), 0))
         rot = trans = None
         if r.T_world_obj is not None:
             rot, trans = object_errors(r.T_world_obj, cap.poses_world[r.class_name], symmetries.get(r.class_name, ()))
@@ -208,30 +212,31 @@ def _register(cap: Capture, models: Any, boxes: Boxes, params: RegisterParams, b
                     "cloud_points": len(r.cloud), "lcp": r.lcp, "rmse_m": r.rmse_m if np.isfinite(r.rmse_m) else None,
                     "seed": params.seed, "box_agreement": r.box_agreement, "depth_violation": r.depth_violation,
                     "surface_agreement": r.surface_agreement, "instance": r.instance,
-                    "boxes": {str(i): [list(b) for b in bs] for i, bs in sorted(r.boxes.items())}, "mask_id": mask_ids.get(id(r), 0)})
-    return out, labelled
+                    "boxes": {str(i): [list(b) for b in bs] for i, bs in sorted(r.boxes.items())}})
+    return out, labelled, ids
 
 
-RIGHT, WRONG, REFUSED = (60, 180, 75), (230, 25, 75), (150, 150, 150)  # sheet colours (RGB)
+# table3.png's masks are tinted by sheet.label_sheet, which colours mask value k with color_for(k)
+RIGHT_ID, WRONG_ID = 2, 1
+RIGHT, WRONG, REFUSED = color_for(RIGHT_ID), color_for(WRONG_ID), (150, 150, 150)
 
 
-def _tile(cap: Capture, objects: list[dict[str, Any]], labelled: pbm.RegisterOutput, title: str) -> tuple[np.ndarray, list[Any], str]:
-    """A capture's first view for table3.png: the accepted poses' projections tinted green where
-    the pose is right and red where it is wrong, and each object's box used, captioned with its
-    errors (dashed grey where the pose was refused)."""
+def _tile(cap: Capture, objects: list[dict[str, Any]], mask_ids: list[int], labelled: pbm.RegisterOutput,
+          title: str) -> tuple[np.ndarray, np.ndarray, list[Any], str]:
+    """A capture's first view for table3.png: its image, a mask of the accepted poses'
+    projections valued RIGHT_ID where the pose is right and WRONG_ID where it is wrong
+    (`mask_ids`: each object's value in the labelled view's instance mask, 0 if refused), and each
+    object's box used, captioned with its errors (dashed grey where the pose was refused)."""
     from factory.sheet import DrawBox
     from factory.store.messages import decode_rgb
 
     view = min(cap.views, key=lambda v: v.view_index)
     proj = next(pv for pv in labelled.views if pv.view_index == view.view_index)
-    h, w = view.labels.height, view.labels.width
-    mask = np.frombuffer(proj.mask, "<u2").reshape(h, w)
-    img = decode_rgb(view.rgb_png).astype(np.float32)
-    for o in objects:
-        if not o["mask_id"]:
-            continue
-        sel = mask == o["mask_id"]
-        img[sel] = 0.5 * img[sel] + 0.5 * np.asarray(RIGHT if o["success"] else WRONG, np.float32)
+    instances = np.frombuffer(proj.mask, "<u2").reshape(view.labels.height, view.labels.width)
+    verdicts = np.zeros_like(instances)
+    for o, k in zip(objects, mask_ids):
+        if k:
+            verdicts[instances == k] = RIGHT_ID if o["success"] else WRONG_ID
     draw = []
     for o in objects:
         for b in o["boxes"].get(str(view.view_index), [])[:1]:
@@ -240,18 +245,18 @@ def _tile(cap: Capture, objects: list[dict[str, Any]], labelled: pbm.RegisterOut
                 draw.append(DrawBox(tuple(b), f"{o['class_name'][:12]}{err}", RIGHT if o["success"] else WRONG))
             else:
                 draw.append(DrawBox(tuple(b), f"{o['class_name'][:12]} refused", REFUSED, dashed=True))
-    return img.astype(np.uint8), draw, title
+    return decode_rgb(view.rgb_png), verdicts, draw, title
 
 
-def write_sheet(tiles: list[tuple[np.ndarray, list[Any], str]], path: Path) -> Path:
+def write_sheet(tiles: list[tuple[np.ndarray, np.ndarray, list[Any], str]], path: Path) -> Path:
     """table3.png: one tile per (source, method) (`_tile`), with a legend."""
-    from factory.sheet import LegendEntry, contact_sheet, draw_boxes, write_png
+    from factory.sheet import LegendEntry, label_sheet, write_png
 
     legend = [LegendEntry("right pose (< 15 deg, < 5 cm): its projection tinted, the box used, the errors", RIGHT),
               LegendEntry("accepted but wrong pose: the same in red", WRONG),
               LegendEntry("the box used, the pose refused", REFUSED, dashed=True)]
-    images = [draw_boxes(img, bs) for img, bs, _ in tiles]
-    return write_png(path, contact_sheet(images, [t for _, _, t in tiles], columns=2, legend=legend))
+    rgbs, masks, boxes, titles = (list(x) for x in zip(*tiles))
+    return write_png(path, label_sheet(rgbs, masks, boxes, titles, columns=2, legend=legend))
 
 
 def run_table3(captures: list[Capture], methods: Sequence[str], params: RegisterParams, out: Path, *,
@@ -288,11 +293,12 @@ def run_table3(captures: list[Capture], methods: Sequence[str], params: Register
                     key = (cap.cfg.to_json(), p.seed)
                     if key not in models_by_cfg:  # the models' surface samples drawn with the seed too: as --param seed=N
                         models_by_cfg[key] = Models(cap.cfg, p.voxel_m, p.seed)
-                    got, labelled = _register(cap, models_by_cfg[key], b, p, background, source, symmetries or {})
+                    got, labelled, mask_ids = _register(cap, models_by_cfg[key], b, p, background, source, symmetries or {})
                     objects += got
                     if n == 0 and i == 0:
                         right = sum(o["success"] for o in got)
-                        tiles.append(_tile(cap, got, labelled, f"{source}, {method}, scene {cap.scene_index}: {right} of {len(got)} right"))
+                        tiles.append(_tile(cap, got, mask_ids, labelled,
+                                           f"{source}, {method}, scene {cap.scene_index}: {right} of {len(got)} right"))
                 if progress is not None:
                     new = objects[done:]
                     progress(f"{source}, {method}, seed {p.seed}: {sum(o['success'] for o in new)} of {len(new)} posed right, "

@@ -242,7 +242,6 @@ def test_table3_has_one_row_per_source_and_method(lmo: dict[str, Any], tmp_path:
     gt_objects = [o for o in res["objects"] if o["source"] == GROUND_TRUTH and o["seed"] == 0]  # the tiles show the first seed
     assert {o["class_name"] for o in gt_objects if o["success"]} >= {"can"}
     for o in gt_objects:
-        assert (o["mask_id"] > 0) == o["accepted"]
         box = o["boxes"]["0"][0]
         if o["accepted"]:
             channel = 1 if o["success"] else 0
