@@ -205,8 +205,8 @@ class Registration:
 
     def __init__(self, model: Model, voxel_m: float) -> None:
         self.model, self.voxel_m = model, voxel_m
-        self.model_pcd = to_pcd(model.points, model.normals)
-        self.model_down, self.model_fpfh = preprocess(self.model_pcd, voxel_m)
+        # the model's features for global registration; ICP and settling use its points through the Scorer's tree
+        self.model_down, self.model_fpfh = preprocess(to_pcd(model.points, model.normals), voxel_m)
         self.score = Scorer(model, 2.0 * voxel_m)
         self._fpfh_tree: cKDTree | None = None
 
